@@ -1,0 +1,10 @@
+# python -m hmt_core.summary model=srn_zone5 [model.input=[3,66,200]] | all=true
+defaults:
+  - model: mcn
+  - _self_
+all: false
+plugins: null
+hydra:
+  output_subdir: null
+  run:
+    dir: .

@@ -1,0 +1,265 @@
+"""The layer builder: a model's YAML -> a `GraphModel` (a torch.nn.Module), with inferred shapes.
+
+A model config (``conf/model/<name>.yaml``, from hmt or any plugin) looks like::
+
+    name: srn_zone2
+    role: servant            # classifier | servant
+    input: [6, 94, 168]      # C, H, W of one frame (overridable: model.input=[3,66,200])
+    output_scale: 100        # servants: the head's output times this is steering
+    layers:
+      - {op: normalize}
+      - {op: conv2d, out: 24, kernel: 5, stride: 2}     # ReLU by default (the paper: ReLU throughout)
+      - {op: maxpool, kernel: 4}
+      - {op: flatten}
+      - {op: rnn, hidden: 64, frames: 20}               # Elman RNN over the 20 past frames
+      - {op: linear, out: 1}                            # the last layer has no activation by default
+
+Each layer takes the previous layer's output unless it names its input(s) with ``from:`` (a layer
+``name`` or a list of names; ``input`` is the model's input). Layers get the default name
+``<op><index>`` unless they set ``name:``. The model's output is the last layer.
+
+Time: a model consumes a window of ``history`` frames (the longest ``rnn.frames``; 1 without rnn).
+Layers before an rnn run per frame; an rnn folds the window into one vector per sample. This split
+is what `encode` (per frame, cached by the dispatcher) and `decode` (over the window) expose.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
+from torch import nn
+
+from .errors import ConfigError
+from .interfaces import Classifier, Servant
+from .ops import Op, OpError, TensorInfo
+
+MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs"}
+ROLES = ("classifier", "servant")
+
+
+@dataclass
+class Layer:
+    name: str
+    op_name: str
+    op: Op
+    inputs: list[str]
+    info: TensorInfo
+    macs: int
+    params: int = 0
+    spec: dict = field(default_factory=dict)
+
+
+def _plain(x):
+    if isinstance(x, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(x, resolve=True)
+    return x
+
+
+def find_model_file(name: str) -> Path | None:
+    """The YAML file of a model config name on hmt's search path (core conf + plugin conf dirs)."""
+    from .config import CONF_DIR
+    from .plugins import get_manager
+
+    for d in [CONF_DIR, *get_manager().config_dirs()]:
+        p = Path(d) / "model" / f"{name}.yaml"
+        if p.is_file():
+            return p
+    return None
+
+
+def load_model_config(name_or_path: str | Path) -> tuple[dict, str]:
+    """(config dict, source file) for a model name on the search path or a path to a YAML file."""
+    p = Path(name_or_path)
+    if not (p.suffix in (".yaml", ".yml") and p.exists()):
+        found = find_model_file(str(name_or_path))
+        if found is None:
+            from .plugins import get_manager
+
+            raise ConfigError(f"no model config named {name_or_path!r} (plugins loaded: {get_manager().names})")
+        p = found
+    try:
+        cfg = OmegaConf.to_container(OmegaConf.load(p), resolve=True)
+    except Exception as e:  # noqa: BLE001 - YAML errors of any kind become one line
+        raise ConfigError(f"cannot read model config: {e}".splitlines()[0], path=p) from None
+    return cfg, str(p)
+
+
+class GraphModel(nn.Module):
+    """A model built from YAML. ``forward(x)`` takes (B, T, C, H, W) (uint8 or float), T >= history.
+
+    Classifiers return logits (B, n_tasks); servants return steering (B,).
+    """
+
+    def __init__(self, cfg: dict, source: str = "<config>", n_tasks: int | None = None):
+        super().__init__()
+        self.source = source
+        self.cfg = cfg
+        self._err = lambda msg: ConfigError(msg, path=source)
+        unknown = set(cfg) - MODEL_KEYS
+        if unknown:
+            raise self._err(f"unknown model key(s) {sorted(unknown)} (allowed: {sorted(MODEL_KEYS)})")
+        for key in ("name", "role", "input", "layers"):
+            if key not in cfg:
+                raise self._err(f"missing model key {key!r}")
+        self.name = str(cfg["name"])
+        self.role = cfg["role"]
+        if self.role not in ROLES:
+            raise self._err(f"model key 'role' must be one of {ROLES}, got {self.role!r}")
+        inp = cfg["input"]
+        if not (isinstance(inp, (list, tuple)) and len(inp) == 3 and all(isinstance(v, int) and v > 0 for v in inp)):
+            raise self._err(f"model key 'input' must be [C, H, W] positive integers, got {inp!r}")
+        self.input_shape = tuple(inp)
+        self.output_scale = float(cfg.get("output_scale", 100.0 if self.role == "servant" else 1.0))
+        if n_tasks is None:
+            from .tasks import get_tasks
+
+            n_tasks = len(get_tasks())
+        self.n_tasks = n_tasks
+        self._build(cfg["layers"])
+
+    # --- construction --------------------------------------------------------------------------
+    def _build(self, specs):
+        from .plugins import get_manager
+
+        ops = get_manager().layer_ops()
+        if not isinstance(specs, list) or not specs:
+            raise self._err("model key 'layers' must be a non-empty list")
+        infos = {"input": TensorInfo(self.input_shape, True)}
+        self.layers: list[Layer] = []
+        self.mods = nn.ModuleDict()
+        prev = "input"
+        for i, spec in enumerate(specs):
+            where = f"layer {i}"
+            if not isinstance(spec, dict) or "op" not in spec:
+                raise self._err(f"{where}: each layer needs an 'op' key, got {spec!r}")
+            spec = dict(spec)
+            op_name = spec.pop("op")
+            name = str(spec.pop("name", f"{op_name}{i}"))
+            where = f"layer {i} ({name})"
+            if op_name not in ops:
+                raise self._err(f"{where}: unknown op {op_name!r} (known: {', '.join(sorted(ops))})")
+            src = spec.pop("from", prev)
+            srcs = [src] if isinstance(src, str) else list(src)
+            for s in srcs:
+                if s not in infos:
+                    raise self._err(f"{where}: 'from' names {s!r}, which is not an earlier layer")
+            if name in infos:
+                raise self._err(f"{where}: layer name {name!r} is used twice")
+            last = i == len(specs) - 1
+            if last and "act" in ops[op_name].keys and "act" not in spec:
+                spec["act"] = "none"  # the output layer is linear unless it says otherwise
+            try:
+                op = ops[op_name](spec, {"n_tasks": self.n_tasks})
+                n_in = ops[op_name].n_inputs
+                if n_in is not None and len(srcs) != n_in:
+                    raise OpError(f"takes {n_in} input(s), got {len(srcs)} ({srcs})")
+                in_infos = [infos[s] for s in srcs]
+                info = op.infer(in_infos)
+                module = op.module()
+                macs = op.macs(in_infos, info)
+            except OpError as e:
+                raise self._err(f"{where}, op {op_name}: {e}") from None
+            self.mods[name] = module
+            params = sum(p.numel() for p in module.parameters())
+            self.layers.append(Layer(name, op_name, op, srcs, info, macs, params, spec))
+            infos[name] = info
+            prev = name
+        out = self.layers[-1]
+        want = (self.n_tasks,) if self.role == "classifier" else (1,)
+        if out.info.shape != want:
+            raise self._err(
+                f"layer {len(specs) - 1} ({out.name}): a {self.role} must output {want[0]} value(s) "
+                f"per sample, this one outputs {out.info}"
+            )
+        self.output = out.name
+        rnns = [lay for lay in self.layers if lay.op_name == "rnn"]
+        self.history = max([lay.op.frames for lay in rnns], default=1)
+        # frame stage = layers whose output is per frame; the encoder hands over those read by a
+        # per-sample layer (the rnn inputs), or the output itself when the model has no rnn.
+        self.frame_layers = [lay for lay in self.layers if lay.info.seq]
+        per_sample = [lay for lay in self.layers if not lay.info.seq]
+        handoff = {s for lay in per_sample for s in lay.inputs if s == "input" or infos[s].seq}
+        if out.info.seq:
+            handoff.add(out.name)
+        self.handoff = sorted(handoff)
+        self.sample_layers = per_sample
+
+    # --- compute -------------------------------------------------------------------------------
+    def _run(self, layers, values):
+        for lay in layers:
+            args = [values[s] for s in lay.inputs]
+            values[lay.name] = self.mods[lay.name](*args)
+        return values
+
+    def encode(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-frame part: (N, C, H, W) -> {handoff name: (N, ...)}. Run once per frame."""
+        values = self._run(self.frame_layers, {"input": frames})
+        return {k: values[k] for k in self.handoff}
+
+    def decode(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Window part: {handoff name: (B, T, ...)} -> output (B, n_tasks) or steering (B,)."""
+        if not self.sample_layers:  # no rnn: the output is per frame; use the newest frame
+            y = feats[self.output][:, -1]
+        else:
+            y = self._run(self.sample_layers, dict(feats))[self.output]
+        if self.role == "servant":
+            return y[:, 0] * self.output_scale
+        return y
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 4:  # (B, C, H, W): a single frame per sample
+            x = x.unsqueeze(1)
+        b, t = x.shape[:2]
+        feats = self.encode(x.reshape(b * t, *x.shape[2:]))
+        return self.decode({k: v.reshape(b, t, *v.shape[1:]) for k, v in feats.items()})
+
+    def decode_windows(self, feats: dict[str, torch.Tensor], history: int | None = None) -> torch.Tensor:
+        """Whole-lap path: per-frame features {name: (N, ...)} of N consecutive frames -> one output per
+        frame, each from its own window of `history` frames (the lap's first frame repeated before it)."""
+        t = history or self.history
+        windows = {}
+        for k, v in feats.items():
+            pad = v[:1].expand(t - 1, *v.shape[1:])
+            seq = torch.cat([pad, v], 0)  # (N + t - 1, ...)
+            idx = torch.arange(v.shape[0]).unsqueeze(1) + torch.arange(t).unsqueeze(0)  # (N, t)
+            windows[k] = seq[idx]
+        return self.decode(windows)
+
+    # --- reporting -----------------------------------------------------------------------------
+    @property
+    def n_params(self) -> int:
+        return sum(p.numel() for p in self.parameters())
+
+    def step_macs(self) -> int:
+        """MACs of one live step: the frame stage once (past frames are cached) + the window part."""
+        return sum(lay.macs for lay in self.layers)
+
+    def window_macs(self) -> int:
+        """MACs of one sample computed from scratch: the frame stage on every frame of the window."""
+        return sum(lay.macs * (self.history if lay.info.seq else 1) for lay in self.layers)
+
+
+class ClassifierNet(GraphModel, Classifier):
+    """A GraphModel with role ``classifier``: (B, 1, C, H, W) -> task logits (B, n_tasks)."""
+
+
+class ServantNet(GraphModel, Servant):
+    """A GraphModel with role ``servant``: (B, history, C, H, W) -> steering (B,)."""
+
+
+def build_model(model: str | Path | dict | DictConfig, input_shape=None, n_tasks: int | None = None) -> GraphModel:
+    """Build a model from a config name on the search path, a YAML path, or a config mapping."""
+    if isinstance(model, (str, Path)):
+        cfg, source = load_model_config(model)
+    else:
+        cfg = _plain(model)
+        found = find_model_file(str(cfg.get("name", ""))) if isinstance(cfg, dict) else None
+        source = str(found) if found else f"<config model={cfg.get('name', '?') if isinstance(cfg, dict) else '?'}>"
+    if not isinstance(cfg, dict):
+        raise ConfigError("a model config must be a mapping", path=source if isinstance(model, dict) else model)
+    if input_shape is not None:
+        cfg = {**cfg, "input": [int(v) for v in input_shape]}
+    cls = ClassifierNet if isinstance(cfg, dict) and cfg.get("role") == "classifier" else ServantNet
+    return cls(cfg, source=source, n_tasks=n_tasks)

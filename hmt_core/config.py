@@ -1,0 +1,63 @@
+"""Hydra glue shared by every `python -m hmt_core.<verb>` app.
+
+- `CONF_DIR` is hmt's own config folder (``conf/`` in a checkout, ``hmt_core/conf`` in a wheel).
+- `HmtSearchPathPlugin` appends every loaded plugin's config folder (hook ``hmt_config_dirs``), so
+  ``model=srn_zone5`` finds YAML shipped by a plugin package. It is registered with Hydra
+  programmatically on import of this module (no namespace-package scanning needed).
+- `hydra_app(config_name)` is the decorator every app uses: Hydra main + one-line errors.
+- `compose(config_name, overrides)` is the same composition for tests and library code.
+"""
+from __future__ import annotations
+
+import functools
+from importlib.resources import files
+from pathlib import Path
+
+import hydra
+from hydra.core.config_search_path import ConfigSearchPath
+from hydra.core.plugins import Plugins
+from hydra.plugins.search_path_plugin import SearchPathPlugin
+
+from .errors import cli_errors
+
+CONF_DIR = Path(str(files("hmt_core.conf")))
+VERSION_BASE = "1.3"
+
+
+class HmtSearchPathPlugin(SearchPathPlugin):
+    def manipulate_search_path(self, search_path: ConfigSearchPath) -> None:
+        from .plugins import get_manager
+
+        for d in get_manager().config_dirs():
+            search_path.append(provider="hmt-plugin", path=f"file://{Path(d).resolve()}")
+
+
+Plugins.instance().register(HmtSearchPathPlugin)
+
+
+def hydra_app(config_name: str):
+    """Decorator: a Hydra main over hmt's config folder whose bad input ends in one line, exit 2."""
+
+    def deco(fn):
+        @functools.wraps(fn)
+        def task(cfg):
+            with cli_errors():
+                from .plugins import configure_from_cfg
+
+                configure_from_cfg(cfg)
+                return fn(cfg)
+
+        return hydra.main(version_base=VERSION_BASE, config_path=str(CONF_DIR), config_name=config_name)(task)
+
+    return deco
+
+
+def compose(config_name: str, overrides: list[str] | None = None, return_hydra_config: bool = False):
+    """Compose a config exactly as the app would (for tests and library code)."""
+    from hydra import compose as _compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(version_base=VERSION_BASE, config_dir=str(CONF_DIR)):
+        return _compose(config_name, overrides=overrides or [], return_hydra_config=return_hydra_config)

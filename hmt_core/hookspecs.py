@@ -1,0 +1,58 @@
+"""The hmt plugin API. Every hook here is how a plugin adds something to hmt.
+
+A plugin is a Python module (or object) with functions named like the hooks below, decorated with
+`hmt_core.hookimpl`, and published under the entry-point group ``hmt`` in its package metadata::
+
+    [project.entry-points.hmt]
+    my_task = "my_package.plugin"
+
+hmt's own features use the very same hooks: the paper's networks and five driving tasks come from the
+bundled plugin ``hmt_zoo`` (``plugins/hmt_zoo``), and the builder's layer ops from the core's built-in
+plugin ``hmt_core.ops``. Nothing is special-cased.
+
+Which plugins load can be limited with the environment variable ``HMT_PLUGINS`` (a comma-separated
+allow-list of entry-point names; ``-name`` entries deny instead) or the Hydra key ``plugins`` in any
+app's config. The built-in ``core`` plugin always loads.
+
+Names must be unique across plugins: two plugins registering the same task id, task name or layer op
+end with an error naming both plugins.
+"""
+from __future__ import annotations
+
+import pluggy
+
+hookspec = pluggy.HookspecMarker("hmt")
+
+
+@hookspec
+def hmt_driving_tasks():
+    """Return a list of driving tasks (``hmt_core.tasks.DrivingTask`` or plain dicts with the same keys).
+
+    A task has:
+      - ``id`` (int >= 1): the zone label written into lap logs; the MCN's classes are all
+        registered tasks sorted by id, so the order is stable whatever the plugin load order;
+      - ``name`` (str): a short unique name (``straightaway``, ``swerve``, ...);
+      - ``throttle`` (float in [0, 1]): the throttle the car drives at while in this task;
+      - ``color`` (str): a matplotlib colour for plots;
+      - ``servant`` (str): the model config (``conf/model/<servant>.yaml`` on the search path) of the
+        Servant Regression Network that drives this task.
+    """
+
+
+@hookspec
+def hmt_config_dirs():
+    """Return a list of folders (str or Path) holding Hydra configs to put on the search path.
+
+    A folder is laid out like hmt's own ``conf/``: ``model/<name>.yaml`` adds a model,
+    ``sim/track/<name>.yaml`` a track, ``experiment/<name>.yaml`` an experiment bundle, and so on.
+    """
+
+
+@hookspec
+def hmt_layer_ops():
+    """Return a mapping ``op name -> op class`` for the layer builder.
+
+    An op class subclasses ``hmt_core.builder.Op``: it is built from the layer's YAML keys, is told the
+    shapes of its inputs, and reports its output shape, its ``torch.nn.Module``, and its
+    multiply-accumulates. See ``hmt_core/ops.py`` for the built-in ops (conv2d, linear, rnn, ...).
+    """

@@ -1,0 +1,59 @@
+"""The two network roles of the paper and what the dispatcher returns.
+
+- A `Classifier` maps a batch of frames to task logits (one per registered driving task, in the task
+  registry's order). The paper's Master Classifier Network (MCN) is one.
+- A `Servant` maps a window of frames (the current frame and its `history - 1` predecessors) to a
+  steering command in [-100, 100]. The paper's Servant Regression Networks (SRNs) are servants; so is
+  PilotNet, used alone as the baseline. A recurrent servant declares `history` > 1 (20, 30, 40 frames).
+
+Both are `torch.nn.Module`s built from YAML by `hmt_core.builder`. Inputs are uint8 or float tensors of
+shape (B, T, C, H, W) with T = history (1 for a classifier); normalization is a layer of the model.
+For live driving a model also exposes `encode(frames)` (the per-frame part, run once per frame) and
+`decode(features)` (the part over the window), see `hmt_core.builder.GraphModel`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class Classifier:
+    """Marker interface of a task classifier. Attributes: `input_shape` (C, H, W), `n_tasks`,
+    `history` (1). Call: (B, 1, C, H, W) -> logits (B, n_tasks), in the task registry's order."""
+
+    role = "classifier"
+
+
+class Servant:
+    """Marker interface of a steering regressor. Attributes: `input_shape`, `history` (frames of the
+    window it needs: the current frame and history - 1 before it). Call: (B, history, C, H, W) ->
+    steering (B,) (not yet clamped; the dispatcher clamps to [-100, 100])."""
+
+    role = "servant"
+
+
+@dataclass
+class Decision:
+    """One step of the hierarchical model: which task, how sure, what to do."""
+
+    task_id: int  # zone id of the chosen task
+    task_name: str
+    probs: np.ndarray  # MCN softmax over registered tasks (registry order)
+    steering: float  # servant output clamped to [-100, 100]
+    throttle: float  # the chosen task's throttle, in [0, 1]
+    extra: dict = field(default_factory=dict)
+
+
+class Pilot:
+    """Anything the drive loop can ask for a command: the dispatcher, PilotNet alone, the expert.
+
+    `step(frame)` takes one network input frame (6, 94, 168) uint8 and returns a `Decision`.
+    `reset()` forgets history (start of a new run).
+    """
+
+    def step(self, frame: np.ndarray, **telemetry) -> Decision:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def reset(self) -> None:  # pragma: no cover - interface
+        pass

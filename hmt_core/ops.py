@@ -1,0 +1,332 @@
+"""Built-in layer ops of the model builder, registered through the same `hmt_layer_ops` hook that a
+third-party plugin uses (this module is the core's built-in plugin, named ``core``).
+
+Every op is a class with:
+  - ``keys``: the YAML keys it accepts, ``{key: (type or tuple of types, default)}``; a default of
+    ``REQUIRED`` makes the key mandatory. Unknown keys, missing keys and wrong types are errors.
+  - ``infer(inputs) -> TensorInfo``: checks input shapes and returns the output's;
+  - ``module()``: the ``torch.nn.Module`` that computes it;
+  - ``macs(inputs, out)``: multiply-accumulates for one frame (per-frame ops) or one sample.
+
+Shapes exclude the batch axis. A tensor is either *per frame* (``seq=True``: the model sees a window of
+frames, and per-frame ops run on each frame) or *per sample* (after an ``rnn`` folded the window).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .plugins import hookimpl
+
+REQUIRED = object()
+ACTS = ("relu", "none")
+
+
+@dataclass(frozen=True)
+class TensorInfo:
+    shape: tuple[int, ...]
+    seq: bool  # True: one per frame of the window; False: one per sample
+
+    def __str__(self):
+        return "x".join(str(s) for s in self.shape)
+
+
+class OpError(ValueError):
+    """Raised by an op with a message; the builder adds the file and the layer."""
+
+
+class Op:
+    keys: dict = {}
+    n_inputs: int | None = 1  # None = any number >= 1
+
+    def __init__(self, spec: dict, ctx: dict):
+        self.ctx = ctx
+        self.spec = {}
+        for k, v in spec.items():
+            if k not in self.keys:
+                raise OpError(f"unknown key {k!r} (allowed: {', '.join(sorted(self.keys)) or 'none'})")
+        for k, (typ, default) in self.keys.items():
+            if k in spec:
+                v = spec[k]
+                if isinstance(typ, tuple) and str in typ and isinstance(v, str):
+                    pass
+                elif typ is float and isinstance(v, int) and not isinstance(v, bool):
+                    v = float(v)
+                elif not isinstance(v, typ) or (isinstance(v, bool) and typ is not bool):
+                    tname = typ.__name__ if isinstance(typ, type) else "/".join(t.__name__ for t in typ)
+                    raise OpError(f"key {k!r} must be {tname}, got {v!r}")
+                self.spec[k] = v
+            elif default is REQUIRED:
+                raise OpError(f"missing required key {k!r}")
+            else:
+                self.spec[k] = default
+        self.validate()
+
+    def validate(self):
+        pass
+
+    def __getattr__(self, item):
+        spec = self.__dict__.get("spec", {})
+        if item in spec:
+            return spec[item]
+        raise AttributeError(item)
+
+    # to implement
+    def infer(self, inputs: list[TensorInfo]) -> TensorInfo:
+        raise NotImplementedError
+
+    def module(self) -> nn.Module:
+        raise NotImplementedError
+
+    def macs(self, inputs: list[TensorInfo], out: TensorInfo) -> int:
+        return 0
+
+    def _act(self, m: nn.Module) -> nn.Module:
+        if self.spec.get("act", "none") == "relu":
+            return nn.Sequential(m, nn.ReLU())
+        return m
+
+    def _check_act(self):
+        if self.spec.get("act") not in ACTS:
+            raise OpError(f"key 'act' must be one of {ACTS}, got {self.spec.get('act')!r}")
+
+
+def _need_image(x: TensorInfo, op: str):
+    if len(x.shape) != 3:
+        raise OpError(f"{op} needs an image input CxHxW, got {x}")
+
+
+def _pair(v):
+    return (v, v) if isinstance(v, int) else tuple(v)
+
+
+class Conv2d(Op):
+    keys = {"out": (int, REQUIRED), "kernel": ((int, list), REQUIRED), "stride": ((int, list), 1),
+            "padding": ((int, list), 0), "act": (str, "relu"), "bias": (bool, True)}
+
+    def validate(self):
+        self._check_act()
+        if self.out < 1:
+            raise OpError(f"key 'out' must be >= 1, got {self.out}")
+
+    def infer(self, inputs):
+        x = inputs[0]
+        _need_image(x, "conv2d")
+        c, h, w = x.shape
+        (kh, kw), (sh, sw), (ph, pw) = _pair(self.kernel), _pair(self.stride), _pair(self.padding)
+        ho, wo = (h + 2 * ph - kh) // sh + 1, (w + 2 * pw - kw) // sw + 1
+        if ho < 1 or wo < 1:
+            raise OpError(f"kernel {kh}x{kw} does not fit input {x} (output would be {ho}x{wo})")
+        self.in_c = c
+        return TensorInfo((self.out, ho, wo), x.seq)
+
+    def module(self):
+        return self._act(nn.Conv2d(self.in_c, self.out, _pair(self.kernel), _pair(self.stride),
+                                   _pair(self.padding), bias=self.bias))
+
+    def macs(self, inputs, out):
+        kh, kw = _pair(self.kernel)
+        return out.shape[0] * out.shape[1] * out.shape[2] * self.in_c * kh * kw
+
+
+class Linear(Op):
+    """Fully connected. ``out: tasks`` means one output per registered driving task."""
+
+    keys = {"out": ((int, str), REQUIRED), "act": (str, "relu"), "bias": (bool, True)}
+
+    def validate(self):
+        self._check_act()
+        if isinstance(self.out, str):
+            if self.out != "tasks":
+                raise OpError(f"key 'out' must be an integer or 'tasks', got {self.out!r}")
+            self.spec["out"] = int(self.ctx["n_tasks"])
+
+    def infer(self, inputs):
+        x = inputs[0]
+        if len(x.shape) != 1:
+            raise OpError(f"linear needs a flat input, got {x} (add a flatten layer before it)")
+        self.in_f = x.shape[0]
+        return TensorInfo((self.out,), x.seq)
+
+    def module(self):
+        return self._act(nn.Linear(self.in_f, self.out, bias=self.bias))
+
+    def macs(self, inputs, out):
+        return self.in_f * self.out
+
+
+class ElmanRNN(nn.Module):
+    """Unidirectional Elman RNN with ReLU over the last `frames` frames; returns the last hidden state.
+    h_t = relu(W x_t + W_h h_{t-1} + b), h_0 = 0 (the paper's RNN layer)."""
+
+    def __init__(self, in_f: int, hidden: int, frames: int):
+        super().__init__()
+        self.frames = frames
+        self.rnn = nn.RNN(in_f, hidden, nonlinearity="relu", batch_first=True)
+
+    def forward(self, x):  # (B, T, F) with T >= frames
+        if x.shape[1] < self.frames:
+            raise ValueError(f"rnn needs {self.frames} frames of history, got {x.shape[1]}")
+        _, h = self.rnn(x[:, -self.frames:])
+        return h[-1]
+
+
+class Rnn(Op):
+    keys = {"hidden": (int, REQUIRED), "frames": (int, REQUIRED)}
+
+    def validate(self):
+        if self.frames < 1 or self.hidden < 1:
+            raise OpError("keys 'hidden' and 'frames' must be >= 1")
+
+    def infer(self, inputs):
+        x = inputs[0]
+        if not x.seq:
+            raise OpError("rnn needs a per-frame input (its input already went through an rnn)")
+        if len(x.shape) != 1:
+            raise OpError(f"rnn needs a flat per-frame input, got {x} (add a flatten layer before it)")
+        self.in_f = x.shape[0]
+        return TensorInfo((self.hidden,), False)
+
+    def module(self):
+        return ElmanRNN(self.in_f, self.hidden, self.frames)
+
+    def macs(self, inputs, out):
+        return self.frames * (self.in_f * self.hidden + self.hidden * self.hidden)
+
+
+class Flatten(Op):
+    keys = {}
+
+    def infer(self, inputs):
+        x = inputs[0]
+        return TensorInfo((math.prod(x.shape),), x.seq)
+
+    def module(self):
+        return nn.Flatten(1)
+
+
+class Dropout(Op):
+    keys = {"p": (float, 0.5)}
+
+    def validate(self):
+        if not 0.0 <= self.p < 1.0:
+            raise OpError(f"key 'p' must be in [0, 1), got {self.p}")
+
+    def infer(self, inputs):
+        return inputs[0]
+
+    def module(self):
+        return nn.Dropout(self.p)
+
+
+class _Pool(Op):
+    keys = {"kernel": ((int, list), REQUIRED), "stride": ((int, list, type(None)), None)}
+    cls = nn.MaxPool2d
+
+    def infer(self, inputs):
+        x = inputs[0]
+        _need_image(x, "pooling")
+        c, h, w = x.shape
+        (kh, kw) = _pair(self.kernel)
+        (sh, sw) = _pair(self.stride if self.stride is not None else self.kernel)
+        ho, wo = (h - kh) // sh + 1, (w - kw) // sw + 1
+        if ho < 1 or wo < 1:
+            raise OpError(f"pool {kh}x{kw} does not fit input {x}")
+        return TensorInfo((c, ho, wo), x.seq)
+
+    def module(self):
+        s = self.stride if self.stride is not None else self.kernel
+        return self.cls(_pair(self.kernel), _pair(s))
+
+
+class MaxPool(_Pool):
+    cls = nn.MaxPool2d
+
+
+class AvgPool(_Pool):
+    cls = nn.AvgPool2d
+
+
+class BatchNorm(Op):
+    keys = {}
+
+    def infer(self, inputs):
+        x = inputs[0]
+        if len(x.shape) not in (1, 3):
+            raise OpError(f"batchnorm needs CxHxW or flat input, got {x}")
+        self.in_shape = x.shape
+        return x
+
+    def module(self):
+        return nn.BatchNorm2d(self.in_shape[0]) if len(self.in_shape) == 3 else nn.BatchNorm1d(self.in_shape[0])
+
+
+class Relu(Op):
+    keys = {}
+
+    def infer(self, inputs):
+        return inputs[0]
+
+    def module(self):
+        return nn.ReLU()
+
+
+class Concat(nn.Module):
+    def forward(self, *xs):
+        return torch.cat(xs, dim=1)
+
+
+class ConcatOp(Op):
+    """Concatenates its inputs (``from: [a, b]``) along channels / features."""
+
+    keys = {}
+    n_inputs = None
+
+    def infer(self, inputs):
+        if len(inputs) < 2:
+            raise OpError("concat needs at least two inputs (from: [a, b])")
+        seqs = {x.seq for x in inputs}
+        if len(seqs) != 1:
+            raise OpError("concat inputs mix per-frame and per-sample tensors: " + ", ".join(map(str, inputs)))
+        rest = {x.shape[1:] for x in inputs}
+        if len(rest) != 1:
+            raise OpError("concat inputs disagree beyond the first axis: " + ", ".join(map(str, inputs)))
+        return TensorInfo((sum(x.shape[0] for x in inputs), *inputs[0].shape[1:]), inputs[0].seq)
+
+    def module(self):
+        return Concat()
+
+
+class Normalize(nn.Module):
+    def __init__(self, offset: float, scale: float):
+        super().__init__()
+        self.offset, self.scale = offset, scale
+
+    def forward(self, x):
+        return x.float() * self.scale + self.offset
+
+
+class NormalizeOp(Op):
+    """Fixed (not learned) input normalization: x * scale + offset; default maps 0..255 to -1..1, as
+    PilotNet's hard-coded normalization layer."""
+
+    keys = {"scale": (float, 1.0 / 127.5), "offset": (float, -1.0)}
+
+    def infer(self, inputs):
+        return inputs[0]
+
+    def module(self):
+        return Normalize(self.offset, self.scale)
+
+
+@hookimpl
+def hmt_layer_ops():
+    return {
+        "conv2d": Conv2d, "linear": Linear, "rnn": Rnn, "flatten": Flatten, "dropout": Dropout,
+        "maxpool": MaxPool, "avgpool": AvgPool, "batchnorm": BatchNorm, "relu": Relu,
+        "concat": ConcatOp, "normalize": NormalizeOp,
+    }
+

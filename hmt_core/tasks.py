@@ -1,0 +1,72 @@
+"""Driving tasks (zones) as data. Plugins register them; the MCN has one class per registered task."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class DrivingTask:
+    id: int
+    name: str
+    throttle: float
+    color: str
+    servant: str
+
+    def __post_init__(self):
+        if not isinstance(self.id, int) or self.id < 1:
+            raise ConfigError(f"driving task {self.name!r}: id must be an integer >= 1, got {self.id!r}")
+        if not 0.0 <= float(self.throttle) <= 1.0:
+            raise ConfigError(f"driving task {self.name!r}: throttle must be in [0, 1], got {self.throttle!r}")
+
+
+class TaskRegistry:
+    """All registered tasks sorted by id. Index i of the MCN's output is ``tasks[i]``."""
+
+    def __init__(self, tasks):
+        self.tasks: list[DrivingTask] = sorted(tasks, key=lambda t: t.id)
+
+    def __len__(self):
+        return len(self.tasks)
+
+    def __iter__(self):
+        return iter(self.tasks)
+
+    def __getitem__(self, i) -> DrivingTask:
+        return self.tasks[i]
+
+    @property
+    def ids(self) -> list[int]:
+        return [t.id for t in self.tasks]
+
+    def by_id(self, task_id: int) -> DrivingTask:
+        for t in self.tasks:
+            if t.id == task_id:
+                return t
+        raise ConfigError(f"no registered driving task has id {task_id} (registered: {self.ids})")
+
+    def by_name(self, name: str) -> DrivingTask:
+        for t in self.tasks:
+            if t.name == name:
+                return t
+        raise ConfigError(f"no registered driving task is named {name!r} (registered: {[t.name for t in self.tasks]})")
+
+    def index_of(self, task_id: int) -> int:
+        """Class index of a zone id in the MCN output."""
+        return self.ids.index(self.by_id(task_id).id)
+
+    def label_map(self):
+        """numpy lookup array: zone id -> class index (-1 for unknown ids)."""
+        import numpy as np
+
+        lut = np.full(max(self.ids) + 2, -1, dtype=np.int64)
+        for i, t in enumerate(self.tasks):
+            lut[t.id] = i
+        return lut
+
+
+def get_tasks(select=None) -> TaskRegistry:
+    from .plugins import get_manager
+
+    return get_manager(select).tasks()

@@ -1,0 +1,1 @@
+"""hmt_zoo: the networks and driving tasks of Solomon & Charette, shipped as an ordinary hmt plugin."""
