@@ -47,7 +47,23 @@ def hydra_app(config_name: str):
                 configure_from_cfg(cfg)
                 return fn(cfg)
 
-        return hydra.main(version_base=VERSION_BASE, config_path=str(CONF_DIR), config_name=config_name)(task)
+        hydra_main = hydra.main(version_base=VERSION_BASE, config_path=str(CONF_DIR), config_name=config_name)(task)
+
+        @functools.wraps(fn)
+        def entry(*args, **kwargs):
+            # `plugins=...` on the command line must act before Hydra builds its search path
+            # (plugin config folders), so it is applied to the environment first.
+            import os
+            import sys
+
+            from .plugins import ENV_VAR
+
+            for arg in sys.argv[1:]:
+                if arg.startswith("plugins=") and arg.split("=", 1)[1] not in ("", "null"):
+                    os.environ[ENV_VAR] = arg.split("=", 1)[1].strip("[]'\"")
+            return hydra_main(*args, **kwargs)
+
+        return entry
 
     return deco
 

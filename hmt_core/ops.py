@@ -143,6 +143,10 @@ class Linear(Op):
             if self.out != "tasks":
                 raise OpError(f"key 'out' must be an integer or 'tasks', got {self.out!r}")
             self.spec["out"] = int(self.ctx["n_tasks"])
+            if self.out < 1:
+                raise OpError("'out: tasks' but no driving tasks are registered (check HMT_PLUGINS / plugins=)")
+        if self.out < 1:
+            raise OpError(f"key 'out' must be >= 1, got {self.out}")
 
     def infer(self, inputs):
         x = inputs[0]

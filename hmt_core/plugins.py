@@ -47,6 +47,12 @@ class HmtPluginManager:
             if missing:
                 raise ConfigError(f"{ENV_VAR}/plugins names plugins that are not installed: {sorted(missing)}")
 
+    def register(self, plugin, name: str) -> None:
+        """Register a plugin object in-process (tests, notebooks); the same rules as entry points."""
+        if self.pm.has_plugin(name):
+            raise ConfigError(f"a plugin named {name!r} is already registered")
+        self.pm.register(plugin, name=name)
+
     # --- collection helpers ----------------------------------------------------------------------
     def _results(self, hook_name: str):
         """(plugin name, result) for every implementation of a hook, in a stable order."""

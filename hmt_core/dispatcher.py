@@ -1,0 +1,172 @@
+"""The hierarchical model at drive time: the MCN picks the task, only that task's servant steers.
+
+`Dispatcher(classifier, servants, tasks)` composes one classifier and one servant per registered task
+(which servant serves which task is the task registry's `servant` field, not a zone number here).
+
+Two paths that give the same steering on the same lap (tests/test_dispatcher.py):
+- `step(frame)`, live: one frame in, one `Decision` out. Each servant's per-frame features
+  (`encode`) are computed at most once per frame and cached for as long as its window needs them;
+  frames are kept raw until then, so when the MCN switches task the new servant encodes only the
+  frames of its window it has not seen yet, never the whole window again.
+- `run_lap(frames)`, batched: a whole lap (N, 6, 94, 168) at once: the MCN on every frame, each servant
+  that is chosen somewhere encodes the lap once and decodes all windows in one call.
+At a lap's (or run's) start, a window reaching before the first frame repeats the first frame, as
+the datasets do in training.
+
+A `decide` hook (probabilities -> class index) is where the paper's decision engine, weighing the MCN's
+option set against a queue of user intents (its Figure 2), plugs in; the default is argmax.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from .builder import GraphModel
+from .errors import ConfigError
+from .interfaces import Decision, Pilot
+from .tasks import TaskRegistry
+
+
+class _ServantState:
+    """Per-servant feature cache for live stepping: frame index -> {handoff: tensor}."""
+
+    def __init__(self, model: GraphModel):
+        self.model = model
+        self.cache: OrderedDict[int, dict] = OrderedDict()
+
+
+class Dispatcher(Pilot):
+    def __init__(self, classifier: GraphModel, servants: dict[int, GraphModel], tasks: TaskRegistry,
+                 device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None):
+        if classifier.role != "classifier":
+            raise ConfigError(f"model {classifier.name!r} is a {classifier.role}, not a classifier")
+        if classifier.n_tasks != len(tasks):
+            raise ConfigError(f"classifier {classifier.name!r} has {classifier.n_tasks} outputs but "
+                              f"{len(tasks)} driving tasks are registered ({[t.name for t in tasks]})")
+        missing = [t.name for t in tasks if t.id not in servants]
+        if missing:
+            raise ConfigError(f"no servant for driving task(s) {missing}")
+        for tid, s in servants.items():
+            if s.role != "servant":
+                raise ConfigError(f"model {s.name!r} serving task {tid} is a {s.role}, not a servant")
+        self.device = torch.device(device)
+        self.classifier = classifier.to(self.device).eval()
+        self.servants = {tid: s.to(self.device).eval() for tid, s in servants.items()}
+        self.tasks = tasks
+        self.decide = decide or (lambda p: int(np.argmax(p)))
+        self.max_history = max(s.history for s in self.servants.values())
+        self.reset()
+
+    @classmethod
+    def from_registry(cls, models: dict[str, GraphModel], classifier: str = "mcn", tasks: TaskRegistry | None = None,
+                      **kw) -> Dispatcher:
+        """Compose from models by config name: the classifier, and each task's `servant` model."""
+        from .tasks import get_tasks
+
+        tasks = tasks or get_tasks()
+        if classifier not in models:
+            raise ConfigError(f"no model {classifier!r} among {sorted(models)}")
+        servants = {}
+        for t in tasks:
+            if t.servant not in models:
+                raise ConfigError(f"driving task {t.name!r} is served by {t.servant!r}, which is not among {sorted(models)}")
+            servants[t.id] = models[t.servant]
+        return cls(models[classifier], servants, tasks, **kw)
+
+    # --- live path -----------------------------------------------------------------------------
+    def reset(self) -> None:
+        self.t = -1
+        self.first: torch.Tensor | None = None
+        self.raw: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self.states = {tid: _ServantState(s) for tid, s in self.servants.items()}
+
+    def _frame(self, i: int) -> torch.Tensor:
+        return self.first if i <= 0 else self.raw[i]
+
+    @torch.no_grad()
+    def step(self, frame: np.ndarray, **telemetry) -> Decision:
+        x = torch.as_tensor(np.ascontiguousarray(frame), device=self.device)
+        self.t += 1
+        t = self.t
+        if t == 0:
+            self.first = x
+        self.raw[t] = x
+        while next(iter(self.raw)) <= t - self.max_history:  # keep the longest window's frames only
+            self.raw.popitem(last=False)
+        probs = torch.softmax(self.classifier(x[None, None]), dim=1)[0].cpu().numpy()
+        task = self.tasks[self.decide(probs)]
+        servant = self.servants[task.id]
+        st = self.states[task.id]
+        h = servant.history
+        idx = [max(i, 0) for i in range(t - h + 1, t + 1)]
+        todo = sorted({i for i in idx if i not in st.cache})
+        if todo:
+            feats = servant.encode(torch.stack([self._frame(i) for i in todo]))
+            for j, i in enumerate(todo):
+                st.cache[i] = {k: v[j] for k, v in feats.items()}
+        for i in [i for i in st.cache if i < t - h + 1 and i != 0]:
+            del st.cache[i]
+        window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
+        steering = float(servant.decode(window)[0].clamp(-100.0, 100.0))
+        return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": len(todo)})
+
+    # --- batched path --------------------------------------------------------------------------
+    @torch.no_grad()
+    def run_lap(self, frames, chunk: int = 256) -> dict[str, np.ndarray]:
+        """Every frame of a lap in order -> task ids, probabilities, steering, throttle (arrays)."""
+        n = len(frames)
+        enc = lambda m, a, b: m.encode(torch.as_tensor(np.asarray(frames[a:b]), device=self.device))  # noqa: E731
+        probs = np.concatenate([torch.softmax(self.classifier.decode(
+            {k: v[:, None] for k, v in enc(self.classifier, a, min(a + chunk, n)).items()}), 1).cpu().numpy()
+            for a in range(0, n, chunk)]) if n else np.zeros((0, len(self.tasks)))
+        cls = np.array([self.decide(p) for p in probs], dtype=np.int64)
+        task_ids = np.array([self.tasks[c].id for c in cls], dtype=np.int64)
+        steering = np.zeros(n, dtype=np.float32)
+        for tid in np.unique(task_ids):
+            s = self.servants[int(tid)]
+            parts = [enc(s, a, min(a + chunk, n)) for a in range(0, n, chunk)]
+            feats = {k: torch.cat([p[k] for p in parts]) for k in s.handoff}
+            sel = task_ids == tid
+            steering[sel] = s.decode_windows(feats).clamp(-100.0, 100.0).cpu().numpy()[sel]
+        throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
+        return {"task_id": task_ids, "probs": probs, "steering": steering, "throttle": throttle}
+
+
+class SingleServant(Pilot):
+    """A servant used alone (PilotNet, the baseline) behind the same Pilot interface."""
+
+    def __init__(self, servant: GraphModel, throttle: float = 0.5, device: str = "cpu"):
+        from .tasks import DrivingTask, TaskRegistry
+
+        task = DrivingTask(id=1, name=servant.name, throttle=throttle, color="black", servant=servant.name)
+        self.inner = _SingleDispatch(servant, TaskRegistry([task]), device)
+
+    def reset(self):
+        self.inner.reset()
+
+    def step(self, frame, **telemetry) -> Decision:
+        return self.inner.step(frame)
+
+    def run_lap(self, frames, chunk: int = 256):
+        return self.inner.run_lap(frames, chunk)
+
+
+class _ConstantClassifier(torch.nn.Module):
+    role, n_tasks, history, handoff = "classifier", 1, 1, ["input"]
+
+    def encode(self, x):
+        return {"input": x.new_zeros((x.shape[0], 1), dtype=torch.float32)}
+
+    def decode(self, feats):
+        return feats["input"][:, -1]
+
+    def forward(self, x):
+        return x.new_zeros((x.shape[0], 1), dtype=torch.float32)
+
+
+class _SingleDispatch(Dispatcher):
+    def __init__(self, servant, tasks, device):
+        Dispatcher.__init__(self, _ConstantClassifier(), {tasks[0].id: servant}, tasks, device=device)

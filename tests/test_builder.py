@@ -1,0 +1,84 @@
+"""Builder errors: one line naming the file, the layer and the problem."""
+import subprocess
+import sys
+
+import pytest
+
+from hmt_core.builder import build_model
+from hmt_core.errors import ConfigError
+
+BASE = "name: t\nrole: servant\ninput: [6, 94, 168]\nlayers:\n"
+
+
+def write(tmp_path, layers, head=BASE):
+    p = tmp_path / "bad.yaml"
+    p.write_text(head + layers)
+    return p
+
+
+@pytest.mark.parametrize("layers,needle", [
+    ("  - {op: conv3d, out: 4, kernel: 3}\n  - {op: flatten}\n  - {op: linear, out: 1}\n",
+     "layer 0 (conv3d0): unknown op 'conv3d'"),
+    ("  - {op: conv2d, out: 4, kernal: 3}\n", "layer 0 (conv2d0), op conv2d: unknown key 'kernal'"),
+    ("  - {op: conv2d, out: 4}\n", "layer 0 (conv2d0), op conv2d: missing required key 'kernel'"),
+    ("  - {op: conv2d, out: four, kernel: 3}\n", "op conv2d: key 'out' must be int"),
+    ("  - {op: conv2d, out: 4, kernel: 3}\n  - {op: linear, out: 1}\n",
+     "layer 1 (linear1), op linear: linear needs a flat input, got 4x92x166"),
+    ("  - {op: conv2d, out: 4, kernel: 200}\n", "kernel 200x200 does not fit input 6x94x168"),
+    ("  - {op: flatten}\n  - {op: linear, out: 8, name: a}\n  - {op: conv2d, out: 4, kernel: 3, from: a}\n",
+     "layer 2 (conv2d2), op conv2d: conv2d needs an image input"),
+    ("  - {op: flatten}\n  - {op: linear, out: 1, from: nowhere}\n", "'from' names 'nowhere'"),
+    ("  - {op: flatten}\n  - {op: rnn, hidden: 4, frames: 3}\n  - {op: rnn, hidden: 4, frames: 3}\n",
+     "rnn needs a per-frame input"),
+    ("  - {op: flatten, name: a}\n  - {op: rnn, name: r, hidden: 4, frames: 3}\n"
+     "  - {op: concat, from: [a, r]}\n  - {op: linear, out: 1}\n", "concat inputs mix per-frame and per-sample"),
+    ("  - {op: flatten}\n  - {op: linear, out: 3}\n", "a servant must output 1 value(s) per sample, this one outputs 3"),
+    ("  - {op: flatten}\n  - {op: linear, out: 1, act: tanh}\n", "key 'act' must be one of"),
+])
+def test_builder_errors_name_file_layer_and_problem(tmp_path, layers, needle):
+    p = write(tmp_path, layers)
+    with pytest.raises(ConfigError) as e:
+        build_model(p)
+    msg = str(e.value)
+    assert str(p) in msg and needle in msg and "\n" not in msg
+
+
+def test_model_level_errors(tmp_path):
+    with pytest.raises(ConfigError, match="unknown model key"):
+        build_model(write(tmp_path, "  - {op: flatten}\n", head=BASE.replace("layers:", "layer: 1\nlayers:")))
+    with pytest.raises(ConfigError, match="missing model key 'role'"):
+        build_model(write(tmp_path, "  - {op: flatten}\n", head="name: t\ninput: [6, 9, 9]\nlayers:\n"))
+    with pytest.raises(ConfigError, match="'input' must be"):
+        build_model(write(tmp_path, "  - {op: flatten}\n", head="name: t\nrole: servant\ninput: [6, 9]\nlayers:\n"))
+    with pytest.raises(ConfigError, match="no model config named 'nope'"):
+        build_model("nope")
+
+
+def test_default_input_and_split_graph(tmp_path):
+    p = write(tmp_path, "  - {op: conv2d, name: c, out: 4, kernel: 5, stride: 4}\n  - {op: flatten, name: f}\n"
+                        "  - {op: rnn, name: r1, hidden: 8, frames: 5}\n  - {op: maxpool, from: c, kernel: 2}\n"
+                        "  - {op: flatten, name: g}\n  - {op: rnn, name: r2, hidden: 8, frames: 3}\n"
+                        "  - {op: concat, from: [r1, r2]}\n  - {op: linear, out: 1}\n")
+    m = build_model(p)
+    assert m.history == 5 and m.handoff == ["f", "g"]
+    assert m.layers[-1].op.spec["act"] == "none" and m.layers[0].op.spec["act"] == "relu"
+
+
+def test_summary_cli_bad_model_is_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=srn_zone5", "model.layers.1.kernal=3"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0
+    r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=srn_zone5", "+model.layers.1.kernal=3"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "srn_zone5.yaml" in lines[0] and "unknown key 'kernal'" in lines[0]
+
+
+def test_summary_cli_prints_table():
+    r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=srn_zone5"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "rnn_a" in r.stdout and "total parameters: 822,389" in r.stdout
+    r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=pilotnet", "model.input=[3,66,200]"],
+                       capture_output=True, text=True)
+    assert "total parameters: 252,219" in r.stdout

@@ -1,0 +1,86 @@
+"""Dispatcher: live `step` equals the batched lap path, across task switches, with feature caching."""
+import numpy as np
+import pytest
+import torch
+
+from hmt_core.builder import build_model
+from hmt_core.dispatcher import Dispatcher, SingleServant
+from hmt_core.errors import ConfigError
+from hmt_core.tasks import get_tasks
+
+SHAPE = [6, 47, 84]  # half-size frames keep the test quick; the models are the zoo's own YAML
+
+
+@pytest.fixture(scope="module")
+def models():
+    torch.manual_seed(0)
+    names = ["mcn"] + [t.servant for t in get_tasks()]
+    return {n: build_model(n, input_shape=SHAPE) for n in names}
+
+
+class Schedule:
+    """A decision rule that walks through tasks in a fixed order (forces switches)."""
+
+    def __init__(self, seq):
+        self.seq, self.i = seq, 0
+
+    def __call__(self, probs):
+        v = self.seq[self.i % len(self.seq)]
+        self.i += 1
+        return v
+
+
+SEQ = [0] * 8 + [1] * 12 + [4] * 20 + [2] * 6 + [3] * 9 + [1] * 3 + [0] * 4 + [4] * 8
+
+
+def test_step_equals_batched_across_task_switches(models):
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    d = Dispatcher.from_registry(models, decide=Schedule(SEQ))
+    live = [d.step(f) for f in frames]
+    d.decide = Schedule(SEQ)
+    lap = d.run_lap(frames, chunk=16)
+    assert [x.task_id for x in live] == list(lap["task_id"]) == [get_tasks()[i].id for i in SEQ]
+    np.testing.assert_allclose([x.steering for x in live], lap["steering"], atol=1e-3)
+    np.testing.assert_allclose(np.stack([x.probs for x in live]), lap["probs"], atol=1e-5)
+    np.testing.assert_allclose([x.throttle for x in live], lap["throttle"])
+    # every frame is encoded at most once per servant: when zone 5 (40 frames) takes over at frame 20,
+    # it encodes frames 0..20 once (21), then one frame per step
+    enc = [x.extra["encoded"] for x in live]
+    assert enc[20] == 21 and set(enc[21:40]) == {1}
+    assert all(-100 <= x.steering <= 100 for x in live)
+
+
+def test_argmax_default_and_throttle_of_task(models):
+    d = Dispatcher.from_registry(models)
+    frame = np.zeros(SHAPE, dtype=np.uint8)
+    dec = d.step(frame)
+    tasks = get_tasks()
+    assert dec.task_id == tasks[int(np.argmax(dec.probs))].id
+    assert dec.throttle == tasks.by_id(dec.task_id).throttle
+    assert dec.probs.shape == (len(tasks),) and abs(dec.probs.sum() - 1) < 1e-5
+
+
+def test_steering_is_clamped(models):
+    s = build_model("srn_zone1", input_shape=SHAPE)
+    with torch.no_grad():
+        s.layers[-1].op  # the output layer
+        s.mods[s.output].bias.fill_(1000.0)
+    d = Dispatcher.from_registry({**models, "srn_zone1": s}, decide=lambda p: 0)
+    assert d.step(np.zeros(SHAPE, dtype=np.uint8)).steering == 100.0
+
+
+def test_composition_errors(models):
+    with pytest.raises(ConfigError, match="not a classifier"):
+        Dispatcher.from_registry(models, classifier="srn_zone1")
+    m = dict(models)
+    del m["srn_zone3"]
+    with pytest.raises(ConfigError, match="tight_turn.*srn_zone3"):
+        Dispatcher.from_registry(m)
+
+
+def test_single_servant_pilotnet(models):
+    p = SingleServant(build_model("pilotnet"), throttle=0.5)
+    frames = np.random.default_rng(1).integers(0, 256, (5, 6, 94, 168), dtype=np.uint8)
+    live = [p.step(f).steering for f in frames]
+    np.testing.assert_allclose(live, p.run_lap(frames)["steering"], atol=1e-3)

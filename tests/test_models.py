@@ -1,0 +1,92 @@
+"""Every registered model (as timm does): builds, runs forward and backward, right shapes, finite values,
+and the summary's parameter count equals the module's."""
+import pytest
+import torch
+
+from hmt_core.builder import build_model, find_model_file
+from hmt_core.config import CONF_DIR
+from hmt_core.interfaces import Classifier, Servant
+from hmt_core.plugins import get_manager
+from hmt_core.summary import summary_table
+from hmt_core.tasks import get_tasks
+
+
+def all_model_names():
+    dirs = [CONF_DIR, *get_manager().config_dirs()]
+    return sorted({p.stem for d in dirs for p in (d / "model").glob("*.yaml")})
+
+
+MODELS = all_model_names()
+
+
+def test_zoo_is_registered():
+    assert {"mcn", "srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4", "srn_zone5", "pilotnet"} <= set(MODELS)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_forward_backward(name):
+    torch.manual_seed(0)
+    m = build_model(name)
+    x = torch.randint(0, 256, (2, m.history, *m.input_shape), dtype=torch.uint8)
+    y = m(x)
+    if m.role == "classifier":
+        assert isinstance(m, Classifier)
+        assert y.shape == (2, len(get_tasks()))
+    else:
+        assert isinstance(m, Servant)
+        assert y.shape == (2,)
+    assert torch.isfinite(y).all()
+    y.float().pow(2).sum().backward()
+    grads = [p.grad for p in m.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(g.abs().sum() > 0 for g in grads)
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_summary_counts_match_module(name):
+    m = build_model(name)
+    assert sum(lay.params for lay in m.layers) == sum(p.numel() for p in m.parameters()) == m.n_params
+    table = summary_table(m)
+    assert f"total parameters: {m.n_params:,}" in table
+    assert m.window_macs() >= m.step_macs() > 0
+
+
+@pytest.mark.parametrize("name", MODELS)
+def test_encode_decode_equals_forward(name):
+    m = build_model(name).eval()
+    x = torch.randint(0, 256, (3, m.history, *m.input_shape), dtype=torch.uint8)
+    with torch.no_grad():
+        feats = m.encode(x.flatten(0, 1))
+        y2 = m.decode({k: v.reshape(3, m.history, *v.shape[1:]) for k, v in feats.items()})
+        assert torch.allclose(m(x), y2, atol=1e-5)
+
+
+def test_pilotnet_matches_published_parameter_count():
+    # Bojarski et al. 2016: 5 conv + FC 100-50-10-1 on 3x66x200 = 252,219 parameters (~27M connections).
+    m = build_model("pilotnet", input_shape=[3, 66, 200])
+    assert m.n_params == 252_219
+    assert [lay.info.shape for lay in m.layers if lay.op_name == "conv2d"] == [
+        (24, 31, 98), (36, 14, 47), (48, 5, 22), (64, 3, 20), (64, 1, 18)]
+    assert 26e6 < m.step_macs() < 28e6
+
+
+def test_paper_architecture_facts():
+    h = {n: build_model(n).history for n in ("srn_zone1", "srn_zone2", "srn_zone3", "srn_zone5")}
+    assert h == {"srn_zone1": 1, "srn_zone2": 20, "srn_zone3": 30, "srn_zone5": 40}
+    z4 = build_model("srn_zone4")
+    assert z4.history >= 30 and z4.layers[1].op.out > build_model("srn_zone2").layers[1].op.out
+    z5 = build_model("srn_zone5")
+    by = {lay.name: lay for lay in z5.layers}
+    assert by["conv1"].op.out == 24 and by["conv2"].op.out == 36 and by["conv2"].inputs == ["conv1"]
+    assert by["memory"].inputs == ["rnn_a", "rnn_b"] and by["fc"].info.shape == (100,)
+    assert sorted(z5.handoff) == ["flat_a", "flat_b"]
+    # one fully connected layer per SRN (the output), Zone 5's FC-100 before its output node
+    for n in ("srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4"):
+        assert [lay.op_name for lay in build_model(n).layers].count("linear") == 1
+
+
+def test_input_shape_override_and_file_lookup():
+    m = build_model("mcn", input_shape=[6, 47, 84])
+    assert m.input_shape == (6, 47, 84)
+    assert m(torch.zeros(1, 1, 6, 47, 84, dtype=torch.uint8)).shape == (1, len(get_tasks()))
+    assert find_model_file("srn_zone5").name == "srn_zone5.yaml"
