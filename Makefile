@@ -1,0 +1,38 @@
+# hmt: one command sets up and runs the demo, one sets up and runs the tests.
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.hmt-setup
+
+.PHONY: setup demo test test-slow bench lint zoo-table clean
+
+$(STAMP): pyproject.toml plugins/hmt_zoo/pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade "pip>=23" "setuptools>=64" wheel
+	# the CPU build of torch first (a bare `torch` requirement would pull a multi-GB CUDA build)
+	$(BIN)/python -m pip install -q "torch==2.13.0"
+	$(BIN)/python -m pip install -q --no-build-isolation -e ".[sweep,test]" -e plugins/hmt_zoo
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+demo: setup            ## record, train, evaluate and drive on the simulator (the main job)
+	$(BIN)/python -m hmt_core.demo
+
+test: setup            ## the default suite (fast; < 10 min on 2 cores)
+	$(BIN)/python -m pytest -q -n 2
+
+test-slow: setup       ## the slow tests only
+	$(BIN)/python -m pytest -q -m slow
+
+bench: setup
+	$(BIN)/python -m benchmarks
+
+lint: setup
+	$(BIN)/ruff check hmt_core plugins tests benchmarks
+
+zoo-table: setup       ## the README's model table
+	$(BIN)/python -m hmt_core.summary all=true
+
+clean:
+	rm -rf $(VENV) outputs multirun .pytest_cache
