@@ -3,6 +3,7 @@ defaults:
   - model: mcn
   - _self_
 all: false
+readme: null   # with all=true: rewrite the table between the markers of this file
 plugins: null
 hydra:
   output_subdir: null

@@ -49,10 +49,31 @@ def zoo_table(names: list[str] | None = None) -> str:
     return "\n".join(lines)
 
 
+BEGIN, END = "<!-- zoo-table: python -m hmt_core.summary all=true readme=README.md -->", "<!-- /zoo-table -->"
+
+
+def update_readme(path: str, table: str) -> None:
+    """Replace the text between the zoo-table markers of a README with `table`."""
+    from pathlib import Path
+
+    from .errors import HmtError
+
+    p = Path(path)
+    text = p.read_text()
+    if BEGIN not in text or END not in text:
+        raise HmtError(f"no zoo-table markers ({BEGIN} ... {END})", path=p)
+    head, rest = text.split(BEGIN, 1)
+    _, tail = rest.split(END, 1)
+    p.write_text(f"{head}{BEGIN}\n{table}\n{END}{tail}")
+
+
 @hydra_app("summary")
 def main(cfg) -> None:
     if cfg.get("all"):
-        print(zoo_table())
+        table = zoo_table()
+        if cfg.get("readme"):
+            update_readme(cfg.readme, table)
+        print(table)
         return
     print(summary_table(build_model(cfg.model)))
 

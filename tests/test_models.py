@@ -90,3 +90,13 @@ def test_input_shape_override_and_file_lookup():
     assert m.input_shape == (6, 47, 84)
     assert m(torch.zeros(1, 1, 6, 47, 84, dtype=torch.uint8)).shape == (1, len(get_tasks()))
     assert find_model_file("srn_zone5").name == "srn_zone5.yaml"
+
+
+def test_readme_zoo_table_is_generated():
+    from pathlib import Path
+
+    from hmt_core.summary import BEGIN, END, zoo_table
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    zoo = [n for n in MODELS if n != "srn_hairpin"]  # the README lists the bundled zoo
+    assert text.split(BEGIN, 1)[1].split(END, 1)[0].strip() == zoo_table(zoo).strip()
