@@ -115,22 +115,34 @@ class Dispatcher(Pilot):
 
     # --- batched path --------------------------------------------------------------------------
     @torch.no_grad()
+    def classify_lap(self, frames, chunk: int = 256) -> np.ndarray:
+        """MCN probabilities for every frame of a lap: (N, n_tasks)."""
+        n = len(frames)
+        out = [torch.softmax(self.classifier.decode({k: v[:, None] for k, v in self._encode(
+            self.classifier, frames, a, min(a + chunk, n)).items()}), 1).cpu().numpy() for a in range(0, n, chunk)]
+        return np.concatenate(out) if out else np.zeros((0, len(self.tasks)), dtype=np.float32)
+
+    @torch.no_grad()
+    def servant_lap(self, task_id: int, frames, chunk: int = 256) -> np.ndarray:
+        """What the servant of `task_id` would steer at every frame of a lap (each from its own window)."""
+        s = self.servants[int(task_id)]
+        parts = [self._encode(s, frames, a, min(a + chunk, len(frames))) for a in range(0, len(frames), chunk)]
+        feats = {k: torch.cat([p[k] for p in parts]) for k in s.handoff}
+        return s.decode_windows(feats).clamp(-100.0, 100.0).cpu().numpy()
+
+    def _encode(self, model, frames, a, b):
+        return model.encode(torch.as_tensor(np.asarray(frames[a:b]), device=self.device))
+
     def run_lap(self, frames, chunk: int = 256) -> dict[str, np.ndarray]:
         """Every frame of a lap in order -> task ids, probabilities, steering, throttle (arrays)."""
         n = len(frames)
-        enc = lambda m, a, b: m.encode(torch.as_tensor(np.asarray(frames[a:b]), device=self.device))  # noqa: E731
-        probs = np.concatenate([torch.softmax(self.classifier.decode(
-            {k: v[:, None] for k, v in enc(self.classifier, a, min(a + chunk, n)).items()}), 1).cpu().numpy()
-            for a in range(0, n, chunk)]) if n else np.zeros((0, len(self.tasks)))
+        probs = self.classify_lap(frames, chunk)
         cls = np.array([self.decide(p) for p in probs], dtype=np.int64)
         task_ids = np.array([self.tasks[c].id for c in cls], dtype=np.int64)
         steering = np.zeros(n, dtype=np.float32)
         for tid in np.unique(task_ids):
-            s = self.servants[int(tid)]
-            parts = [enc(s, a, min(a + chunk, n)) for a in range(0, n, chunk)]
-            feats = {k: torch.cat([p[k] for p in parts]) for k in s.handoff}
             sel = task_ids == tid
-            steering[sel] = s.decode_windows(feats).clamp(-100.0, 100.0).cpu().numpy()[sel]
+            steering[sel] = self.servant_lap(int(tid), frames, chunk)[sel]
         throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
         return {"task_id": task_ids, "probs": probs, "steering": steering, "throttle": throttle}
 

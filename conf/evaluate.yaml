@@ -1,0 +1,26 @@
+# python -m hmt_core.evaluate checkpoints=<folder of <model>.safetensors> [data=...] [closed_loop.laps=3]
+# The held-out laps are the data config's test split (the same split training used).
+defaults:
+  - paths: default
+  - data: sim
+  - tracking: mlflow
+  - _self_
+
+checkpoints: ${paths.output_dir}/demo/checkpoints
+classifier: mcn
+baseline: pilotnet          # null: no baseline
+baseline_throttle: 0.5
+out_dir: null               # null: <checkpoints>/../report
+plugins: null
+closed_loop:
+  enabled: true
+  track: ${data.track}
+  laps: 3                   # per direction; the paper's criterion: three consecutive clean laps each way
+  directions: [cw, ccw]
+  seed: 1
+  video: true
+  baseline: true            # drive PilotNet too
+hydra:
+  output_subdir: null
+  run:
+    dir: ${paths.output_dir}/evaluate/${now:%Y-%m-%d_%H-%M-%S}

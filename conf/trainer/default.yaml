@@ -1,0 +1,37 @@
+# The training loop (schema: hmt_core.train_schema.TrainerConf).
+epochs: null              # null: the schedule's (experiment=paper_schedule), else the model's, else 10
+batch_size: 32            # frames (classifier, history-1 servant) or segments (recurrent servant)
+eval_batch_size: 64
+segment_len: 16           # recurrent servants: consecutive windows per training item
+eval_segment_len: 64
+optimizer:
+  name: adam              # adam | adamw | sgd | rmsprop
+  lr: 1.0e-3
+  weight_decay: 0.0
+  momentum: 0.9
+  betas: [0.9, 0.999]
+  eps: 1.0e-8
+scheduler:
+  name: none              # none | step | exponential | cosine | plateau
+  step_size: 30
+  gamma: 0.1
+  patience: 5
+  min_lr: 0.0
+  warmup_epochs: 0
+early_stopping:
+  patience: 20            # epochs without improvement of monitor; null disables
+  min_delta: 0.0
+  monitor: val_loss       # any per-epoch metric: val_loss, val_mse, val_accuracy (mode: max)
+  mode: min
+grad_clip: null
+device: auto              # auto | cpu | cuda | cuda:N
+num_threads: null         # torch CPU threads; null: cores / local processes
+num_workers: 0
+nproc: 1                  # >1: that many local data-parallel processes (torch.distributed)
+backend: auto             # auto (gloo on CPU, nccl on GPU) | gloo | nccl
+deterministic: true
+max_minutes: null
+resume: null              # path of a run's checkpoints/last.state.safetensors
+save_every: 1
+progress: true
+limit_batches: null

@@ -1,0 +1,276 @@
+"""Checkpoints without pickle: safetensors weights with the model's resolved config and metadata as JSON.
+
+A model checkpoint (``<model>.safetensors``) is one safetensors file. Its tensors are the model's
+``state_dict``; its header metadata holds ``format="hmt-checkpoint"``, ``version`` and ``hmt``, a JSON
+document with:
+
+- ``model_config``: the resolved model config the network was built from (overrides included), so
+  `load_checkpoint` rebuilds the `GraphModel` with no YAML file and no code from the checkpoint;
+- ``model``: name, role, input shape, history, output scale, parameter count, MACs;
+- ``tasks``: the registered driving tasks at training time (the classifier's class order), ``task``:
+  the servant's task id (null for a classifier or PilotNet);
+- ``laps``: train and test lap file names and ``laps_hash``, a SHA-256 over the training laps' names,
+  steering and zone labels;
+- ``metrics``: the final held-out metrics; ``config``: the resolved training config; versions, time.
+
+Loading reads the header first: a pickle or a ``torch.save`` archive, or anything else that is not a
+safetensors file, is refused with one `CheckpointError` line; nothing is unpickled, ever.
+
+The trainer's resume file (``last.state.safetensors``) is the same kind of file: model weights,
+optimizer tensors and RNG states as tensors, everything else (epoch, optimizer hyper-parameters,
+LR-schedule and early-stopping state, metric history) as JSON in the header.
+"""
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .errors import CheckpointError
+
+FORMAT = "hmt-checkpoint"
+STATE_FORMAT = "hmt-train-state"
+VERSION = 1
+_MAX_HEADER = 100 * 1024 * 1024
+
+
+# --- file sniffing ---------------------------------------------------------------------------------
+
+
+def _sniff(path: Path) -> dict:
+    """The safetensors header metadata of `path` (``__metadata__``), or a CheckpointError line saying
+    what the file is instead. Reads only the header: no tensor data, no pickle."""
+    if not path.exists():
+        raise CheckpointError("no such checkpoint file", path=path)
+    if path.is_dir():
+        raise CheckpointError("is a folder, not a checkpoint file", path=path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if head[:4] == b"PK\x03\x04":
+            raise CheckpointError("is a zip archive (torch.save output, which loads through pickle); hmt loads "
+                                  "only safetensors checkpoints and never unpickles", path=path)
+        if head[:1] == b"\x80" and len(head) > 1 and 2 <= head[1] <= 5:
+            raise CheckpointError("is a Python pickle; hmt loads only safetensors checkpoints and never "
+                                  "unpickles", path=path)
+        if len(head) < 8:
+            raise CheckpointError(f"is not a safetensors file ({size} bytes, too short)", path=path)
+        (n,) = struct.unpack("<Q", head)
+        if n < 2 or n > min(_MAX_HEADER, size - 8):
+            raise CheckpointError("is not a safetensors file (no valid header)", path=path)
+        raw = f.read(n)
+    try:
+        header = json.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise CheckpointError("is not a safetensors file (header is not JSON)", path=path) from None
+    if not isinstance(header, dict):
+        raise CheckpointError("is not a safetensors file (header is not a JSON object)", path=path)
+    return header.get("__metadata__") or {}
+
+
+def _meta_json(path: Path, md: dict, fmt: str) -> dict:
+    if md.get("format") != fmt:
+        what = md.get("format") or "no hmt format tag"
+        raise CheckpointError(f"is a safetensors file but not an {fmt} file ({what})", path=path)
+    if int(md.get("version", -1)) > VERSION:
+        raise CheckpointError(f"{fmt} version {md.get('version')} is newer than this hmt reads ({VERSION})",
+                              path=path)
+    try:
+        return json.loads(md["hmt"])
+    except (KeyError, json.JSONDecodeError):
+        raise CheckpointError("metadata entry 'hmt' is missing or not JSON", path=path) from None
+
+
+def _atomic_save(tensors: dict[str, torch.Tensor], path: Path, metadata: dict[str, str]) -> None:
+    from safetensors.torch import save_file
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    save_file({k: v.detach().cpu().contiguous().clone() for k, v in tensors.items()}, str(tmp), metadata=metadata)
+    os.replace(tmp, path)
+
+
+def _load_tensors(path: Path, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(str(path), device=str(device))
+    except Exception as e:  # noqa: BLE001 - a damaged file of any kind is one line
+        raise CheckpointError(f"cannot read safetensors data: {str(e).splitlines()[0]}", path=path) from None
+
+
+# --- model checkpoints -----------------------------------------------------------------------------
+
+
+def _to_plain(obj):
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    if isinstance(obj, (DictConfig, ListConfig)):
+        return OmegaConf.to_container(obj, resolve=True)
+    return obj
+
+
+def task_dicts(tasks=None) -> list[dict]:
+    """The registered tasks as plain dicts (registry order = classifier class order)."""
+    from dataclasses import asdict
+
+    from .tasks import get_tasks
+
+    return [asdict(t) for t in (tasks if tasks is not None else get_tasks())]
+
+
+def save_checkpoint(model, path: str | Path, cfg=None, meta: dict | None = None) -> Path:
+    """Write `model` (a GraphModel) to `path` as an hmt checkpoint (safetensors + JSON metadata).
+
+    `cfg`: the resolved training config (DictConfig or dict), stored for the record (optional).
+    `meta`: extra metadata merged in (``tasks``, ``task``, ``laps``, ``laps_hash``, ``metrics``, ...);
+    ``tasks`` defaults to the registry's tasks. The write is atomic (temporary file, then rename).
+    """
+    path = Path(path)
+    info = {
+        "model_config": _to_plain(model.cfg),
+        "model": {
+            "name": model.name, "role": model.role, "input_shape": list(model.input_shape),
+            "history": int(model.history), "output_scale": float(model.output_scale),
+            "n_tasks": int(model.n_tasks), "n_params": int(model.n_params),
+            "step_macs": int(model.step_macs()), "window_macs": int(model.window_macs()),
+        },
+        "tasks": task_dicts(),
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "torch": torch.__version__,
+    }
+    try:
+        from . import __version__
+
+        info["hmt"] = __version__
+    except ImportError:  # pragma: no cover
+        pass
+    if cfg is not None:
+        info["config"] = _to_plain(cfg)
+    info.update(_to_plain(meta or {}))
+    md = {"format": FORMAT, "version": str(VERSION), "hmt": json.dumps(info, default=str)}
+    _atomic_save(model.state_dict(), path, md)
+    return path
+
+
+def read_checkpoint_meta(path: str | Path) -> dict:
+    """The JSON metadata of an hmt checkpoint, from its header only (no weights read)."""
+    path = Path(path)
+    return _meta_json(path, _sniff(path), FORMAT)
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
+    """(model, meta) from an hmt checkpoint: the GraphModel is rebuilt from the stored model config
+    and its weights loaded (strict). Refuses pickles and non-safetensors files (CheckpointError)."""
+    from .builder import build_model
+    from .errors import ConfigError
+
+    path = Path(path)
+    meta = _meta_json(path, _sniff(path), FORMAT)
+    if "model_config" not in meta:
+        raise CheckpointError("metadata has no 'model_config'", path=path)
+    n_tasks = len(meta["tasks"]) if meta.get("tasks") else meta.get("model", {}).get("n_tasks")
+    try:
+        model = build_model(meta["model_config"], n_tasks=n_tasks)
+    except ConfigError as e:
+        raise CheckpointError(f"stored model config does not build: {e.message}", path=path) from None
+    state = _load_tensors(path, map_location)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"weights do not fit the stored model config: {str(e).splitlines()[0]}",
+                              path=path) from None
+    model.to(map_location)
+    model.eval()
+    return model, meta
+
+
+# --- training state (resume) -----------------------------------------------------------------------
+
+
+def _rng_state() -> tuple[dict[str, torch.Tensor], dict]:
+    import random
+
+    import numpy as np
+
+    tensors = {"rng/torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        for i, s in enumerate(torch.cuda.get_rng_state_all()):
+            tensors[f"rng/cuda{i}"] = s
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    tensors["rng/numpy"] = torch.from_numpy(np.asarray(keys, dtype=np.int64))
+    py = random.getstate()
+    return tensors, {"numpy": [kind, int(pos), int(has_gauss), float(cached)], "python": [py[0], list(py[1]), py[2]]}
+
+
+def _set_rng_state(tensors: dict[str, torch.Tensor], js: dict) -> None:
+    import random
+
+    import numpy as np
+
+    torch.set_rng_state(tensors["rng/torch"])
+    cuda = sorted(k for k in tensors if k.startswith("rng/cuda"))
+    if cuda and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([tensors[k] for k in cuda])
+    kind, pos, has_gauss, cached = js["numpy"]
+    np.random.set_state((kind, tensors["rng/numpy"].numpy().astype(np.uint32), pos, has_gauss, cached))
+    v, state, gauss = js["python"]
+    random.setstate((v, tuple(state), gauss))
+
+
+def save_training_state(path: str | Path, model, optimizer, state: dict[str, Any],
+                        extra_tensors: dict[str, torch.Tensor] | None = None) -> Path:
+    """Everything needed to continue training: weights, optimizer state, RNG states, and `state`
+    (JSON-able: epoch, LR schedule, early stopping, history, run ids), plus `extra_tensors` (for
+    example the best epoch's weights). No pickle."""
+    path = Path(path)
+    tensors = {f"model/{k}": v for k, v in model.state_dict().items()}
+    tensors.update({f"extra/{k}": v for k, v in (extra_tensors or {}).items()})
+    opt = optimizer.state_dict()
+    opt_json: dict[str, Any] = {"param_groups": opt["param_groups"], "state": {}}
+    for idx, st in opt["state"].items():
+        opt_json["state"][str(idx)] = {}
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim/{idx}/{k}"] = v
+                opt_json["state"][str(idx)][k] = {"tensor": f"optim/{idx}/{k}"}
+            else:
+                opt_json["state"][str(idx)][k] = {"value": v}
+    rng_t, rng_j = _rng_state()
+    tensors.update(rng_t)
+    doc = {"optimizer": opt_json, "rng": rng_j, "state": state}
+    md = {"format": STATE_FORMAT, "version": str(VERSION), "hmt": json.dumps(doc, default=str)}
+    _atomic_save(tensors, path, md)
+    return path
+
+
+def load_training_state(path: str | Path, model, optimizer, map_location: str | torch.device = "cpu") -> dict:
+    """Restore weights, optimizer and RNG states saved by `save_training_state`; returns its `state`,
+    with the saved extra tensors under ``state["extra_tensors"]``."""
+    path = Path(path)
+    doc = _meta_json(path, _sniff(path), STATE_FORMAT)
+    tensors = _load_tensors(path, "cpu")
+    weights = {k[len("model/"):]: v for k, v in tensors.items() if k.startswith("model/")}
+    try:
+        model.load_state_dict(weights, strict=True)
+    except RuntimeError as e:
+        raise CheckpointError(f"training state does not fit this model: {str(e).splitlines()[0]}", path=path) from None
+    opt_json = doc["optimizer"]
+    opt_state: dict = {"param_groups": opt_json["param_groups"], "state": {}}
+    for idx, st in opt_json["state"].items():
+        opt_state["state"][int(idx)] = {
+            k: (tensors[v["tensor"]].to(map_location) if "tensor" in v else v["value"]) for k, v in st.items()
+        }
+    try:
+        optimizer.load_state_dict(opt_state)
+    except (ValueError, KeyError) as e:
+        raise CheckpointError(f"optimizer state does not fit: {e}", path=path) from None
+    _set_rng_state(tensors, doc["rng"])
+    state = dict(doc["state"])
+    state["extra_tensors"] = {k[len("extra/"):]: v for k, v in tensors.items() if k.startswith("extra/")}
+    return state

@@ -1,0 +1,340 @@
+"""Closed-loop evaluation: the drive loop in autonomous mode on the simulator, with any `Pilot`.
+
+`run_closed_loop(pilot, track, laps, directions, out_dir, ...)` drives `laps` laps in each direction
+and reports:
+
+- laps completed, cones moved (a cone counts when the car's footprint touches it; it then stays where
+  it was pushed), off-track events (the car's rear axle beyond a cone row), the closest cone;
+- per lap and per zone: the steering's mean squared error against what the noise-free expert would
+  have commanded at the same pose (the paper's MSE scale: > 20 means "refine the model"), the mean
+  throttle, and how often the pilot's task matched the ground-truth zone;
+- the paper's criterion, three consecutive laps in each direction without moving a cone (here also
+  without leaving the lane), as pass or fail;
+- an MP4 of one lap (left camera, zone, task and steering drawn on it), checked to read back;
+- a PNG of steering over normalized distance, pilot against expert, one panel per direction (the
+  paper's test-drive figure), with the zones shaded;
+- ``closed_loop.json`` with all of it; the function returns the same dict.
+
+It is the very same loop (`hmt_core.drive.build_vehicle`) as recording and the car; the simulator
+is only its source and actuator, plus two observer parts (the shadow expert and the logger).
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import HmtError
+from .sim.setup import SimSetup
+
+CRITERION_LAPS = 3
+LOST_OFFSET = 2.0  # x lane width: the car is lost beyond this lateral offset ...
+LOST_SECONDS = 2.0  # ... for this long
+
+
+class ShadowExpert:
+    """Observer part: the noise-free expert's steering at the car's current pose -> ``expert/steering``."""
+
+    name = "shadow_expert"
+
+    def __init__(self, expert):
+        self.expert = expert
+
+    def run(self, record: dict) -> None:
+        t = record["telemetry"]
+        record["expert/steering"] = self.expert.pursuit(t["x"], t["y"], t["heading"], t["speed"], t["s"])
+
+
+class _Logger:
+    """Observer part: one row per frame, the lap video, and the stop rule (laps done, lost, timeout)."""
+
+    name = "logger"
+
+    def __init__(self, world, laps: int, lap_limit_s: float, video_lap: int | None, video_path: Path | None,
+                 frame_rate: float, tasks):
+        self.world, self.laps, self.lap_limit = world, laps, lap_limit_s
+        self.rows: list[tuple] = []
+        self.video_lap, self.video_path, self.rate = video_lap, video_path, frame_rate
+        self.writer = None
+        self.video_frames = 0
+        self.names = {t.id: t.name for t in tasks}
+        self.colors = {t.id: _rgb(t.color) for t in tasks}
+        self.lost_since: float | None = None
+        self.lap_start_time = 0.0
+        self.lap_seen = -1
+        self.stopped = "laps done"
+
+    def run(self, rec: dict) -> None:
+        t = rec["telemetry"]
+        w = self.world
+        lap = t["lap"]
+        if lap > self.lap_seen:
+            self.lap_seen, self.lap_start_time = lap, t["time"]
+        d = rec.get("pilot/decision")
+        if lap >= 0 and lap < self.laps:
+            self.rows.append((lap, t["lap_fraction"], t["s"], t["zone"], rec["act/steering"], rec["expert/steering"],
+                              rec["act/throttle"], -1 if d is None else int(d.task_id), t["cones_moved"],
+                              t["off_track_events"], t["time"], t["speed"], t["offset"]))
+            if self.video_path is not None and lap == self.video_lap and rec.get("cam/left") is not None:
+                self._video(rec, t, d)
+        if self.writer is not None and lap != self.video_lap:
+            self.writer.release()
+            self.writer = None
+        # stop rules
+        far = abs(t["offset"]) > LOST_OFFSET * w.track.lane_width
+        self.lost_since = (self.lost_since if self.lost_since is not None else t["time"]) if far else None
+        if lap >= self.laps:
+            rec["stop"], self.stopped = True, "laps done"
+        elif self.lost_since is not None and t["time"] - self.lost_since > LOST_SECONDS:
+            rec["stop"], self.stopped = True, "lost (left the track)"
+        elif t["time"] - self.lap_start_time > self.lap_limit:
+            rec["stop"], self.stopped = True, "timeout (no lap progress)"
+
+    def _video(self, rec, t, d) -> None:
+        img = np.ascontiguousarray(rec["cam/left"][:, :, ::-1])  # RGB -> BGR for the writer
+        if self.writer is None:
+            self.video_path.parent.mkdir(parents=True, exist_ok=True)
+            self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), self.rate,
+                                          (img.shape[1], img.shape[0]))
+            if not self.writer.isOpened():
+                raise HmtError("OpenCV cannot open an mp4v video writer", path=self.video_path)
+        draw_overlay(img, zone=t["zone"], zone_name=self.names.get(t["zone"], "?"),
+                     task=None if d is None else self.names.get(int(d.task_id), str(d.task_id)),
+                     steering=rec["act/steering"], expert=rec.get("expert/steering"), throttle=rec["act/throttle"],
+                     lap=t["lap"], frac=t["lap_fraction"], cones=t["cones_moved"], color=self.colors.get(t["zone"]))
+        self.writer.write(img)
+        self.video_frames += 1
+
+    def shutdown(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+            self.writer = None
+
+
+def _rgb(color) -> tuple[int, int, int]:
+    try:
+        from matplotlib.colors import to_rgb
+
+        r, g, b = to_rgb(color)
+        return int(r * 255), int(g * 255), int(b * 255)
+    except (ValueError, ImportError):
+        return (255, 255, 255)
+
+
+def draw_overlay(img: np.ndarray, *, zone: int, zone_name: str, task: str | None, steering: float,
+                 expert: float | None, throttle: float, lap: int, frac: float, cones: int,
+                 color=None) -> None:
+    """Zone, task, steering bar (pilot white, expert green tick), throttle, lap and cones on a BGR frame."""
+    h, w = img.shape[:2]
+    bgr = tuple(int(c) for c in (color or (255, 255, 255))[::-1])
+    cv2.rectangle(img, (0, 0), (w, 44), (0, 0, 0), -1)
+    cv2.rectangle(img, (6, 6), (26, 26), bgr, -1)
+    cv2.putText(img, f"zone {zone} {zone_name}", (32, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    if task is not None:
+        cv2.putText(img, f"pilot task: {task}", (32, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (200, 200, 200), 1, cv2.LINE_AA)
+    cv2.putText(img, f"lap {lap} {100 * frac:4.0f}%  cones moved {cones}  throttle {throttle:.2f}", (300, 22),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    # steering bar at the bottom: centre = straight, ends = +-100
+    y0, x0, x1 = h - 22, 40, w - 40
+    cv2.rectangle(img, (x0, y0), (x1, y0 + 12), (40, 40, 40), -1)
+    cx = (x0 + x1) // 2
+    cv2.line(img, (cx, y0 - 3), (cx, y0 + 15), (120, 120, 120), 1)
+    px = int(cx + np.clip(steering, -100, 100) / 100 * (x1 - x0) / 2)
+    cv2.rectangle(img, (min(cx, px), y0 + 2), (max(cx, px), y0 + 10), (255, 255, 255), -1)
+    if expert is not None:
+        ex = int(cx + np.clip(expert, -100, 100) / 100 * (x1 - x0) / 2)
+        cv2.line(img, (ex, y0 - 4), (ex, y0 + 16), (0, 220, 0), 2)
+    cv2.putText(img, f"steering {steering:+6.1f}" + ("" if expert is None else f"  expert {expert:+6.1f}"),
+                (x0, y0 - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+
+
+def check_video(path: Path) -> int:
+    """Frames OpenCV reads back from a video file (0 if it cannot be opened)."""
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    if cap.isOpened():
+        while True:
+            ok, _ = cap.read()
+            if not ok:
+                break
+            n += 1
+    cap.release()
+    return n
+
+
+def _mse(a: np.ndarray) -> float | None:
+    return float(np.mean(a ** 2)) if a.size else None
+
+
+def _by_zone(zones: np.ndarray, values: np.ndarray, fn) -> dict[str, float]:
+    return {str(int(z)): fn(values[zones == z]) for z in np.unique(zones)}
+
+
+def _lap_metrics(rows: np.ndarray, laps_completed: int, world_events, off_log, lap: int, tasks) -> dict:
+    m = rows[:, 0] == lap
+    r = rows[m]
+    zone, steer, exp, thr, task = r[:, 3].astype(int), r[:, 4], r[:, 5], r[:, 6], r[:, 7].astype(int)
+    err = steer - exp
+    cones = sum(1 for e in world_events if e.lap == lap)
+    off = sum(1 for (_, lp, _) in off_log if lp == lap)
+    completed = lap < laps_completed
+    has_task = task >= 0
+    return {
+        "lap": lap, "completed": bool(completed), "frames": int(m.sum()),
+        "seconds": float(r[-1, 10] - r[0, 10]) if len(r) > 1 else 0.0,
+        "cones_moved": cones, "off_track_events": off, "clean": bool(completed and cones == 0 and off == 0),
+        "steering_mse": _mse(err), "zone_steering_mse": _by_zone(zone, err, _mse),
+        "throttle_by_zone": _by_zone(zone, thr, lambda v: float(v.mean())),
+        "task_accuracy": float(np.mean(task[has_task] == zone[has_task])) if has_task.any() else None,
+        "max_offset_m": float(np.abs(r[:, 12]).max()) if len(r) else None,
+    }
+
+
+def _max_run(flags: list[bool]) -> int:
+    best = cur = 0
+    for f in flags:
+        cur = cur + 1 if f else 0
+        best = max(best, cur)
+    return best
+
+
+def plot_steering(curves: dict, spans: dict, path: Path, title: str) -> Path:
+    """Steering over normalized lap distance, pilot vs expert, one panel per direction."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(curves), 1, figsize=(10, 3.2 * len(curves)), squeeze=False, sharex=True)
+    for ax, (direction, c) in zip(axes[:, 0], curves.items()):
+        for a, b, color, label in spans[direction]:
+            ax.axvspan(a, b, color=color, alpha=0.12, lw=0, label=label)
+        ax.plot(c["x"], c["expert"], color="black", lw=1.4, label="expert (same pose)")
+        ax.plot(c["x"], c["pilot"], color="tab:red", lw=1.0, label="pilot")
+        ax.set_ylim(-105, 105)
+        ax.set_ylabel("steering")
+        ax.set_title(f"{direction}: lap {c['lap']}, steering MSE {c['mse']:.1f}" if c["mse"] is not None else direction,
+                     fontsize=10)
+        ax.grid(alpha=0.3)
+        handles, labels = ax.get_legend_handles_labels()
+        uniq = dict(zip(labels, handles))
+        ax.legend(uniq.values(), uniq.keys(), fontsize=7, ncol=4, loc="upper right")
+    axes[-1, 0].set_xlabel("normalized distance (lap fraction)")
+    fig.suptitle(title, fontsize=11)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plain(o):
+    if isinstance(o, dict):
+        return {str(k): _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, Path):
+        return str(o)
+    return o
+
+
+def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=("cw", "ccw"), out_dir="runs/closed_loop",
+                    seed: int = 0, video: bool = True, vehicle="xmaxx", camera="zed", frame_rate: float | None = None,
+                    randomize: bool = False, video_lap: int = 0, tasks=None, name: str | None = None,
+                    progress: bool = False) -> dict:
+    """Drive `pilot` (a `hmt_core.interfaces.Pilot`) `laps` laps each way; report, plot, video, JSON."""
+    from .drive.parts import CommandMap
+    from .drive.simulator import SimActuator, SimCamera
+    from .drive.vehicle import build_vehicle
+    from .sim.expert import Expert
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)
+    rate = float(frame_rate or setup.camera.frame_rate)
+    pname = name or type(pilot).__name__
+    lap_limit = 3.0 * setup.expected_lap_seconds() + 10.0
+    color = {t.id: t.color for t in setup.tasks}
+    tname = {t.id: t.name for t in setup.tasks}
+    result: dict = {"pilot": pname, "track": setup.track.name, "track_file": setup.track.source,
+                    "vehicle": setup.vehicle.name, "camera": setup.camera.name, "seed": seed, "frame_rate": rate,
+                    "randomize": randomize, "laps_requested": laps, "directions": {}}
+    curves, spans, profiles = {}, {}, {}
+    video_path = out / "lap.mp4" if video else None
+    frames_total, wall_total = 0, 0.0
+    for i, direction in enumerate(directions):
+        run = setup.run(direction)
+        world = run.world
+        shadow = Expert(run.track, setup.vehicle, setup.tasks, noise=False, drift=False)
+        logger = _Logger(world, laps, lap_limit, video_lap if (video and i == 0) else None,
+                         video_path if i == 0 else None, rate, setup.tasks)
+        loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=rate), SimActuator(world), mode="autonomous",
+                             pilot=pilot, extra=[ShadowExpert(shadow), logger], commands=CommandMap.of(setup.vehicle))
+        t0 = time.perf_counter()
+        loop.run()
+        wall = time.perf_counter() - t0
+        frames = loop.profiler.stats().get("loop", {}).get("calls", 0)
+        frames_total += frames
+        wall_total += wall
+        profiles[direction] = loop.profiler
+        rows = np.array(logger.rows, dtype=np.float64).reshape(-1, 13)
+        done = max(0, min(world.lap, laps))
+        per_lap = [_lap_metrics(rows, done, world.events, world.off_track_log, k, setup.tasks)
+                   for k in sorted({int(v) for v in rows[:, 0]})]
+        zone, err = rows[:, 3].astype(int), rows[:, 4] - rows[:, 5]
+        clean = [lp["clean"] for lp in per_lap]
+        task = rows[:, 7].astype(int)
+        result["directions"][direction] = {
+            "laps_completed": done, "stopped": logger.stopped,
+            "cones_moved": world.cones_moved, "off_track_events": world.off_track_events,
+            "clean_laps": int(sum(clean)), "max_consecutive_clean": _max_run(clean),
+            "pass": _max_run(clean) >= CRITERION_LAPS,
+            "steering_mse": _mse(err), "zone_steering_mse": _by_zone(zone, err, _mse),
+            "throttle_by_zone": _by_zone(zone, rows[:, 6], lambda v: float(v.mean())),
+            "task_accuracy": float(np.mean(task[task >= 0] == zone[task >= 0])) if (task >= 0).any() else None,
+            "closest_cone_m": world.closest if math.isfinite(world.closest) else None,
+            "cone_events": [{"cone": e.cone, "lap": e.lap, "s": round(e.s, 2), "zone": e.zone,
+                             "time": round(e.time, 2)} for e in world.events],
+            "frames": frames, "seconds": wall, "frames_per_s": frames / max(wall, 1e-9),
+            "laps": per_lap,
+        }
+        k = video_lap if any(lp["lap"] == video_lap for lp in per_lap) else (per_lap[0]["lap"] if per_lap else None)
+        if k is not None:
+            m = rows[:, 0] == k
+            curves[direction] = {"x": rows[m, 1], "pilot": rows[m, 4], "expert": rows[m, 5], "lap": k,
+                                 "mse": _mse(err[m])}
+            spans[direction] = [(a / run.track.length, b / run.track.length, color.get(z, "grey"),
+                                 f"{z} {tname.get(z, '')}") for a, b, z in run.track.zone_spans()]
+        if progress:
+            d = result["directions"][direction]
+            print(f"{direction}: {d['laps_completed']}/{laps} laps, {d['cones_moved']} cones moved, "
+                  f"{d['off_track_events']} off track, steering MSE {d['steering_mse'] or float('nan'):.2f}, "
+                  f"{d['frames_per_s']:.0f} frames/s ({d['stopped']})")
+    if laps < CRITERION_LAPS:
+        crit = False
+        note = f"needs at least {CRITERION_LAPS} laps per direction (ran {laps})"
+    else:
+        crit = all(result["directions"][d]["pass"] for d in directions)
+        note = ""
+    result["criterion"] = {"rule": f"{CRITERION_LAPS} consecutive laps in each direction without moving a cone "
+                                   "(or leaving the lane)", "pass": bool(crit), "note": note}
+    result["frames_per_s"] = frames_total / max(wall_total, 1e-9)
+    result["profile"] = {d: p.stats() for d, p in profiles.items()}
+    if curves:
+        result["plot"] = str(plot_steering(curves, spans, out / "steering.png",
+                                           f"{pname} on {setup.track.name}: steering over the lap vs the expert"))
+    if video_path is not None:
+        result["video"] = str(video_path) if video_path.exists() else None
+        result["video_frames"] = check_video(video_path) if video_path.exists() else 0
+    result["json"] = str(out / "closed_loop.json")
+    Path(result["json"]).write_text(json.dumps(_plain(result), indent=2))
+    result["profile_report"] = {d: p.report(f"drive loop, autonomous {d} (ms)") for d, p in profiles.items()}
+    return result

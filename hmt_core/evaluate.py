@@ -1,0 +1,266 @@
+"""`python -m hmt_core.evaluate checkpoints=DIR`: the paper's evaluation on held-out laps.
+
+For each driving direction (clockwise, counter-clockwise) of the held-out test laps:
+1. the MCN's confusion matrix (PNG and numbers; the paper's confusion-matrix figure);
+2. each SRN's MSE on the frames of its own zone, with predicted against ground-truth steering over
+   sequential frames (the paper's SRN sample-prediction figures, one per direction);
+3. whole-lap steering of the hierarchical model (MCN + SRNs, `Dispatcher.run_lap`) against the ground
+   truth and against PilotNet trained on the same laps, with both MSEs (the multi-task figure);
+4. closed-loop driving on the simulator in both directions: laps, cones moved, steering against the
+   expert (the paper's test-drive figure; `hmt_core.closed_loop`), for the hierarchical model and
+   for PilotNet.
+Everything lands in a report folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an
+MLflow run. `evaluate(cfg)` is the library entry the demo calls.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from .checkpoint import load_checkpoint
+from .config import hydra_app
+from .dispatcher import Dispatcher, SingleServant
+from .errors import ConfigError
+from .frames import FramesFile
+from .tasks import get_tasks
+from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions
+
+log = logging.getLogger(__name__)
+DIRECTIONS = ("cw", "ccw")
+
+
+def load_models(ckpt_dir: str | Path, names: list[str]) -> dict:
+    """{name: model} from ``<ckpt_dir>/<name>.safetensors`` (no pickle, see hmt_core.checkpoint)."""
+    d = Path(ckpt_dir)
+    models = {}
+    for n in names:
+        p = d / f"{n}.safetensors"
+        if not p.is_file():
+            raise ConfigError(f"no checkpoint {p.name} for model {n!r} (train it first)", path=d)
+        models[n], _ = load_checkpoint(p)
+    return models
+
+
+def test_laps(cfg: DictConfig, classifier: str) -> list[Path]:
+    from .train_data import frames_files, split
+
+    with open_dict(cfg):
+        cfg.setdefault("trainer", {"progress": True})
+    files = frames_files(cfg)
+    return split(cfg, files, {"name": classifier})[1]
+
+
+def plot_lap(gt: np.ndarray, series: dict[str, np.ndarray], zones: np.ndarray, tasks, path: Path, title: str) -> Path:
+    """Whole-lap steering: ground truth, each model, and the ground-truth zone as a coloured band."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(11, 3.6))
+    x = np.arange(len(gt))
+    for t in tasks:
+        m = zones == t.id
+        if m.any():
+            ax.fill_between(x, -105, -95, where=m, color=t.color, alpha=0.6, step="mid", label=f"zone {t.id} {t.name}")
+    ax.plot(x, gt, color="black", lw=1.2, label="ground truth")
+    colors = ["tab:red", "tab:blue", "tab:green"]
+    for (name, y), c in zip(series.items(), colors):
+        ax.plot(x, y, color=c, lw=1.0, alpha=0.85, label=f"{name} (MSE {np.mean((y - gt) ** 2):.1f})")
+    ax.set_ylim(-106, 105)
+    ax.set_xlabel("frame")
+    ax.set_ylabel("steering")
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="upper right", fontsize=7, ncol=3)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps: list[Path], out: Path) -> dict:
+    """Steps 1-3 of the module docstring for every held-out lap, grouped by direction."""
+    tasks = dispatcher.tasks
+    lut = tasks.label_map()
+    res: dict[str, Any] = {"directions": {}}
+    cms, srn_series = {}, {d: {} for d in DIRECTIONS}
+    for d in DIRECTIONS:
+        lap_files = [p for p in laps if FramesFile(p).attrs.get("direction") == d]
+        if not lap_files:
+            continue
+        y_cls, p_cls = [], []
+        zone_true = {t.id: [] for t in tasks}
+        zone_pred = {t.id: [] for t in tasks}
+        whole = {"gt": [], "hierarchical": [], "pilotnet": []}
+        first_lap_plot = None
+        for lap in lap_files:
+            f = FramesFile(lap)
+            x, gt, zones = f.x[:], np.asarray(f.steering[:], dtype=np.float32), np.asarray(f.zone[:], dtype=np.int64)
+            probs = dispatcher.classify_lap(x)
+            pred_cls = np.array([dispatcher.decide(p) for p in probs])
+            known = (zones >= 0) & (zones < len(lut)) & (lut[np.clip(zones, 0, len(lut) - 1)] >= 0)
+            y_cls.append(lut[zones[known]])
+            p_cls.append(pred_cls[known])
+            per_servant = {t.id: dispatcher.servant_lap(t.id, x) for t in tasks if (zones == t.id).any()
+                           or (pred_cls == tasks.index_of(t.id)).any()}
+            for t in tasks:
+                m = zones == t.id
+                if m.any():
+                    zone_true[t.id].append(gt[m])
+                    zone_pred[t.id].append(per_servant[t.id][m])
+            hier = np.zeros_like(gt)
+            for i, t in enumerate(tasks):
+                m = pred_cls == i
+                if m.any():
+                    hier[m] = per_servant[t.id][m]
+            whole["gt"].append(gt)
+            whole["hierarchical"].append(hier)
+            series = {"hierarchical (MCN + SRNs)": hier}
+            if baseline is not None:
+                pn = baseline.run_lap(x)["steering"]
+                whole["pilotnet"].append(pn)
+                series["PilotNet"] = pn
+            if first_lap_plot is None:
+                first_lap_plot = plot_lap(gt, series, zones, tasks, out / f"whole_lap_{d}.png",
+                                          f"{d}: whole-lap steering on held-out lap {Path(lap).name}")
+        cm = confusion_matrix(np.concatenate(y_cls), np.concatenate(p_cls), len(tasks))
+        cms[d] = cm
+        dres: dict[str, Any] = {"laps": [Path(p).name for p in lap_files],
+                                "mcn_accuracy": float(np.trace(cm) / max(1, cm.sum())),
+                                "confusion": cm.tolist(), "srn_mse": {}, "srn_frames": {}}
+        for t in tasks:
+            if zone_true[t.id]:
+                yt, yp = np.concatenate(zone_true[t.id]), np.concatenate(zone_pred[t.id])
+                dres["srn_mse"][t.servant] = float(np.mean((yt - yp) ** 2))
+                dres["srn_frames"][t.servant] = int(len(yt))
+                srn_series[d][f"zone {t.id} {t.name} ({t.servant})"] = (yt[:400], yp[:400])
+        gt_all = np.concatenate(whole["gt"])
+        dres["hierarchical_mse"] = float(np.mean((np.concatenate(whole["hierarchical"]) - gt_all) ** 2))
+        if whole["pilotnet"]:
+            dres["pilotnet_mse"] = float(np.mean((np.concatenate(whole["pilotnet"]) - gt_all) ** 2))
+        dres["frames"] = int(len(gt_all))
+        res["directions"][d] = dres
+        if srn_series[d]:
+            plot_predictions(srn_series[d], out / f"srn_predictions_{d}.png",
+                             title=f"SRNs on their own zones, held-out {d} laps (sequential frames)")
+    names = [t.name for t in tasks]
+    plot_confusion(cms, names, out / "confusion_matrix.png", title="MCN on held-out laps")
+    (out / "confusion_matrix.json").write_text(json.dumps({"classes": names, **{d: cm.tolist() for d, cm in cms.items()}}))
+    return res
+
+
+def closed_loop(pilots: dict, cfg: DictConfig, out: Path) -> dict:
+    from .closed_loop import run_closed_loop
+
+    c = cfg.closed_loop
+    results = {}
+    for name, pilot in pilots.items():
+        d = out / f"closed_loop_{name}"
+        results[name] = run_closed_loop(pilot, track=str(c.track), laps=int(c.laps), directions=tuple(c.directions),
+                                        out_dir=d, seed=int(c.seed), video=bool(c.video) and name == "hierarchical")
+    return results
+
+
+def write_report(out: Path, res: dict, tasks) -> Path:
+    lines = ["# hmt evaluation report", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')}; checkpoints "
+             f"`{res['checkpoints']}`; held-out laps: {sum(len(v['laps']) for v in res['directions'].values())}.", ""]
+    lines += ["## Summary", "", "| direction | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
+              + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE |",
+              "|---|---:|" + "---:|" * len(tasks) + "---:|---:|"]
+    for d, r in res["directions"].items():
+        srn = " | ".join(f"{r['srn_mse'][t.servant]:.2f}" if t.servant in r["srn_mse"] else "-" for t in tasks)
+        lines.append(f"| {d} | {100 * r['mcn_accuracy']:.1f}% | {srn} | {r['hierarchical_mse']:.2f} | "
+                     f"{r.get('pilotnet_mse', float('nan')):.2f} |")
+    lines += ["", "## MCN confusion matrices", "", "![confusion](confusion_matrix.png)", ""]
+    lines += ["## SRN sample predictions", ""]
+    lines += [f"![srn {d}](srn_predictions_{d}.png)" for d in res["directions"]]
+    lines += ["", "## Whole-lap steering: hierarchical model against PilotNet", ""]
+    lines += [f"![whole lap {d}](whole_lap_{d}.png)" for d in res["directions"]]
+    cl = res.get("closed_loop")
+    if cl:
+        lines += ["", "## Closed loop on the simulator", "",
+                  "| pilot | direction | laps completed | cones moved | off track | steering MSE vs expert | "
+                  "3 clean laps |", "|---|---|---:|---:|---:|---:|---|"]
+        for name, r in cl.items():
+            for d, dr in r["directions"].items():
+                lines.append(f"| {name} | {d} | {dr['laps_completed']} | {dr['cones_moved']} | {dr['off_track']} | "
+                             f"{dr['steering_mse_vs_expert']:.2f} | {'pass' if dr['passed'] else 'fail'} |")
+            lines.append(f"| {name} | both | | | | | **{'PASS' if r['passed'] else 'FAIL'}** |")
+        for name, r in cl.items():
+            for key in ("plot", "video"):
+                for d, p in (r.get(f"{key}s") or {}).items():
+                    rel = Path(p).relative_to(out) if Path(p).is_relative_to(out) else p
+                    lines.append(f"\n{name} {d} {key}: " + (f"![{key}]({rel})" if key == "plot" else f"[{rel}]({rel})"))
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def evaluate(cfg: DictConfig) -> dict:
+    """Run the evaluation of a folder of checkpoints; returns the metrics (also in metrics.json)."""
+    from .tracking import Tracker
+
+    tasks = get_tasks()
+    names = [cfg.classifier, *[t.servant for t in tasks]] + ([cfg.baseline] if cfg.baseline else [])
+    models = load_models(cfg.checkpoints, names)
+    out = Path(str(cfg.out_dir)) if cfg.out_dir else Path(str(cfg.checkpoints)).parent / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
+    baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
+    laps = test_laps(cfg, cfg.classifier)
+    log.info("evaluating on %d held-out laps", len(laps))
+    res = offline_metrics(dispatcher, baseline, laps, out)
+    res["checkpoints"] = str(cfg.checkpoints)
+    if cfg.closed_loop.enabled:
+        pilots = {"hierarchical": dispatcher}
+        if baseline is not None and cfg.closed_loop.baseline:
+            pilots["pilotnet"] = baseline
+        res["closed_loop"] = closed_loop(pilots, cfg, out)
+    res["report"] = str(write_report(out, res, tasks))
+    (out / "metrics.json").write_text(json.dumps(res, indent=1, default=str))
+    if cfg.tracking.enabled:
+        tr = Tracker.start(cfg.tracking, run_name="evaluate", tags={"hmt.kind": "evaluate"})
+        flat = {}
+        for d, r in res["directions"].items():
+            flat[f"mcn_accuracy_{d}"] = r["mcn_accuracy"]
+            flat[f"hierarchical_mse_{d}"] = r["hierarchical_mse"]
+            if "pilotnet_mse" in r:
+                flat[f"pilotnet_mse_{d}"] = r["pilotnet_mse"]
+            flat.update({f"{k}_mse_{d}": v for k, v in r["srn_mse"].items()})
+        for name, r in (res.get("closed_loop") or {}).items():
+            flat[f"closed_loop_{name}_passed"] = float(bool(r["passed"]))
+            for d, dr in r["directions"].items():
+                flat[f"closed_loop_{name}_cones_{d}"] = dr["cones_moved"]
+        tr.log_metrics(flat)
+        for p in sorted(out.rglob("*")):
+            if p.is_file() and p.suffix in (".png", ".md", ".json", ".mp4"):
+                tr.log_artifact(p, str(p.parent.relative_to(out)) if p.parent != out else None)
+        tr.end()
+        res["run_id"] = tr.run_id
+    return res
+
+
+def format_summary(res: dict) -> str:
+    rows = []
+    for d, r in res["directions"].items():
+        srn = ", ".join(f"{k.replace('srn_', '')} {v:.1f}" for k, v in r["srn_mse"].items())
+        rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "
+                    f"{r['hierarchical_mse']:.1f} vs PilotNet {r.get('pilotnet_mse', float('nan')):.1f}")
+    for name, r in (res.get("closed_loop") or {}).items():
+        per = "; ".join(f"{d} {dr['laps_completed']} laps, {dr['cones_moved']} cones" for d, dr in r["directions"].items())
+        rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")
+    rows.append(f"report: {res['report']}")
+    return "\n".join(rows)
+
+
+@hydra_app("evaluate")
+def main(cfg: DictConfig) -> None:
+    res = evaluate(cfg)
+    print(format_summary(res))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""Simulator config files by name or path: ``conf/sim/<kind>/<name>.yaml`` (hmt's own or a plugin's)."""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+from ..errors import ConfigError
+
+
+def search_dirs(kind: str) -> list[Path]:
+    """Folders holding ``<kind>`` configs (track, vehicle, camera): hmt's then every plugin's."""
+    from ..config import CONF_DIR
+    from ..plugins import get_manager
+
+    return [CONF_DIR / "sim" / kind, *(Path(d) / "sim" / kind for d in get_manager().config_dirs())]
+
+
+def bundled(kind: str) -> list[str]:
+    return sorted({p.stem for d in search_dirs(kind) if d.is_dir() for p in d.glob("*.yaml")})
+
+
+def find_file(kind: str, name_or_path: str | Path) -> Path:
+    """A bundled name or a path to a YAML file -> the file; one ConfigError line when there is none."""
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or len(p.parts) > 1:
+        if not p.is_file():
+            raise ConfigError(f"no such {kind} file", path=p)
+        return p
+    for d in search_dirs(kind):
+        f = d / f"{name_or_path}.yaml"
+        if f.is_file():
+            return f
+    raise ConfigError(f"no {kind} named {str(name_or_path)!r} (bundled: {bundled(kind)}; or give a path to a YAML file)")
+
+
+def read_yaml(path: Path):
+    """Parse a YAML file; a syntax error is one ConfigError line with the file and line."""
+    import yaml
+
+    try:
+        text = Path(path).read_text()
+    except OSError as e:
+        raise ConfigError(f"cannot read ({e.strerror})", path=path) from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"not valid YAML{where}: {problem}", path=path) from None
+
+
+def load(kind: str, spec) -> tuple[dict, str]:
+    """(mapping, source) from a name, a path, or an already-loaded mapping (e.g. a Hydra node)."""
+    if isinstance(spec, Mapping) or hasattr(spec, "items"):
+        try:
+            from omegaconf import DictConfig, OmegaConf
+
+            if isinstance(spec, DictConfig):
+                spec = OmegaConf.to_container(spec, resolve=True)
+        except ImportError:  # pragma: no cover
+            pass
+        d = dict(spec)
+        return d, str(d.get("name", f"<{kind} config>"))
+    path = find_file(kind, spec)
+    data = read_yaml(path)
+    if not isinstance(data, dict):
+        raise ConfigError(f"a {kind} file must be a YAML mapping, got {type(data).__name__}", path=path)
+    return data, str(path)
+
+
+def number(d: Mapping, key: str, source: str, default=None, positive: bool = True) -> float:
+    """d[key] as a float (one ConfigError line naming the file and key when missing or not a number)."""
+    if key not in d:
+        if default is not None:
+            return float(default)
+        raise ConfigError(f"missing key {key!r}", path=source)
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{key!r} must be a number, got {v!r}", path=source)
+    if positive and not v > 0:
+        raise ConfigError(f"{key!r} must be > 0, got {v!r}", path=source)
+    return float(v)

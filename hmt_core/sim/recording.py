@@ -1,0 +1,105 @@
+"""Recording laps on the simulator: the drive loop in recording mode with the expert as the driver.
+
+`record_laps(out_dir, laps_per_direction, ...)` drives N laps clockwise and N counter-clockwise and
+writes one hmt-lap file per lap (ground-truth zones: the zone of the car's arc position at each
+frame). Files are named ``<track>_<direction>_seed<seed>[r]_lap<NN>.h5`` (``r``: domain
+randomization on). A lap whose file exists is not recorded again (reruns reuse data; nothing is ever
+overwritten); the simulation is deterministic, so the laps around it are the same as in a full run.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from ..errors import HmtError
+from .setup import SimSetup
+
+
+def lap_file_name(track: str, direction: str, seed: int, randomize: bool, lap: int) -> str:
+    return f"{track}_{direction}_seed{seed}{'r' if randomize else ''}_lap{lap:02d}.h5"
+
+
+class _Progress:
+    """Drive-loop part: a tqdm bar over recorded frames, with lap and cone counts."""
+
+    name = "progress"
+
+    def __init__(self, bar, world, recorder):
+        self.bar, self.world, self.recorder = bar, world, recorder
+        self.seen = 0
+
+    def run(self, record: dict) -> None:
+        n = self.recorder.frames
+        if n != self.seen:
+            self.bar.update(n - self.seen)
+            self.seen = n
+            if n % 25 == 0:
+                self.bar.set_postfix(lap=max(self.world.lap, 0), cones=self.world.cones_moved, refresh=False)
+
+
+def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: int = 0, frame_rate: float | None = None,
+                randomize: bool = False, directions=("cw", "ccw"), vehicle="xmaxx", camera="zed",
+                progress: bool = True, tasks=None, report: dict | None = None) -> list[Path]:
+    """Record `laps_per_direction` laps each way; returns every lap file (cw laps, then ccw), existing or new.
+
+    `report`, if given, is filled with what happened: frames and wall time per direction, frames per
+    second, cones moved and off-track events while recording, the drive loop's per-part timing."""
+    from tqdm import tqdm
+
+    from ..drive.parts import CommandMap, LapRecorderPart
+    from ..drive.simulator import SimActuator, SimCamera
+    from ..drive.vehicle import build_vehicle
+    from .expert import ExpertPilot
+
+    out = Path(out_dir)
+    setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)
+    rate = float(frame_rate or setup.camera.frame_rate)
+    n = int(laps_per_direction)
+    name = setup.track.name
+    all_paths: list[Path] = []
+    rep = report if report is not None else {}
+    rep.update({"track": name, "frame_rate": rate, "directions": {}, "frames": 0, "seconds": 0.0})
+    lap_s = setup.expected_lap_seconds()
+    for direction in directions:
+        paths = [out / lap_file_name(name, direction, seed, randomize, k) for k in range(n)]
+        all_paths += paths
+        missing = {k for k, p in enumerate(paths) if not p.exists()}
+        if not missing:
+            rep["directions"][direction] = {"recorded": 0, "reused": n}
+            continue
+        last = max(missing)
+        run = setup.run(direction)
+        world = run.world
+
+        def wanted(lap: int, missing=missing, last=last) -> bool:
+            return 0 <= lap <= last and lap in missing
+
+        cam = SimCamera(world, run.renderer, frame_rate=rate, skip_render=lambda tel: not wanted(tel["lap"]),
+                        network_input=False)
+        recorder = LapRecorderPart(lambda lap, paths=paths: paths[lap] if wanted(lap) else None,
+                                   direction=direction, track=name, vehicle=setup.vehicle.name,
+                                   camera=setup.camera.name, calibration=setup.vehicle.calibration)
+        limit = (last + 1) * lap_s * 4 + 10
+        act = SimActuator(world, stop_when=lambda w, last=last, limit=limit: w.lap > last or w.time > limit)
+        total = int(len(missing) * lap_s * rate)
+        bar = tqdm(total=total, unit="frame", desc=f"{name} {direction}", disable=not progress, leave=True)
+        loop = build_vehicle(cam, act, mode="recording", user=ExpertPilot(run.expert), recorder=recorder,
+                             extra=[_Progress(bar, world, recorder)], commands=CommandMap.of(setup.vehicle))
+        t0 = time.perf_counter()
+        try:
+            loop.run()
+        finally:
+            bar.close()
+        wall = time.perf_counter() - t0
+        if world.lap <= last:
+            raise HmtError(f"the expert did not finish lap {world.lap} {direction} on this track within "
+                           f"{limit:.0f} simulated seconds", path=setup.track.source)
+        rep["directions"][direction] = {"recorded": len(missing), "reused": n - len(missing), "frames": recorder.frames,
+                                        "seconds": wall, "frames_per_s": recorder.frames / max(wall, 1e-9),
+                                        "cones_moved": world.cones_moved, "off_track_events": world.off_track_events,
+                                        "profile": loop.profiler.stats()}
+        rep["frames"] += recorder.frames
+        rep["seconds"] += wall
+        rep.setdefault("profile_report", {})[direction] = loop.profiler.report(f"drive loop, recording {direction} (ms)")
+    rep["frames_per_s"] = rep["frames"] / rep["seconds"] if rep["seconds"] else 0.0
+    return all_paths

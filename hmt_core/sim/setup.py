@@ -1,0 +1,71 @@
+"""Everything one simulated run needs, built from names or paths: track, car, camera, world, renderer, expert.
+
+`SimSetup.create(track, vehicle, camera, seed, randomize)` loads and checks the configs once;
+`setup.run(direction)` gives a fresh `SimRun` (world with the car on a short run-up before the start
+line, at the speed of the zone there, a renderer, an expert) for one direction of travel.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .camera import CameraModel, StereoRenderer
+from .expert import Expert, ExpertParams
+from .track import Track
+from .vehicle import VehicleModel
+from .world import World, check_drivable
+
+RUN_UP = 1.0  # m driven before the start line, so every lap starts at speed
+
+
+@dataclass
+class SimRun:
+    track: Track  # oriented for this run's direction
+    world: World
+    renderer: StereoRenderer
+    expert: Expert
+
+    @property
+    def direction(self) -> str:
+        return self.track.direction
+
+
+@dataclass
+class SimSetup:
+    track: Track
+    vehicle: VehicleModel
+    camera: CameraModel
+    tasks: object
+    seed: int = 0
+    randomize: bool = False
+    expert_params: ExpertParams | None = None
+
+    @classmethod
+    def create(cls, track="five_zone", vehicle="xmaxx", camera="zed", seed: int = 0, randomize: bool = False,
+               tasks=None, expert_params: ExpertParams | None = None) -> SimSetup:
+        if tasks is None:
+            from ..tasks import get_tasks
+
+            tasks = get_tasks()
+        t = track if isinstance(track, Track) else Track.load(track, tasks=tasks)
+        v = vehicle if isinstance(vehicle, VehicleModel) else VehicleModel.load(vehicle)
+        c = camera if isinstance(camera, CameraModel) else CameraModel.load(camera)
+        check_drivable(t, v)
+        return cls(t, v, c, tasks, int(seed), bool(randomize), expert_params)
+
+    def direction_seed(self, direction: str) -> int:
+        return self.seed * 2 + (0 if direction == "cw" else 1)
+
+    def run(self, direction: str, run_up: float = RUN_UP, expert_noise: bool = True) -> SimRun:
+        t = self.track.oriented(direction)
+        seed = self.direction_seed(direction)
+        expert = Expert(t, self.vehicle, self.tasks, seed=seed, noise=expert_noise, drift=expert_noise,
+                        params=self.expert_params)
+        speed = self.vehicle.target_speed(expert.throttle_at(-run_up, 0.0))
+        world = World.at(t, self.vehicle, s=-run_up, speed=speed)
+        renderer = StereoRenderer(self.camera, t, seed=seed, randomize=self.randomize)
+        return SimRun(t, world, renderer, expert)
+
+    def expected_lap_seconds(self) -> float:
+        """Lap time at the zones' throttles (no braking), for progress bars and time limits."""
+        lut = {t.id: max(float(t.throttle), 0.05) for t in self.tasks}
+        return sum(m / (lut.get(z, 0.3) * self.vehicle.max_speed) for z, m in self.track.zone_lengths().items())

@@ -1,0 +1,400 @@
+"""Cone tracks as YAML: a closed loop of straight and arc segments, each tagged with a driving task (zone).
+
+A track file (``conf/sim/track/<name>.yaml``, from hmt or a plugin's config folder, or any path)::
+
+    name: five_zone
+    lane_width: 1.4          # m, between the two cone rows (centre to centre)
+    cone_spacing: 0.7        # m, along each boundary
+    cone_radius: 0.06        # m, base radius of a cone (collision and drawing)
+    cone_height: 0.18        # m (7-inch cones)
+    cone_colors: [[255, 120, 0], [225, 75, 10]]   # two shades of orange, RGB
+    cone_pattern: side       # side: one shade per boundary; alternate: shades alternate along a row
+    start: {x: 0.0, y: 0.0, heading_deg: 0.0}     # optional; the start/finish line
+    segments:
+      - {zone: 1, straight: 4.0}                              # length, m
+      - {zone: swerve, arc: {radius: 1.5, angle_deg: -40}}   # + turns left (ccw), - right
+
+A zone is a registered driving task's id or name (`hmt_core.tasks.get_tasks()`). A track that does not
+close (end pose = start pose), crosses itself or brings two parts of its lane closer than a lane
+width, names an unknown zone, or lacks a key is refused with one `ConfigError` line naming the file.
+
+Driving direction: the file's segment order is one way round; `Track.oriented("cw" | "ccw")` gives
+the same physical track (same cones) traversed clockwise or counter-clockwise (seen from above, x
+east, y north). Arc length `s` runs from the start line in the driving direction; lateral offset is
+positive to the left of the driving direction.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from . import configs
+
+TRACK_KEYS = {"name", "description", "lane_width", "cone_spacing", "cone_radius", "cone_height", "cone_colors",
+              "cone_pattern", "start", "segments", "closure_tolerance"}
+REQUIRED_KEYS = ("lane_width", "cone_spacing", "segments")
+DIRECTIONS = ("cw", "ccw")
+SAMPLE_DS = 0.02  # m between centreline samples
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One piece of centreline: a straight (radius None) or an arc (signed angle, + = left turn)."""
+
+    index: int
+    zone: int
+    length: float
+    radius: float | None = None
+    angle: float = 0.0  # radians, signed
+
+    @property
+    def curvature(self) -> float:
+        return 0.0 if self.radius is None else math.copysign(1.0 / self.radius, self.angle)
+
+
+def bundled_tracks() -> list[str]:
+    """Names of the tracks on the search path (hmt's ``conf/sim/track`` and every plugin's)."""
+    return configs.bundled("track")
+
+
+def find_track_file(name_or_path: str | Path) -> Path:
+    """A bundled track name or a path to a YAML file -> the file (ConfigError if there is none)."""
+    return configs.find_file("track", name_or_path)
+
+
+def _num(d: dict, key: str, err, where: str = "", positive: bool = True) -> float:
+    if key not in d:
+        raise err(f"{where}missing key {key!r}")
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise err(f"{where}{key!r} must be a number, got {v!r}")
+    if positive and not v > 0:
+        raise err(f"{where}{key!r} must be > 0, got {v!r}")
+    return float(v)
+
+
+def _resolve_zone(z, tasks, err, where: str) -> int:
+    if isinstance(z, bool) or not isinstance(z, (int, str)):
+        raise err(f"{where}zone must be a task id or name, got {z!r}")
+    for t in tasks:
+        if t.id == z or t.name == z:
+            return t.id
+    raise err(f"{where}unknown zone {z!r} (registered driving tasks: "
+              f"{', '.join(f'{t.id}={t.name}' for t in tasks) or 'none'})")
+
+
+@dataclass
+class Track:
+    """A validated track, sampled along its centreline, with its cones, in one driving direction."""
+
+    name: str
+    source: str
+    lane_width: float
+    cone_spacing: float
+    cone_radius: float
+    cone_height: float
+    cone_colors: np.ndarray  # (2, 3) uint8 RGB
+    segments: list[Segment]
+    length: float
+    direction: str  # direction of travel of this instance: cw | ccw
+    s: np.ndarray  # (N,) arc length of samples, uniform, [0, length)
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray  # radians
+    curvature: np.ndarray
+    zone: np.ndarray  # (N,) int, zone of each sample
+    cones: np.ndarray  # (M, 2) cone base centres (the same physical cones in both directions)
+    cone_shade: np.ndarray  # (M,) 0 | 1 -> cone_colors index
+    cone_side: np.ndarray  # (M,) +1 left / -1 right boundary of the file's segment order
+    reversed: bool = False  # True when this instance runs against the file's segment order
+    meta: dict = field(default_factory=dict)
+
+    # --- loading -------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, name_or_path: str | Path = "five_zone", direction: str | None = None, tasks=None) -> Track:
+        """Load a bundled track by name or any YAML file by path; `direction` None keeps the file's order."""
+        path = find_track_file(name_or_path)
+        data = configs.read_yaml(path)
+        track = cls.from_mapping(data, source=str(path), tasks=tasks)
+        return track if direction is None else track.oriented(direction)
+
+    @classmethod
+    def from_mapping(cls, data, source: str = "<track>", tasks=None) -> Track:
+        """Build and validate a track from its parsed YAML mapping."""
+
+        def err(msg):
+            return ConfigError(msg, path=source)
+
+        if not isinstance(data, dict):
+            raise err(f"a track file must be a YAML mapping with keys {list(REQUIRED_KEYS)}, got {type(data).__name__}")
+        unknown = set(data) - TRACK_KEYS
+        if unknown:
+            raise err(f"unknown key(s) {sorted(unknown)} (allowed: {sorted(TRACK_KEYS)})")
+        for k in REQUIRED_KEYS:
+            if k not in data:
+                raise err(f"missing key {k!r}")
+        if tasks is None:
+            from ..tasks import get_tasks
+
+            tasks = get_tasks()
+        lane = _num(data, "lane_width", err)
+        spacing = _num(data, "cone_spacing", err)
+        cone_r = _num(data, "cone_radius", err) if "cone_radius" in data else 0.06
+        cone_h = _num(data, "cone_height", err) if "cone_height" in data else 0.18
+        tol = _num(data, "closure_tolerance", err) if "closure_tolerance" in data else 0.05
+        colors = data.get("cone_colors", [[255, 120, 0], [225, 75, 10]])
+        try:
+            colors = np.asarray(colors, dtype=np.float64)
+            assert colors.shape == (2, 3) and np.all((colors >= 0) & (colors <= 255))
+        except (AssertionError, ValueError, TypeError):
+            raise err("'cone_colors' must be two RGB triples in 0..255 (two shades of orange)") from None
+        pattern = data.get("cone_pattern", "side")
+        if pattern not in ("side", "alternate"):
+            raise err(f"'cone_pattern' must be 'side' or 'alternate', got {pattern!r}")
+        start = data.get("start", {}) or {}
+        if not isinstance(start, dict):
+            raise err("'start' must be a mapping {x, y, heading_deg}")
+        x0 = _num(start, "x", err, "start: ", False) if "x" in start else 0.0
+        y0 = _num(start, "y", err, "start: ", False) if "y" in start else 0.0
+        h0 = math.radians(_num(start, "heading_deg", err, "start: ", False)) if "heading_deg" in start else 0.0
+
+        segs_in = data["segments"]
+        if not isinstance(segs_in, list) or len(segs_in) < 2:
+            raise err("'segments' must be a list of at least two segments")
+        segments = []
+        for i, sd in enumerate(segs_in):
+            where = f"segment {i + 1}: "
+            if not isinstance(sd, dict):
+                raise err(f"{where}must be a mapping like {{zone: 1, straight: 3.0}}, got {sd!r}")
+            if "zone" not in sd:
+                raise err(f"{where}missing key 'zone'")
+            kinds = [k for k in ("straight", "arc") if k in sd]
+            extra = set(sd) - {"zone", "straight", "arc", "name"}
+            if len(kinds) != 1 or extra:
+                raise err(f"{where}needs exactly one of 'straight: <length>' or 'arc: {{radius, angle_deg}}'"
+                          + (f" (unknown key(s) {sorted(extra)})" if extra else ""))
+            zone = _resolve_zone(sd["zone"], tasks, err, where)
+            if kinds[0] == "straight":
+                segments.append(Segment(i, zone, _num(sd, "straight", err, where)))
+            else:
+                a = sd["arc"]
+                if not isinstance(a, dict):
+                    raise err(f"{where}'arc' must be a mapping {{radius, angle_deg}}, got {a!r}")
+                r = _num(a, "radius", err, where + "arc: ")
+                ang = math.radians(_num(a, "angle_deg", err, where + "arc: ", False))
+                if ang == 0:
+                    raise err(f"{where}arc: 'angle_deg' must not be 0")
+                if r < lane / 2 + cone_r:
+                    raise err(f"{where}arc radius {r} m is too tight for a {lane} m lane "
+                              f"(the inner cone row would fold; need > {lane / 2 + cone_r:.2f} m)")
+                segments.append(Segment(i, zone, r * abs(ang), r, ang))
+
+        t = cls._build(data.get("name", Path(source).stem), source, lane, spacing, cone_r, cone_h,
+                       colors.astype(np.uint8), pattern, segments, (x0, y0, h0), err, tol)
+        return t
+
+    # --- construction --------------------------------------------------------------------------
+    @staticmethod
+    def _integrate(segments, pose0):
+        """Start pose of every segment and the end pose of the loop."""
+        x, y, h = pose0
+        starts = []
+        for seg in segments:
+            starts.append((x, y, h))
+            if seg.radius is None:
+                x, y = x + seg.length * math.cos(h), y + seg.length * math.sin(h)
+            else:
+                k = seg.curvature
+                h2 = h + seg.angle
+                x, y = x + (math.sin(h2) - math.sin(h)) / k, y - (math.cos(h2) - math.cos(h)) / k
+                h = h2
+        return starts, (x, y, h)
+
+    @classmethod
+    def _build(cls, name, source, lane, spacing, cone_r, cone_h, colors, pattern, segments, pose0, err, tol):
+        starts, end = cls._integrate(segments, pose0)
+        gap = math.hypot(end[0] - pose0[0], end[1] - pose0[1])
+        dh = math.degrees((end[2] - pose0[2] + math.pi) % (2 * math.pi) - math.pi)
+        turning = math.degrees(sum(sg.angle for sg in segments))
+        if gap > tol or abs(dh) > 1.0:
+            raise err(f"track does not close: the last segment ends {gap:.3f} m from the start "
+                      f"(heading off by {dh:.1f} deg; tolerance {tol} m, 1 deg)")
+        if abs(abs(turning) - 360.0) > 1.0:
+            raise err(f"track intersects itself: its segments turn {turning:.0f} deg in all "
+                      "(a simple loop turns +-360 deg)")
+        length = sum(sg.length for sg in segments)
+        n = max(16, int(math.ceil(length / SAMPLE_DS)))
+        s = np.arange(n) * (length / n)
+        bounds = np.cumsum([0.0] + [sg.length for sg in segments])
+        idx = np.clip(np.searchsorted(bounds, s, side="right") - 1, 0, len(segments) - 1)
+        x = np.empty(n)
+        y = np.empty(n)
+        hd = np.empty(n)
+        kap = np.empty(n)
+        zone = np.empty(n, dtype=np.int64)
+        for j, seg in enumerate(segments):
+            m = idx == j
+            u = s[m] - bounds[j]
+            sx, sy, sh = starts[j]
+            if seg.radius is None:
+                x[m], y[m], hd[m] = sx + u * math.cos(sh), sy + u * math.sin(sh), sh
+            else:
+                k = seg.curvature
+                h2 = sh + k * u
+                x[m], y[m], hd[m] = sx + (np.sin(h2) - math.sin(sh)) / k, sy - (np.cos(h2) - math.cos(sh)) / k, h2
+            kap[m] = seg.curvature
+            zone[m] = seg.zone
+        hd = (hd + math.pi) % (2 * math.pi) - math.pi
+        t = cls(name=str(name), source=source, lane_width=lane, cone_spacing=spacing, cone_radius=cone_r,
+                cone_height=cone_h, cone_colors=colors, segments=segments, length=length, direction="ccw",
+                s=s, x=x, y=y, heading=hd, curvature=kap, zone=zone, cones=np.zeros((0, 2)),
+                cone_shade=np.zeros(0, np.int64), cone_side=np.zeros(0, np.int64))
+        t._check_self_clearance(err)
+        t.direction = "ccw" if t.signed_area() > 0 else "cw"
+        t.cones, t.cone_shade, t.cone_side = t._place_cones(pattern)
+        t.meta = {"pattern": pattern, "segment_bounds": bounds}
+        return t
+
+    def _check_self_clearance(self, err) -> None:
+        """Refuse a centreline that crosses itself or whose lane runs into another part of the lane."""
+        step = max(1, int(round(0.05 / (self.length / len(self.s)))))
+        px, py, ps = self.x[::step], self.y[::step], self.s[::step]
+        need = self.lane_width + 2 * self.cone_radius
+        min_sep = math.pi * self.lane_width  # arc length below which two samples are neighbours
+        ds = self.length / len(ps)
+        best = (np.inf, 0, 0)
+        for a in range(0, len(px), 512):
+            d = np.hypot(px[a:a + 512, None] - px[None], py[a:a + 512, None] - py[None])
+            sep = np.abs(ps[a:a + 512, None] - ps[None])
+            sep = np.minimum(sep, self.length - sep)
+            d[sep < min_sep] = np.inf
+            i, j = np.unravel_index(np.argmin(d), d.shape)
+            if d[i, j] < best[0]:
+                best = (d[i, j], a + i, j)
+        dmin, i, j = best
+        if dmin >= need:
+            return
+        si, sj = sorted((ps[i], ps[j]))
+        segs = [self.segment_at(si).index + 1, self.segment_at(sj).index + 1]
+        at = f"({px[i]:.2f}, {py[i]:.2f}) m (segments {segs[0]} and {segs[1]})"
+        if dmin < 2 * ds:
+            raise err(f"track intersects itself near {at}")
+        raise err(f"track runs into itself near {at}: its centreline passes {dmin:.2f} m from itself, "
+                  f"less than the lane width plus a cone ({need:.2f} m), so the lanes overlap")
+
+    def _place_cones(self, pattern):
+        nx, ny = -np.sin(self.heading), np.cos(self.heading)
+        cones, shade, side = [], [], []
+        for sgn in (+1, -1):
+            bx = np.append(self.x + sgn * nx * self.lane_width / 2, self.x[0] + sgn * nx[0] * self.lane_width / 2)
+            by = np.append(self.y + sgn * ny * self.lane_width / 2, self.y[0] + sgn * ny[0] * self.lane_width / 2)
+            cum = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(bx), np.diff(by)))])
+            m = max(3, int(round(cum[-1] / self.cone_spacing)))
+            q = np.arange(m) * (cum[-1] / m)
+            cones.append(np.stack([np.interp(q, cum, bx), np.interp(q, cum, by)], axis=1))
+            if pattern == "side":
+                shade.append(np.full(m, 0 if sgn > 0 else 1))
+            else:
+                shade.append(np.arange(m) % 2)
+            side.append(np.full(m, sgn))
+        return np.concatenate(cones), np.concatenate(shade).astype(np.int64), np.concatenate(side).astype(np.int64)
+
+    # --- direction -----------------------------------------------------------------------------
+    def signed_area(self) -> float:
+        """Shoelace area of the centreline in this instance's travel order (> 0: counter-clockwise)."""
+        return 0.5 * float(np.sum(self.x * np.roll(self.y, -1) - np.roll(self.x, -1) * self.y))
+
+    def oriented(self, direction: str) -> Track:
+        """This track (same cones, same start line) driven `direction` ('cw' or 'ccw')."""
+        if direction not in DIRECTIONS:
+            raise ConfigError(f"direction must be one of {DIRECTIONS}, got {direction!r}")
+        if direction == self.direction:
+            return self
+        j = (-np.arange(len(self.s))) % len(self.s)  # sample at s' = length - s
+        return replace(self, direction=direction, x=self.x[j], y=self.y[j],
+                       heading=(self.heading[j] + math.pi + math.pi) % (2 * math.pi) - math.pi,
+                       curvature=-self.curvature[j], zone=self.zone[j], reversed=not self.reversed)
+
+    # --- queries -------------------------------------------------------------------------------
+    @property
+    def ds(self) -> float:
+        return self.length / len(self.s)
+
+    def _index(self, s) -> np.ndarray:
+        return np.rint(np.asarray(s, dtype=np.float64) % self.length / self.ds).astype(np.int64) % len(self.s)
+
+    def zone_at(self, s):
+        """Zone id at arc length(s) `s` (wraps around the loop)."""
+        z = self.zone[self._index(s)]
+        return int(z) if np.ndim(z) == 0 else z
+
+    def segment_at(self, s: float) -> Segment:
+        """The file's segment at this instance's arc length `s`."""
+        bounds = np.cumsum([0.0] + [sg.length for sg in self.segments])
+        u = float(s) % self.length
+        if self.reversed:
+            u = (self.length - u) % self.length
+        return self.segments[int(np.clip(np.searchsorted(bounds, u, side="right") - 1, 0, len(self.segments) - 1))]
+
+    def pose_at(self, s):
+        """(x, y, heading) of the centreline at arc length `s` (linear between samples)."""
+        u = np.asarray(s, dtype=np.float64) % self.length / self.ds
+        i0 = np.floor(u).astype(np.int64) % len(self.s)
+        i1 = (i0 + 1) % len(self.s)
+        f = u - np.floor(u)
+        x = self.x[i0] + f * (self.x[i1] - self.x[i0])
+        y = self.y[i0] + f * (self.y[i1] - self.y[i0])
+        dh = (self.heading[i1] - self.heading[i0] + math.pi) % (2 * math.pi) - math.pi
+        return x, y, self.heading[i0] + f * dh
+
+    def sample(self, ds: float = 0.1) -> dict[str, np.ndarray]:
+        """Centreline every `ds` metres: s, x, y, heading, curvature, zone."""
+        s = np.arange(0.0, self.length, ds)
+        i = self._index(s)
+        return {"s": s, "x": self.x[i], "y": self.y[i], "heading": self.heading[i], "curvature": self.curvature[i],
+                "zone": self.zone[i]}
+
+    def project(self, x: float, y: float, s_hint: float | None = None, window: float = 3.0) -> tuple[float, float]:
+        """A point -> (arc length s of its nearest centreline point, signed lateral offset, + = left).
+
+        With `s_hint` only centreline within +-`window` m of the hint is searched (keeps a car on its
+        own part of the track where other parts pass close by)."""
+        n = len(self.s)
+        if s_hint is None:
+            idx = np.arange(n)
+        else:
+            c = int(round((s_hint % self.length) / self.ds))
+            w = int(window / self.ds)
+            idx = np.arange(c - w, c + w + 1) % n
+        dx, dy = x - self.x[idx], y - self.y[idx]
+        k = int(np.argmin(dx * dx + dy * dy))
+        i = idx[k]
+        h = self.heading[i]
+        along = dx[k] * math.cos(h) + dy[k] * math.sin(h)
+        lateral = -dx[k] * math.sin(h) + dy[k] * math.cos(h)
+        return float((self.s[i] + along) % self.length), float(lateral)
+
+    def zone_spans(self) -> list[tuple[float, float, int]]:
+        """(s_start, s_end, zone) runs of equal zone along this instance's direction."""
+        z = self.zone
+        cuts = np.flatnonzero(z != np.roll(z, 1))
+        if len(cuts) == 0:
+            return [(0.0, self.length, int(z[0]))]
+        spans = []
+        for a, b in zip(cuts, np.append(cuts[1:], cuts[0] + len(z))):
+            spans.append((float(self.s[a]), float(b * self.ds), int(z[a])))
+        return spans
+
+    def zone_lengths(self) -> dict[int, float]:
+        """Metres of centreline per zone."""
+        ids, counts = np.unique(self.zone, return_counts=True)
+        return {int(i): float(c * self.ds) for i, c in zip(ids, counts)}
+
+    def bounds(self, margin: float = 2.0) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the cones plus a margin."""
+        return (float(self.cones[:, 0].min() - margin), float(self.cones[:, 1].min() - margin),
+                float(self.cones[:, 0].max() + margin), float(self.cones[:, 1].max() + margin))

@@ -1,0 +1,160 @@
+"""One simulated run: the car on a track, cones that move when touched, off-track events, lap counting.
+
+`World.step(steering, throttle, dt)` advances the car (in sub-steps of at most ``max_substep``
+seconds) and after every sub-step:
+
+- **cones**: a cone is *moved* the first time the car's rectangular footprint touches its base circle;
+  it is then pushed out of the footprint (and stays where it was pushed, so later frames show it
+  displaced); `cones_moved` counts distinct cones, `events` logs each first touch;
+- **off track**: the car is off track while its rear axle midpoint is beyond the lane's edge
+  (|lateral offset| > lane_width / 2); each entry into that state is one off-track event;
+- **clearance**: `closest` is the smallest gap seen so far between the footprint and a cone base;
+- **progress**: arc length along the driving direction, unwrapped; ``lap`` = completed laps since
+  the start line (negative during a run-up that starts before the line).
+
+`telemetry()` is the privileged truth the simulator puts in the drive loop's record (pose, speed, s,
+lateral offset, zone, lap, cones moved, off-track); a real car has none of it.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .track import Track
+from .vehicle import CarState, VehicleModel
+
+
+@dataclass
+class ConeEvent:
+    cone: int
+    time: float
+    lap: int
+    s: float
+    zone: int
+
+
+@dataclass
+class World:
+    track: Track
+    vehicle: VehicleModel
+    state: CarState = field(default_factory=CarState)
+    max_substep: float = 0.02
+    time: float = 0.0
+    progress: float = 0.0  # unwrapped arc length driven since the start line (m)
+
+    def __post_init__(self):
+        self.cones = self.track.cones.copy()
+        self.moved = np.zeros(len(self.cones), bool)
+        self.events: list[ConeEvent] = []
+        self.off_track = False
+        self.off_track_events = 0
+        self.off_track_log: list[tuple[float, int, float]] = []  # (time, lap, s)
+        self.closest = math.inf  # smallest gap seen between the footprint and a cone base (m)
+        self.s, self.offset = self.track.project(self.state.x, self.state.y)
+
+    # --- set-up --------------------------------------------------------------------------------
+    @classmethod
+    def at(cls, track: Track, vehicle: VehicleModel, s: float = 0.0, offset: float = 0.0, speed: float = 0.0,
+           heading_error: float = 0.0) -> World:
+        """A world with the car on the centreline at arc length `s` (may be negative: a run-up before the
+        start line), `offset` to the left, at `speed`, pointing along the track (+ `heading_error`)."""
+        x, y, h = (float(v) for v in track.pose_at(s))
+        x, y = x - offset * math.sin(h), y + offset * math.cos(h)
+        w = cls(track, vehicle, CarState(x, y, h + heading_error, speed))
+        w.progress = float(s)
+        w.s = float(s) % track.length
+        return w
+
+    @property
+    def lap(self) -> int:
+        return int(math.floor(self.progress / self.track.length))
+
+    @property
+    def lap_fraction(self) -> float:
+        return self.progress / self.track.length - self.lap
+
+    @property
+    def cones_moved(self) -> int:
+        return int(self.moved.sum())
+
+    @property
+    def zone(self) -> int:
+        return self.track.zone_at(self.s)
+
+    # --- simulation ----------------------------------------------------------------------------
+    def step(self, steering: float, throttle: float, dt: float) -> None:
+        n = max(1, int(math.ceil(dt / self.max_substep - 1e-9)))
+        h = dt / n
+        for _ in range(n):
+            self.state = self.vehicle.step(self.state, steering, throttle, h)
+            self.time += h
+            s_new, self.offset = self.track.project(self.state.x, self.state.y, s_hint=self.s)
+            ds = (s_new - self.s + self.track.length / 2) % self.track.length - self.track.length / 2
+            self.progress += ds
+            self.s = s_new
+            self._collide()
+            off = abs(self.offset) > self.track.lane_width / 2
+            if off and not self.off_track:
+                self.off_track_events += 1
+                self.off_track_log.append((self.time, self.lap, self.s))
+            self.off_track = off
+
+    def _collide(self) -> None:
+        ctr, hl, hw = self.vehicle.footprint(self.state)
+        d = self.cones - ctr
+        near = np.einsum("ij,ij->i", d, d) < (hl + hw + self.track.cone_radius) ** 2
+        if not near.any():
+            return
+        ch, sh = math.cos(self.state.heading), math.sin(self.state.heading)
+        idx = np.flatnonzero(near)
+        lx = d[idx, 0] * ch + d[idx, 1] * sh  # cone centre in the car's frame
+        ly = -d[idx, 0] * sh + d[idx, 1] * ch
+        cx, cy = np.clip(lx, -hl, hl), np.clip(ly, -hw, hw)  # nearest point of the rectangle
+        gap = np.hypot(lx - cx, ly - cy)
+        r = self.track.cone_radius
+        self.closest = min(self.closest, float(gap.min()) - r)
+        hit = gap < r
+        for k in np.flatnonzero(hit):
+            i = int(idx[k])
+            if not self.moved[i]:
+                self.moved[i] = True
+                self.events.append(ConeEvent(i, self.time, self.lap, self.s, self.zone))
+            # push the cone out of the footprint along the shortest way (it stays where it ends up)
+            if gap[k] > 1e-9:
+                nx, ny = (lx[k] - cx[k]) / gap[k], (ly[k] - cy[k]) / gap[k]
+                px, py = cx[k] + nx * (r + 1e-3), cy[k] + ny * (r + 1e-3)
+            else:  # centre inside the rectangle: out through the nearest side
+                dxs, dys = hl - abs(lx[k]), hw - abs(ly[k])
+                if dxs < dys:
+                    px, py = math.copysign(hl + r + 1e-3, lx[k]), ly[k]
+                else:
+                    px, py = lx[k], math.copysign(hw + r + 1e-3, ly[k])
+            self.cones[i] = ctr + np.array([px * ch - py * sh, px * sh + py * ch])
+
+    # --- truth ---------------------------------------------------------------------------------
+    def telemetry(self) -> dict:
+        st = self.state
+        return {"x": st.x, "y": st.y, "heading": st.heading, "speed": st.speed, "wheel_angle": st.wheel_angle,
+                "s": self.s, "offset": self.offset, "zone": self.zone, "lap": self.lap, "progress": self.progress,
+                "lap_fraction": self.lap_fraction, "time": self.time, "cones_moved": self.cones_moved,
+                "off_track": self.off_track, "off_track_events": self.off_track_events,
+                "direction": self.track.direction}
+
+
+def check_drivable(track: Track, vehicle: VehicleModel) -> None:
+    """Refuse (one ConfigError line naming the track file) a track this car cannot drive cleanly: a lane
+    too narrow for the car between the cone rows, or an arc tighter than the car can turn."""
+    from ..errors import ConfigError
+
+    free = track.lane_width / 2 - track.cone_radius - vehicle.width / 2
+    if free < 0.08:
+        raise ConfigError(f"lane width {track.lane_width} m leaves {free:.2f} m on each side of the "
+                          f"{vehicle.width} m wide {vehicle.name} (needs >= 0.08 m)", path=track.source)
+    need = 1.1 * vehicle.min_turn_radius
+    for seg in track.segments:
+        if seg.radius is not None and seg.radius < need:
+            raise ConfigError(f"segment {seg.index + 1}: arc radius {seg.radius} m is tighter than the "
+                              f"{vehicle.name} can drive (minimum turning radius {vehicle.min_turn_radius:.2f} m, "
+                              f"need >= {need:.2f} m)", path=track.source)

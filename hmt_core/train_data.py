@@ -1,0 +1,173 @@
+"""Training data: which laps, generated on first use, split by lap, and each model's base laps.
+
+By default (``data.source=sim``) the laps are the simulator's: on first use `ensure_sim_data` records
+``train + test`` laps per direction into ``<data_dir>/sim/<track>-seed<seed>[-<sim options hash>]/laps``
+(`hmt_core.sim.record_laps`) and turns them into hmt-frames files in ``.../frames``
+(`hmt_core.edit.process_folder`); later runs reuse them (both steps skip what exists). A file lock
+around the two steps serializes parallel jobs of a multirun, so they never record the same lap twice.
+
+``data.source=frames`` uses a folder of hmt-frames files instead (for example the car's edited logs).
+
+Laps are split by lap (`split_laps`, never frames of one lap on both sides); a model then trains on
+its base laps (`base_laps`: half clockwise, half counter-clockwise) of the training split, chosen by,
+in order: ``data.base_laps``, the schedule's entry for the model (``experiment=paper_schedule``), the
+model config's ``base_laps``, else every training lap. Held-out metrics always use the test split.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+
+FRAME_SUFFIXES = (".h5", ".hdf5")
+
+
+def _h5_files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix in FRAME_SUFFIXES and not p.name.startswith("."))
+
+
+def sim_dataset_dir(dcfg, data_dir: str | Path) -> Path:
+    """The folder of one simulated dataset (track, seed and record_laps options name it)."""
+    track = Path(str(dcfg.track)).stem if str(dcfg.track).endswith((".yaml", ".yml")) else str(dcfg.track)
+    name = f"{track}-seed{int(dcfg.seed)}"
+    extra = dict(dcfg.get("sim") or {})
+    if str(dcfg.track).endswith((".yaml", ".yml")):
+        extra["track_file"] = str(Path(str(dcfg.track)).resolve())
+    if extra:
+        name += "-" + hashlib.sha256(json.dumps(extra, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return Path(data_dir) / "sim" / name
+
+
+def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path]:
+    """Record and edit the simulated laps the config asks for if they are not there yet; returns the
+    hmt-frames files of those laps (train + test laps per direction)."""
+    from filelock import FileLock
+
+    from .edit import process_folder
+    from .sim import record_laps
+
+    root = sim_dataset_dir(dcfg, data_dir)
+    laps_dir, frames_dir = root / "laps", root / "frames"
+    root.mkdir(parents=True, exist_ok=True)
+    n = int(dcfg.train_laps_per_direction) + int(dcfg.test_laps_per_direction)
+    with FileLock(str(root / ".prepare.lock")):
+        laps = record_laps(laps_dir, n, track=str(dcfg.track), seed=int(dcfg.seed), **dict(dcfg.get("sim") or {}))
+        process_folder(laps_dir, frames_dir)
+    frames = _frames_of(laps, frames_dir)
+    if len(frames) < 2 * n:
+        raise ConfigError(f"expected {2 * n} hmt-frames files for the recorded laps, found {len(frames)}",
+                          path=frames_dir)
+    return frames
+
+
+def _frames_of(laps: list[Path], frames_dir: Path) -> list[Path]:
+    """The hmt-frames files made from `laps` (the editor names them after their lap)."""
+    files = _h5_files(frames_dir)
+    stems = {Path(p).stem for p in laps}
+    picked = [f for f in files if f.stem in stems or f.stem.split(".")[0] in stems
+              or any(f.stem.startswith(s) for s in stems)]
+    return picked if len(picked) >= len(laps) else files
+
+
+def frames_files(cfg) -> list[Path]:
+    """Every hmt-frames file the data config names (recording the simulated laps if needed)."""
+    d = cfg.data
+    if d.source == "sim":
+        return ensure_sim_data(d, cfg.paths.data_dir, progress=bool(cfg.trainer.progress))
+    folder = Path(str(d.frames_dir))
+    if not folder.is_dir():
+        raise ConfigError("data.frames_dir: no such folder", path=folder)
+    files = _h5_files(folder)
+    if not files:
+        raise ConfigError("data.frames_dir: the folder holds no hmt-frames (.h5) files", path=folder)
+    return files
+
+
+def lap_direction(path: str | Path) -> str:
+    """'cw' or 'ccw' from a hmt-frames file's attributes."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        d = f.attrs.get("direction", "")
+    return d.decode() if isinstance(d, bytes) else str(d)
+
+
+def laps_hash(paths: list[Path]) -> str:
+    """SHA-256 over the laps' file names, steering and zone labels (cheap: no frames are read)."""
+    import h5py
+
+    h = hashlib.sha256()
+    for p in sorted(Path(q) for q in paths):
+        h.update(p.name.encode())
+        with h5py.File(p, "r") as f:
+            for key in ("steering", "zone"):
+                if key in f:
+                    h.update(np.ascontiguousarray(f[key][:]).tobytes())
+    return h.hexdigest()
+
+
+def model_task(model_cfg: dict, role: str, tasks) -> int | None:
+    """The task id a servant trains on: the model's ``task`` key (name or id), else the registered task
+    whose ``servant`` is this model; None (every frame with steering) for PilotNet and classifiers."""
+    if role == "classifier":
+        return None
+    key = model_cfg.get("task")
+    if key is not None:
+        return tasks.by_id(int(key)).id if isinstance(key, int) or str(key).isdigit() else tasks.by_name(str(key)).id
+    for t in tasks:
+        if t.servant == model_cfg.get("name"):
+            return t.id
+    return None
+
+
+def schedule_entry(cfg, model_name: str) -> tuple[int | None, int | None]:
+    """(base laps, epochs) of the active schedule for a model, scaled; (None, None) without one."""
+    s = cfg.get("schedule")
+    if s is None or model_name not in s.models:
+        return None, None
+    e = s.models[model_name]
+    laps = None if e.base_laps is None else max(2, 2 * math.floor(e.base_laps / 2 * float(s.lap_scale) + 0.5))
+    epochs = None if e.epochs is None else max(1, math.floor(e.epochs * float(s.scale) + 0.5))
+    return laps, epochs
+
+
+def choose_base_laps(cfg, model_cfg: dict) -> int | None:
+    """Total base laps for this model (None: every training lap)."""
+    if cfg.data.base_laps is not None:
+        return int(cfg.data.base_laps)
+    laps, _ = schedule_entry(cfg, str(model_cfg.get("name")))
+    if laps is not None:
+        return laps
+    if model_cfg.get("base_laps") is not None:
+        return int(model_cfg["base_laps"])
+    return None
+
+
+def choose_epochs(cfg, model_cfg: dict, default: int = 10) -> int:
+    if cfg.trainer.epochs is not None:
+        return int(cfg.trainer.epochs)
+    _, epochs = schedule_entry(cfg, str(model_cfg.get("name")))
+    if epochs is not None:
+        return epochs
+    return int(model_cfg.get("epochs") or default)
+
+
+def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path]]:
+    """(training base laps, held-out test laps) for a model."""
+    from .datasets import base_laps, split_laps
+
+    d = cfg.data
+    train, test = split_laps(files, int(d.train_laps_per_direction), int(d.test_laps_per_direction),
+                             seed=int(d.split_seed))
+    n = choose_base_laps(cfg, model_cfg)
+    if n is not None:
+        if n > len(train):
+            raise ConfigError(f"data.base_laps: model {model_cfg.get('name')} wants {n} base laps but the training "
+                              f"split has {len(train)} (raise data.train_laps_per_direction)")
+        train = base_laps(train, n)
+    return [Path(p) for p in train], [Path(p) for p in test]

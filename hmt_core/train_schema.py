@@ -1,0 +1,336 @@
+"""Structured-config schemas of the training app (`python -m hmt_core.train`) and their validation.
+
+The YAML files of the config groups ``trainer/``, ``data/``, ``tracking/`` and ``paths/`` (and the
+``schedule`` node that ``experiment=paper_schedule`` adds) are checked against the dataclasses below:
+an unknown or mistyped key, or a value of the wrong type, ends with one line such as::
+
+    error: trainer.optimiser: unknown key (did you mean 'optimizer'? allowed: batch_size, ...)
+
+The schemas are also registered in Hydra's ConfigStore (group ``schema``) so that
+``python -m hmt_core.train --info searchpath`` and other Hydra tooling can see them.
+
+Two OmegaConf resolvers are registered on import:
+
+- ``${hmt.project:}``: the project folder: the checkout holding ``conf/`` (when ``pyproject.toml`` sits
+  beside it), otherwise the current directory (an installed wheel);
+- ``${hmt.scaled:n,scale[,minimum]}``: ``max(minimum, round(n * scale))`` (halves round up), used by the paper schedule to
+  scale lap counts for small machines.
+"""
+from __future__ import annotations
+
+import difflib
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
+
+from .errors import ConfigError
+
+# --- schemas ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class OptimizerConf:
+    """torch.optim optimizer. ``name``: adam | adamw | sgd | rmsprop."""
+
+    name: str = "adam"
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    momentum: float = 0.9  # sgd, rmsprop
+    betas: list[float] = field(default_factory=lambda: [0.9, 0.999])  # adam, adamw
+    eps: float = 1e-8
+
+
+@dataclass
+class SchedulerConf:
+    """Learning-rate schedule, stepped once per epoch. ``name``: none | step | exponential | cosine | plateau."""
+
+    name: str = "none"
+    step_size: int = 30  # step
+    gamma: float = 0.1  # step, exponential, plateau (factor)
+    patience: int = 5  # plateau: epochs without val_loss improvement before the LR drops
+    min_lr: float = 0.0  # cosine (eta_min), plateau
+    warmup_epochs: int = 0  # linear warm-up from lr/10 before the schedule starts
+
+
+@dataclass
+class EarlyStoppingConf:
+    """Stop when ``monitor`` (a per-epoch held-out metric) has not improved by ``min_delta`` for
+    ``patience`` epochs; the best epoch's weights are kept. ``patience: null`` disables it."""
+
+    patience: int | None = 20
+    min_delta: float = 0.0
+    monitor: str = "val_loss"
+    mode: str = "min"  # min | max
+
+
+@dataclass
+class TrainerConf:
+    """The training loop."""
+
+    epochs: int | None = None  # null: the schedule's (experiment=paper_schedule), else the model's, else 10
+    batch_size: int = 32  # frames (classifier, history-1 servant) or segments (recurrent servant)
+    eval_batch_size: int = 64
+    segment_len: int = 16  # recurrent servants: consecutive windows per training item
+    eval_segment_len: int = 64
+    optimizer: OptimizerConf = field(default_factory=OptimizerConf)
+    scheduler: SchedulerConf = field(default_factory=SchedulerConf)
+    early_stopping: EarlyStoppingConf = field(default_factory=EarlyStoppingConf)
+    grad_clip: float | None = None  # max gradient norm
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    num_threads: int | None = None  # torch CPU threads; null: cores / local processes
+    num_workers: int = 0  # DataLoader workers
+    nproc: int = 1  # >1: spawn this many local data-parallel processes (gloo on CPU, NCCL on GPUs)
+    backend: str = "auto"  # torch.distributed backend: auto | gloo | nccl
+    deterministic: bool = True  # torch.use_deterministic_algorithms (warn-only)
+    max_minutes: float | None = None  # stop after the epoch that crosses this wall-clock budget
+    resume: str | None = None  # a training-state file (<run>/checkpoints/last.state.safetensors)
+    save_every: int = 1  # write the training state every N epochs
+    progress: bool = True  # tqdm bars
+    limit_batches: int | None = None  # at most this many training batches per epoch (smoke runs)
+
+
+@dataclass
+class DataConf:
+    """Where the laps come from and how they are split. Laps are split by lap, never by frame."""
+
+    source: str = "sim"  # sim: simulated laps recorded on first use | frames: a folder of hmt-frames files
+    track: str = "five_zone"  # sim: track name or YAML path
+    seed: int = 0  # sim: recording seed
+    sim: dict[str, Any] = field(default_factory=dict)  # sim: extra keyword arguments of record_laps
+    frames_dir: str | None = None  # frames: folder of hmt-frames files
+    train_laps_per_direction: int = 4
+    test_laps_per_direction: int = 2
+    split_seed: int = 0
+    base_laps: int | None = None  # laps the model trains on (half cw, half ccw); null: schedule/model/all
+    cache: bool = False  # keep the frames in memory
+
+
+@dataclass
+class TrackingConf:
+    """MLflow. The store is a SQLite database (MLflow 3 has no file store); artifacts are files."""
+
+    enabled: bool = True
+    uri: str = "sqlite:///runs/mlflow.db"
+    artifact_dir: str = "runs/mlartifacts"
+    experiment: str = "hmt"
+    run_name: str | None = None
+    parent_run_id: str | None = None  # nest this run under an existing run (multiruns set it themselves)
+    log_checkpoint: bool = True  # also store the safetensors checkpoint as an artifact
+    tags: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass
+class PathsConf:
+    root: str = "."
+    data_dir: str = "data"
+    output_dir: str = "runs"
+    run_dir: str | None = None  # null: Hydra's run folder, else <output_dir>/train/<time>_<model>
+
+
+@dataclass
+class ScheduleEntry:
+    base_laps: int | None = None
+    epochs: int | None = None
+
+
+@dataclass
+class ScheduleConf:
+    """A training schedule (the paper's Table 1): base laps and epochs per model config name."""
+
+    scale: float = 1.0  # multiplies every model's epochs
+    lap_scale: float = 1.0  # multiplies every model's base laps (rounded to an even number >= 2)
+    models: dict[str, ScheduleEntry] = field(default_factory=dict)
+
+
+@dataclass
+class SearchConf:
+    """Architecture search objective (hparams_search=...): see `hmt_core.train.objective_value`."""
+
+    metric: str = "test_mse"
+    bound: float = 20.0  # the paper: MSE above 20 (10% of the steering range) needs more work
+    penalty: float = 10.0
+
+
+SCHEMAS: dict[str, type] = {
+    "trainer": TrainerConf,
+    "data": DataConf,
+    "tracking": TrackingConf,
+    "paths": PathsConf,
+    "schedule": ScheduleConf,
+    "search": SearchConf,
+}
+
+
+def _register() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    for name, cls in SCHEMAS.items():
+        cs.store(group="schema", name=name, node=cls, provider="hmt")
+
+
+_register()
+
+
+# --- resolvers -------------------------------------------------------------------------------------
+
+
+def project_dir() -> Path:
+    """The checkout (the folder holding conf/ and pyproject.toml), else the current directory."""
+    from .config import CONF_DIR
+
+    root = CONF_DIR.parent
+    if (root / "pyproject.toml").is_file() and CONF_DIR.name == "conf":
+        return root
+    return Path.cwd()
+
+
+def _scaled(n, scale, minimum=1) -> int:
+    return max(int(minimum), math.floor(float(n) * float(scale) + 0.5))  # half rounds up
+
+
+if not OmegaConf.has_resolver("hmt.project"):
+    OmegaConf.register_new_resolver("hmt.project", lambda: str(project_dir()))
+if not OmegaConf.has_resolver("hmt.scaled"):
+    OmegaConf.register_new_resolver("hmt.scaled", _scaled)
+
+
+# --- validation ------------------------------------------------------------------------------------
+
+
+def _field_names(cls) -> list[str]:
+    return [f.name for f in fields(cls)]
+
+
+def _unknown_key_message(prefix: str, key: str, cls) -> str:
+    names = _field_names(cls)
+    close = difflib.get_close_matches(key, names, n=1, cutoff=0.5)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return f"{prefix}{key}: unknown key ({hint}allowed: {', '.join(names)})"
+
+
+def _schema_at(cls, parts: list[str]):
+    """Walk a dotted key through nested dataclasses. Returns (cls, bad part index) or (None, -1)."""
+    for i, part in enumerate(parts):
+        if cls is None or not is_dataclass(cls):
+            return None, -1  # inside a free-form dict (data.sim, tracking.tags, schedule.models)
+        names = {f.name: f for f in fields(cls)}
+        if part not in names:
+            return cls, i
+        t = names[part].type
+        cls = _resolve_type(cls, t)
+    return None, -1
+
+
+def _resolve_type(owner, t):
+    if isinstance(t, str):  # `from __future__ import annotations`: types are strings
+        t = t.split("|")[0].strip()
+        return globals().get(t)
+    return t if is_dataclass(t) else None
+
+
+def check_overrides(args: list[str]) -> None:
+    """Refuse a command-line override of an unknown schema key with one line (before Hydra's own
+    multi-line composition error). ``+key=`` (append) overrides are left to the schema check."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    plain = [a for a in args if "=" in a and not a.startswith("-")]
+    try:
+        parsed = OverridesParser.create().parse_overrides(plain)
+    except HydraException:
+        return  # let Hydra report its own syntax errors
+    for ov in parsed:
+        if ov.is_add() or ov.is_force_add() or ov.package is not None:
+            continue
+        parts = ov.key_or_group.split(".")
+        if parts[0] not in SCHEMAS or len(parts) < 2:
+            continue
+        cls, bad = _schema_at(SCHEMAS[parts[0]], parts[1:])
+        if cls is not None:
+            prefix = ".".join(parts[: bad + 1]) + "."
+            raise ConfigError(_unknown_key_message(prefix, parts[bad + 1], cls))
+
+
+def _plain_error(e: OmegaConfBaseException, prefix: str, cls) -> ConfigError:
+    msg = str(e).splitlines()[0]
+    key = getattr(e, "full_key", None) or getattr(e, "key", None) or ""
+    if isinstance(e, ConfigKeyError) and key:
+        parts = str(key).split(".")
+        owner, bad = _schema_at(cls, parts)
+        if owner is not None:
+            head = prefix + ".".join(parts[:bad]) + ("." if bad else "")
+            return ConfigError(_unknown_key_message(head, parts[bad], owner))
+    where = f"{prefix}{key}: " if key else prefix.rstrip(".") + ": "
+    if isinstance(e, ValidationError):
+        msg = msg.replace("Integer", "int").replace("Float", "float").replace("Boolean", "bool")
+    return ConfigError(where + msg)
+
+
+def validate_section(name: str, node) -> DictConfig:
+    """A config section merged onto its schema (types converted, defaults filled). Raises ConfigError."""
+    cls = SCHEMAS[name]
+    base = OmegaConf.structured(cls)
+    if node is None:
+        return base
+    if not isinstance(node, (dict, DictConfig)):
+        raise ConfigError(f"{name}: must be a mapping, got {node!r}")
+    try:
+        return OmegaConf.merge(base, node)
+    except OmegaConfBaseException as e:
+        raise _plain_error(e, name + ".", cls) from None
+
+
+def validate(cfg: DictConfig) -> DictConfig:
+    """The training config, resolved, with trainer/data/tracking/paths(/schedule/search) checked against
+    their schemas. Returns a new (resolved, writable) DictConfig; the input is not changed."""
+    try:
+        plain = OmegaConf.to_container(cfg, resolve=True)
+    except OmegaConfBaseException as e:
+        key = getattr(e, "full_key", "") or ""
+        raise ConfigError(f"{key}: {str(e).splitlines()[0]}" if key else str(e).splitlines()[0]) from None
+    plain.pop("hydra", None)
+    out = OmegaConf.create(plain)
+    for name in ("trainer", "data", "tracking", "paths"):
+        out[name] = validate_section(name, plain.get(name))
+    for name in ("schedule", "search"):
+        if plain.get(name) is not None:
+            out[name] = validate_section(name, plain.get(name))
+    _check_values(out)
+    return out
+
+
+def _choice(value, allowed, key):
+    if value not in allowed:
+        raise ConfigError(f"{key}: must be one of {', '.join(allowed)}, got {value!r}")
+
+
+def _check_values(cfg: DictConfig) -> None:
+    t, d = cfg.trainer, cfg.data
+    _choice(t.optimizer.name, ("adam", "adamw", "sgd", "rmsprop"), "trainer.optimizer.name")
+    _choice(t.scheduler.name, ("none", "step", "exponential", "cosine", "plateau"), "trainer.scheduler.name")
+    _choice(t.early_stopping.mode, ("min", "max"), "trainer.early_stopping.mode")
+    _choice(t.backend, ("auto", "gloo", "nccl"), "trainer.backend")
+    _choice(d.source, ("sim", "frames"), "data.source")
+    if not (t.device in ("auto", "cpu", "cuda") or str(t.device).startswith("cuda:")):
+        raise ConfigError(f"trainer.device: must be auto, cpu, cuda or cuda:N, got {t.device!r}")
+    for key in ("batch_size", "eval_batch_size", "segment_len", "eval_segment_len", "nproc", "save_every"):
+        if t[key] < 1:
+            raise ConfigError(f"trainer.{key}: must be >= 1, got {t[key]}")
+    if t.epochs is not None and t.epochs < 1:
+        raise ConfigError(f"trainer.epochs: must be >= 1, got {t.epochs}")
+    if t.optimizer.lr <= 0 or not math.isfinite(t.optimizer.lr):
+        raise ConfigError(f"trainer.optimizer.lr: must be > 0, got {t.optimizer.lr}")
+    for key in ("train_laps_per_direction", "test_laps_per_direction"):
+        if d[key] < 1:
+            raise ConfigError(f"data.{key}: must be >= 1, got {d[key]}")
+    if d.base_laps is not None and (d.base_laps < 2 or d.base_laps % 2):
+        raise ConfigError(f"data.base_laps: must be an even number >= 2 (half cw, half ccw), got {d.base_laps}")
+    if d.source == "frames" and not d.frames_dir:
+        raise ConfigError("data.frames_dir: data.source=frames needs a folder of hmt-frames files")
+    if not str(cfg.tracking.uri).strip():
+        raise ConfigError("tracking.uri: must not be empty")

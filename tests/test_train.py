@@ -1,0 +1,221 @@
+"""Training: real Hydra composition, real HDF5 laps, a real MLflow SQLite store read back through
+MlflowClient. The laps are small synthetic hmt-frames files (tests/train_synth.py) and the models run
+at half resolution (model.input=[6,47,84]) to keep every run to a few seconds on 2 cores."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+from train_synth import make_frames_folder
+
+from hmt_core.checkpoint import load_checkpoint, read_checkpoint_meta
+from hmt_core.config import compose
+from hmt_core.errors import ConfigError
+from hmt_core.train import LrSchedule, objective_value, train
+from hmt_core.train_data import choose_base_laps, choose_epochs, schedule_entry
+from hmt_core.train_schema import validate
+
+
+@pytest.fixture(scope="module")
+def frames_dir(tmp_path_factory):
+    return make_frames_folder(tmp_path_factory.mktemp("frames"), laps_per_direction=3, n_frames=112)
+
+
+def small(frames_dir, out, *extra) -> list[str]:
+    return ["data=frames", f"data.frames_dir={frames_dir}", "data.train_laps_per_direction=2",
+            "data.test_laps_per_direction=1", f"paths.output_dir={out}", "model.input=[6,47,84]",
+            "trainer.progress=false", *extra]
+
+
+def client_for(out) -> MlflowClient:
+    return MlflowClient(tracking_uri=f"sqlite:///{out}/mlflow.db")
+
+
+@pytest.fixture(scope="module")
+def mcn_run(frames_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("mcn")
+    res = train(compose("train", small(frames_dir, out, "model=mcn", "trainer.epochs=4")))
+    return out, res
+
+
+@pytest.fixture(scope="module")
+def srn2_run(frames_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("srn2")
+    res = train(compose("train", small(frames_dir, out, "model=srn_zone2", "trainer.epochs=4",
+                                       "trainer.segment_len=8", "trainer.batch_size=4")))
+    return out, res
+
+
+def test_classifier_trains_and_logs_to_mlflow(mcn_run):
+    out, res = mcn_run
+    hist = res["history"]
+    assert len(hist) == 4 and res["role"] == "classifier"
+    assert hist[-1]["train_loss"] < hist[0]["train_loss"]
+    assert min(h["val_loss"] for h in hist) < hist[0]["val_loss"]
+    m = res["metrics"]
+    for key in ("test_accuracy", "test_accuracy_cw", "test_accuracy_ccw", "test_loss"):
+        assert 0.0 <= m[key] <= (1.0 if "accuracy" in key else 10.0)
+    assert m["test_accuracy"] > 0.4  # 5 zones: chance is 0.2
+
+    c = client_for(out)
+    run = c.get_run(res["run_id"])
+    assert run.info.status == "FINISHED"
+    p, mt = run.data.params, run.data.metrics
+    assert p["model.name"] == "mcn" and p["trainer.optimizer.name"] == "adam"
+    assert p["model.layers.1.op"] == "conv2d" and p["derived.laps_hash"] == res["laps_hash"]
+    assert mt["n_params"] == res["n_params"] and mt["step_macs"] > 0
+    assert mt["test_accuracy_cw"] == pytest.approx(m["test_accuracy_cw"])
+    assert [x.step for x in c.get_metric_history(res["run_id"], "train_loss")] == [1, 2, 3, 4]
+    arts = {a.path for a in c.list_artifacts(res["run_id"])}
+    assert {"summary.txt", "config.yaml", "confusion_matrix.png", "confusion_matrix.json", "checkpoint"} <= arts
+    assert [a.path for a in c.list_artifacts(res["run_id"], "checkpoint")] == ["checkpoint/mcn.safetensors"]
+    exp = c.get_experiment(run.info.experiment_id)
+    assert exp.artifact_location.startswith("file://") and "mlartifacts" in exp.artifact_location
+    assert (out / "mlartifacts").is_dir()
+    png = next((out / "mlartifacts").rglob("confusion_matrix.png"))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "total parameters" in next((out / "mlartifacts").rglob("summary.txt")).read_text()
+
+
+def test_recurrent_servant_trains(srn2_run):
+    out, res = srn2_run
+    hist = res["history"]
+    assert res["role"] == "servant" and res["task"] == 2
+    assert hist[-1]["train_loss"] < hist[0]["train_loss"]
+    assert math.isclose(hist[0]["train_loss"] * 2, hist[0]["train_mse"], rel_tol=1e-6)  # l2_loss = mse / 2
+    m = res["metrics"]
+    assert {"test_mse", "test_mse_cw", "test_mse_ccw"} <= set(m)
+    c = client_for(out)
+    arts = {a.path for a in c.list_artifacts(res["run_id"])}
+    assert {"predictions.png", "summary.txt"} <= arts
+    assert c.get_run(res["run_id"]).data.tags["hmt.task"] == "2"
+
+
+def test_checkpoint_round_trip(srn2_run, frames_dir):
+    _, res = srn2_run
+    model, meta = load_checkpoint(res["checkpoint"])
+    assert model.name == "srn_zone2" and model.history == 20 and model.input_shape == (6, 47, 84)
+    assert meta["task"] == 2 and meta["laps_hash"] == res["laps_hash"]
+    assert [t["name"] for t in meta["tasks"]][:2] == ["straightaway", "swerve"]
+    assert meta["metrics"]["test_mse"] == pytest.approx(res["metrics"]["test_mse"])
+    assert meta["model"]["history"] == 20 and meta["model_config"]["layers"][4]["op"] == "rnn"
+    assert read_checkpoint_meta(res["checkpoint"])["model"]["n_params"] == model.n_params
+    # same outputs as a model rebuilt by hand with the same weights
+    from hmt_core.builder import build_model
+
+    again = build_model("srn_zone2", input_shape=(6, 47, 84))
+    again.load_state_dict(model.state_dict())
+    x = torch.randint(0, 255, (2, 20, 6, 47, 84), dtype=torch.uint8)
+    with torch.no_grad():
+        assert torch.equal(model(x), again.eval()(x))
+
+
+def test_checkpoint_refuses_pickles_and_other_files(tmp_path, srn2_run):
+    import pickle
+
+    from hmt_core.errors import CheckpointError
+
+    model, _ = load_checkpoint(srn2_run[1]["checkpoint"])
+    torch.save(model.state_dict(), tmp_path / "model.pt")
+    (tmp_path / "legacy.pkl").write_bytes(pickle.dumps({"a": 1}))
+    (tmp_path / "junk.safetensors").write_bytes(b"hello world, not a checkpoint at all")
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "plain.safetensors"))
+    for name, words in [("model.pt", "torch.save"), ("legacy.pkl", "pickle"), ("junk.safetensors", "not a safetensors"),
+                        ("plain.safetensors", "not an hmt-checkpoint"), ("missing.safetensors", "no such")]:
+        with pytest.raises(CheckpointError) as e:
+            load_checkpoint(tmp_path / name)
+        assert words in str(e.value) and "\n" not in str(e.value)
+    # the resume file is a different kind of safetensors file: refused as a model checkpoint
+    with pytest.raises(CheckpointError, match="hmt-train-state"):
+        load_checkpoint(srn2_run[1]["state"])
+
+
+def test_seed_repeats_exactly_and_resume_continues(frames_dir, tmp_path):
+    base = small(frames_dir, tmp_path, "model=srn_zone1", "trainer.batch_size=16", "seed=3")
+    a = train(compose("train", base + ["trainer.epochs=3", "tracking.enabled=false"]))
+    b = train(compose("train", base + ["trainer.epochs=3", "tracking.enabled=false"]))
+    assert a["history"] == [{**h, "epoch_seconds": a["history"][i]["epoch_seconds"]} for i, h in enumerate(b["history"])]
+    wa, wb = load_checkpoint(a["checkpoint"])[0].state_dict(), load_checkpoint(b["checkpoint"])[0].state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    # two epochs, then resume for the third: same as three straight, in the same MLflow run
+    part = train(compose("train", base + ["trainer.epochs=2"]))
+    rest = train(compose("train", base + ["trainer.epochs=3", f"trainer.resume={part['state']}"]))
+    assert rest["run_id"] == part["run_id"] and len(rest["history"]) == 3
+    for x, y in zip(a["history"], rest["history"]):
+        assert x["train_loss"] == y["train_loss"] and x["val_loss"] == y["val_loss"]
+    wr = load_checkpoint(rest["checkpoint"])[0].state_dict()
+    assert all(torch.equal(wa[k], wr[k]) for k in wa)
+    steps = [m.step for m in client_for(tmp_path).get_metric_history(rest["run_id"], "train_loss")]
+    assert steps == [1, 2, 3]
+
+
+def test_config_errors_are_one_line(frames_dir, tmp_path):
+    cases = [
+        (["+trainer.epoch=3"], "trainer.epoch: unknown key (did you mean 'epochs'?"),
+        (["trainer.epochs=abc"], "trainer.epochs: Value 'abc'"),
+        (["+data.laps=3"], "data.laps: unknown key"),
+        (["+trainer.optimizer.lrate=1"], "trainer.optimizer.lrate: unknown key (did you mean 'lr'?"),
+        (["trainer.optimizer.name=adamax"], "trainer.optimizer.name: must be one of"),
+        (["+tracking.url=x"], "tracking.url: unknown key (did you mean 'uri'?"),
+        (["data.base_laps=3"], "data.base_laps: must be an even number"),
+        (["data.base_laps=10"], "wants 10 base laps but the training split has 4"),
+        (["trainer.device=tpu"], "trainer.device: must be"),
+    ]
+    for extra, msg in cases:
+        with pytest.raises(ConfigError) as e:
+            train(compose("train", small(frames_dir, tmp_path, "model=srn_zone1", "tracking.enabled=false", *extra)))
+        assert msg in str(e.value), (extra, str(e.value))
+        assert "\n" not in str(e.value)
+
+
+def test_paper_schedule_and_scale():
+    cfg = validate(compose("train", ["model=srn_zone4", "experiment=paper_schedule"]))
+    want = {"mcn": (20, 100), "srn_zone1": (8, 200), "srn_zone2": (20, 200), "srn_zone3": (20, 200),
+            "srn_zone4": (8, 300), "srn_zone5": (8, 200), "pilotnet": (20, 100)}
+    for name, (laps, epochs) in want.items():
+        assert schedule_entry(cfg, name) == (laps, epochs)
+    assert cfg.data.train_laps_per_direction == 10 and cfg.data.test_laps_per_direction == 4
+    small_cfg = validate(compose("train", ["model=srn_zone4", "experiment=paper_schedule", "schedule.scale=0.05",
+                                           "schedule.lap_scale=0.25"]))
+    assert schedule_entry(small_cfg, "srn_zone4") == (2, 15) and schedule_entry(small_cfg, "mcn") == (6, 5)
+    assert small_cfg.data.train_laps_per_direction == 3 and small_cfg.data.test_laps_per_direction == 1
+    model = {"name": "srn_zone4"}
+    assert choose_epochs(small_cfg, model) == 15 and choose_base_laps(small_cfg, model) == 2
+    over = validate(compose("train", ["experiment=paper_schedule", "trainer.epochs=7", "data.base_laps=4"]))
+    assert choose_epochs(over, {"name": "mcn"}) == 7 and choose_base_laps(over, {"name": "mcn"}) == 4
+    plain = validate(compose("train", []))
+    assert choose_epochs(plain, {"name": "mcn"}) == 10 and choose_base_laps(plain, {"name": "mcn"}) is None
+
+
+def test_objective_and_lr_schedule():
+    cfg = compose("train", ["objective=shallow", "+search={metric: test_mse, bound: 20.0, penalty: 10.0}"])
+    small_ok = objective_value(cfg, {"metrics": {"test_mse": 15.0}, "n_params": 1000})
+    big_ok = objective_value(cfg, {"metrics": {"test_mse": 5.0}, "n_params": 10**6})
+    small_bad = objective_value(cfg, {"metrics": {"test_mse": 21.0}, "n_params": 100})
+    worse_bad = objective_value(cfg, {"metrics": {"test_mse": 40.0}, "n_params": 100})
+    assert small_ok == pytest.approx(3.0) and big_ok == pytest.approx(6.0)
+    assert small_ok < big_ok < small_bad < worse_bad
+    cfg2 = compose("train", ["objective=test_mse"])
+    assert objective_value(cfg2, {"metrics": {"test_mse": 4.5}, "n_params": 1}) == 4.5
+    t = validate(compose("train", ["trainer.scheduler.name=step", "trainer.scheduler.step_size=2",
+                                   "trainer.scheduler.warmup_epochs=1"])).trainer
+    s = LrSchedule(t.scheduler, 1.0, 10)
+    assert [round(s.lr(e), 4) for e in range(6)] == [0.1, 1.0, 1.0, 0.1, 0.1, 0.01]
+
+
+def test_two_process_gloo_matches_single_process(frames_dir, tmp_path):
+    """trainer.nproc=2 spawns two gloo processes (DistributedSampler shards, averaged gradients)."""
+    base = small(frames_dir, tmp_path, "model=srn_zone2", "trainer.epochs=2", "trainer.segment_len=8",
+                 "trainer.batch_size=4", "tracking.enabled=false", "trainer.num_threads=1")
+    one = train(compose("train", base))
+    two = train(compose("train", base + ["trainer.nproc=2"]))
+    assert two["metrics"]["test_mse"] == pytest.approx(one["metrics"]["test_mse"], rel=1e-3)
+    for a, b in zip(one["history"], two["history"]):
+        assert b["train_loss"] == pytest.approx(a["train_loss"], rel=1e-3)
+    w1, w2 = load_checkpoint(one["checkpoint"])[0].state_dict(), load_checkpoint(two["checkpoint"])[0].state_dict()
+    for k in w1:
+        assert torch.allclose(w1[k], w2[k], rtol=1e-3, atol=1e-4), k
