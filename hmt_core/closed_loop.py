@@ -15,6 +15,12 @@ and reports:
   paper's test-drive figure), with the zones shaded;
 - ``closed_loop.json`` with all of it; the function returns the same dict.
 
+Result keys: ``passed`` (the criterion, both directions), ``criterion``, ``frames_per_s``, ``plot``
+(all directions), ``plots`` / ``videos`` (by direction), ``video_frames`` (read back), ``json``, and
+per direction in ``directions[d]``: ``laps_completed``, ``cones_moved``, ``off_track`` (events),
+``steering_mse_vs_expert``, ``zone_steering_mse``, ``throttle_by_zone``, ``task_accuracy``,
+``passed``, ``closest_cone_m``, ``cone_events`` and ``laps`` (the same per lap).
+
 It is the very same loop (`hmt_core.drive.build_vehicle`) as recording and the car; the simulator
 is only its source and actuator, plus two observer parts (the shadow expert and the logger).
 """
@@ -34,6 +40,7 @@ from .sim.setup import SimSetup
 CRITERION_LAPS = 3
 LOST_OFFSET = 2.0  # x lane width: the car is lost beyond this lateral offset ...
 LOST_SECONDS = 2.0  # ... for this long
+STUCK_SECONDS = 8.0  # no 0.5 m of progress along the track for this long: the run is over
 
 
 class ShadowExpert:
@@ -66,6 +73,7 @@ class _Logger:
         self.lost_since: float | None = None
         self.lap_start_time = 0.0
         self.lap_seen = -1
+        self.best_progress, self.best_time = -math.inf, 0.0
         self.stopped = "laps done"
 
     def run(self, rec: dict) -> None:
@@ -75,8 +83,10 @@ class _Logger:
         if lap > self.lap_seen:
             self.lap_seen, self.lap_start_time = lap, t["time"]
         d = rec.get("pilot/decision")
-        if lap >= 0 and lap < self.laps:
-            self.rows.append((lap, t["lap_fraction"], t["s"], t["zone"], rec["act/steering"], rec["expert/steering"],
+        if lap < self.laps:  # the run-up before the start line counts as part of the first lap
+            k = max(lap, 0)
+            self.rows.append((k, t["progress"] / w.track.length - k, t["s"], t["zone"], rec["act/steering"],
+                              rec["expert/steering"],
                               rec["act/throttle"], -1 if d is None else int(d.task_id), t["cones_moved"],
                               t["off_track_events"], t["time"], t["speed"], t["offset"]))
             if self.video_path is not None and lap == self.video_lap and rec.get("cam/left") is not None:
@@ -92,7 +102,11 @@ class _Logger:
         elif self.lost_since is not None and t["time"] - self.lost_since > LOST_SECONDS:
             rec["stop"], self.stopped = True, "lost (left the track)"
         elif t["time"] - self.lap_start_time > self.lap_limit:
-            rec["stop"], self.stopped = True, "timeout (no lap progress)"
+            rec["stop"], self.stopped = True, "timeout (lap too slow)"
+        if t["progress"] > self.best_progress + 0.5:
+            self.best_progress, self.best_time = t["progress"], t["time"]
+        elif t["time"] - self.best_time > STUCK_SECONDS and not rec.get("stop"):
+            rec["stop"], self.stopped = True, "stuck (no progress along the track)"
 
     def _video(self, rec, t, d) -> None:
         img = np.ascontiguousarray(rec["cam/left"][:, :, ::-1])  # RGB -> BGR for the writer
@@ -179,8 +193,9 @@ def _lap_metrics(rows: np.ndarray, laps_completed: int, world_events, off_log, l
     r = rows[m]
     zone, steer, exp, thr, task = r[:, 3].astype(int), r[:, 4], r[:, 5], r[:, 6], r[:, 7].astype(int)
     err = steer - exp
-    cones = sum(1 for e in world_events if e.lap == lap)
-    off = sum(1 for (_, lp, _) in off_log if lp == lap)
+    # what happens on the run-up before the start line counts against the first lap
+    cones = sum(1 for e in world_events if max(e.lap, 0) == lap)
+    off = sum(1 for (_, lp, _) in off_log if max(lp, 0) == lap)
     completed = lap < laps_completed
     has_task = task >= 0
     return {
@@ -306,6 +321,8 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=("cw", "
             "frames": frames, "seconds": wall, "frames_per_s": frames / max(wall, 1e-9),
             "laps": per_lap,
         }
+        dr = result["directions"][direction]
+        dr.update(passed=dr["pass"], off_track=dr["off_track_events"], steering_mse_vs_expert=dr["steering_mse"])
         k = video_lap if any(lp["lap"] == video_lap for lp in per_lap) else (per_lap[0]["lap"] if per_lap else None)
         if k is not None:
             m = rows[:, 0] == k
@@ -326,14 +343,19 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=("cw", "
         note = ""
     result["criterion"] = {"rule": f"{CRITERION_LAPS} consecutive laps in each direction without moving a cone "
                                    "(or leaving the lane)", "pass": bool(crit), "note": note}
+    result["passed"] = bool(crit)
     result["frames_per_s"] = frames_total / max(wall_total, 1e-9)
     result["profile"] = {d: p.stats() for d, p in profiles.items()}
+    title = f"{pname} on {setup.track.name}: steering over the lap vs the expert"
     if curves:
-        result["plot"] = str(plot_steering(curves, spans, out / "steering.png",
-                                           f"{pname} on {setup.track.name}: steering over the lap vs the expert"))
+        result["plot"] = str(plot_steering(curves, spans, out / "steering.png", title))
+        result["plots"] = {d: str(plot_steering({d: c}, spans, out / f"steering_{d}.png", title))
+                           for d, c in curves.items()}
     if video_path is not None:
-        result["video"] = str(video_path) if video_path.exists() else None
-        result["video_frames"] = check_video(video_path) if video_path.exists() else 0
+        ok = video_path.exists()
+        result["video"] = str(video_path) if ok else None
+        result["video_frames"] = check_video(video_path) if ok else 0
+        result["videos"] = {directions[0]: str(video_path)} if ok and result["video_frames"] else {}
     result["json"] = str(out / "closed_loop.json")
     Path(result["json"]).write_text(json.dumps(_plain(result), indent=2))
     result["profile_report"] = {d: p.report(f"drive loop, autonomous {d} (ms)") for d, p in profiles.items()}

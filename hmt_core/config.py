@@ -74,6 +74,7 @@ def compose(config_name: str, overrides: list[str] | None = None, return_hydra_c
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    GlobalHydra.instance().clear()
+    if GlobalHydra.instance().is_initialized():  # inside a running app (the demo composes train configs)
+        return _compose(config_name, overrides=overrides or [], return_hydra_config=return_hydra_config)
     with initialize_config_dir(version_base=VERSION_BASE, config_dir=str(CONF_DIR)):
         return _compose(config_name, overrides=overrides or [], return_hydra_config=return_hydra_config)

@@ -29,6 +29,7 @@ from .dispatcher import Dispatcher, SingleServant
 from .errors import ConfigError
 from .frames import FramesFile
 from .tasks import get_tasks
+from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
 from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions
 
 log = logging.getLogger(__name__)

@@ -39,7 +39,6 @@ import argparse
 import contextlib
 import ctypes
 import functools
-import json
 import os
 import re
 import secrets
@@ -166,6 +165,16 @@ def _short(err: BaseException) -> str:
     return m.group(1) if m else msg
 
 
+def _swmr_writing(path: Path) -> bool:
+    """True if the superblock (v2/v3, at offset 0) says a SWMR writer has the file open (or died)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(12)
+    except OSError:
+        return False
+    return len(head) == 12 and head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] >= 3 and (head[11] & 0x05) == 0x05
+
+
 def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
     """Open an HDF5 file read-only -> (file, writer state). Every way it can fail is a one-line
     `LapLogError` naming the file: missing, a folder, empty, not HDF5, truncated, unreadable."""
@@ -183,15 +192,17 @@ def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
     if not is_h5:
         raise LapLogError("not an HDF5 file (no HDF5 signature)", path)
     try:
-        return h5py.File(h5py.h5f.open(str(path).encode(), h5py.h5f.ACC_RDONLY, fapl=_fapl())), CLEAN
+        f = h5py.File(h5py.h5f.open(str(path).encode(), h5py.h5f.ACC_RDONLY, fapl=_fapl()))
+        # In the recorder's own process HDF5 shares the writer's open file instead of refusing it.
+        return f, LIVE if writer_check and writer_alive(path) else CLEAN
     except OSError as e:
         msg = str(e)
         m = re.search(r"truncated file: eof = (\d+).*stored_eof = (\d+)", msg)
-        if m:
+        if m and not _swmr_writing(path):  # (a dead SWMR writer's file may end before its stored EOF)
             raise LapLogError(
                 f"truncated: {m.group(1)} bytes on disk, but HDF5 expects {m.group(2)} (an incomplete copy?)", path
             ) from None
-        if "already open for write" not in msg and "consistency flags" not in msg:
+        if not m and "already open for write" not in msg and "consistency flags" not in msg:
             raise LapLogError(f"unreadable HDF5 file ({_short(e)})", path) from None
     # The file is marked "open for writing": a recorder writing it now, or one that died.
     live = writer_alive(path) if writer_check else False
@@ -380,7 +391,7 @@ class LapRecorder:
             self._f = None
             self._release()
 
-    def __enter__(self) -> LapRecorder:
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
@@ -444,9 +455,6 @@ class LapReader:
         except BaseException:
             self._f.close()
             raise
-        except Exception as e:  # pragma: no cover - h5py errors on damaged crashed files
-            self._f.close()
-            raise LapLogError(f"damaged ({_short(e)})", self.path) from None
 
     def _validate(self) -> None:
         f, path = self._f, self.path
@@ -537,7 +545,7 @@ class LapReader:
             self._f.close()
             self._f = None
 
-    def __enter__(self) -> LapReader:
+    def __enter__(self):
         return self
 
     def __exit__(self, *exc) -> None:
@@ -583,7 +591,7 @@ def _write_clean_copy(lap: LapReader, dst: Path) -> None:
                     ds[start:min(n, start + chunk_rows)] = src[start:min(n, start + chunk_rows)]
         for name, dt in SCALAR_DATASETS.items():
             out.create_dataset(name, data=lap._scalars[name], maxshape=(None,), dtype=dt,
-                               chunks=(SCALAR_CHUNK,) if n else None)
+                               chunks=(SCALAR_CHUNK,))
         out.create_dataset(COMMITTED, data=np.int64(n))
     os_fsync(dst)
 

@@ -41,7 +41,7 @@ def _retry(fn, *args, tries: int = 6, **kwargs):
     for i in range(tries):
         try:
             return fn(*args, **kwargs)
-        except Exception as e:  # noqa: BLE001 - only "database is locked" is retried
+        except Exception as e:  # only "database is locked" is retried
             if "locked" not in str(e).lower() or i == tries - 1:
                 raise
             time.sleep(0.2 * 2**i)
@@ -67,7 +67,7 @@ def get_experiment_id(client, name: str, artifact_dir: str | Path | None) -> str
     loc = Path(artifact_dir).resolve().as_uri() if artifact_dir else None
     try:
         return client.create_experiment(name, artifact_location=loc)
-    except Exception:  # noqa: BLE001 - another process created it first
+    except Exception:  # another process created it first
         exp = client.get_experiment_by_name(name)
         if exp is None:
             raise
@@ -237,13 +237,14 @@ class MultirunParentCallback(Callback):
         results = Path(str(config.hydra.sweep.dir)) / "optimization_results.yaml"
         if results.is_file():  # written by the Optuna sweeper: best parameters and objective value
             tracker.log_artifact(results)
-            try:
-                import yaml
+            import yaml
 
+            try:
                 best = yaml.safe_load(results.read_text()) or {}
-                if "best_value" in best:
-                    tracker.log_metrics({"best_objective": float(best["best_value"])})
-                tracker.set_tags({f"best.{k}": v for k, v in (best.get("best_params") or {}).items()})
-            except Exception:  # noqa: BLE001 - the summary is a nicety
-                pass
+            except yaml.YAMLError as e:
+                _log.warning("cannot read %s: %s", results, e)
+                best = {}
+            if "best_value" in best:
+                tracker.log_metrics({"best_objective": float(best["best_value"])})
+            tracker.set_tags({f"best.{k}": v for k, v in (best.get("best_params") or {}).items()})
         tracker.end("FINISHED")

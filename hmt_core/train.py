@@ -149,6 +149,19 @@ def fit_input(x: torch.Tensor, shape: tuple[int, int, int]) -> torch.Tensor:
     return y.round_().clamp_(0, 255).to(torch.uint8).reshape(*lead, c, h, w)
 
 
+def _stack(values: list) -> torch.Tensor:
+    return torch.from_numpy(np.stack([v.numpy() if isinstance(v, torch.Tensor) else np.asarray(v) for v in values]))
+
+
+def collate(items: list):
+    """Batch dataset items ((x, y) tuples or dicts of tensors) with numpy's single-threaded stack: on a
+    busy CPU torch.stack of uint8 frames waits on its thread pool (measured 5-70 ms vs 1 ms a batch)."""
+    first = items[0]
+    if isinstance(first, dict):
+        return {k: _stack([it[k] for it in items]) for k in first}
+    return tuple(_stack([it[i] for it in items]) for i in range(len(first)))
+
+
 def segment_predict(model, x: torch.Tensor) -> torch.Tensor:
     """Segment items (B, history-1+L, C, H, W) -> steering (B, L): every frame encoded once, the L
     windows (window j = frames j .. j+history-1) decoded in one call."""
@@ -190,12 +203,33 @@ class Job:
         self.task = model_task(self.model_cfg, self.role, self.tasks)
         self.epochs = choose_epochs(cfg, self.model_cfg, DEFAULT_EPOCHS)
         files = frames_files(cfg)
-        self.train_laps, self.test_laps = split(cfg, files, self.model_cfg)
-        self.laps_hash = laps_hash(self.train_laps)
-        self._make_data()
+        for r in range(self.info.world):  # ranks open the files one after another (see _dataset)
+            if r == self.info.rank:
+                self.train_laps, self.test_laps = self._retry(lambda: split(cfg, files, self.model_cfg))
+                self.laps_hash = laps_hash(self.train_laps)
+                self._make_data()
+            ddp.barrier()
 
     # data ----------------------------------------------------------------------------------------
+    def _retry(self, fn):
+        """`fn()`, retried briefly if a concurrent reader's lock probe made a file look "open for writing"
+        (hmt_core.laplog.writer_alive takes a short exclusive flock, so two readers can collide; this
+        happens with parallel sweep jobs reading the same laps)."""
+        from .errors import LapLogError
+
+        for attempt in range(6):
+            try:
+                return fn()
+            except LapLogError as e:
+                if "open for writing" not in str(e) or attempt == 5:
+                    raise
+                time.sleep(0.05 * (attempt + 1) * (1 + self.info.rank))
+        raise AssertionError("unreachable")  # pragma: no cover
+
     def _dataset(self, paths, train: bool):
+        return self._retry(lambda: self._make_dataset(paths, train))
+
+    def _make_dataset(self, paths, train: bool):
         from . import datasets as D
 
         c = self.cfg
@@ -203,13 +237,11 @@ class Job:
             return D.ClassifierDataset(paths, self.tasks, cache=bool(c.data.cache))
         if self.recurrent:
             seg = int(c.trainer.segment_len if train else c.trainer.eval_segment_len)
-            return D.SegmentDataset(paths, self.task, self.model.history, seg)
+            return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=bool(c.data.cache))
         return D.ServantDataset(paths, self.task, self.model.history, cache=bool(c.data.cache))
 
     def _make_data(self):
         from torch.utils.data import DataLoader, DistributedSampler
-
-        from .train_data import lap_direction
 
         t = self.cfg.trainer
         self.train_ds = self._dataset(self.train_laps, train=True)
@@ -217,19 +249,23 @@ class Job:
             what = f"task {self.task}" if self.task is not None else "any task"
             raise ConfigError(f"no training frames of {what} in the {len(self.train_laps)} base laps")
         world = self.info.world
-        if t.batch_size % world:
-            raise ConfigError(f"trainer.batch_size: {t.batch_size} is not divisible by the {world} processes")
+        # batch_size counts samples: frames, or windows for a recurrent servant (segments of segment_len)
+        items = max(1, t.batch_size // t.segment_len) if self.recurrent else int(t.batch_size)
+        if items % world:
+            what = f"{items} segment(s) of {t.segment_len} windows" if self.recurrent else f"{items} samples"
+            raise ConfigError(f"trainer.batch_size: a batch of {what} does not divide among {world} processes")
         self.sampler = DistributedSampler(self.train_ds, num_replicas=world, rank=self.info.rank, shuffle=True,
                                           seed=int(self.cfg.seed), drop_last=False)
         nw = int(t.num_workers)
-        self.loader = DataLoader(self.train_ds, batch_size=t.batch_size // world, sampler=self.sampler,
+        self.loader = DataLoader(self.train_ds, batch_size=items // world, sampler=self.sampler, collate_fn=collate,
                                  num_workers=nw, persistent_workers=nw > 0,
+                                 worker_init_fn=getattr(self.train_ds, "worker_init_fn", None),
                                  pin_memory=self.device.type == "cuda")
         self.test_sets = []  # (path, direction, dataset), one per held-out lap
         for p in self.test_laps:
             ds = self._dataset([p], train=False)
             if len(ds):
-                self.test_sets.append((p, lap_direction(p), ds))
+                self.test_sets.append((p, ds.direction[0], ds))
         if not self.test_sets:
             raise ConfigError(f"no held-out frames for task {self.task} in the {len(self.test_laps)} test laps")
 
@@ -306,7 +342,8 @@ class Job:
         for _path, direction, ds in self.test_sets:
             sub = ds if world == 1 else Subset(ds, range(rank, len(ds), world))
             d = per_dir.setdefault(direction, {"y": [], "p": []})
-            for batch in DataLoader(sub, batch_size=max(1, bs if not self.recurrent else max(1, bs // 16))):
+            seg = int(self.cfg.trainer.eval_segment_len)
+            for batch in DataLoader(sub, batch_size=max(1, bs // seg) if self.recurrent else bs, collate_fn=collate):
                 pred, y, mask = self._batch(batch)
                 loss, count = self._loss_sum(pred, y, mask)
                 sums["loss"] += float(loss)
@@ -346,13 +383,10 @@ class Job:
 def _run_dir(cfg: DictConfig) -> Path:
     if cfg.paths.run_dir:
         return Path(str(cfg.paths.run_dir))
-    try:
-        from hydra.core.hydra_config import HydraConfig
+    from hydra.core.hydra_config import HydraConfig
 
-        if HydraConfig.initialized():
-            return Path(HydraConfig.get().runtime.output_dir)
-    except Exception:  # noqa: BLE001
-        pass
+    if HydraConfig.initialized():
+        return Path(HydraConfig.get().runtime.output_dir)
     stamp = time.strftime("%Y-%m-%d/%H-%M-%S")
     return Path(str(cfg.paths.output_dir)) / "train" / f"{stamp}_{cfg.model.name}_{os.getpid()}"
 
@@ -583,14 +617,11 @@ def run_training(cfg: DictConfig) -> dict:
 
 
 def _default_run_name(cfg: DictConfig) -> str:
-    try:
-        from hydra.core.hydra_config import HydraConfig
-        from hydra.types import RunMode
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
 
-        if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
-            return f"{cfg.model.name}#{HydraConfig.get().job.num}"
-    except Exception:  # noqa: BLE001
-        pass
+    if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+        return f"{cfg.model.name}#{HydraConfig.get().job.num}"
     return str(cfg.model.name)
 
 

@@ -16,6 +16,7 @@ model config's ``base_laps``, else every training lap. Held-out metrics always u
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 from .errors import ConfigError
 
 FRAME_SUFFIXES = (".h5", ".hdf5")
+_PREPARED: dict[tuple[str, int], list[Path]] = {}  # datasets this process has already checked
 
 
 def _h5_files(folder: Path) -> list[Path]:
@@ -48,30 +50,29 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True) -> list[P
     hmt-frames files of those laps (train + test laps per direction)."""
     from filelock import FileLock
 
-    from .edit import process_folder
+    from .edit import output_name, process_folder
     from .sim import record_laps
 
     root = sim_dataset_dir(dcfg, data_dir)
     laps_dir, frames_dir = root / "laps", root / "frames"
-    root.mkdir(parents=True, exist_ok=True)
     n = int(dcfg.train_laps_per_direction) + int(dcfg.test_laps_per_direction)
-    with FileLock(str(root / ".prepare.lock")):
-        laps = record_laps(laps_dir, n, track=str(dcfg.track), seed=int(dcfg.seed), **dict(dcfg.get("sim") or {}))
-        process_folder(laps_dir, frames_dir)
-    frames = _frames_of(laps, frames_dir)
-    if len(frames) < 2 * n:
-        raise ConfigError(f"expected {2 * n} hmt-frames files for the recorded laps, found {len(frames)}",
+    key = (str(root.resolve()), n)
+    if key in _PREPARED and all(p.exists() for p in _PREPARED[key]):
+        return list(_PREPARED[key])
+    root.mkdir(parents=True, exist_ok=True)
+    kwargs = dict(dcfg.get("sim") or {})
+    if "progress" in inspect.signature(record_laps).parameters:
+        kwargs.setdefault("progress", progress)
+    with FileLock(str(root / ".prepare.lock")):  # parallel jobs: one records, the others wait and reuse
+        laps = [Path(p) for p in record_laps(laps_dir, n, track=str(dcfg.track), seed=int(dcfg.seed), **kwargs)]
+        process_folder(laps, frames_dir, progress=progress)
+    frames = [frames_dir / output_name(p) for p in laps]
+    missing = [p.name for p in frames if not p.is_file()]
+    if missing:
+        raise ConfigError(f"the editor did not write {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}",
                           path=frames_dir)
+    _PREPARED[key] = list(frames)
     return frames
-
-
-def _frames_of(laps: list[Path], frames_dir: Path) -> list[Path]:
-    """The hmt-frames files made from `laps` (the editor names them after their lap)."""
-    files = _h5_files(frames_dir)
-    stems = {Path(p).stem for p in laps}
-    picked = [f for f in files if f.stem in stems or f.stem.split(".")[0] in stems
-              or any(f.stem.startswith(s) for s in stems)]
-    return picked if len(picked) >= len(laps) else files
 
 
 def frames_files(cfg) -> list[Path]:

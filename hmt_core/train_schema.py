@@ -72,8 +72,8 @@ class TrainerConf:
     """The training loop."""
 
     epochs: int | None = None  # null: the schedule's (experiment=paper_schedule), else the model's, else 10
-    batch_size: int = 32  # frames (classifier, history-1 servant) or segments (recurrent servant)
-    eval_batch_size: int = 64
+    batch_size: int = 32  # samples per step: frames, or windows (batch_size // segment_len segments)
+    eval_batch_size: int = 64  # the same for held-out evaluation (with eval_segment_len)
     segment_len: int = 16  # recurrent servants: consecutive windows per training item
     eval_segment_len: int = 64
     optimizer: OptimizerConf = field(default_factory=OptimizerConf)

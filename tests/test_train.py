@@ -33,23 +33,9 @@ def client_for(out) -> MlflowClient:
     return MlflowClient(tracking_uri=f"sqlite:///{out}/mlflow.db")
 
 
-@pytest.fixture(scope="module")
-def mcn_run(frames_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("mcn")
+def test_classifier_trains_and_logs_to_mlflow(frames_dir, tmp_path):
+    out = tmp_path
     res = train(compose("train", small(frames_dir, out, "model=mcn", "trainer.epochs=4")))
-    return out, res
-
-
-@pytest.fixture(scope="module")
-def srn2_run(frames_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("srn2")
-    res = train(compose("train", small(frames_dir, out, "model=srn_zone2", "trainer.epochs=4",
-                                       "trainer.segment_len=8", "trainer.batch_size=4")))
-    return out, res
-
-
-def test_classifier_trains_and_logs_to_mlflow(mcn_run):
-    out, res = mcn_run
     hist = res["history"]
     assert len(hist) == 4 and res["role"] == "classifier"
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
@@ -79,8 +65,10 @@ def test_classifier_trains_and_logs_to_mlflow(mcn_run):
     assert "total parameters" in next((out / "mlartifacts").rglob("summary.txt")).read_text()
 
 
-def test_recurrent_servant_trains(srn2_run):
-    out, res = srn2_run
+def test_recurrent_servant_trains_and_its_checkpoint_round_trips(frames_dir, tmp_path):
+    out = tmp_path
+    res = train(compose("train", small(frames_dir, out, "model=srn_zone2", "trainer.epochs=4",
+                                       "trainer.segment_len=8", "trainer.batch_size=16")))
     hist = res["history"]
     assert res["role"] == "servant" and res["task"] == 2
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
@@ -92,9 +80,7 @@ def test_recurrent_servant_trains(srn2_run):
     assert {"predictions.png", "summary.txt"} <= arts
     assert c.get_run(res["run_id"]).data.tags["hmt.task"] == "2"
 
-
-def test_checkpoint_round_trip(srn2_run, frames_dir):
-    _, res = srn2_run
+    # the checkpoint rebuilds the network from its own metadata (no YAML) with the trained weights
     model, meta = load_checkpoint(res["checkpoint"])
     assert model.name == "srn_zone2" and model.history == 20 and model.input_shape == (6, 47, 84)
     assert meta["task"] == 2 and meta["laps_hash"] == res["laps_hash"]
@@ -112,12 +98,17 @@ def test_checkpoint_round_trip(srn2_run, frames_dir):
         assert torch.equal(model(x), again.eval()(x))
 
 
-def test_checkpoint_refuses_pickles_and_other_files(tmp_path, srn2_run):
+def test_checkpoint_refuses_pickles_and_other_files(tmp_path):
     import pickle
 
+    from hmt_core.builder import build_model
+    from hmt_core.checkpoint import save_checkpoint, save_training_state
     from hmt_core.errors import CheckpointError
 
-    model, _ = load_checkpoint(srn2_run[1]["checkpoint"])
+    model = build_model("srn_zone1", input_shape=(6, 47, 84))
+    save_checkpoint(model, tmp_path / "ok.safetensors", meta={"task": 1})
+    assert load_checkpoint(tmp_path / "ok.safetensors")[1]["task"] == 1
+    save_training_state(tmp_path / "state.safetensors", model, torch.optim.Adam(model.parameters()), {"epoch": 0})
     torch.save(model.state_dict(), tmp_path / "model.pt")
     (tmp_path / "legacy.pkl").write_bytes(pickle.dumps({"a": 1}))
     (tmp_path / "junk.safetensors").write_bytes(b"hello world, not a checkpoint at all")
@@ -131,7 +122,7 @@ def test_checkpoint_refuses_pickles_and_other_files(tmp_path, srn2_run):
         assert words in str(e.value) and "\n" not in str(e.value)
     # the resume file is a different kind of safetensors file: refused as a model checkpoint
     with pytest.raises(CheckpointError, match="hmt-train-state"):
-        load_checkpoint(srn2_run[1]["state"])
+        load_checkpoint(tmp_path / "state.safetensors")
 
 
 def test_seed_repeats_exactly_and_resume_continues(frames_dir, tmp_path):
@@ -210,7 +201,7 @@ def test_objective_and_lr_schedule():
 def test_two_process_gloo_matches_single_process(frames_dir, tmp_path):
     """trainer.nproc=2 spawns two gloo processes (DistributedSampler shards, averaged gradients)."""
     base = small(frames_dir, tmp_path, "model=srn_zone2", "trainer.epochs=2", "trainer.segment_len=8",
-                 "trainer.batch_size=4", "tracking.enabled=false", "trainer.num_threads=1")
+                 "trainer.batch_size=16", "tracking.enabled=false", "trainer.num_threads=1")
     one = train(compose("train", base))
     two = train(compose("train", base + ["trainer.nproc=2"]))
     assert two["metrics"]["test_mse"] == pytest.approx(one["metrics"]["test_mse"], rel=1e-3)

@@ -28,7 +28,7 @@ def small(frames_dir, out, *extra) -> list[str]:
 def run(module: str, *args: str, timeout: int = 240) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run([sys.executable, "-m", module, *args], cwd=ROOT, env=env, capture_output=True,
-                          text=True, timeout=timeout)
+                          text=True, timeout=timeout, check=False)
 
 
 def test_cli_config_errors_end_with_one_line(tmp_path):
@@ -39,8 +39,8 @@ def test_cli_config_errors_end_with_one_line(tmp_path):
     p = run("hmt_core.train", "trainer.epochs=many", "data.source=frames", "data.frames_dir=/nonexistent",
             f"paths.output_dir={tmp_path}", "hydra/job_logging=disabled", "hydra/hydra_logging=disabled")
     assert p.returncode == 2
-    assert p.stderr.strip().splitlines() == ["error: trainer.epochs: Value 'many' of type 'str' could not be "
-                                             "converted to int"]
+    want = "error: trainer.epochs: Value 'many' of type 'str' could not be converted to int"
+    assert p.stderr.strip().splitlines() == [want]
 
 
 def test_multirun_is_one_parent_with_a_child_per_job(frames_dir, tmp_path):
@@ -72,7 +72,7 @@ def test_multirun_is_one_parent_with_a_child_per_job(frames_dir, tmp_path):
 def test_optuna_search_runs_and_is_listed(frames_dir, tmp_path):
     p = run("hmt_core.train", "hparams_search=srn_shallow", "hydra.sweeper.n_trials=3",
             "hydra.sweeper.sampler.n_startup_trials=3", *small(frames_dir, tmp_path, "trainer.epochs=1",
-                                                                "trainer.segment_len=8", "trainer.batch_size=4"))
+                                                                "trainer.segment_len=8", "trainer.batch_size=16"))
     assert p.returncode == 0, p.stderr[-3000:]
     results = list((tmp_path / "multirun").rglob("optimization_results.yaml"))
     assert len(results) == 1 and "best_params" in results[0].read_text()

@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import h5py
 import numpy as np
 
 ZONE_PATTERN = [1, 2, 1, 3, 4, 3, 5]
@@ -36,19 +35,15 @@ def lap_arrays(n_frames: int, seed: int, hw=(94, 168)) -> dict[str, np.ndarray]:
 
 
 def write_frames_file(path: Path, direction: str, n_frames: int, seed: int) -> Path:
-    arrays = lap_arrays(n_frames, seed)
-    tmp = path.with_name("." + path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
-        f.attrs.update({"format": "hmt-frames", "version": 1, "direction": direction, "track": "synthetic",
-                        "vehicle": "test", "camera": "synthetic", "created_utc": "2024-01-01T00:00:00Z",
-                        "pwm_calibration": json.dumps({"left_us": 1000, "center_us": 1500, "right_us": 2000})})
-        for k, v in arrays.items():
-            if k == "x":
-                f.create_dataset(k, data=v, chunks=(1, *v.shape[1:]))
-            else:
-                f.create_dataset(k, data=v)
-    tmp.rename(path)
-    return path
+    """One lap through the project's own writer (hmt_core.frames.write_frames: validated, atomic)."""
+    from hmt_core.frames import write_frames
+
+    a = lap_arrays(n_frames, seed)
+    attrs = {"direction": direction, "track": "synthetic", "vehicle": "test", "camera": "synthetic",
+             "created_utc": f"2024-01-01T00:{seed // 60 % 60:02d}:{seed % 60:02d}Z",  # one recording per lap
+             "pwm_calibration": json.dumps({"left_us": 1000, "center_us": 1500, "right_us": 2000})}
+    return write_frames(path, x=a["x"], steering=a["steering"], zone=a["zone"], throttle_pwm=a["throttle_pwm"],
+                        frame_rate=a["frame_rate"], timestamp=a["timestamp"], attrs=attrs)
 
 
 def make_frames_folder(folder: Path, laps_per_direction: int = 3, n_frames: int = 112) -> Path:

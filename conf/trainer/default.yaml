@@ -1,7 +1,7 @@
 # The training loop (schema: hmt_core.train_schema.TrainerConf).
 epochs: null              # null: the schedule's (experiment=paper_schedule), else the model's, else 10
-batch_size: 32            # frames (classifier, history-1 servant) or segments (recurrent servant)
-eval_batch_size: 64
+batch_size: 32            # samples per step: frames, or windows of a recurrent servant (batch_size // segment_len segments)
+eval_batch_size: 64       # the same for held-out evaluation (with eval_segment_len)
 segment_len: 16           # recurrent servants: consecutive windows per training item
 eval_segment_len: 64
 optimizer:

@@ -1,0 +1,43 @@
+"""The drive loop (Donkey-Car-like, small): parts run over one shared record, source -> pilot -> actuator.
+
+- `vehicle`: `Vehicle` (the loop, modes manual / recording / autonomous) and `build_vehicle`;
+- `profiler`: per-part timing (p50, p90, p99) reported like Donkey's profiler;
+- `parts`: platform-neutral parts (`PilotPart`, `ModeSwitch`, `LapRecorderPart`, `CommandMap`);
+- `simulator`: the simulator's source and actuator (`SimCamera`, `SimActuator`);
+- `hardware`: the car's (`ZedCamera`, `ArduinoSerial`; the serial line protocol is in docs/deploy.md);
+- `pilots`: `load_pilot` (the expert or trained checkpoints).
+
+``python -m hmt_core.drive`` runs it (conf/drive.yaml) on the simulator or the car.
+"""
+from __future__ import annotations
+
+_EXPORTS = {
+    "Vehicle": "vehicle", "build_vehicle": "vehicle", "MODES": "vehicle", "Profiler": "profiler",
+    "PilotPart": "parts", "ModeSwitch": "parts", "LapRecorderPart": "parts", "CommandMap": "parts",
+    "SimCamera": "simulator", "SimActuator": "simulator", "ZedCamera": "hardware", "ArduinoSerial": "hardware",
+    "load_pilot": "pilots",
+}
+
+__all__ = [
+    "MODES",
+    "ArduinoSerial",
+    "CommandMap",
+    "LapRecorderPart",
+    "ModeSwitch",
+    "PilotPart",
+    "Profiler",
+    "SimActuator",
+    "SimCamera",
+    "Vehicle",
+    "ZedCamera",
+    "build_vehicle",
+    "load_pilot",
+]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

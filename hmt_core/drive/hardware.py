@@ -21,6 +21,7 @@ actuator and sends the mode and ``act/*`` commands.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 
 import cv2
@@ -192,11 +193,9 @@ class ArduinoSerial:
             self.send(s, t)
 
     def shutdown(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # the port may be gone already
             if self.mode_sent == "autonomous":
                 self.send(self.commands.steering_pwm(0.0), self.commands.throttle_pwm(0.0))
             self.set_mode("manual")
             self.ser.flush()
-        except Exception:  # noqa: BLE001 - the port may be gone already
-            pass
         self.ser.close()

@@ -30,14 +30,14 @@ class CommandMap:
         return cls(vehicle.calibration, float(vehicle.throttle_neutral_us), float(vehicle.throttle_full_us))
 
     def steering_pwm(self, steering: float) -> int:
-        return int(round(float(self.calibration.to_pwm(steering))))
+        return round(float(self.calibration.to_pwm(steering)))
 
     def steering(self, pwm: float) -> float:
         return float(self.calibration.to_steering(pwm))
 
     def throttle_pwm(self, throttle: float) -> int:
         t = float(np.clip(throttle, 0.0, 1.0))
-        return int(round(self.throttle_neutral_us + t * (self.throttle_full_us - self.throttle_neutral_us)))
+        return round(self.throttle_neutral_us + t * (self.throttle_full_us - self.throttle_neutral_us))
 
     def throttle(self, pwm: float) -> float:
         span = self.throttle_full_us - self.throttle_neutral_us
@@ -107,7 +107,7 @@ class LapRecorderPart:
     ``.partial`` name and renamed when its lap is complete, so a crash never leaves a file that looks
     finished; an existing file is never overwritten. At shutdown the open lap is kept when
     `keep_partial_lap` (the car: a session is one file) and deleted otherwise (the simulator: reruns
-    re-record it)."""
+    re-record it). `frames` counts the frames in kept files."""
 
     name = "recorder"
 
@@ -115,12 +115,13 @@ class LapRecorderPart:
                  camera: str, calibration: PwmCalibration, modes=("recording",), keep_partial_lap: bool = False,
                  frame_shape=(376, 672, 3), on_lap: Callable[[int, Path], None] | None = None):
         self.path_for = path_for
-        self.meta = dict(direction=direction, track=track, vehicle=vehicle, camera=camera, calibration=calibration)
+        self.meta = {"direction": direction, "track": track, "vehicle": vehicle, "camera": camera, "calibration": calibration}
         self.modes = tuple(modes)
         self.keep_partial = keep_partial_lap
         self.frame_shape = tuple(frame_shape)
         self.on_lap = on_lap
         self.written: list[Path] = []
+        self._lap_frames = 0
         self._lap = None
         self._rec = None
         self._tmp: Path | None = None
@@ -148,6 +149,7 @@ class LapRecorderPart:
         self._rec = LapRecorder(tmp, frame_shape=self.frame_shape, **self.meta)
         self._rec.__enter__()
         self._tmp, self._path = tmp, path
+        self._lap_frames = 0
 
     def _close(self, complete: bool) -> None:
         if self._rec is None:
@@ -164,6 +166,7 @@ class LapRecorderPart:
                 self.on_lap(self._lap, path)
         else:
             tmp.unlink(missing_ok=True)
+            self.frames -= self._lap_frames
 
     def run(self, record: dict) -> None:
         if record.get("mode") not in self.modes:
@@ -178,6 +181,7 @@ class LapRecorderPart:
                          int(record["act/throttle_pwm"]), float(record.get("cam/frame_rate", 0.0)),
                          float(record.get("time", 0.0)), int(record.get("zone", -1)))
         self.frames += 1
+        self._lap_frames += 1
 
     def shutdown(self) -> None:
         self._close(complete=self.keep_partial)

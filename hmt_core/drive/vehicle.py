@@ -1,7 +1,8 @@
 """The drive loop: a list of parts run in order over one shared record, once per frame (like Donkey Car).
 
-A part is any object with ``run(record: dict) -> None`` (and optionally ``shutdown()``): it reads the
-keys it needs from the record and writes its own. The loop knows nothing of what a part is (a
+A part is any object with ``run(record: dict) -> None`` (and optionally ``shutdown()``, and ``modes``,
+the modes it runs in, like Donkey's run conditions): it reads the keys it needs from the record and
+writes its own. The loop knows nothing of what a part is (a
 simulated camera or a ZED, the simulator's actuator or the Arduino); it only runs them, in order, and
 times each one. Any part may set ``record["stop"] = True`` to end the run after the current loop.
 
@@ -66,7 +67,11 @@ class Vehicle:
         rec["loop"] += 1
         prof = self.profiler
         t_loop = time.perf_counter()
+        mode = rec["mode"]
         for name, part in zip(self.names, self.parts):
+            modes = getattr(part, "modes", None)
+            if modes is not None and mode not in modes:  # a part that only runs in some modes
+                continue
             t0 = time.perf_counter()
             part.run(rec)
             prof.add(name, time.perf_counter() - t0)

@@ -118,9 +118,8 @@ class Expert:
             if self.drift_t >= p.drift_hold:
                 self.drift_phase, self.drift_t = "back", 0.0
                 self.aim_offset = 0.0
-        elif self.drift_phase == "back":
-            if self.drift_t >= 1.0:
-                self.drift_phase, self.cooldown = "idle", p.drift_refractory
+        elif self.drift_phase == "back" and self.drift_t >= 1.0:
+            self.drift_phase, self.cooldown = "idle", p.drift_refractory
         return self.aim_offset
 
     # --- the command ---------------------------------------------------------------------------

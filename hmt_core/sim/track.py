@@ -25,6 +25,7 @@ positive to the left of the driving direction.
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -227,7 +228,7 @@ class Track:
             raise err(f"track intersects itself: its segments turn {turning:.0f} deg in all "
                       "(a simple loop turns +-360 deg)")
         length = sum(sg.length for sg in segments)
-        n = max(16, int(math.ceil(length / SAMPLE_DS)))
+        n = max(16, math.ceil(length / SAMPLE_DS))
         s = np.arange(n) * (length / n)
         bounds = np.cumsum([0.0] + [sg.length for sg in segments])
         idx = np.clip(np.searchsorted(bounds, s, side="right") - 1, 0, len(segments) - 1)
@@ -261,7 +262,7 @@ class Track:
 
     def _check_self_clearance(self, err) -> None:
         """Refuse a centreline that crosses itself or whose lane runs into another part of the lane."""
-        step = max(1, int(round(0.05 / (self.length / len(self.s)))))
+        step = max(1, round(0.05 / (self.length / len(self.s))))
         px, py, ps = self.x[::step], self.y[::step], self.s[::step]
         need = self.lane_width + 2 * self.cone_radius
         min_sep = math.pi * self.lane_width  # arc length below which two samples are neighbours
@@ -293,7 +294,7 @@ class Track:
             bx = np.append(self.x + sgn * nx * self.lane_width / 2, self.x[0] + sgn * nx[0] * self.lane_width / 2)
             by = np.append(self.y + sgn * ny * self.lane_width / 2, self.y[0] + sgn * ny[0] * self.lane_width / 2)
             cum = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(bx), np.diff(by)))])
-            m = max(3, int(round(cum[-1] / self.cone_spacing)))
+            m = max(3, round(cum[-1] / self.cone_spacing))
             q = np.arange(m) * (cum[-1] / m)
             cones.append(np.stack([np.interp(q, cum, bx), np.interp(q, cum, by)], axis=1))
             if pattern == "side":
@@ -367,7 +368,7 @@ class Track:
         if s_hint is None:
             idx = np.arange(n)
         else:
-            c = int(round((s_hint % self.length) / self.ds))
+            c = round((s_hint % self.length) / self.ds)
             w = int(window / self.ds)
             idx = np.arange(c - w, c + w + 1) % n
         dx, dy = x - self.x[idx], y - self.y[idx]
@@ -379,15 +380,11 @@ class Track:
         return float((self.s[i] + along) % self.length), float(lateral)
 
     def zone_spans(self) -> list[tuple[float, float, int]]:
-        """(s_start, s_end, zone) runs of equal zone along this instance's direction."""
+        """(s_start, s_end, zone) runs of equal zone from the start line to the finish, in this
+        instance's direction (a zone that spans the start line appears as the first and last run)."""
         z = self.zone
-        cuts = np.flatnonzero(z != np.roll(z, 1))
-        if len(cuts) == 0:
-            return [(0.0, self.length, int(z[0]))]
-        spans = []
-        for a, b in zip(cuts, np.append(cuts[1:], cuts[0] + len(z))):
-            spans.append((float(self.s[a]), float(b * self.ds), int(z[a])))
-        return spans
+        cuts = np.concatenate([[0], np.flatnonzero(np.diff(z)) + 1, [len(z)]])
+        return [(float(a * self.ds), float(b * self.ds), int(z[a])) for a, b in itertools.pairwise(cuts)]
 
     def zone_lengths(self) -> dict[int, float]:
         """Metres of centreline per zone."""

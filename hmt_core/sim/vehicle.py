@@ -102,11 +102,11 @@ class VehicleModel:
 
     def steering_pwm(self, steering) -> int:
         """Steering [-100, 100] -> receiver pulse width, integer microseconds (what the lap log stores)."""
-        return int(round(float(self.calibration.to_pwm(steering))))
+        return round(float(self.calibration.to_pwm(steering)))
 
     def throttle_pwm(self, throttle) -> int:
         t = float(np.clip(throttle, 0.0, 1.0))
-        return int(round(self.throttle_neutral_us + t * (self.throttle_full_us - self.throttle_neutral_us)))
+        return round(self.throttle_neutral_us + t * (self.throttle_full_us - self.throttle_neutral_us))
 
     def throttle_from_pwm(self, pwm) -> float:
         return float(np.clip((pwm - self.throttle_neutral_us) / (self.throttle_full_us - self.throttle_neutral_us), 0, 1))

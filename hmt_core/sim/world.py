@@ -69,7 +69,7 @@ class World:
 
     @property
     def lap(self) -> int:
-        return int(math.floor(self.progress / self.track.length))
+        return math.floor(self.progress / self.track.length)
 
     @property
     def lap_fraction(self) -> float:
@@ -85,7 +85,7 @@ class World:
 
     # --- simulation ----------------------------------------------------------------------------
     def step(self, steering: float, throttle: float, dt: float) -> None:
-        n = max(1, int(math.ceil(dt / self.max_substep - 1e-9)))
+        n = max(1, math.ceil(dt / self.max_substep - 1e-9))
         h = dt / n
         for _ in range(n):
             self.state = self.vehicle.step(self.state, steering, throttle, h)

@@ -1,0 +1,30 @@
+# python -m hmt_core.drive [platform=sim|car] [mode=autonomous|recording|manual] [pilot=expert|<checkpoints>]
+# One drive loop: source (camera) -> pilot -> actuator. On `sim` the simulator is the source and the
+# actuator and the expert stands in for the driver with the transmitter; on `car` it is the ZED and the
+# Arduino (deploy/car.yaml, docs/deploy.md).
+defaults:
+  - deploy: car
+  - override hydra/job_logging: stdout
+  - _self_
+platform: sim             # sim | car
+mode: autonomous          # manual | recording | autonomous
+pilot: expert             # expert (simulator only) | folder of checkpoints (mcn + servants) | one servant's .safetensors
+classifier: mcn           # the classifier's model name in a checkpoint folder
+pilot_throttle: 0.5       # throttle of a servant driving alone (PilotNet)
+out_dir: data/drive       # recording mode: lap logs go here
+max_seconds: 0            # stop after this long (simulated time on sim, wall time on the car); 0: no limit
+profile: true             # print per-part timing at the end
+sim:
+  track: five_zone
+  direction: ccw
+  laps: 1                 # stop after this many laps; 0: run until max_seconds / Ctrl-C
+  seed: 0
+  randomize: false
+  vehicle: xmaxx
+  camera: zed
+  frame_rate: null
+plugins: null
+hydra:
+  output_subdir: null
+  run:
+    dir: .

@@ -1,0 +1,318 @@
+"""Training data from hmt-frames files: lap splits, base laps, and the three torch datasets.
+
+Splits are by lap, never by frame: `split_laps` puts each lap (file) on exactly one side, balancing
+clockwise and counter-clockwise laps; `base_laps` picks a model's base laps from the training side
+(paper, Table 1: some SRNs train on 8 base laps, others on 20), half per direction, in the training
+list's order, so a smaller base set is a subset of a larger one.
+
+- `ClassifierDataset`: every frame whose zone is a registered task -> (x (1, 6, H, W) uint8, class index).
+- `ServantDataset`: the frames of one zone (or every frame: PilotNet) -> (x (history, 6, H, W) uint8 =
+  the frame and its history - 1 predecessors from the same lap, oldest first, y steering float32). The
+  history may reach back across a zone boundary; before a lap's first frame, the first frame repeats.
+- `SegmentDataset`: runs of up to `segment_len` consecutive frames of one zone, with their history
+  prepended once, for fast recurrent training: window j = x[j : j + history] has target y[j], exactly
+  the `ServantDataset` item of that frame.
+
+File handles: the constructor reads only the small arrays (zone, steering) and closes every file; each
+process (each DataLoader worker) opens its own h5py handles lazily on first read, keyed by its pid, so
+no handle is ever shared across a fork. ``cache=True`` reads the needed frames into memory once at
+construction (for small sets; forked workers share those pages).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from .errors import ConfigError, HmtError
+from .frames import FramesFile
+from .tasks import TaskRegistry
+
+
+# --- splits ----------------------------------------------------------------------------------------
+def _lap_info(paths) -> list[tuple[Path, str, tuple]]:
+    """(path, direction, lap identity) per file; identity = the source lap's recording attributes."""
+    out = []
+    for p in paths:
+        with FramesFile(p) as f:
+            a = f.attrs
+            ident = (a.get("created_utc"), a.get("track"), a.get("vehicle"), a.get("camera"), a["direction"])
+            if a.get("created_utc") is None:  # not from a recorded lap: the file is its own identity
+                ident = (str(Path(p).resolve()),)
+            out.append((Path(p), f.direction, ident))
+    return out
+
+
+def _interleave(cw: list, ccw: list) -> list:
+    out = []
+    for i in range(max(len(cw), len(ccw))):
+        out += cw[i:i + 1] + ccw[i:i + 1]
+    return out
+
+
+def split_laps(frames_paths, n_train_per_direction: int, n_test_per_direction: int,
+               seed: int = 0) -> tuple[list[Path], list[Path]]:
+    """Split hmt-frames files by lap into (train, test), n of each per direction (``direction`` attr).
+
+    Laps are shuffled per direction with `seed` (from name order, so the result does not depend on the
+    order given); each list alternates cw, ccw. Two files made from the same recorded lap are an error:
+    they could otherwise land on both sides."""
+    info = _lap_info(frames_paths)
+    seen: dict[tuple, Path] = {}
+    for p, _, ident in info:
+        if ident in seen:
+            raise HmtError(f"{seen[ident].name} and {p.name} are the same lap (same recording); "
+                           "a split must not see one lap twice", p)
+        seen[ident] = p
+    rng = np.random.default_rng(seed)
+    train, test = {}, {}
+    for d in ("cw", "ccw"):
+        laps = sorted((p for p, direction, _ in info if direction == d), key=lambda p: (p.name, str(p)))
+        need = n_train_per_direction + n_test_per_direction
+        if len(laps) < need:
+            raise ConfigError(f"split: {n_train_per_direction} train + {n_test_per_direction} test {d} laps "
+                              f"wanted, only {len(laps)} {d} laps given")
+        order = [laps[i] for i in rng.permutation(len(laps))]
+        train[d], test[d] = order[:n_train_per_direction], order[n_train_per_direction:need]
+    return _interleave(train["cw"], train["ccw"]), _interleave(test["cw"], test["ccw"])
+
+
+def base_laps(train_paths, n: int | None) -> list[Path]:
+    """n base laps from the training laps: the first n/2 clockwise and n/2 counter-clockwise ones in
+    the list's order (None: all of them)."""
+    paths = [Path(p) for p in train_paths]
+    if n is None:
+        return paths
+    if n < 2 or n % 2:
+        raise ConfigError(f"base laps: need an even number >= 2 (half cw, half ccw), got {n}")
+    info = _lap_info(paths)
+    by = {d: [p for p, direction, _ in info if direction == d] for d in ("cw", "ccw")}
+    for d, laps in by.items():
+        if len(laps) < n // 2:
+            raise ConfigError(f"base laps: {n} wanted ({n // 2} {d}), the training laps hold {len(laps)} {d}")
+    return _interleave(by["cw"][: n // 2], by["ccw"][: n // 2])
+
+
+# --- datasets --------------------------------------------------------------------------------------
+class _Frames(Dataset):
+    """Shared machinery: per-file metadata, lazy per-process handles, optional in-memory cache."""
+
+    def __init__(self, paths, cache: bool = False):
+        self.paths = [Path(p) for p in paths]
+        if not self.paths:
+            raise ConfigError("a dataset needs at least one hmt-frames file")
+        self.zone: list[np.ndarray] = []
+        self.steering: list[np.ndarray] = []
+        self.direction: list[str] = []
+        hw = None
+        for p in self.paths:
+            with FramesFile(p) as f:
+                self.zone.append(f.zone)
+                self.steering.append(f.steering)
+                self.direction.append(f.direction)
+                if hw is not None and f.frame_hw != hw:
+                    raise HmtError(f"frames are {f.frame_hw[0]}x{f.frame_hw[1]}, the dataset's first file has "
+                                   f"{hw[0]}x{hw[1]}", p)
+                hw = f.frame_hw
+        self.frame_hw = hw
+        self.cache = bool(cache)
+        self._pid: int | None = None
+        self._handles: dict[int, h5py.File] = {}
+        self._cached: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # file -> (row of frame or -1, frames)
+
+    # --- reading -------------------------------------------------------------------------------
+    def _x(self, fi: int) -> h5py.Dataset:
+        if self._pid != os.getpid():  # a fresh process (DataLoader worker): never reuse a parent's handle
+            self._pid, self._handles = os.getpid(), {}
+        f = self._handles.get(fi)
+        if f is None:
+            f = self._handles[fi] = h5py.File(self.paths[fi], "r", locking=False)
+        return f["x"]
+
+    def _read(self, fi: int, idx: np.ndarray) -> np.ndarray:
+        """Frames `idx` (sorted, may repeat) of file `fi` -> (len(idx), 6, H, W) uint8."""
+        if fi in self._cached:
+            rows, frames = self._cached[fi]
+            return frames[rows[idx]]
+        lo, hi = int(idx[0]), int(idx[-1])
+        block = self._x(fi)[lo:hi + 1]
+        return block if len(block) == len(idx) and lo + len(idx) - 1 == hi else block[idx - lo]
+
+    def _fill_cache(self, needed: dict[int, np.ndarray]) -> None:
+        """Read the frames each file needs into memory (contiguous runs read as slices)."""
+        for fi, idx in needed.items():
+            idx = np.unique(idx)
+            if not len(idx):
+                continue
+            rows = np.full(len(self.zone[fi]), -1, np.int64)
+            rows[idx] = np.arange(len(idx))
+            with h5py.File(self.paths[fi], "r", locking=False) as f:
+                x = f["x"]
+                frames = np.empty((len(idx), *x.shape[1:]), np.uint8)
+                breaks = np.flatnonzero(np.diff(idx) != 1) + 1
+                for run in np.split(np.arange(len(idx)), breaks):
+                    frames[run[0]:run[-1] + 1] = x[idx[run[0]]:idx[run[-1]] + 1]
+            self._cached[fi] = (rows, frames)
+
+    def close(self) -> None:
+        for f in self._handles.values():
+            f.close()
+        self._handles = {}
+
+    def __getstate__(self):  # spawn-started workers: pickle without handles
+        state = self.__dict__.copy()
+        state["_handles"], state["_pid"] = {}, None
+        return state
+
+    @staticmethod
+    def worker_init_fn(_worker_id: int) -> None:
+        """Optional DataLoader worker_init_fn; the per-pid check already gives each worker its handles."""
+
+    # --- bookkeeping ---------------------------------------------------------------------------
+    def _item_zones(self) -> np.ndarray:  # zone of each item's target frame
+        raise NotImplementedError
+
+    def frames_per_zone(self) -> dict[int, int]:
+        """Target frames per zone id in this dataset."""
+        z, c = np.unique(self._item_zones(), return_counts=True)
+        return {int(a): int(b) for a, b in zip(z, c, strict=True)}
+
+
+def _zones_at(zone: list[np.ndarray], fis: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    out = np.empty(len(idx), np.int64)
+    for fi in np.unique(fis):
+        sel = fis == fi
+        out[sel] = zone[fi][idx[sel]]
+    return out
+
+
+def _history_indices(i: int, history: int) -> np.ndarray:
+    """Frame i and its history - 1 predecessors, oldest first, the lap's first frame repeated before 0."""
+    return np.clip(np.arange(i - history + 1, i + 1), 0, None)
+
+
+class ClassifierDataset(_Frames):
+    """Every frame whose zone is a registered task: item (x uint8 (1, 6, H, W), label int64 class index
+    in the registry's order). Frames of other zones (and unlabelled ones) are skipped."""
+
+    def __init__(self, paths, tasks: TaskRegistry, cache: bool = False):
+        super().__init__(paths, cache)
+        self.tasks = tasks
+        lut = tasks.label_map()
+        fis, idx, labels = [], [], []
+        for fi, z in enumerate(self.zone):
+            z = z.astype(np.int64)
+            ok = (z >= 0) & (z < len(lut))
+            lab = np.full(len(z), -1, np.int64)
+            lab[ok] = lut[z[ok]]
+            keep = np.flatnonzero(lab >= 0)
+            fis.append(np.full(len(keep), fi, np.int64))
+            idx.append(keep)
+            labels.append(lab[keep])
+        self._fi, self._i, self.labels = np.concatenate(fis), np.concatenate(idx), np.concatenate(labels)
+        if self.cache:
+            self._fill_cache({fi: self._i[self._fi == fi] for fi in range(len(self.paths))})
+
+    def __len__(self) -> int:
+        return len(self._i)
+
+    def __getitem__(self, k: int):
+        fi, i = int(self._fi[k]), int(self._i[k])
+        x = self._read(fi, np.array([i]))
+        return torch.from_numpy(np.ascontiguousarray(x)), torch.tensor(self.labels[k], dtype=torch.int64)
+
+    def _item_zones(self) -> np.ndarray:
+        return _zones_at(self.zone, self._fi, self._i)
+
+
+class ServantDataset(_Frames):
+    """The frames of zone `task_id` (None: every frame, for PilotNet): item (x uint8 (history, 6, H, W),
+    y float32 steering of the newest frame). x is the frame and its history - 1 predecessors in the
+    same lap, oldest first; they may belong to other zones; at a lap's start the first frame repeats."""
+
+    def __init__(self, paths, task_id: int | None, history: int, cache: bool = False):
+        super().__init__(paths, cache)
+        if int(history) < 1:
+            raise ConfigError(f"history must be >= 1, got {history}")
+        self.task_id, self.history = task_id, int(history)
+        fis, idx = [], []
+        for fi, z in enumerate(self.zone):
+            keep = np.arange(len(z)) if task_id is None else np.flatnonzero(z == int(task_id))
+            fis.append(np.full(len(keep), fi, np.int64))
+            idx.append(keep)
+        self._fi, self._i = np.concatenate(fis), np.concatenate(idx)
+        if self.cache:
+            needed = {}
+            for fi in range(len(self.paths)):
+                own = self._i[self._fi == fi]
+                needed[fi] = np.unique(np.clip(own[:, None] - np.arange(self.history)[None, :], 0, None))
+            self._fill_cache(needed)
+
+    def __len__(self) -> int:
+        return len(self._i)
+
+    def __getitem__(self, k: int):
+        fi, i = int(self._fi[k]), int(self._i[k])
+        x = self._read(fi, _history_indices(i, self.history))
+        return torch.from_numpy(np.ascontiguousarray(x)), torch.tensor(self.steering[fi][i], dtype=torch.float32)
+
+    def _item_zones(self) -> np.ndarray:
+        return _zones_at(self.zone, self._fi, self._i)
+
+
+class SegmentDataset(_Frames):
+    """Runs of consecutive frames of zone `task_id` (None: whole laps), cut into segments of up to
+    `segment_len` frames. Item: dict ``x`` uint8 (history - 1 + segment_len, 6, H, W) (the segment's
+    frames with the history - 1 frames before it prepended, the lap's first frame repeated before 0,
+    zeros after a short segment's end), ``y`` float32 (segment_len,), ``mask`` bool (segment_len,)
+    (False on padding). Window j is ``x[j : j + history]`` with target ``y[j]``."""
+
+    def __init__(self, paths, task_id: int | None, history: int, segment_len: int, cache: bool = False):
+        super().__init__(paths, cache)
+        if int(history) < 1 or int(segment_len) < 1:
+            raise ConfigError(f"history and segment_len must be >= 1, got {history} and {segment_len}")
+        self.task_id, self.history, self.segment_len = task_id, int(history), int(segment_len)
+        segs = []  # (file, first frame, frames)
+        for fi, z in enumerate(self.zone):
+            inside = np.ones(len(z), bool) if task_id is None else (z == int(task_id))
+            edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
+            for start, end in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
+                for s in range(start, end, self.segment_len):
+                    segs.append((fi, s, min(self.segment_len, end - s)))
+        self._segs = np.array(segs, np.int64).reshape(-1, 3)
+        if self.cache:
+            needed: dict[int, list] = {}
+            for fi, s, n in self._segs:
+                needed.setdefault(int(fi), []).append(self._indices(int(s), int(n)))
+            self._fill_cache({fi: np.concatenate(v) for fi, v in needed.items()})
+
+    def _indices(self, start: int, n: int) -> np.ndarray:
+        return np.clip(np.arange(start - self.history + 1, start + n), 0, None)
+
+    def __len__(self) -> int:
+        return len(self._segs)
+
+    def __getitem__(self, k: int) -> dict:
+        fi, s, n = (int(v) for v in self._segs[k])
+        t = self.history - 1 + self.segment_len
+        frames = self._read(fi, self._indices(s, n))
+        x = np.zeros((t, *frames.shape[1:]), np.uint8)
+        x[: len(frames)] = frames
+        y = np.zeros(self.segment_len, np.float32)
+        y[:n] = self.steering[fi][s:s + n]
+        mask = np.zeros(self.segment_len, bool)
+        mask[:n] = True
+        return {"x": torch.from_numpy(x), "y": torch.from_numpy(y), "mask": torch.from_numpy(mask)}
+
+    @property
+    def n_frames(self) -> int:
+        """Target frames over all segments (the padding not counted)."""
+        return int(self._segs[:, 2].sum()) if len(self._segs) else 0
+
+    def _item_zones(self) -> np.ndarray:
+        parts = [self.zone[fi][s:s + n].astype(np.int64) for fi, s, n in self._segs]
+        return np.concatenate(parts) if parts else np.zeros(0, np.int64)

@@ -1,0 +1,54 @@
+"""Pilots for the drive loop by name: the simulator's expert, or trained models from checkpoints."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import ConfigError
+
+
+def load_models(folder: str | Path) -> dict:
+    """Every hmt checkpoint (``*.safetensors``, not the trainer's ``*.state.safetensors``) in a folder
+    (searched recursively), by model name."""
+    from ..checkpoint import load_checkpoint
+
+    root = Path(folder)
+    files = sorted(p for p in root.rglob("*.safetensors") if not p.name.endswith(".state.safetensors"))
+    if not files:
+        raise ConfigError("no model checkpoints (*.safetensors) in this folder", path=root)
+    models = {}
+    for f in files:
+        model, _meta = load_checkpoint(f)
+        models.setdefault(model.name, model)
+    return models
+
+
+def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
+               seed: int = 0):
+    """``expert`` (needs the simulator's track and vehicle), a folder of checkpoints (the hierarchical
+    model if it holds the classifier, else its single servant), or one servant checkpoint file."""
+    from ..dispatcher import Dispatcher, SingleServant
+
+    if str(spec) == "expert":
+        if track is None or vehicle is None:
+            raise ConfigError("pilot=expert drives the simulator only (it reads the simulator's privileged state)")
+        from ..sim.expert import ExpertPilot
+
+        return ExpertPilot(track=track, vehicle=vehicle, seed=seed)
+    p = Path(str(spec))
+    if p.is_dir():
+        models = load_models(p)
+        if classifier in models:
+            return Dispatcher.from_registry(models, classifier=classifier)
+        servants = [m for m in models.values() if m.role == "servant"]
+        if len(servants) == 1:
+            return SingleServant(servants[0], throttle=throttle)
+        raise ConfigError(f"folder has no classifier {classifier!r} and {len(servants)} servants "
+                          f"({sorted(models)}); cannot tell which model drives", path=p)
+    if p.is_file():
+        from ..checkpoint import load_checkpoint
+
+        model, _ = load_checkpoint(p)
+        if model.role != "servant":
+            raise ConfigError(f"model {model.name!r} is a {model.role}; a single checkpoint must be a servant", path=p)
+        return SingleServant(model, throttle=throttle)
+    raise ConfigError(f"pilot must be 'expert', a folder of checkpoints or a checkpoint file; {str(spec)!r} is none")

@@ -1,0 +1,88 @@
+"""Closed loop on the simulator: the drive loop in autonomous mode, its report, plot and video."""
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from hmt_core.closed_loop import check_video, run_closed_loop
+from hmt_core.interfaces import Decision, Pilot
+from hmt_core.sim.expert import ExpertPilot
+from hmt_core.sim.setup import SimSetup
+from hmt_core.tasks import get_tasks
+
+
+class HardRight(Pilot):
+    """Steers full right whatever it sees: a forced crash."""
+
+    def __init__(self):
+        self.frames = []
+
+    def step(self, frame, **telemetry):
+        self.frames.append(None if frame is None else (frame.shape, frame.dtype))
+        return Decision(1, "straightaway", np.ones(1), 100.0, 0.4)
+
+
+@pytest.fixture(scope="module")
+def expert_run(tmp_path_factory):
+    setup = SimSetup.create()
+    out = tmp_path_factory.mktemp("closed_loop")
+    return run_closed_loop(ExpertPilot(track=setup.track, vehicle=setup.vehicle, seed=7), laps=3, out_dir=out), out
+
+
+def test_expert_passes_the_criterion_in_the_drive_loop(expert_run):
+    res, _out = expert_run
+    assert res["criterion"]["pass"] and res["passed"]
+    tasks = {t.id: t.throttle for t in get_tasks()}
+    for d in ("cw", "ccw"):
+        r = res["directions"][d]
+        assert r["laps_completed"] == 3 and r["cones_moved"] == 0 and r["off_track_events"] == 0
+        assert r["max_consecutive_clean"] == 3 and r["passed"] and r["stopped"] == "laps done"
+        assert len(r["laps"]) == 3 and all(lp["clean"] and lp["completed"] for lp in r["laps"])
+        assert set(r["zone_steering_mse"]) == {"1", "2", "3", "4", "5"}
+        assert r["task_accuracy"] == 1.0
+        # per-zone throttle: the expert slows down for the chicane and the tight turns
+        thr = r["throttle_by_zone"]
+        assert thr["5"] <= tasks[5] + 1e-6 and thr["3"] <= tasks[3] + 1e-6 and thr["1"] > thr["5"]
+        # the noisy, drifting expert against the noise-free one: differs, but not wildly
+        assert 0 < r["steering_mse"] < 150
+    assert res["frames_per_s"] > 20
+
+
+def test_report_plot_and_video_are_written_and_readable(expert_run):
+    res, _out = expert_run
+    js = json.loads(Path(res["json"]).read_text())
+    assert js["criterion"]["pass"] and js["directions"]["cw"]["laps_completed"] == 3
+    for p in [res["plot"], *res["plots"].values()]:
+        img = cv2.imread(p)
+        assert img is not None and img.shape[0] > 200
+    n = res["video_frames"]
+    assert n == check_video(Path(res["video"])) and 300 < n < 700  # one lap at 15 fps
+    cap = cv2.VideoCapture(res["video"])
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and frame.shape == (376, 672, 3)
+
+
+def test_forced_crash_fails_the_criterion(tmp_path):
+    pilot = HardRight()
+    res = run_closed_loop(pilot, laps=3, directions=("ccw",), out_dir=tmp_path, video=False)
+    r = res["directions"]["ccw"]
+    assert not res["passed"] and not r["passed"]
+    assert r["cones_moved"] > 0 and r["laps_completed"] == 0
+    assert r["stopped"].startswith(("stuck", "lost", "timeout"))
+    assert r["cone_events"] and r["cone_events"][0]["lap"] in (-1, 0)  # -1: on the run-up to the start line
+    assert pilot.frames[0] == ((6, 94, 168), np.dtype(np.uint8))  # the network input, as on the car
+
+
+def test_a_network_pilot_drives_through_the_same_loop(tmp_path):
+    """An (untrained) PilotNet from the zoo behind the dispatcher's single-servant pilot."""
+    from hmt_core.builder import build_model
+    from hmt_core.dispatcher import SingleServant
+
+    pilot = SingleServant(build_model("pilotnet"), throttle=0.4)
+    res = run_closed_loop(pilot, laps=1, directions=("cw",), out_dir=tmp_path, video=False)
+    r = res["directions"]["cw"]
+    assert r["frames"] > 10 and r["steering_mse"] is not None
+    assert Path(res["json"]).exists()
