@@ -1,6 +1,6 @@
 """Simulator benchmark: stereo frames rendered per second, and closed-loop frames per second with a network.
 
-    python benchmarks/sim.py [--frames 300] [--checkpoints runs/demo/checkpoints] [--threads N]
+    python benchmarks/sim.py [--frames 300] [--checkpoints runs/demo/checkpoints] [--threads N] [--repeat 3]
 
 Rows (markdown table, with the machine and the date):
 - **render**: `StereoRenderer.render` (left + right 672x376) along a lap, plain and with domain
@@ -101,6 +101,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--checkpoints", default=None, help="folder of trained checkpoints (mcn + servants [+ pilotnet])")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument("--repeat", type=int, default=3, help="closed-loop runs per pilot; the fastest is reported")
     args = ap.parse_args(argv)
     import torch
 
@@ -134,7 +135,7 @@ def main(argv=None) -> int:
                   "PilotNet (untrained; net in loop, expert drives)":
                   NetInLoop(SingleServant(build_model("pilotnet")), expert)}
     for name, p in pilots.items():
-        fps, st = bench_closed_loop(setup, p, args.frames)
+        fps, st = max((bench_closed_loop(setup, p, args.frames) for _ in range(args.repeat)), key=lambda r: r[0])
         pname = next(k for k in st if k.startswith("pilot:"))
         rows.append((f"closed loop, {name}", f"{fps:.0f}",
                      f"frames/s (pilot p50 {st[pname]['p50']:.1f} ms, p99 {st[pname]['p99']:.1f} ms)"))

@@ -1,5 +1,5 @@
 # python -m hmt_core.demo: record -> train MCN, SRNs 1-5, PilotNet -> evaluate -> drive closed loop.
-# Sized for 2 CPU cores in about 15 minutes. experiment=paper is the paper's scale (Table 1).
+# Sized for 2 CPU cores in about 15 minutes.
 defaults:
   - paths: default
   - tracking: mlflow
@@ -21,14 +21,15 @@ train_overrides:           # applied to every model's training config (conf/trai
   trainer.progress: true
   trainer.segment_len: 48
   trainer.early_stopping.patience: 4
-models:                    # per-model overrides: base laps (paper Table 1: SRNs 1, 4, 5 on 8) and epochs
-  mcn:       {trainer.epochs: 6}
-  srn_zone1: {trainer.epochs: 12, data.base_laps: 8}
-  srn_zone2: {trainer.epochs: 25}
-  srn_zone3: {trainer.epochs: 10}
-  srn_zone4: {trainer.epochs: 8, data.base_laps: 8}
-  srn_zone5: {trainer.epochs: 8, data.base_laps: 8}
-  pilotnet:  {trainer.epochs: 6}
+epoch_scale: 1.0           # multiplies every model's epochs (e.g. 0.2 for a smoke run)
+models:                    # per model: epochs, and base laps (paper Table 1: SRNs 1, 4 and 5 on 8 laps)
+  mcn:       {epochs: 6}
+  srn_zone1: {epochs: 12, base_laps: 8}
+  srn_zone2: {epochs: 25}
+  srn_zone3: {epochs: 10}
+  srn_zone4: {epochs: 8, base_laps: 8}
+  srn_zone5: {epochs: 8, base_laps: 8}
+  pilotnet:  {epochs: 6}
 closed_loop:
   laps: 3
   seed: 1

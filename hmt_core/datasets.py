@@ -130,7 +130,7 @@ class _Frames(Dataset):
             self._pid, self._handles = os.getpid(), {}
         f = self._handles.get(fi)
         if f is None:
-            f = self._handles[fi] = h5py.File(self.paths[fi], "r", locking=False)
+            f = self._handles[fi] = h5py.File(self.paths[fi], "r")
         return f["x"]
 
     def _read(self, fi: int, idx: np.ndarray) -> np.ndarray:
@@ -150,7 +150,7 @@ class _Frames(Dataset):
                 continue
             rows = np.full(len(self.zone[fi]), -1, np.int64)
             rows[idx] = np.arange(len(idx))
-            with h5py.File(self.paths[fi], "r", locking=False) as f:
+            with h5py.File(self.paths[fi], "r") as f:
                 x = f["x"]
                 frames = np.empty((len(idx), *x.shape[1:]), np.uint8)
                 breaks = np.flatnonzero(np.diff(idx) != 1) + 1

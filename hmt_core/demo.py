@@ -43,14 +43,20 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str
             results[name] = {"model": name, "checkpoint": str(dst), "reused": True}
             continue
         spec = cfg.models.get(name) or {}
+        model_over = {}
+        if spec.get("epochs") is not None:
+            model_over["trainer.epochs"] = max(1, round(float(spec.epochs) * float(cfg.epoch_scale)))
+        if spec.get("base_laps") is not None:
+            model_over["data.base_laps"] = int(spec.base_laps)
         overrides = [f"model={name}", f"paths.run_dir={out / 'train' / name}", f"seed={cfg.seed}",
                      f"tracking.enabled={cfg.tracking.enabled}", f"tracking.run_name={name}",
                      *[f"{k}={v}" for k, v in _flat(cfg.train_overrides)],
-                     *[f"{k}={v}" for k, v in _flat(spec)]]
+                     *[f"data.{k}={v}" for k, v in _flat(cfg.data)],
+                     *[f"{k}={v}" for k, v in model_over.items()]]
         if parent_run_id:
             overrides.append(f"tracking.parent_run_id={parent_run_id}")
         tcfg = compose("train", overrides)
-        _say(f"({i}/{len(names)}) training {name} " + " ".join(f"{k}={v}" for k, v in _flat(spec)))
+        _say(f"({i}/{len(names)}) training {name} " + " ".join(f"{k}={v}" for k, v in model_over.items()))
         t0 = time.time()
         r = train(tcfg)
         r["seconds"] = time.time() - t0

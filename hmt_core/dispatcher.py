@@ -7,7 +7,9 @@ Two paths that give the same steering on the same lap (tests/test_dispatcher.py)
 - `step(frame)`, live: one frame in, one `Decision` out. Each servant's per-frame features
   (`encode`) are computed at most once per frame and cached for as long as its window needs them;
   frames are kept raw until then, so when the MCN switches task the new servant encodes only the
-  frames of its window it has not seen yet, never the whole window again.
+  frames of its window it has not seen yet, never the whole window again. With ``eager=True`` every
+  servant encodes every new frame at once instead: more work per frame, but a constant latency with
+  no catch-up spike at a task switch (what the car wants; see conf/deploy/car.yaml).
 - `run_lap(frames)`, batched: a whole lap (N, 6, 94, 168) at once: the MCN on every frame, each servant
   that is chosen somewhere encodes the lap once and decodes all windows in one call.
 At a lap's (or run's) start, a window reaching before the first frame repeats the first frame, as
@@ -40,7 +42,7 @@ class _ServantState:
 
 class Dispatcher(Pilot):
     def __init__(self, classifier: GraphModel, servants: dict[int, GraphModel], tasks: TaskRegistry,
-                 device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None):
+                 device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None, eager: bool = False):
         if classifier.role != "classifier":
             raise ConfigError(f"model {classifier.name!r} is a {classifier.role}, not a classifier")
         if classifier.n_tasks != len(tasks):
@@ -57,6 +59,7 @@ class Dispatcher(Pilot):
         self.servants = {tid: s.to(self.device).eval() for tid, s in servants.items()}
         self.tasks = tasks
         self.decide = decide or (lambda p: int(np.argmax(p)))
+        self.eager = eager
         self.max_history = max(s.history for s in self.servants.values())
         self.reset()
 
@@ -98,20 +101,28 @@ class Dispatcher(Pilot):
             self.raw.popitem(last=False)
         probs = torch.softmax(self.classifier(x[None, None]), dim=1)[0].cpu().numpy()
         task = self.tasks[self.decide(probs)]
-        servant = self.servants[task.id]
-        st = self.states[task.id]
+        encoded = 0
+        for tid in (self.servants if self.eager else (task.id,)):
+            encoded += self._update_cache(tid, t)
+        servant, st = self.servants[task.id], self.states[task.id]
+        idx = [max(i, 0) for i in range(t - servant.history + 1, t + 1)]
+        window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
+        steering = float(servant.decode(window)[0].clamp(-100.0, 100.0))
+        return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": encoded})
+
+    def _update_cache(self, tid: int, t: int) -> int:
+        """Encode the frames of servant `tid`'s window at step t that it has not encoded yet; forget
+        the ones that left the window. Returns how many frames were encoded."""
+        servant, st = self.servants[tid], self.states[tid]
         h = servant.history
-        idx = [max(i, 0) for i in range(t - h + 1, t + 1)]
-        todo = sorted({i for i in idx if i not in st.cache})
+        todo = sorted({max(i, 0) for i in range(t - h + 1, t + 1)} - set(st.cache))
         if todo:
             feats = servant.encode(torch.stack([self._frame(i) for i in todo]))
             for j, i in enumerate(todo):
                 st.cache[i] = {k: v[j] for k, v in feats.items()}
         for i in [i for i in st.cache if i < t - h + 1 and i != 0]:
             del st.cache[i]
-        window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
-        steering = float(servant.decode(window)[0].clamp(-100.0, 100.0))
-        return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": len(todo)})
+        return len(todo)
 
     # --- batched path --------------------------------------------------------------------------
     @torch.no_grad()

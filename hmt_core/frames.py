@@ -60,7 +60,7 @@ class FramesWriter:
         attrs.update(format=FORMAT, version=np.int64(VERSION))
         self.frame_hw = (int(frame_hw[0]), int(frame_hw[1]))
         self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
-        self._f = h5py.File(self.tmp, "w", libver="latest", locking=False)
+        self._f = h5py.File(self.tmp, "w", libver="latest")
         self._n = 0
         try:
             for k, v in attrs.items():

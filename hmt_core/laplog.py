@@ -25,9 +25,11 @@ Further details that make "at any moment" true:
 - a crashed SWMR file is still marked "open for writing"; plain HDF5 readers refuse it, so `LapReader`
   opens it in SWMR-read mode with a single metadata read attempt (HDF5's default is 100 attempts with
   back-off, minutes on a damaged file; the writer is known to be dead, so retrying cannot help);
-- the recorder holds a shared ``flock`` on the file while it lives (HDF5's own locking is off), so a
-  reader can tell a live recording ("live") from a dead writer ("crashed"), and repair refuses to
-  touch a file that is still being written.
+- the recorder holds a write lock on the file's first byte while it lives (a Linux open-file-description
+  lock, ``F_OFD_SETLK``: independent of the ``flock`` HDF5 uses for its own file locking, released by
+  the kernel when the process dies), so a reader can tell a live recording ("live") from a dead writer
+  ("crashed"), and repair refuses to touch a file that is still being written. Where OFD locks do not
+  exist (macOS, Windows) a file marked open for writing is taken to be a crashed one.
 
 `check_and_repair` turns a crashed file into a clean one (committed frames only, chunks copied
 byte-for-byte) that any HDF5 tool reads; it writes the copy beside the file and renames it over it.
@@ -42,6 +44,7 @@ import functools
 import os
 import re
 import secrets
+import struct
 import sys
 import time
 from datetime import datetime, timezone
@@ -53,10 +56,12 @@ import numpy as np
 from .calibration import PwmCalibration
 from .errors import HmtError, LapLogError, cli_errors
 
-try:  # POSIX advisory locks; without them (Windows) live/crashed cannot be told apart
+try:  # Linux open-file-description locks; without them live and crashed files cannot be told apart
     import fcntl
-except ImportError:  # pragma: no cover - not POSIX
-    fcntl = None
+
+    _OFD_SETLK, _OFD_GETLK = fcntl.F_OFD_SETLK, fcntl.F_OFD_GETLK
+except (ImportError, AttributeError):  # pragma: no cover - not Linux
+    fcntl = _OFD_SETLK = _OFD_GETLK = None
 
 FORMAT = "hmt-lap"
 VERSION = 1
@@ -128,7 +133,6 @@ def _metadata_read_attempts_fn():
 
 def _fapl(read_attempts: int | None = None, latest: bool = False):
     fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
-    fapl.set_file_locking(False, True)  # our own flock tells live from crashed; see module docstring
     if latest:
         fapl.set_libver_bounds(h5py.h5f.LIBVER_LATEST, h5py.h5f.LIBVER_LATEST)
     if read_attempts is not None:
@@ -138,20 +142,35 @@ def _fapl(read_attempts: int | None = None, latest: bool = False):
     return fapl
 
 
+def _ofd_lock(fd: int, cmd: int, ltype: int) -> int:
+    """An OFD lock request on byte 0; returns the l_type the kernel reports (for F_OFD_GETLK)."""
+    arg = struct.pack("hhqqi4x", ltype, os.SEEK_SET, 0, 1, 0)  # struct flock; l_pid must be 0
+    return struct.unpack("hhqqi4x", fcntl.fcntl(fd, cmd, arg))[0]
+
+
+def hold_writer_lock(path: Path) -> int | None:
+    """Take the "a recorder is writing this file" lock; returns the fd that holds it (None: no locks)."""
+    if _OFD_SETLK is None:
+        return None
+    fd = os.open(path, os.O_RDWR)
+    try:
+        _ofd_lock(fd, _OFD_SETLK, fcntl.F_WRLCK)
+    except OSError:  # another recorder holds it (cannot happen: paths are never reused) or no lock support
+        os.close(fd)
+        raise LapLogError("cannot lock the new lap log (is another recorder writing it?)", path) from None
+    return fd
+
+
 def writer_alive(path: str | Path) -> bool:
-    """True while a `LapRecorder` (in any process) has this file open."""
-    if fcntl is None:
+    """True while a `LapRecorder` (in any process, this one included) has this file open."""
+    if _OFD_GETLK is None:
         return False
     try:
         fd = os.open(path, os.O_RDONLY)
     except OSError:
         return False
     try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        fcntl.flock(fd, fcntl.LOCK_UN)
-        return False
-    except BlockingIOError:
-        return True
+        return _ofd_lock(fd, _OFD_GETLK, fcntl.F_RDLCK) != fcntl.F_UNLCK
     except OSError:  # locks unsupported on this filesystem
         return False
     finally:
@@ -202,6 +221,8 @@ def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
             raise LapLogError(
                 f"truncated: {m.group(1)} bytes on disk, but HDF5 expects {m.group(2)} (an incomplete copy?)", path
             ) from None
+        if "unable to lock file" in msg:
+            raise LapLogError("locked by another process (a writer opening it?); try again", path) from None
         if not m and "already open for write" not in msg and "consistency flags" not in msg:
             raise LapLogError(f"unreadable HDF5 file ({_short(e)})", path) from None
     # The file is marked "open for writing": a recorder writing it now, or one that died.
@@ -274,7 +295,7 @@ class LapRecorder:
         """Lay the file out under a temporary name, close it, then link it into place (no overwrite)."""
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}-{secrets.token_hex(4)}.init")
         try:
-            with h5py.File(tmp, "w", libver="latest", locking=False) as f:
+            with h5py.File(tmp, "w", libver="latest") as f:
                 f.attrs.update(attrs)
                 for name in FRAME_DATASETS:
                     _frame_ds(f, name, self.frame_shape, COMPRESSION)
@@ -294,10 +315,7 @@ class LapRecorder:
                 tmp.unlink()
 
     def _start(self) -> None:
-        if fcntl is not None:  # the "a recorder is alive" lock, taken before SWMR write begins
-            self._lock_fd = os.open(self.path, os.O_RDONLY)
-            with contextlib.suppress(OSError):
-                fcntl.flock(self._lock_fd, fcntl.LOCK_SH)
+        self._lock_fd = hold_writer_lock(self.path)  # taken before SWMR writing begins
         fid = h5py.h5f.open(str(self.path).encode(), h5py.h5f.ACC_RDWR | h5py.h5f.ACC_SWMR_WRITE,
                             fapl=_fapl(latest=True))
         self._f = h5py.File(fid)
@@ -554,18 +572,18 @@ class LapReader:
 
 # --- repair ----------------------------------------------------------------------------------------
 @contextlib.contextmanager
-def _exclusive(path: Path):
-    """Hold an exclusive flock on `path` (refuse if a recorder is writing it)."""
-    if fcntl is None:  # pragma: no cover - not POSIX
+def _no_writer(path: Path):
+    """Hold a read lock on `path` that no recorder can hold alongside (refuse if one is writing it)."""
+    if _OFD_SETLK is None:  # pragma: no cover - not Linux
         yield
         return
     fd = os.open(path, os.O_RDONLY)
     try:
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
+            _ofd_lock(fd, _OFD_SETLK, fcntl.F_RDLCK)
+        except (BlockingIOError, PermissionError):
             raise LapLogError("a recorder is still writing this file; stop it first", path) from None
-        except OSError:
+        except OSError:  # no lock support on this filesystem
             pass
         yield
     finally:
@@ -574,7 +592,7 @@ def _exclusive(path: Path):
 
 def _write_clean_copy(lap: LapReader, dst: Path) -> None:
     n = len(lap)
-    with h5py.File(dst, "w", libver="latest", locking=False) as out:
+    with h5py.File(dst, "w", libver="latest") as out:
         out.attrs.update({k: v for k, v in lap._f.attrs.items()})
         for name in FRAME_DATASETS:
             src = lap._ds[name]
@@ -614,7 +632,7 @@ def check_and_repair(path, *, keep_original: bool = False) -> tuple[int, bool]:
     path = Path(path)
     if not path.exists():
         raise LapLogError("no such file", path)
-    with _exclusive(path) if path.is_file() else contextlib.nullcontext():
+    with _no_writer(path) if path.is_file() else contextlib.nullcontext():
         with LapReader(path, _writer_check=False) as lap:
             n = len(lap)
             if lap.writer_state == CLEAN:

@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -189,8 +190,12 @@ class Job:
         self.info = ddp.env_info()
         self.device = pick_device(str(cfg.trainer.device), self.info)
         self.created_pg = ddp.setup(self.info, str(cfg.trainer.backend), self.device)
-        threads = cfg.trainer.num_threads or max(1, (os.cpu_count() or 1) // max(1, self.info.local_world))
-        if torch.get_num_threads() != threads:
+        # threads: as configured; else each local data-parallel process gets its share of the cores;
+        # else torch's own setting (OMP_NUM_THREADS, or what the caller chose) is left alone
+        threads = cfg.trainer.num_threads
+        if threads is None and self.info.active:
+            threads = max(1, (os.cpu_count() or 1) // max(1, self.info.local_world))
+        if threads is not None and torch.get_num_threads() != int(threads):
             torch.set_num_threads(int(threads))
         seed_everything(int(cfg.seed))
         self.tasks = get_tasks()
@@ -451,23 +456,48 @@ def _summary(model) -> str:
 
 
 def run_training(cfg: DictConfig) -> dict:
-    """One process's share of a run (all of it without data parallelism). `cfg` is validated."""
-    from .checkpoint import load_training_state, save_checkpoint, save_training_state
+    """One process's share of a run (all of it without data parallelism). `cfg` is validated.
+    Whatever happens, the MLflow run is closed (FINISHED, FAILED or KILLED), the process group torn
+    down and torch's global settings (deterministic algorithms, threads) restored."""
     from .tracking import Tracker
-    from .train_plots import plot_confusion, plot_predictions
 
     t0 = time.time()
     prev_det = torch.are_deterministic_algorithms_enabled()
     prev_threads = torch.get_num_threads()
     if cfg.trainer.deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
+    res = _Resources(tracker=Tracker.disabled())
+    status = "FINISHED"
     try:
-        job = Job(cfg)
+        res.job = Job(cfg)
+        return _run(cfg, res, t0)
     except BaseException:
+        status = "KILLED" if isinstance(sys.exc_info()[1], KeyboardInterrupt) else "FAILED"
+        raise
+    finally:
+        if res.bar is not None:
+            res.bar.close()
+        res.tracker.end(status)
+        ddp.teardown(res.job.created_pg if res.job is not None else torch.distributed.is_initialized())
         torch.use_deterministic_algorithms(prev_det)
         torch.set_num_threads(prev_threads)
-        ddp.teardown(ddp.env_info().active and torch.distributed.is_initialized())
-        raise
+
+
+@dataclass
+class _Resources:
+    """What `run_training` must release whatever happens."""
+
+    tracker: Any
+    job: Job | None = None
+    bar: Any = None
+
+
+def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
+    from .checkpoint import load_training_state, save_checkpoint, save_training_state
+    from .tracking import Tracker
+    from .train_plots import plot_confusion, plot_predictions
+
+    job = res.job
     main = job.info.is_main
     t = cfg.trainer
     run_dir = Path(str(cfg.paths.run_dir))
@@ -489,9 +519,9 @@ def run_training(cfg: DictConfig) -> dict:
         log.info("resumed from %s at epoch %d", t.resume, start_epoch + 1)
     monitor = str(t.early_stopping.monitor)
 
-    tracker = Tracker.disabled()
+    tracker = res.tracker
     if main and cfg.tracking.enabled:
-        tracker = Tracker.start(cfg.tracking, run_name=str(cfg.tracking.run_name or _default_run_name(cfg)),
+        tracker = res.tracker = Tracker.start(cfg.tracking, run_name=str(cfg.tracking.run_name or _default_run_name(cfg)),
                                 parent_run_id=cfg.tracking.parent_run_id, resume_run_id=resumed_run, tags={
                                     "hmt.kind": "train", "hmt.model": job.model.name, "hmt.role": job.role,
                                     "hmt.task": "" if job.task is None else str(job.task),
@@ -520,100 +550,91 @@ def run_training(cfg: DictConfig) -> dict:
 
     from tqdm import tqdm
 
-    status, stop_reason = "FINISHED", "epochs"
-    bar = tqdm(range(start_epoch, job.epochs), desc=f"train {job.model.name}", dynamic_ncols=True,
-               disable=not (t.progress and main), file=sys.stderr, initial=start_epoch, total=job.epochs)
-    try:
-        for epoch in bar:
-            te = time.time()
-            lr = sched.lr(epoch)
-            row = {"epoch": epoch + 1, "lr": lr}
-            row.update(job.train_epoch(epoch, lr, bar))
-            val = job.evaluate(shard=True)
-            row.update({f"val_{k}": v for k, v in val.items() if k != "frames"})
-            row["epoch_seconds"] = time.time() - te
-            if monitor not in row:
-                raise ConfigError(f"trainer.early_stopping.monitor: no per-epoch metric {monitor!r} "
-                                  f"(have: {', '.join(sorted(row))})")
-            sched.observe(row["val_loss"])
-            if stopper.update(float(row[monitor]), epoch):
-                best_state = {k: v.detach().cpu().clone() for k, v in job.model.state_dict().items()}
-            history.append(row)
-            tracker.log_metrics({k: v for k, v in row.items() if k != "epoch"}, step=epoch + 1)
-            bar.set_postfix({k: f"{row[k]:.4g}" for k in ("train_loss", "val_loss") if k in row})
-            last = epoch == job.epochs - 1 or stopper.should_stop
-            over_time = t.max_minutes is not None and (time.time() - t0) / 60.0 > float(t.max_minutes)
-            if main and ((epoch + 1) % int(t.save_every) == 0 or last or over_time):
-                st = {"epoch": epoch, "history": history, "lr_schedule": sched.state,
-                      "early_stopping": stopper.state, "mlflow_run_id": tracker.run_id,
-                      "model": job.model.name, "best_weights": best_state is not None}
-                extra = {f"best/{k}": v for k, v in (best_state or {}).items()}
-                save_training_state(state_path, job.model, job.opt, st, extra)
-            if stopper.should_stop:
-                stop_reason = f"early stopping (best epoch {stopper.state['best_epoch'] + 1})"
-                break
-            if over_time:
-                stop_reason = f"max_minutes {t.max_minutes}"
-                break
-        ddp.barrier()
-        if best_state is not None:
-            job.model.load_state_dict({k: v.to(job.device) for k, v in best_state.items()})
-        result: dict[str, Any] = {}
-        if main:
-            res = job.evaluate(shard=False, keep=True)
-            metrics, extra = _final_metrics(job, res)
-            metrics["best_epoch"] = stopper.state["best_epoch"] + 1
-            metrics["epochs_run"] = len(history)
-            metrics["train_minutes"] = (time.time() - t0) / 60.0
-            ckpt = run_dir / f"{job.model.name}.safetensors"
-            meta = {
-                "task": job.task, "metrics": metrics, "history": history,
-                "laps": {"train": [p.name for p in job.train_laps], "test": [p.name for p in job.test_laps],
-                         "laps_hash": job.laps_hash},
-                "laps_hash": job.laps_hash, "mlflow_run_id": tracker.run_id,
-            }
-            save_checkpoint(job.model, ckpt, cfg, meta)
-            pngs = []
-            if job.role == "classifier":
-                pngs.append(plot_confusion(extra["confusion"], [x.name for x in job.tasks],
-                                           run_dir / "confusion_matrix.png", title=f"{job.model.name}, held-out laps"))
-                cm_json = {k: v.tolist() for k, v in extra["confusion"].items()}
-                (run_dir / "confusion_matrix.json").write_text(json.dumps(
-                    {"classes": [x.name for x in job.tasks], "matrices": cm_json}, indent=1))
-                pngs.append(run_dir / "confusion_matrix.json")
-            else:
-                pngs.append(plot_predictions(extra["series"], run_dir / "predictions.png",
-                                             title=f"{job.model.name}: predicted vs ground-truth steering, "
-                                                   "held-out laps"))
-            (run_dir / "summary.txt").write_text(_summary(job.model) + "\n")
-            tracker.log_metrics(metrics)
-            for p in pngs:
-                tracker.log_artifact(p)
-            if cfg.tracking.log_checkpoint:
-                tracker.log_artifact(ckpt, "checkpoint")
-            tracker.set_tags({"hmt.checkpoint": str(ckpt), "hmt.stop_reason": stop_reason})
-            result = {
-                "model": job.model.name, "role": job.role, "task": job.task, "metrics": metrics,
-                "checkpoint": str(ckpt), "state": str(state_path), "run_id": tracker.run_id,
-                "experiment_id": tracker.experiment_id, "run_dir": str(run_dir), "n_params": job.model.n_params,
-                "step_macs": job.model.step_macs(), "history": history, "stop_reason": stop_reason,
-                "train_laps": [str(p) for p in job.train_laps], "test_laps": [str(p) for p in job.test_laps],
-                "laps_hash": job.laps_hash,
-            }
-            key = "test_accuracy" if job.role == "classifier" else "test_mse"
-            log.info("%s: %s %.4g on %d held-out frames (%s); checkpoint %s", job.model.name, key, metrics[key],
-                     metrics["test_frames"], stop_reason, ckpt)
-        ddp.barrier()
-        return result
-    except BaseException:
-        status = "KILLED" if isinstance(sys.exc_info()[1], KeyboardInterrupt) else "FAILED"
-        raise
-    finally:
-        bar.close()
-        tracker.end(status)
-        ddp.teardown(job.created_pg)
-        torch.use_deterministic_algorithms(prev_det)
-        torch.set_num_threads(prev_threads)
+    stop_reason = "epochs"
+    bar = res.bar = tqdm(range(start_epoch, job.epochs), desc=f"train {job.model.name}", dynamic_ncols=True,
+                         disable=not (t.progress and main), file=sys.stderr, initial=start_epoch, total=job.epochs)
+    for epoch in bar:
+        te = time.time()
+        lr = sched.lr(epoch)
+        row = {"epoch": epoch + 1, "lr": lr}
+        row.update(job.train_epoch(epoch, lr, bar))
+        val = job.evaluate(shard=True)
+        row.update({f"val_{k}": v for k, v in val.items() if k != "frames"})
+        row["epoch_seconds"] = time.time() - te
+        if monitor not in row:
+            raise ConfigError(f"trainer.early_stopping.monitor: no per-epoch metric {monitor!r} "
+                              f"(have: {', '.join(sorted(row))})")
+        sched.observe(row["val_loss"])
+        if stopper.update(float(row[monitor]), epoch):
+            best_state = {k: v.detach().cpu().clone() for k, v in job.model.state_dict().items()}
+        history.append(row)
+        tracker.log_metrics({k: v for k, v in row.items() if k != "epoch"}, step=epoch + 1)
+        bar.set_postfix({k: f"{row[k]:.4g}" for k in ("train_loss", "val_loss") if k in row})
+        last = epoch == job.epochs - 1 or stopper.should_stop
+        over_time = t.max_minutes is not None and (time.time() - t0) / 60.0 > float(t.max_minutes)
+        over_time = ddp.all_sum([float(over_time)])[0] > 0  # every rank stops at the same epoch
+        if main and ((epoch + 1) % int(t.save_every) == 0 or last or over_time):
+            st = {"epoch": epoch, "history": history, "lr_schedule": sched.state,
+                  "early_stopping": stopper.state, "mlflow_run_id": tracker.run_id,
+                  "model": job.model.name, "best_weights": best_state is not None}
+            extra = {f"best/{k}": v for k, v in (best_state or {}).items()}
+            save_training_state(state_path, job.model, job.opt, st, extra)
+        if stopper.should_stop:
+            stop_reason = f"early stopping (best epoch {stopper.state['best_epoch'] + 1})"
+            break
+        if over_time:
+            stop_reason = f"max_minutes {t.max_minutes}"
+            break
+    ddp.barrier()
+    if best_state is not None:
+        job.model.load_state_dict({k: v.to(job.device) for k, v in best_state.items()})
+    result: dict[str, Any] = {}
+    if main:
+        final = job.evaluate(shard=False, keep=True)
+        metrics, extra = _final_metrics(job, final)
+        metrics["best_epoch"] = stopper.state["best_epoch"] + 1
+        metrics["epochs_run"] = len(history)
+        metrics["train_minutes"] = (time.time() - t0) / 60.0
+        ckpt = run_dir / f"{job.model.name}.safetensors"
+        meta = {
+            "task": job.task, "metrics": metrics, "history": history,
+            "laps": {"train": [p.name for p in job.train_laps], "test": [p.name for p in job.test_laps],
+                     "laps_hash": job.laps_hash},
+            "laps_hash": job.laps_hash, "mlflow_run_id": tracker.run_id,
+        }
+        save_checkpoint(job.model, ckpt, cfg, meta)
+        pngs = []
+        if job.role == "classifier":
+            pngs.append(plot_confusion(extra["confusion"], [x.name for x in job.tasks],
+                                       run_dir / "confusion_matrix.png", title=f"{job.model.name}, held-out laps"))
+            cm_json = {k: v.tolist() for k, v in extra["confusion"].items()}
+            (run_dir / "confusion_matrix.json").write_text(json.dumps(
+                {"classes": [x.name for x in job.tasks], "matrices": cm_json}, indent=1))
+            pngs.append(run_dir / "confusion_matrix.json")
+        else:
+            pngs.append(plot_predictions(extra["series"], run_dir / "predictions.png",
+                                         title=f"{job.model.name}: predicted vs ground-truth steering, "
+                                               "held-out laps"))
+        (run_dir / "summary.txt").write_text(_summary(job.model) + "\n")
+        tracker.log_metrics(metrics)
+        for p in pngs:
+            tracker.log_artifact(p)
+        if cfg.tracking.log_checkpoint:
+            tracker.log_artifact(ckpt, "checkpoint")
+        tracker.set_tags({"hmt.checkpoint": str(ckpt), "hmt.stop_reason": stop_reason})
+        result = {
+            "model": job.model.name, "role": job.role, "task": job.task, "metrics": metrics,
+            "checkpoint": str(ckpt), "state": str(state_path), "run_id": tracker.run_id,
+            "experiment_id": tracker.experiment_id, "run_dir": str(run_dir), "n_params": job.model.n_params,
+            "step_macs": job.model.step_macs(), "history": history, "stop_reason": stop_reason,
+            "train_laps": [str(p) for p in job.train_laps], "test_laps": [str(p) for p in job.test_laps],
+            "laps_hash": job.laps_hash,
+        }
+        key = "test_accuracy" if job.role == "classifier" else "test_mse"
+        log.info("%s: %s %.4g on %d held-out frames (%s); checkpoint %s", job.model.name, key, metrics[key],
+                 metrics["test_frames"], stop_reason, ckpt)
+    ddp.barrier()
+    return result
 
 
 def _default_run_name(cfg: DictConfig) -> str:

@@ -81,7 +81,7 @@ class TrainerConf:
     early_stopping: EarlyStoppingConf = field(default_factory=EarlyStoppingConf)
     grad_clip: float | None = None  # max gradient norm
     device: str = "auto"  # auto | cpu | cuda | cuda:N
-    num_threads: int | None = None  # torch CPU threads; null: cores / local processes
+    num_threads: int | None = None  # torch CPU threads; null: torch's default (cores / processes if DDP)
     num_workers: int = 0  # DataLoader workers
     nproc: int = 1  # >1: spawn this many local data-parallel processes (gloo on CPU, NCCL on GPUs)
     backend: str = "auto"  # torch.distributed backend: auto | gloo | nccl

@@ -51,6 +51,17 @@ def test_step_equals_batched_across_task_switches(models):
     assert all(-100 <= x.steering <= 100 for x in live)
 
 
+def test_eager_mode_same_steering_constant_work(models):
+    rng = np.random.default_rng(2)
+    frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    lazy = Dispatcher.from_registry(models, decide=Schedule(SEQ))
+    eager = Dispatcher.from_registry(models, decide=Schedule(SEQ), eager=True)
+    a, b = [lazy.step(f) for f in frames], [eager.step(f) for f in frames]
+    np.testing.assert_allclose([x.steering for x in a], [x.steering for x in b], atol=1e-3)
+    # eager: every servant encodes exactly the new frame at every step, so no catch-up at a switch
+    assert {x.extra["encoded"] for x in b} == {len(models) - 1}
+
+
 def test_argmax_default_and_throttle_of_task(models):
     d = Dispatcher.from_registry(models)
     frame = np.zeros(SHAPE, dtype=np.uint8)

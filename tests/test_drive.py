@@ -267,3 +267,51 @@ def test_drive_cli_errors_are_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "hmt_core.drive", "pilot=/no/such/checkpoints"],
                        check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "pilot must be" in r.stderr
+
+
+def test_drive_cli_on_the_car_records_from_the_zed_and_the_arduino(tmp_path):
+    """The car's loop end to end: a side-by-side video file as the ZED, a pty as the Arduino (a thread plays
+    the Arduino: it streams receiver readings and collects the host's lines), recording mode."""
+    import threading
+    import tty
+
+    video = tmp_path / "zed.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 15, (1344, 376))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        w.write(rng.integers(0, 255, (376, 1344, 3), dtype=np.uint8))
+    w.release()
+    master, slave = os.openpty()
+    tty.setraw(slave)  # no echo of the readings before pyserial configures the port
+    got, stop = [], threading.Event()
+
+    def arduino():
+        buf = b""
+        while not stop.is_set():
+            os.write(master, b"RC 1733 1650\n")
+            r, _, _ = select.select([master], [], [], 0.02)
+            if r:
+                buf += os.read(master, 4096)
+        got.extend(buf.decode().splitlines())
+
+    t = threading.Thread(target=arduino, daemon=True)
+    t.start()
+    try:
+        r = subprocess.run([sys.executable, "-m", "hmt_core.drive", "platform=car", "mode=recording",
+                            f"deploy.camera.device={video}", f"deploy.arduino.port={os.ttyname(slave)}",
+                            f"out_dir={tmp_path / 'logs'}", "deploy.rate_hz=30", "deploy.direction=cw"],
+                           check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    finally:
+        stop.set()
+        t.join(5)
+        os.close(slave)
+        os.close(master)
+    assert r.returncode == 0, r.stderr
+    assert got[0] == "MODE recording" and got[-1] == "MODE manual" and not any(g.startswith("CMD") for g in got)
+    (log,) = list((tmp_path / "logs").iterdir())
+    with LapReader(log) as lap:
+        assert len(lap) == 20 and lap.direction == "cw" and lap.calibration == CAL
+        pwm = lap.array("steering_pwm")
+        assert (pwm == 1733).sum() >= 15  # the receiver's pulses, as the Arduino reported them
+        assert set(lap.array("throttle_pwm")[pwm == 1733]) == {1650}
+        assert set(lap.array("zone")) == {-1}  # the car does not know the zone: the editor labels it

@@ -185,10 +185,9 @@ def test_frames_writer_is_atomic(tmp_path):
     with FramesFile(dst) as f:
         assert len(f) == 4
     # an exception inside the with-block publishes nothing
-    with pytest.raises(RuntimeError):
-        with FramesWriter(tmp_path / "b.frames.h5", attrs={"direction": "ccw"}) as w2:
-            w2.append(x[0], 0.0, 1, 1500, 15.0, 0.0)
-            raise RuntimeError("crash while editing")
+    with pytest.raises(RuntimeError), FramesWriter(tmp_path / "b.frames.h5", attrs={"direction": "ccw"}) as w2:
+        w2.append(x[0], 0.0, 1, 1500, 15.0, 0.0)
+        raise RuntimeError("crash while editing")
     assert os.listdir(tmp_path) == [dst.name]
     # refuse to overwrite unless asked
     before = sha(dst)
@@ -263,8 +262,8 @@ def test_a_lap_log_is_not_a_frames_file(laps):
 
 # --- command line ----------------------------------------------------------------------------------
 def _edit_cli(*args, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "hmt_core.edit", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=120)
+    return subprocess.run([sys.executable, "-m", "hmt_core.edit", *args], check=False,
+                          capture_output=True, text=True, cwd=cwd, timeout=120)
 
 
 def test_cli_folder_and_bad_file(laps, tmp_path):

@@ -19,7 +19,7 @@ from hmt_core.errors import LapLogError
 from hmt_core.laplog import LapReader, LapRecorder, check_and_repair
 
 SMALL = (24, 32, 3)
-META = dict(direction="cw", track="five_zone", vehicle="xmaxx", camera="zed")
+META = {"direction": "cw", "track": "five_zone", "vehicle": "xmaxx", "camera": "zed"}
 CAL = PwmCalibration(1000.0, 1500.0, 2000.0)
 
 
@@ -222,8 +222,9 @@ def test_sigkill_many_trials(tmp_path):
         kill_and_check(tmp_path, 1000 + trial, rng.randint(-2, 121))
 
 
-def _crashed_lap(tmp_path: Path, n: int = 40) -> tuple[Path, int]:
-    """A lap whose writer was SIGKILLed while idle after `n` appends (some of them uncommitted)."""
+def _crashed_lap(tmp_path: Path, n: int = 40, while_alive=None) -> tuple[Path, int]:
+    """A lap whose writer was SIGKILLed while idle after `n` appends (some of them uncommitted);
+    `while_alive(path, committed)` runs before the kill, while the recorder process still lives."""
     path = tmp_path / "crashed.h5"
     proc = _child(tmp_path, path, SMALL, n, hang=True)
     state = {"opened": False, "appended": 0, "committed": 0}
@@ -231,6 +232,11 @@ def _crashed_lap(tmp_path: Path, n: int = 40) -> tuple[Path, int]:
         _parse(line, state)
         if line.startswith("hang"):
             break
+    if while_alive is not None:
+        try:
+            while_alive(path, state["committed"])
+        finally:
+            proc.send_signal(signal.SIGKILL)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     proc.stdout.close()
@@ -238,8 +244,19 @@ def _crashed_lap(tmp_path: Path, n: int = 40) -> tuple[Path, int]:
     return path, state["committed"]
 
 
+def _live_checks(path: Path, committed: int) -> None:
+    """Another process is recording `path`: readers see its committed frames, repair refuses."""
+    with LapReader(path) as lap:
+        assert lap.writer_state == "live" and len(lap) == committed
+        check_frames(lap)
+    with h5py.File(path, "r", swmr=True) as f:  # HDF5's own SWMR reader works alongside
+        assert f["left"].shape[0] >= committed
+    with pytest.raises(LapLogError, match="still writing"):
+        check_and_repair(path)
+
+
 def test_crashed_file_reads_and_repairs(tmp_path):
-    path, committed = _crashed_lap(tmp_path)
+    path, committed = _crashed_lap(tmp_path, while_alive=_live_checks)
     with pytest.raises(OSError, match="already open for write"):  # plain HDF5 refuses the crashed file
         h5py.File(path, "r")
     with LapReader(path) as lap:
@@ -260,10 +277,10 @@ def test_check_cli(tmp_path):
     bad = tmp_path / "bad.h5"
     bad.write_text("not a lap")
     cmd = [sys.executable, "-m", "hmt_core.laplog", "check"]
-    r = subprocess.run([*cmd, str(good), str(crashed)], capture_output=True, text=True)
+    r = subprocess.run([*cmd, str(good), str(crashed)], check=False, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines() == [f"{good}: 5 frames, ok", f"{crashed}: {n} frames, writer had died: repaired"]
-    r = subprocess.run([*cmd, str(bad), str(good)], capture_output=True, text=True)
+    r = subprocess.run([*cmd, str(bad), str(good)], check=False, capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [f"error: {bad}: not an HDF5 file (no HDF5 signature)"]
     assert r.stdout.splitlines() == [f"{good}: 5 frames, ok"]

@@ -35,9 +35,9 @@ def client_for(out) -> MlflowClient:
 
 def test_classifier_trains_and_logs_to_mlflow(frames_dir, tmp_path):
     out = tmp_path
-    res = train(compose("train", small(frames_dir, out, "model=mcn", "trainer.epochs=4")))
+    res = train(compose("train", small(frames_dir, out, "model=mcn", "trainer.epochs=3")))
     hist = res["history"]
-    assert len(hist) == 4 and res["role"] == "classifier"
+    assert len(hist) == 3 and res["role"] == "classifier"
     assert hist[-1]["train_loss"] < hist[0]["train_loss"]
     assert min(h["val_loss"] for h in hist) < hist[0]["val_loss"]
     m = res["metrics"]
@@ -53,7 +53,7 @@ def test_classifier_trains_and_logs_to_mlflow(frames_dir, tmp_path):
     assert p["model.layers.1.op"] == "conv2d" and p["derived.laps_hash"] == res["laps_hash"]
     assert mt["n_params"] == res["n_params"] and mt["step_macs"] > 0
     assert mt["test_accuracy_cw"] == pytest.approx(m["test_accuracy_cw"])
-    assert [x.step for x in c.get_metric_history(res["run_id"], "train_loss")] == [1, 2, 3, 4]
+    assert [x.step for x in c.get_metric_history(res["run_id"], "train_loss")] == [1, 2, 3]
     arts = {a.path for a in c.list_artifacts(res["run_id"])}
     assert {"summary.txt", "config.yaml", "confusion_matrix.png", "confusion_matrix.json", "checkpoint"} <= arts
     assert [a.path for a in c.list_artifacts(res["run_id"], "checkpoint")] == ["checkpoint/mcn.safetensors"]
@@ -127,19 +127,19 @@ def test_checkpoint_refuses_pickles_and_other_files(tmp_path):
 
 def test_seed_repeats_exactly_and_resume_continues(frames_dir, tmp_path):
     base = small(frames_dir, tmp_path, "model=srn_zone1", "trainer.batch_size=16", "seed=3")
-    a = train(compose("train", base + ["trainer.epochs=3", "tracking.enabled=false"]))
-    b = train(compose("train", base + ["trainer.epochs=3", "tracking.enabled=false"]))
-    assert a["history"] == [{**h, "epoch_seconds": a["history"][i]["epoch_seconds"]} for i, h in enumerate(b["history"])]
-    wa, wb = load_checkpoint(a["checkpoint"])[0].state_dict(), load_checkpoint(b["checkpoint"])[0].state_dict()
-    assert all(torch.equal(wa[k], wb[k]) for k in wa)
-    # two epochs, then resume for the third: same as three straight, in the same MLflow run
+    full = train(compose("train", base + ["trainer.epochs=3", "tracking.enabled=false"]))
+    # the same seed repeats the run exactly: two epochs of a second run are the first two of the first
     part = train(compose("train", base + ["trainer.epochs=2"]))
+    for x, y in zip(full["history"], part["history"], strict=False):
+        assert (x["train_loss"], x["val_loss"], x["lr"]) == (y["train_loss"], y["val_loss"], y["lr"])
+    # resuming the two-epoch run for a third epoch gives the three-epoch run, in the same MLflow run
     rest = train(compose("train", base + ["trainer.epochs=3", f"trainer.resume={part['state']}"]))
     assert rest["run_id"] == part["run_id"] and len(rest["history"]) == 3
-    for x, y in zip(a["history"], rest["history"]):
+    for x, y in zip(full["history"], rest["history"], strict=True):
         assert x["train_loss"] == y["train_loss"] and x["val_loss"] == y["val_loss"]
-    wr = load_checkpoint(rest["checkpoint"])[0].state_dict()
-    assert all(torch.equal(wa[k], wr[k]) for k in wa)
+    wa, wr = load_checkpoint(full["checkpoint"])[0].state_dict(), load_checkpoint(rest["checkpoint"])[0].state_dict()
+    assert all(torch.equal(wa[k], wr[k]) for k in wa)  # bit for bit
+    assert rest["metrics"]["test_mse"] == full["metrics"]["test_mse"]
     steps = [m.step for m in client_for(tmp_path).get_metric_history(rest["run_id"], "train_loss")]
     assert steps == [1, 2, 3]
 

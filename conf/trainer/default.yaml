@@ -25,7 +25,7 @@ early_stopping:
   mode: min
 grad_clip: null
 device: auto              # auto | cpu | cuda | cuda:N
-num_threads: null         # torch CPU threads; null: cores / local processes
+num_threads: null         # torch CPU threads; null: torch's default (OMP_NUM_THREADS), cores / processes with DDP
 num_workers: 0
 nproc: 1                  # >1: that many local data-parallel processes (torch.distributed)
 backend: auto             # auto (gloo on CPU, nccl on GPU) | gloo | nccl

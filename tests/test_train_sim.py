@@ -1,0 +1,32 @@
+"""The default data path, for real: nothing prepared -> the simulator records laps, the editor turns
+them into hmt-frames files, a servant trains on them and lands in MLflow; a second use reuses them."""
+from __future__ import annotations
+
+from mlflow.tracking import MlflowClient
+
+from hmt_core import train_data
+from hmt_core.config import compose
+from hmt_core.train import train
+from hmt_core.train_schema import validate
+
+
+def test_simulated_laps_are_recorded_on_first_use_then_reused(tmp_path):
+    data, out = tmp_path / "data", tmp_path / "runs"
+    overrides = ["model=srn_zone1", "model.input=[6,47,84]", f"paths.data_dir={data}", f"paths.output_dir={out}",
+                 "+data.sim.frame_rate=5", "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+                 "trainer.epochs=2", "trainer.progress=false"]
+    res = train(compose("train", overrides))
+    root = train_data.sim_dataset_dir(validate(compose("train", overrides)).data, data)
+    laps = sorted((root / "laps").glob("*.h5"))
+    frames = sorted((root / "frames").glob("*.h5"))
+    assert len(laps) == 4 and len(frames) == 4  # 1 train + 1 test lap per direction
+    assert {p.split("/")[-1] for p in res["train_laps"] + res["test_laps"]} == {p.name for p in frames}
+    assert res["metrics"]["test_frames"] > 0 and res["task"] == 1
+    run = MlflowClient(tracking_uri=f"sqlite:///{out}/mlflow.db").get_run(res["run_id"])
+    assert run.data.params["data.source"] == "sim" and "test_mse" in run.data.metrics
+
+    stamps = {p: p.stat().st_mtime_ns for p in laps + frames}
+    train_data._PREPARED.clear()  # as a fresh process would: check the folder again
+    again = train_data.frames_files(validate(compose("train", overrides)))
+    assert sorted(again) == sorted(root / "frames" / p.name for p in frames)
+    assert {p: p.stat().st_mtime_ns for p in laps + frames} == stamps  # nothing recorded or edited again
