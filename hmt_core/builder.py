@@ -215,17 +215,16 @@ class GraphModel(nn.Module):
         feats = self.encode(x.reshape(b * t, *x.shape[2:]))
         return self.decode({k: v.reshape(b, t, *v.shape[1:]) for k, v in feats.items()})
 
-    def decode_windows(self, feats: dict[str, torch.Tensor], history: int | None = None) -> torch.Tensor:
+    def decode_windows(self, feats: dict[str, torch.Tensor], history: int | None = None,
+                       rows: torch.Tensor | None = None) -> torch.Tensor:
         """Whole-lap path: per-frame features {name: (N, ...)} of N consecutive frames -> one output per
-        frame, each from its own window of `history` frames (the lap's first frame repeated before it)."""
+        frame (or per frame index in `rows`), each from its own window of `history` frames, the lap's
+        first frame repeated before it."""
         t = history or self.history
-        windows = {}
-        for k, v in feats.items():
-            pad = v[:1].expand(t - 1, *v.shape[1:])
-            seq = torch.cat([pad, v], 0)  # (N + t - 1, ...)
-            idx = torch.arange(v.shape[0]).unsqueeze(1) + torch.arange(t).unsqueeze(0)  # (N, t)
-            windows[k] = seq[idx]
-        return self.decode(windows)
+        n = next(iter(feats.values())).shape[0]
+        rows = torch.arange(n) if rows is None else torch.as_tensor(rows, dtype=torch.long)
+        idx = (rows.unsqueeze(1) + torch.arange(t).unsqueeze(0) - (t - 1)).clamp(min=0)  # (R, t)
+        return self.decode({k: v[idx] for k, v in feats.items()})
 
     # --- reporting -----------------------------------------------------------------------------
     @property

@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers)
 from .config import compose, hydra_app
 from .tasks import get_tasks
+from .train_data import schedule_entry
 
 log = logging.getLogger(__name__)
 
@@ -42,21 +43,16 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str
             _say(f"({i}/{len(names)}) {name}: reusing {dst}")
             results[name] = {"model": name, "checkpoint": str(dst), "reused": True}
             continue
-        spec = cfg.models.get(name) or {}
-        model_over = {}
-        if spec.get("epochs") is not None:
-            model_over["trainer.epochs"] = max(1, round(float(spec.epochs) * float(cfg.epoch_scale)))
-        if spec.get("base_laps") is not None:
-            model_over["data.base_laps"] = int(spec.base_laps)
         overrides = [f"model={name}", f"paths.run_dir={out / 'train' / name}", f"seed={cfg.seed}",
+                     f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
                      f"tracking.enabled={cfg.tracking.enabled}", f"tracking.run_name={name}",
-                     *[f"{k}={v}" for k, v in _flat(cfg.train_overrides)],
-                     *[f"data.{k}={v}" for k, v in _flat(cfg.data)],
-                     *[f"{k}={v}" for k, v in model_over.items()]]
+                     *forwarded(cfg)]
         if parent_run_id:
             overrides.append(f"tracking.parent_run_id={parent_run_id}")
         tcfg = compose("train", overrides)
-        _say(f"({i}/{len(names)}) training {name} " + " ".join(f"{k}={v}" for k, v in model_over.items()))
+        laps, epochs = schedule_entry(tcfg, name)
+        _say(f"({i}/{len(names)}) training {name}: {epochs or tcfg.trainer.epochs} epochs on "
+             f"{laps or 'all'} base laps")
         t0 = time.time()
         r = train(tcfg)
         r["seconds"] = time.time() - t0
@@ -68,11 +64,33 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str
     return results
 
 
+def _value(v) -> str:
+    """A value in Hydra's override grammar (dicts and lists included)."""
+    if isinstance(v, dict):
+        return "{" + ",".join(f"{k}:{_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_value(x) for x in v) + "]"
+    if v is None:
+        return "null"
+    if isinstance(v, str) and not v.replace("_", "").replace("-", "").replace(".", "").replace("/", "").isalnum():
+        return "'" + v.replace("'", "\\'") + "'"
+    return str(v)
+
+
+def forwarded(cfg: DictConfig) -> list[str]:
+    """The demo's data./trainer. keys as overrides of a training config, and its schedule whole."""
+    out = [f"data.{k}={_value(v)}" for k, v in _flat(cfg.data)]
+    out += [f"trainer.{k}={_value(v)}" for k, v in _flat(cfg.get("trainer"))]
+    if cfg.get("schedule") is not None:
+        out.append(f"schedule={_value(OmegaConf.to_container(cfg.schedule, resolve=True))}")
+    return out
+
+
 def _flat(d, prefix=""):
     if d is None:
         return []
     d = OmegaConf.to_container(d, resolve=True) if not isinstance(d, dict) else d
-    out = []
+    out: list = []
     for k, v in d.items():
         key = f"{prefix}{k}"
         if isinstance(v, dict):
@@ -106,7 +124,7 @@ def run_demo(cfg: DictConfig) -> dict:
     _say(f"output folder {out}; data folder {cfg.paths.data_dir}")
     _say(f"1/3 data: {cfg.data.train_laps_per_direction} training + {cfg.data.test_laps_per_direction} held-out "
          f"laps per direction on track {cfg.data.track} (recorded on first use, reused after)")
-    tcfg = compose("train", [f"data.{k}={v}" for k, v in _flat(cfg.data)] + [f"paths.data_dir={cfg.paths.data_dir}"])
+    tcfg = compose("train", [*forwarded(cfg), f"paths.data_dir={cfg.paths.data_dir}"])
     files = frames_files(tcfg)
     _say(f"    {len(files)} laps ready ({time.time() - t0:.0f} s)")
     parent = Tracker.start(cfg.tracking, run_name="demo", tags={"hmt.kind": "demo"}) if cfg.tracking.enabled else None
@@ -116,7 +134,7 @@ def run_demo(cfg: DictConfig) -> dict:
     ecfg = compose("evaluate", [f"checkpoints={out / 'checkpoints'}", f"out_dir={out / 'report'}",
                                 f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
                                 f"tracking.enabled={cfg.tracking.enabled}",
-                                *[f"data.{k}={v}" for k, v in _flat(cfg.data)],
+                                *[f"data.{k}={_value(v)}" for k, v in _flat(cfg.data)],
                                 *[f"closed_loop.{k}={v}" for k, v in _flat(cfg.closed_loop)]])
     if parent:
         parent.end()

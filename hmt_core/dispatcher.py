@@ -134,12 +134,27 @@ class Dispatcher(Pilot):
         return np.concatenate(out) if out else np.zeros((0, len(self.tasks)), dtype=np.float32)
 
     @torch.no_grad()
-    def servant_lap(self, task_id: int, frames, chunk: int = 256) -> np.ndarray:
-        """What the servant of `task_id` would steer at every frame of a lap (each from its own window)."""
+    def servant_lap(self, task_id: int, frames, rows=None, chunk: int = 256) -> np.ndarray:
+        """What the servant of `task_id` steers at every frame of a lap (or at the frame indices `rows`),
+        each from its own window. Only the frames those windows reach are encoded."""
         s = self.servants[int(task_id)]
-        parts = [self._encode(s, frames, a, min(a + chunk, len(frames))) for a in range(0, len(frames), chunk)]
-        feats = {k: torch.cat([p[k] for p in parts]) for k in s.handoff}
-        return s.decode_windows(feats).clamp(-100.0, 100.0).cpu().numpy()
+        n = len(frames)
+        rows = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64)
+        if len(rows) == 0:
+            return np.zeros(0, dtype=np.float32)
+        need = np.zeros(n, dtype=bool)
+        for r in rows:  # each selected frame's window [r - h + 1, r] (clamped at the lap's start)
+            need[max(0, r - s.history + 1): r + 1] = True
+        need_idx = np.flatnonzero(need)
+        parts = [s.encode(torch.as_tensor(np.asarray(frames[need_idx[a:a + chunk]]), device=self.device))
+                 for a in range(0, len(need_idx), chunk)]  # (increasing indices: h5py datasets work too)
+        feats = {}
+        for k in s.handoff:
+            enc = torch.cat([p[k] for p in parts])
+            full = enc.new_zeros((n, *enc.shape[1:]))
+            full[torch.as_tensor(need_idx)] = enc
+            feats[k] = full
+        return s.decode_windows(feats, rows=torch.as_tensor(rows)).clamp(-100.0, 100.0).cpu().numpy()
 
     def _encode(self, model, frames, a, b):
         return model.encode(torch.as_tensor(np.asarray(frames[a:b]), device=self.device))
@@ -152,8 +167,8 @@ class Dispatcher(Pilot):
         task_ids = np.array([self.tasks[c].id for c in cls], dtype=np.int64)
         steering = np.zeros(n, dtype=np.float32)
         for tid in np.unique(task_ids):
-            sel = task_ids == tid
-            steering[sel] = self.servant_lap(int(tid), frames, chunk)[sel]
+            sel = np.flatnonzero(task_ids == tid)
+            steering[sel] = self.servant_lap(int(tid), frames, rows=sel, chunk=chunk)
         throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
         return {"task_id": task_ids, "probs": probs, "steering": steering, "throttle": throttle}
 

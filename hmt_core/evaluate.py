@@ -105,18 +105,18 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
             known = (zones >= 0) & (zones < len(lut)) & (lut[np.clip(zones, 0, len(lut) - 1)] >= 0)
             y_cls.append(lut[zones[known]])
             p_cls.append(pred_cls[known])
-            per_servant = {t.id: dispatcher.servant_lap(t.id, x) for t in tasks if (zones == t.id).any()
-                           or (pred_cls == tasks.index_of(t.id)).any()}
-            for t in tasks:
-                m = zones == t.id
-                if m.any():
-                    zone_true[t.id].append(gt[m])
-                    zone_pred[t.id].append(per_servant[t.id][m])
             hier = np.zeros_like(gt)
             for i, t in enumerate(tasks):
-                m = pred_cls == i
-                if m.any():
-                    hier[m] = per_servant[t.id][m]
+                own, chosen = zones == t.id, pred_cls == i
+                if not (own.any() or chosen.any()):
+                    continue
+                rows = np.flatnonzero(own | chosen)
+                out_rows = np.zeros_like(gt)
+                out_rows[rows] = dispatcher.servant_lap(t.id, x, rows=rows)
+                if own.any():
+                    zone_true[t.id].append(gt[own])
+                    zone_pred[t.id].append(out_rows[own])
+                hier[chosen] = out_rows[chosen]
             whole["gt"].append(gt)
             whole["hierarchical"].append(hier)
             series = {"hierarchical (MCN + SRNs)": hier}

@@ -37,6 +37,7 @@ from .train_schema import check_overrides, validate
 
 log = logging.getLogger("hmt_core.train")
 DEFAULT_EPOCHS = 10
+_DIR_ORDER = {"cw": 0, "ccw": 1}
 
 
 # --- small pieces ----------------------------------------------------------------------------------
@@ -378,7 +379,7 @@ class Job:
         if keep:
             out["by_direction"] = {k: (np.concatenate(v["y"]) if v["y"] else np.zeros(0),
                                        np.concatenate(v["p"]) if v["p"] else np.zeros(0))
-                                   for k, v in sorted(per_dir.items())}
+                                   for k, v in sorted(per_dir.items(), key=lambda kv: _DIR_ORDER.get(kv[0], 9))}
         return out
 
 

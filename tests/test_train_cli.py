@@ -68,7 +68,6 @@ def test_multirun_is_one_parent_with_a_child_per_job(frames_dir, tmp_path):
     assert "test_mse=" in out and "srn_zone1#0" in out
 
 
-@pytest.mark.slow
 def test_optuna_search_runs_and_is_listed(frames_dir, tmp_path):
     p = run("hmt_core.train", "hparams_search=srn_shallow", "hydra.sweeper.n_trials=3",
             "hydra.sweeper.sampler.n_startup_trials=3", *small(frames_dir, tmp_path, "trainer.epochs=1",

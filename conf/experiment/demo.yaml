@@ -1,0 +1,22 @@
+# @package _global_
+# The one-command demo's schedule (python -m hmt_core.demo): the paper's Table 1 shape, scaled to run in
+# about 15 minutes on 2 CPU cores. Base laps are totals (half clockwise, half counter-clockwise); as in
+# the paper, the SRNs of zones 1, 4 and 5 train on 8 base laps.
+schedule:
+  scale: 1.0          # multiplies every model's epochs
+  lap_scale: 1.0      # multiplies base laps (and the recorded laps of data.*_laps_per_direction below)
+  models:
+    mcn:       {base_laps: 8, epochs: 6}
+    srn_zone1: {base_laps: 8, epochs: 12}
+    srn_zone2: {base_laps: 8, epochs: 25}
+    srn_zone3: {base_laps: 8, epochs: 10}
+    srn_zone4: {base_laps: 8, epochs: 8}
+    srn_zone5: {base_laps: 8, epochs: 8}
+    pilotnet:  {base_laps: 8, epochs: 6}
+data:
+  train_laps_per_direction: 4
+  test_laps_per_direction: 2
+trainer:
+  segment_len: 48
+  early_stopping:
+    patience: 4
