@@ -34,6 +34,8 @@ class HmtSearchPathPlugin(SearchPathPlugin):
 
 Plugins.instance().register(HmtSearchPathPlugin)
 
+from . import train_schema  # noqa: E402,F401  (registers the ${hmt.project:} / ${hmt.scaled:} resolvers)
+
 
 def hydra_app(config_name: str):
     """Decorator: a Hydra main over hmt's config folder whose bad input ends in one line, exit 2."""

@@ -1,0 +1,12 @@
+# A folder of hmt-frames files (python -m hmt_core.edit output, e.g. the car's own laps):
+#   python -m hmt_core.train data=frames data.frames_dir=/path/to/frames
+source: frames
+track: five_zone
+seed: 0
+sim: {}
+frames_dir: ???
+train_laps_per_direction: 10
+test_laps_per_direction: 4
+split_seed: 0
+base_laps: null
+cache: false

@@ -1,0 +1,12 @@
+# Simulated laps of the five-zone track, recorded into ${paths.data_dir}/sim/<track>-seed<seed> on first
+# use and reused after. Laps are split by lap: train and held-out test laps per direction.
+source: sim
+track: five_zone
+seed: 0
+sim: {}                       # extra keyword arguments of hmt_core.sim.record_laps
+frames_dir: null
+train_laps_per_direction: 4
+test_laps_per_direction: 2
+split_seed: 0
+base_laps: null               # null: the schedule's / the model's / every training lap
+cache: false                  # keep the frames in memory (small sets)
