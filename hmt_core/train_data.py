@@ -36,7 +36,9 @@ def _h5_files(folder: Path) -> list[Path]:
 def sim_dataset_dir(dcfg, data_dir: str | Path) -> Path:
     """The folder of one simulated dataset (track, seed and record_laps options name it)."""
     track = Path(str(dcfg.track)).stem if str(dcfg.track).endswith((".yaml", ".yml")) else str(dcfg.track)
-    name = f"{track}-seed{int(dcfg.seed)}"
+    from .sim.recording import SIM_DATA_VERSION
+
+    name = f"{track}-seed{int(dcfg.seed)}-v{SIM_DATA_VERSION}"
     extra = dict(dcfg.get("sim") or {})
     if str(dcfg.track).endswith((".yaml", ".yml")):
         extra["track_file"] = str(Path(str(dcfg.track)).resolve())

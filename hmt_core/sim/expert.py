@@ -36,7 +36,7 @@ class ExpertParams:
     lookahead_per_speed: float = 0.30  # s
     brake_distance: float = 0.6  # m
     brake_time: float = 0.6  # s
-    noise_std: float = 3.0  # steering units
+    noise_std: float = 2.0  # steering units
     noise_tau: float = 0.5  # s
     hand_tau: float = 0.08  # s
     drift_rate: float = 1 / 9.0  # episodes per second

@@ -37,6 +37,11 @@ class _Progress:
                 self.bar.set_postfix(lap=max(self.world.lap, 0), cones=self.world.cones_moved, refresh=False)
 
 
+# Bumped whenever what the simulator records changes (v2: Slip disturbances instead of expert drift,
+# quieter hands), so cached datasets of an older simulator are not reused for training.
+SIM_DATA_VERSION = 2
+
+
 def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: int = 0, frame_rate: float | None = None,
                 randomize: bool = False, directions=("cw", "ccw"), vehicle="xmaxx", camera="zed",
                 progress: bool = True, tasks=None, report: dict | None = None) -> list[Path]:
@@ -68,7 +73,7 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
             rep["directions"][direction] = {"recorded": 0, "reused": n}
             continue
         last = max(missing)
-        run = setup.run(direction)
+        run = setup.run(direction, slip=True)
         world = run.world
 
         def wanted(lap: int, missing=missing, last=last) -> bool:

@@ -12,7 +12,7 @@ from .camera import CameraModel, StereoRenderer
 from .expert import Expert, ExpertParams
 from .track import Track
 from .vehicle import VehicleModel
-from .world import World, check_drivable
+from .world import Slip, World, check_drivable
 
 RUN_UP = 1.0  # m driven before the start line, so every lap starts at speed
 
@@ -55,13 +55,18 @@ class SimSetup:
     def direction_seed(self, direction: str) -> int:
         return self.seed * 2 + (0 if direction == "cw" else 1)
 
-    def run(self, direction: str, run_up: float = RUN_UP, expert_noise: bool = True) -> SimRun:
+    def run(self, direction: str, run_up: float = RUN_UP, expert_noise: bool = True, slip: bool = False) -> SimRun:
+        """One direction's world, renderer and expert. `slip=True` (recording) disturbs the car with
+        `Slip` episodes instead of having the expert drift on purpose, so recorded steering is always
+        the expert's correction at the pose the camera sees."""
         t = self.track.oriented(direction)
         seed = self.direction_seed(direction)
-        expert = Expert(t, self.vehicle, self.tasks, seed=seed, noise=expert_noise, drift=expert_noise,
-                        params=self.expert_params)
+        expert = Expert(t, self.vehicle, self.tasks, seed=seed, noise=expert_noise,
+                        drift=expert_noise and not slip, params=self.expert_params)
         speed = self.vehicle.target_speed(expert.throttle_at(-run_up, 0.0))
         world = World.at(t, self.vehicle, s=-run_up, speed=speed)
+        if slip:
+            world.slip = Slip(seed)
         renderer = StereoRenderer(self.camera, t, seed=seed, randomize=self.randomize)
         return SimRun(t, world, renderer, expert)
 

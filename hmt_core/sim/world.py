@@ -35,6 +35,38 @@ class ConeEvent:
     zone: int
 
 
+class Slip:
+    """A seeded disturbance of the car itself (wheel slip on the floor, a bump): now and then (Poisson,
+    `rate` per second) the wheels steer `amp` steering units off what the driver commands, ramping in
+    over `ramp` s, held `hold` s, released over `ramp` s. The driver does not command it and the receiver
+    does not see it, so the recorded steering stays the driver's correction: the car is pushed
+    off-centre and the log holds how a driver brings it back (the recovery data a network needs),
+    with labels that are a function of what the camera sees."""
+
+    def __init__(self, seed: int, rate: float = 1 / 6.0, amp: tuple[float, float] = (12.0, 25.0),
+                 ramp: float = 0.6, hold: float = 0.8, refractory: float = 2.0):
+        self.rng = np.random.default_rng([int(seed), 4242])
+        self.rate, self.amp, self.ramp, self.hold, self.refractory = rate, amp, ramp, hold, refractory
+        self.t = None  # time into the current episode (None: idle)
+        self.cool = refractory
+        self.target = 0.0
+
+    def advance(self, dt: float) -> float:
+        """Steering units added to the wheels over the next `dt` seconds."""
+        if self.t is None:
+            self.cool -= dt
+            if self.cool <= 0 and self.rng.random() < self.rate * dt:
+                self.t, self.target = 0.0, float(self.rng.uniform(*self.amp)) * (1 if self.rng.random() < 0.5 else -1)
+            return 0.0
+        self.t += dt
+        r, h = self.ramp, self.hold
+        if self.t >= 2 * r + h:
+            self.t, self.cool = None, self.refractory
+            return 0.0
+        k = min(1.0, self.t / r, max(0.0, (2 * r + h - self.t) / r))
+        return self.target * k
+
+
 @dataclass
 class World:
     track: Track
@@ -43,6 +75,7 @@ class World:
     max_substep: float = 0.02
     time: float = 0.0
     progress: float = 0.0  # unwrapped arc length driven since the start line (m)
+    slip: Slip | None = None  # a disturbance of the car (recording: see Slip); None in closed-loop runs
 
     def __post_init__(self):
         self.cones = self.track.cones.copy()
@@ -88,7 +121,8 @@ class World:
         n = max(1, math.ceil(dt / self.max_substep - 1e-9))
         h = dt / n
         for _ in range(n):
-            self.state = self.vehicle.step(self.state, steering, throttle, h)
+            wheels = steering if self.slip is None else float(np.clip(steering + self.slip.advance(h), -100, 100))
+            self.state = self.vehicle.step(self.state, wheels, throttle, h)
             self.time += h
             s_new, self.offset = self.track.project(self.state.x, self.state.y, s_hint=self.s)
             ds = (s_new - self.s + self.track.length / 2) % self.track.length - self.track.length / 2

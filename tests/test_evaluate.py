@@ -1,0 +1,92 @@
+"""`hmt_core.evaluate` on real simulated held-out laps with real (untrained) checkpoints: every number
+in the report agrees with the dispatcher's own paths, and the report, plots, video and MLflow run exist."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from hmt_core.builder import build_model
+from hmt_core.checkpoint import save_checkpoint
+from hmt_core.config import compose
+from hmt_core.dispatcher import Dispatcher, SingleServant
+from hmt_core.evaluate import evaluate, format_summary, load_models
+from hmt_core.frames import FramesFile
+from hmt_core.tasks import get_tasks
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    torch.manual_seed(0)
+    ckpts = root / "checkpoints"
+    ckpts.mkdir()
+    names = ["mcn", *[t.servant for t in get_tasks()], "pilotnet"]
+    for n in names:
+        save_checkpoint(build_model(n), ckpts / f"{n}.safetensors")
+    cfg = compose("evaluate", [f"checkpoints={ckpts}", f"out_dir={root / 'report'}", f"paths.data_dir={root / 'data'}",
+                               f"paths.output_dir={root / 'runs'}", "+data.sim.frame_rate=5",
+                               "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+                               "closed_loop.laps=1"])
+    return root, cfg, evaluate(cfg)
+
+
+def test_report_numbers_match_the_dispatcher(evaluated):
+    root, cfg, res = evaluated
+    models = load_models(cfg.checkpoints, ["mcn", *[t.servant for t in get_tasks()], "pilotnet"])
+    d = Dispatcher.from_registry(models)
+    pn = SingleServant(models["pilotnet"])
+    tasks = get_tasks()
+    assert set(res["directions"]) == {"cw", "ccw"}
+    for direction, r in res["directions"].items():
+        (lap,) = [p for p in (root / "data").rglob("*.frames.h5") if p.name in r["laps"]]
+        f = FramesFile(lap)
+        x, gt, zones = f.x[:], f.steering[:], f.zone[:]
+        lap_out = d.run_lap(x)
+        assert r["hierarchical_mse"] == pytest.approx(float(np.mean((lap_out["steering"] - gt) ** 2)), rel=1e-4)
+        assert r["pilotnet_mse"] == pytest.approx(float(np.mean((pn.run_lap(x)["steering"] - gt) ** 2)), rel=1e-4)
+        cm = np.array(r["confusion"])
+        assert cm.sum() == len(gt) and np.trace(cm) / cm.sum() == pytest.approx(r["mcn_accuracy"])
+        pred = np.array([tasks.index_of(t) for t in lap_out["task_id"]])
+        assert np.trace(cm) == int((pred == tasks.label_map()[zones]).sum())
+        for t in tasks:  # each SRN on the frames of its own zone
+            own = np.flatnonzero(zones == t.id)
+            mine = d.servant_lap(t.id, x, rows=own)
+            assert r["srn_mse"][t.servant] == pytest.approx(float(np.mean((mine - gt[own]) ** 2)), rel=1e-4)
+            assert r["srn_frames"][t.servant] == len(own)
+
+
+def test_report_files_closed_loop_and_mlflow(evaluated):
+    root, cfg, res = evaluated
+    out = root / "report"
+    for name in ("report.md", "metrics.json", "confusion_matrix.png", "confusion_matrix.json", "srn_predictions_cw.png",
+                 "srn_predictions_ccw.png", "whole_lap_cw.png", "whole_lap_ccw.png"):
+        assert (out / name).stat().st_size > 0, name
+    report = (out / "report.md").read_text()
+    assert "MCN confusion matrices" in report and "Closed loop on the simulator" in report
+    cl = res["closed_loop"]
+    assert set(cl) == {"hierarchical", "pilotnet"}
+    for r in cl.values():  # untrained networks: they leave the track, and the criterion says so
+        assert set(r["directions"]) == {"cw", "ccw"} and r["passed"] is False
+    assert any(p.suffix == ".mp4" and p.stat().st_size > 0 for p in (out / "closed_loop_hierarchical").iterdir())
+    assert json.loads((out / "metrics.json").read_text())["directions"]["cw"]["frames"] > 0
+    client = MlflowClient(tracking_uri=f"sqlite:///{root / 'runs'}/mlflow.db")
+    run = client.get_run(res["run_id"])
+    assert "mcn_accuracy_cw" in run.data.metrics and "closed_loop_hierarchical_passed" in run.data.metrics
+    arts = {a.path for a in client.list_artifacts(res["run_id"])}
+    assert {"report.md", "confusion_matrix.png"} <= arts
+    assert "closed loop hierarchical" in format_summary(res)
+
+
+def test_missing_checkpoint_is_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "hmt_core.evaluate", f"checkpoints={tmp_path}", "tracking.enabled=false"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "mcn.safetensors" in lines[0] and str(tmp_path) in lines[0]
