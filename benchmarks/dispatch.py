@@ -45,7 +45,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-    from benchmarks.sim import machine
+    from benchmarks.common import machine
     from hmt_core.builder import build_model
     from hmt_core.dispatcher import Dispatcher
     from hmt_core.tasks import get_tasks

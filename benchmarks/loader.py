@@ -21,8 +21,6 @@ Data: the hmt-frames files of ``--frames-dir``, else synthetic laps written to a
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import tempfile
 import time
@@ -35,23 +33,12 @@ from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.common import machine
 from hmt_core.datasets import ClassifierDataset, SegmentDataset
 from hmt_core.frames import write_frames
 from hmt_core.tasks import DrivingTask, TaskRegistry
 
 ZONE_RUNS = [(1, 120), (2, 60), (3, 80), (4, 100), (5, 60), (1, 80), (3, 40), (4, 60)]  # 600 frames
-
-
-def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} CPUs, torch {torch.__version__} ({torch.get_num_threads()} threads)"
 
 
 # --- data ------------------------------------------------------------------------------------------

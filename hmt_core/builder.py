@@ -14,7 +14,8 @@ A model config (``conf/model/<name>.yaml``, from hmt or any plugin) looks like::
       - {op: rnn, hidden: 64, frames: 20}               # Elman RNN over the 20 past frames
       - {op: linear, out: 1}                            # the last layer has no activation by default
 
-Each layer takes the previous layer's output unless it names its input(s) with ``from:`` (a layer
+The output layer (a linear one) is initialized to zero, so an untrained servant steers straight
+ahead and an untrained classifier is uniform. Each layer takes the previous layer's output unless it names its input(s) with ``from:`` (a layer
 ``name`` or a list of names; ``input`` is the model's input). Layers get the default name
 ``<op><index>`` unless they set ``name:``. The model's output is the last layer.
 
@@ -174,6 +175,11 @@ class GraphModel(nn.Module):
                 f"per sample, this one outputs {out.info}"
             )
         self.output = out.name
+        head = [m for m in self.mods[out.name].modules() if isinstance(m, nn.Linear)]
+        if head:  # the output starts at zero (straight ahead / uniform task probabilities): no
+            nn.init.zeros_(head[-1].weight)  # exploding first epoch from x output_scale outputs
+            if head[-1].bias is not None:
+                nn.init.zeros_(head[-1].bias)
         rnns = [lay for lay in self.layers if lay.op_name == "rnn"]
         self.history = max([lay.op.frames for lay in rnns], default=1)
         # frame stage = layers whose output is per frame; the encoder hands over those read by a

@@ -56,7 +56,7 @@ class PwmCalibration:
         return json.dumps({"left_us": self.left_us, "center_us": self.center_us, "right_us": self.right_us})
 
     @classmethod
-    def from_json(cls, text: str) -> "PwmCalibration":
+    def from_json(cls, text: str) -> PwmCalibration:
         try:
             d = json.loads(text)
             return cls(float(d["left_us"]), float(d["center_us"]), float(d["right_us"]))
@@ -64,7 +64,7 @@ class PwmCalibration:
             raise ConfigError(f"pwm calibration: cannot parse {text!r} ({e})") from None
 
     @classmethod
-    def from_mapping(cls, d) -> "PwmCalibration":
+    def from_mapping(cls, d) -> PwmCalibration:
         return cls(float(d["left_us"]), float(d["center_us"]), float(d["right_us"]))
 
     def as_dict(self) -> dict:

@@ -21,15 +21,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, open_dict
 
+from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
 from .checkpoint import load_checkpoint
 from .config import hydra_app
 from .dispatcher import Dispatcher, SingleServant
 from .errors import ConfigError
 from .frames import FramesFile
 from .tasks import get_tasks
-from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
 from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions
 
 log = logging.getLogger(__name__)
@@ -136,13 +136,13 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
             if zone_true[t.id]:
                 yt, yp = np.concatenate(zone_true[t.id]), np.concatenate(zone_pred[t.id])
                 dres["srn_mse"][t.servant] = float(np.mean((yt - yp) ** 2))
-                dres["srn_frames"][t.servant] = int(len(yt))
+                dres["srn_frames"][t.servant] = len(yt)
                 srn_series[d][f"zone {t.id} {t.name} ({t.servant})"] = (yt[:400], yp[:400])
         gt_all = np.concatenate(whole["gt"])
         dres["hierarchical_mse"] = float(np.mean((np.concatenate(whole["hierarchical"]) - gt_all) ** 2))
         if whole["pilotnet"]:
             dres["pilotnet_mse"] = float(np.mean((np.concatenate(whole["pilotnet"]) - gt_all) ** 2))
-        dres["frames"] = int(len(gt_all))
+        dres["frames"] = len(gt_all)
         res["directions"][d] = dres
         if srn_series[d]:
             plot_predictions(srn_series[d], out / f"srn_predictions_{d}.png",

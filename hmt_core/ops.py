@@ -45,7 +45,7 @@ class Op:
     def __init__(self, spec: dict, ctx: dict):
         self.ctx = ctx
         self.spec = {}
-        for k, v in spec.items():
+        for k in spec:
             if k not in self.keys:
                 raise OpError(f"unknown key {k!r} (allowed: {', '.join(sorted(self.keys)) or 'none'})")
         for k, (typ, default) in self.keys.items():

@@ -58,7 +58,7 @@ def test_classifier_dataset(two_laps):
     x, label = ds[0]
     assert x.shape == (1, 6, 94, 168) and x.dtype == torch.uint8 and label.dtype == torch.int64
     seen = [(ids(ds[k][0])[0], int(ds[k][1])) for k in range(len(ds))]
-    for (lap, i), label in seen:
+    for (_lap, i), label in seen:
         assert label == TASKS.index_of(ZONES[i])  # zone 1 -> class 0, zone 2 -> class 1
     assert {lap for (lap, _), _ in seen} == {1, 2}
     assert ds.frames_per_zone() == {1: 30, 2: 22}

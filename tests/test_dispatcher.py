@@ -8,6 +8,8 @@ from hmt_core.dispatcher import Dispatcher, SingleServant
 from hmt_core.errors import ConfigError
 from hmt_core.tasks import get_tasks
 
+from conftest import randomize_head
+
 SHAPE = [6, 47, 84]  # half-size frames keep the test quick; the models are the zoo's own YAML
 
 
@@ -15,7 +17,7 @@ SHAPE = [6, 47, 84]  # half-size frames keep the test quick; the models are the 
 def models():
     torch.manual_seed(0)
     names = ["mcn"] + [t.servant for t in get_tasks()]
-    return {n: build_model(n, input_shape=SHAPE) for n in names}
+    return {n: randomize_head(build_model(n, input_shape=SHAPE), seed=i) for i, n in enumerate(names)}
 
 
 class Schedule:
@@ -75,7 +77,6 @@ def test_argmax_default_and_throttle_of_task(models):
 def test_steering_is_clamped(models):
     s = build_model("srn_zone1", input_shape=SHAPE)
     with torch.no_grad():
-        s.layers[-1].op  # the output layer
         s.mods[s.output].bias.fill_(1000.0)
     d = Dispatcher.from_registry({**models, "srn_zone1": s}, decide=lambda p: 0)
     assert d.step(np.zeros(SHAPE, dtype=np.uint8)).steering == 100.0
@@ -91,7 +92,7 @@ def test_composition_errors(models):
 
 
 def test_single_servant_pilotnet(models):
-    p = SingleServant(build_model("pilotnet"), throttle=0.5)
+    p = SingleServant(randomize_head(build_model("pilotnet")), throttle=0.5)
     frames = np.random.default_rng(1).integers(0, 256, (5, 6, 94, 168), dtype=np.uint8)
     live = [p.step(f).steering for f in frames]
     np.testing.assert_allclose(live, p.run_lap(frames)["steering"], atol=1e-3)

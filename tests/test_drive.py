@@ -228,7 +228,7 @@ def test_zed_camera_splits_side_by_side_frames(tmp_path):
     path = tmp_path / "zed.avi"
     w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 15, (1344, 376))
     assert w.isOpened()
-    for i in range(3):
+    for _ in range(3):
         f = np.zeros((376, 1344, 3), np.uint8)
         f[:, :672] = (0, 0, 200)  # BGR red on the left eye
         f[:, 672:] = (200, 0, 0)  # BGR blue on the right eye

@@ -17,6 +17,8 @@ from hmt_core.evaluate import evaluate, format_summary, load_models
 from hmt_core.frames import FramesFile
 from hmt_core.tasks import get_tasks
 
+from conftest import randomize_head
+
 
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
@@ -25,8 +27,8 @@ def evaluated(tmp_path_factory):
     ckpts = root / "checkpoints"
     ckpts.mkdir()
     names = ["mcn", *[t.servant for t in get_tasks()], "pilotnet"]
-    for n in names:
-        save_checkpoint(build_model(n), ckpts / f"{n}.safetensors")
+    for i, n in enumerate(names):
+        save_checkpoint(randomize_head(build_model(n), std=0.2, seed=i), ckpts / f"{n}.safetensors")
     cfg = compose("evaluate", [f"checkpoints={ckpts}", f"out_dir={root / 'report'}", f"paths.data_dir={root / 'data'}",
                                f"paths.output_dir={root / 'runs'}", "+data.sim.frame_rate=5",
                                "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
@@ -41,7 +43,7 @@ def test_report_numbers_match_the_dispatcher(evaluated):
     pn = SingleServant(models["pilotnet"])
     tasks = get_tasks()
     assert set(res["directions"]) == {"cw", "ccw"}
-    for direction, r in res["directions"].items():
+    for r in res["directions"].values():
         (lap,) = [p for p in (root / "data").rglob("*.frames.h5") if p.name in r["laps"]]
         f = FramesFile(lap)
         x, gt, zones = f.x[:], f.steering[:], f.zone[:]

@@ -10,6 +10,8 @@ from hmt_core.plugins import get_manager
 from hmt_core.summary import summary_table
 from hmt_core.tasks import get_tasks
 
+from conftest import randomize_head
+
 
 def all_model_names():
     dirs = [CONF_DIR, *get_manager().config_dirs()]
@@ -26,7 +28,7 @@ def test_zoo_is_registered():
 @pytest.mark.parametrize("name", MODELS)
 def test_forward_backward(name):
     torch.manual_seed(0)
-    m = build_model(name)
+    m = randomize_head(build_model(name))
     x = torch.randint(0, 256, (2, m.history, *m.input_shape), dtype=torch.uint8)
     y = m(x)
     if m.role == "classifier":
@@ -39,7 +41,7 @@ def test_forward_backward(name):
     y.float().pow(2).sum().backward()
     grads = [p.grad for p in m.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
-    assert any(g.abs().sum() > 0 for g in grads)
+    assert all(g.abs().sum() > 0 for g in grads if g.dim() > 1)  # every weight matrix learns
 
 
 @pytest.mark.parametrize("name", MODELS)
@@ -53,7 +55,7 @@ def test_summary_counts_match_module(name):
 
 @pytest.mark.parametrize("name", MODELS)
 def test_encode_decode_equals_forward(name):
-    m = build_model(name).eval()
+    m = randomize_head(build_model(name)).eval()
     x = torch.randint(0, 256, (3, m.history, *m.input_shape), dtype=torch.uint8)
     with torch.no_grad():
         feats = m.encode(x.flatten(0, 1))
@@ -83,6 +85,11 @@ def test_paper_architecture_facts():
     # one fully connected layer per SRN (the output), Zone 5's FC-100 before its output node
     for n in ("srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4"):
         assert [lay.op_name for lay in build_model(n).layers].count("linear") == 1
+
+
+def test_output_layer_starts_at_zero():
+    m = build_model("srn_zone5")
+    assert float(m(torch.randint(0, 256, (2, 40, 6, 94, 168), dtype=torch.uint8)).abs().max()) == 0.0
 
 
 def test_input_shape_override_and_file_lookup():

@@ -80,7 +80,8 @@ def build_car(cfg: DictConfig):
     link = ArduinoSerial(str(d.arduino.port), commands, baudrate=int(d.arduino.baudrate))
     pilot = None
     if cfg.mode == "autonomous":
-        pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle))
+        pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
+                           eager=bool(cfg.get("eager", True)))
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir)) / f"car_{_stamp()}.h5"

@@ -23,9 +23,10 @@ def load_models(folder: str | Path) -> dict:
 
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
-               seed: int = 0):
+               seed: int = 0, eager: bool = False):
     """``expert`` (needs the simulator's track and vehicle), a folder of checkpoints (the hierarchical
-    model if it holds the classifier, else its single servant), or one servant checkpoint file."""
+    model if it holds the classifier, else its single servant), or one servant checkpoint file.
+    `eager`: the dispatcher encodes each frame for every servant (constant latency, see Dispatcher)."""
     from ..dispatcher import Dispatcher, SingleServant
 
     if str(spec) == "expert":
@@ -38,7 +39,7 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
     if p.is_dir():
         models = load_models(p)
         if classifier in models:
-            return Dispatcher.from_registry(models, classifier=classifier)
+            return Dispatcher.from_registry(models, classifier=classifier, eager=eager)
         servants = [m for m in models.values() if m.role == "servant"]
         if len(servants) == 1:
             return SingleServant(servants[0], throttle=throttle)

@@ -1,0 +1,28 @@
+# python -m hmt_core.efficiency [base_laps=[2,4,8]] [experiment=demo|paper]
+# Hierarchical model vs PilotNet as the base laps shrink (the paper's data-efficiency claim).
+defaults:
+  - paths: default
+  - tracking: mlflow
+  - _self_
+  - experiment: demo
+
+out_dir: ${paths.output_dir}/efficiency
+seed: 0
+plugins: null
+classifier: mcn
+baseline: pilotnet
+base_laps: [2, 4, 8]       # totals, half per direction; at most 2 x data.train_laps_per_direction
+data:
+  source: sim
+  track: five_zone
+  seed: 0
+trainer:
+  progress: true
+closed_loop:
+  enabled: true
+  laps: 1                  # per direction
+  seed: 1
+hydra:
+  output_subdir: null
+  run:
+    dir: ${out_dir}

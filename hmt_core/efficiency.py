@@ -1,0 +1,128 @@
+"""`python -m hmt_core.efficiency`: the paper's main claim, data efficiency, as a plot.
+
+The hierarchical model (MCN + SRNs) against PilotNet as the number of base laps shrinks: for each
+`base_laps` value (total, half each direction) the five SRNs and PilotNet are trained on that many laps
+(the MCN is trained once, on every training lap, as in the paper), then both are scored on the same
+held-out laps: whole-lap steering MSE and, optionally, closed-loop driving on the simulator. Writes
+``efficiency.png`` and ``efficiency.json`` into the output folder and logs them to MLflow.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+
+from .config import compose, hydra_app
+from .demo import _say, forwarded
+from .tasks import get_tasks
+
+
+def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path:
+    from .train import train
+
+    over = [f"model={name}", f"paths.run_dir={out}", f"seed={cfg.seed}", f"paths.data_dir={cfg.paths.data_dir}",
+            f"paths.output_dir={cfg.paths.output_dir}", f"tracking.enabled={cfg.tracking.enabled}",
+            f"tracking.run_name={name}@{base_laps or 'all'}", *forwarded(cfg)]
+    if base_laps is not None:
+        over.append(f"data.base_laps={base_laps}")
+    return Path(train(compose("train", over))["checkpoint"])
+
+
+def run(cfg: DictConfig) -> dict:
+    from .checkpoint import load_checkpoint
+    from .dispatcher import Dispatcher, SingleServant
+    from .evaluate import offline_metrics, test_laps
+
+    out = Path(str(cfg.out_dir))
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = get_tasks()
+    _say(f"MCN on every training lap -> {out}")
+    mcn, _ = load_checkpoint(_train(cfg, cfg.classifier, out / "mcn", None))
+    ecfg = compose("evaluate", [f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
+                                *[o for o in forwarded(cfg) if o.startswith("data.")]])
+    laps = test_laps(ecfg, cfg.classifier)
+    rows = []
+    for n in cfg.base_laps:
+        _say(f"{n} base laps: training the SRNs and PilotNet")
+        d = out / f"laps{n}"
+        models = {cfg.classifier: mcn}
+        for name in [*[t.servant for t in tasks], cfg.baseline]:
+            models[name], _ = load_checkpoint(_train(cfg, name, d / name, int(n)))
+        disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
+        base = SingleServant(models[cfg.baseline], throttle=0.5)
+        (d / "report").mkdir(parents=True, exist_ok=True)
+        res = offline_metrics(disp, base, laps, d / "report")
+        row = {"base_laps": int(n),
+               "hierarchical_mse": float(np.mean([r["hierarchical_mse"] for r in res["directions"].values()])),
+               "pilotnet_mse": float(np.mean([r["pilotnet_mse"] for r in res["directions"].values()]))}
+        if cfg.closed_loop.enabled:
+            from .closed_loop import run_closed_loop
+
+            for name, pilot in (("hierarchical", disp), ("pilotnet", base)):
+                r = run_closed_loop(pilot, track=str(cfg.data.track), laps=int(cfg.closed_loop.laps),
+                                    out_dir=d / f"closed_loop_{name}", seed=int(cfg.closed_loop.seed), video=False)
+                row[f"{name}_cones"] = int(sum(x["cones_moved"] for x in r["directions"].values()))
+                row[f"{name}_laps"] = int(sum(x["laps_completed"] for x in r["directions"].values()))
+                row[f"{name}_passed"] = bool(r["passed"])
+        _say(f"    {row}")
+        rows.append(row)
+    (out / "efficiency.json").write_text(json.dumps(rows, indent=1))
+    plot(rows, out / "efficiency.png")
+    table = ["| base laps | hierarchical whole-lap MSE | PilotNet whole-lap MSE | closed loop (hier. / PilotNet) |",
+             "|---:|---:|---:|---|"]
+    for r in rows:
+        cl = (f"{r['hierarchical_laps']} laps {r['hierarchical_cones']} cones / {r['pilotnet_laps']} laps "
+              f"{r['pilotnet_cones']} cones") if "hierarchical_laps" in r else "-"
+        table.append(f"| {r['base_laps']} | {r['hierarchical_mse']:.1f} | {r['pilotnet_mse']:.1f} | {cl} |")
+    (out / "efficiency.md").write_text("\n".join(table) + "\n\n![efficiency](efficiency.png)\n")
+    if cfg.tracking.enabled:
+        from .tracking import Tracker
+
+        tr = Tracker.start(cfg.tracking, run_name="data-efficiency", tags={"hmt.kind": "efficiency"})
+        for r in rows:
+            tr.log_metrics({"hierarchical_mse": r["hierarchical_mse"], "pilotnet_mse": r["pilotnet_mse"]},
+                           step=r["base_laps"])
+        for p in ("efficiency.png", "efficiency.json", "efficiency.md"):
+            tr.log_artifact(out / p)
+        tr.end()
+    print("\n".join(table))
+    return {"rows": rows, "plot": str(out / "efficiency.png")}
+
+
+def plot(rows: list[dict], path: Path) -> Path:
+    from .train_plots import _plt
+
+    plt = _plt()
+    n = [r["base_laps"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(n, [r["hierarchical_mse"] for r in rows], "o-", color="tab:red", label="hierarchical (MCN + SRNs)")
+    ax.plot(n, [r["pilotnet_mse"] for r in rows], "s-", color="tab:blue", label="PilotNet")
+    for r in rows:
+        if "hierarchical_cones" in r:
+            ax.annotate(f"{r['hierarchical_cones']}c", (r["base_laps"], r["hierarchical_mse"]), fontsize=7,
+                        textcoords="offset points", xytext=(4, 4), color="tab:red")
+            ax.annotate(f"{r['pilotnet_cones']}c", (r["base_laps"], r["pilotnet_mse"]), fontsize=7,
+                        textcoords="offset points", xytext=(4, -10), color="tab:blue")
+    ax.set_xscale("log", base=2)
+    ax.set_xticks(n, [str(v) for v in n])
+    ax.set_xlabel("base laps (half clockwise, half counter-clockwise)")
+    ax.set_ylabel("whole-lap steering MSE, held-out laps")
+    ax.set_title(f"Data efficiency ({time.strftime('%Y-%m-%d')}); 'Nc' = cones moved closed loop", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+@hydra_app("efficiency")
+def main(cfg: DictConfig) -> None:
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

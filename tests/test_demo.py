@@ -1,0 +1,45 @@
+"""The demo's configuration reaches every model's training config, and (slow) the demo runs end to end."""
+from __future__ import annotations
+
+import pytest
+
+from hmt_core.config import compose
+from hmt_core.demo import forwarded, run_demo
+from hmt_core.train_data import schedule_entry
+from hmt_core.train_schema import validate
+
+
+@pytest.mark.parametrize("experiment,expect", [
+    ("demo", {"mcn": (8, 6), "srn_zone1": (8, 12), "srn_zone4": (8, 8), "pilotnet": (8, 6)}),
+    ("paper", {"mcn": (20, 100), "srn_zone1": (8, 200), "srn_zone2": (20, 200), "srn_zone4": (8, 300)}),
+])
+def test_experiment_schedule_reaches_each_models_training(experiment, expect):
+    demo = compose("demo", [f"experiment={experiment}", "trainer.segment_len=24"])
+    laps = 4 if experiment == "demo" else 10
+    for model, (base, epochs) in expect.items():
+        t = validate(compose("train", [f"model={model}", *forwarded(demo)]))
+        assert schedule_entry(t, model) == (base, epochs)
+        assert t.data.train_laps_per_direction == laps and t.trainer.segment_len == 24
+
+
+def test_schedule_scale_from_the_demo_command_line():
+    demo = compose("demo", ["schedule.scale=0.5", "data.test_laps_per_direction=1"])
+    t = validate(compose("train", ["model=srn_zone1", *forwarded(demo)]))
+    assert schedule_entry(t, "srn_zone1") == (8, 6) and t.data.test_laps_per_direction == 1
+
+
+@pytest.mark.slow
+def test_demo_end_to_end_small(tmp_path):
+    cfg = compose("demo", [f"paths.data_dir={tmp_path / 'data'}", f"paths.output_dir={tmp_path / 'runs'}",
+                           f"out_dir={tmp_path / 'runs' / 'demo'}", "+data.sim.frame_rate=5",
+                           "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+                           "schedule.scale=0.1", "schedule.models.srn_zone1.base_laps=2",
+                           "schedule.models.srn_zone4.base_laps=2", "schedule.models.srn_zone5.base_laps=2",
+                           "schedule.models.mcn.base_laps=2", "schedule.models.srn_zone2.base_laps=2",
+                           "schedule.models.srn_zone3.base_laps=2", "schedule.models.pilotnet.base_laps=2",
+                           "closed_loop.laps=1", "trainer.progress=false"])
+    res = run_demo(cfg)
+    assert set(res["train"]) == {"mcn", "srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4", "srn_zone5", "pilotnet"}
+    assert (tmp_path / "runs" / "demo" / "report" / "report.md").is_file()
+    assert (tmp_path / "runs" / "demo" / "summary.md").read_text().count("| srn_zone") == 5
+    assert set(res["evaluation"]["directions"]) == {"cw", "ccw"}
