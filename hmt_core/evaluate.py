@@ -175,6 +175,7 @@ def write_report(out: Path, res: dict, tasks) -> Path:
         srn = " | ".join(f"{r['srn_mse'][t.servant]:.2f}" if t.servant in r["srn_mse"] else "-" for t in tasks)
         lines.append(f"| {d} | {100 * r['mcn_accuracy']:.1f}% | {srn} | {r['hierarchical_mse']:.2f} | "
                      f"{r.get('pilotnet_mse', float('nan')):.2f} |")
+    lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
     lines += ["", "## MCN confusion matrices", "", "![confusion](confusion_matrix.png)", ""]
     lines += ["## SRN sample predictions", ""]
     lines += [f"![srn {d}](srn_predictions_{d}.png)" for d in res["directions"]]
@@ -244,6 +245,31 @@ def evaluate(cfg: DictConfig) -> dict:
     return res
 
 
+def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
+    """The project's quality bar (issue 6), each (criterion, met, figures): MCN accuracy >= 95% in each
+    direction; every SRN at MSE <= 12 on its zone; the hierarchical whole-lap MSE no worse than
+    PilotNet's; the hierarchical model drives 3 clean laps each way closed loop."""
+    dirs = res["directions"]
+    rows = [("MCN accuracy >= 95% in each direction", all(r["mcn_accuracy"] >= 0.95 for r in dirs.values()),
+             ", ".join(f"{d} {100 * r['mcn_accuracy']:.1f}%" for d, r in dirs.items()))]
+    worst = {}
+    for r in dirs.values():
+        for k, v in r["srn_mse"].items():
+            worst[k] = max(worst.get(k, 0.0), v)
+    rows.append(("every SRN at MSE <= 12 on its zone (worst direction)", all(v <= 12 for v in worst.values()),
+                 ", ".join(f"{k.replace('srn_', '')} {v:.1f}" for k, v in worst.items())))
+    if all("pilotnet_mse" in r for r in dirs.values()):
+        rows.append(("hierarchical whole-lap MSE <= PilotNet's", all(r["hierarchical_mse"] <= r["pilotnet_mse"]
+                                                                    for r in dirs.values()),
+                     ", ".join(f"{d} {r['hierarchical_mse']:.1f} vs {r['pilotnet_mse']:.1f}" for d, r in dirs.items())))
+    cl = (res.get("closed_loop") or {}).get("hierarchical")
+    if cl:
+        rows.append(("hierarchical: 3 laps each way without moving a cone", bool(cl["passed"]),
+                     ", ".join(f"{d} {x['laps_completed']} laps {x['cones_moved']} cones"
+                               for d, x in cl["directions"].items())))
+    return rows
+
+
 def format_summary(res: dict) -> str:
     rows = []
     for d, r in res["directions"].items():
@@ -253,6 +279,8 @@ def format_summary(res: dict) -> str:
     for name, r in (res.get("closed_loop") or {}).items():
         per = "; ".join(f"{d} {dr['laps_completed']} laps, {dr['cones_moved']} cones" for d, dr in r["directions"].items())
         rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")
+    rows.append("quality bar:")
+    rows += [f"  [{'x' if ok else ' '}] {name}: {figs}" for name, ok, figs in quality_bar(res)]
     rows.append(f"report: {res['report']}")
     return "\n".join(rows)
 

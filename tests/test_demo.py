@@ -10,11 +10,11 @@ from hmt_core.train_schema import validate
 
 
 @pytest.mark.parametrize("experiment,expect", [
-    ("demo", {"mcn": (8, 6), "srn_zone1": (8, 12), "srn_zone4": (8, 8), "pilotnet": (8, 6)}),
+    ("demo", {"mcn": (8, 10), "srn_zone1": (8, 12), "srn_zone4": (8, 8), "pilotnet": (8, 6)}),
     ("paper", {"mcn": (20, 100), "srn_zone1": (8, 200), "srn_zone2": (20, 200), "srn_zone4": (8, 300)}),
 ])
 def test_experiment_schedule_reaches_each_models_training(experiment, expect):
-    demo = compose("demo", [f"experiment={experiment}", "trainer.segment_len=24"])
+    demo = compose("demo", [f"experiment={experiment}", "++trainer.segment_len=24"])
     laps = 4 if experiment == "demo" else 10
     for model, (base, epochs) in expect.items():
         t = validate(compose("train", [f"model={model}", *forwarded(demo)]))

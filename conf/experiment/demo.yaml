@@ -6,7 +6,7 @@ schedule:
   scale: 1.0          # multiplies every model's epochs
   lap_scale: 1.0      # multiplies base laps (and the recorded laps of data.*_laps_per_direction below)
   models:
-    mcn:       {base_laps: 8, epochs: 6}
+    mcn:       {base_laps: 8, epochs: 10}
     srn_zone1: {base_laps: 8, epochs: 12}
     srn_zone2: {base_laps: 8, epochs: 25}
     srn_zone3: {base_laps: 8, epochs: 10}
