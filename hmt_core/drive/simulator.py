@@ -33,7 +33,7 @@ class SimCamera:
         tel = w.telemetry()
         record["telemetry"] = tel
         record["time"] = tel["time"]
-        record["zone"] = tel["zone"] if tel["lap"] >= 0 else -1
+        record["zone"] = tel["zone_ahead"] if tel["lap"] >= 0 else -1  # the label: the task the camera sees
         record["lap"] = tel["lap"]
         record["cam/frame_rate"] = self.frame_rate
         record["cam/dt"] = 1.0 / self.frame_rate

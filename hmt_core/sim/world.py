@@ -35,6 +35,9 @@ class ConeEvent:
     zone: int
 
 
+LABEL_LOOKAHEAD = 0.5  # m: a recorded frame's zone is the zone this far ahead of the car
+
+
 class Slip:
     """A seeded disturbance of the car itself (wheel slip on the floor, a bump): now and then (Poisson,
     `rate` per second) the wheels steer `amp` steering units off what the driver commands, ramping in
@@ -116,6 +119,12 @@ class World:
     def zone(self) -> int:
         return self.track.zone_at(self.s)
 
+    @property
+    def zone_ahead(self) -> int:
+        """The zone at `LABEL_LOOKAHEAD` metres ahead of the car: the driving task the camera is looking
+        at and the driver is reacting to (the ground-truth label the simulator records)."""
+        return self.track.zone_at(self.s + LABEL_LOOKAHEAD)
+
     # --- simulation ----------------------------------------------------------------------------
     def step(self, steering: float, throttle: float, dt: float) -> None:
         n = max(1, math.ceil(dt / self.max_substep - 1e-9))
@@ -171,7 +180,8 @@ class World:
     def telemetry(self) -> dict:
         st = self.state
         return {"x": st.x, "y": st.y, "heading": st.heading, "speed": st.speed, "wheel_angle": st.wheel_angle,
-                "s": self.s, "offset": self.offset, "zone": self.zone, "lap": self.lap, "progress": self.progress,
+                "s": self.s, "offset": self.offset, "zone": self.zone, "zone_ahead": self.zone_ahead,
+                "lap": self.lap, "progress": self.progress,
                 "lap_fraction": self.lap_fraction, "time": self.time, "cones_moved": self.cones_moved,
                 "off_track": self.off_track, "off_track_events": self.off_track_events,
                 "direction": self.track.direction}
