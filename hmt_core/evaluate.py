@@ -82,6 +82,11 @@ def plot_lap(gt: np.ndarray, series: dict[str, np.ndarray], zones: np.ndarray, t
     return path
 
 
+def _direction(path: Path) -> str:
+    with FramesFile(path) as f:
+        return f.direction
+
+
 def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps: list[Path], out: Path) -> dict:
     """Steps 1-3 of the module docstring for every held-out lap, grouped by direction."""
     tasks = dispatcher.tasks
@@ -89,7 +94,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
     res: dict[str, Any] = {"directions": {}}
     cms, srn_series = {}, {d: {} for d in DIRECTIONS}
     for d in DIRECTIONS:
-        lap_files = [p for p in laps if FramesFile(p).attrs.get("direction") == d]
+        lap_files = [p for p in laps if _direction(p) == d]
         if not lap_files:
             continue
         y_cls, p_cls = [], []
@@ -98,8 +103,9 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         whole = {"gt": [], "hierarchical": [], "pilotnet": []}
         first_lap_plot = None
         for lap in lap_files:
-            f = FramesFile(lap)
-            x, gt, zones = f.x[:], np.asarray(f.steering[:], dtype=np.float32), np.asarray(f.zone[:], dtype=np.int64)
+            with FramesFile(lap) as f:
+                x, gt = f.x[:], np.asarray(f.steering[:], dtype=np.float32)
+                zones = np.asarray(f.zone[:], dtype=np.int64)
             probs = dispatcher.classify_lap(x)
             pred_cls = np.array([dispatcher.decide(p) for p in probs])
             known = (zones >= 0) & (zones < len(lut)) & (lut[np.clip(zones, 0, len(lut) - 1)] >= 0)
