@@ -79,8 +79,8 @@ def _value(v) -> str:
 
 def forwarded(cfg: DictConfig) -> list[str]:
     """The demo's data./trainer. keys as overrides of a training config, and its schedule whole."""
-    out = [f"data.{k}={_value(v)}" for k, v in _flat(cfg.data)]
-    out += [f"trainer.{k}={_value(v)}" for k, v in _flat(cfg.get("trainer"))]
+    out = [f"++data.{k}={_value(v)}" for k, v in _flat(cfg.data)]  # ++: set, whether or not the key exists
+    out += [f"++trainer.{k}={_value(v)}" for k, v in _flat(cfg.get("trainer"))]
     if cfg.get("schedule") is not None:
         out.append(f"schedule={_value(OmegaConf.to_container(cfg.schedule, resolve=True))}")
     return out
@@ -134,7 +134,7 @@ def run_demo(cfg: DictConfig) -> dict:
     ecfg = compose("evaluate", [f"checkpoints={out / 'checkpoints'}", f"out_dir={out / 'report'}",
                                 f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
                                 f"tracking.enabled={cfg.tracking.enabled}",
-                                *[f"data.{k}={_value(v)}" for k, v in _flat(cfg.data)],
+                                *[f"++data.{k}={_value(v)}" for k, v in _flat(cfg.data)],
                                 *[f"closed_loop.{k}={v}" for k, v in _flat(cfg.closed_loop)]])
     if parent:
         parent.end()

@@ -42,7 +42,7 @@ def run(cfg: DictConfig) -> dict:
     _say(f"MCN on every training lap -> {out}")
     mcn, _ = load_checkpoint(_train(cfg, cfg.classifier, out / "mcn", None))
     ecfg = compose("evaluate", [f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
-                                *[o for o in forwarded(cfg) if o.startswith("data.")]])
+                                *[o for o in forwarded(cfg) if o.startswith("++data.")]])
     laps = test_laps(ecfg, cfg.classifier)
     rows = []
     for n in cfg.base_laps:
