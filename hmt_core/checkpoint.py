@@ -274,3 +274,28 @@ def load_training_state(path: str | Path, model, optimizer, map_location: str | 
     state = dict(doc["state"])
     state["extra_tensors"] = {k[len("extra/"):]: v for k, v in tensors.items() if k.startswith("extra/")}
     return state
+
+
+def load_models(folder: str | Path, names: list[str] | None = None) -> dict:
+    """{model name: model} from a folder of checkpoints. With `names`, exactly those models from
+    ``<folder>/<name>.safetensors`` (a missing one is a one-line error naming the file); without, every
+    checkpoint found below the folder (``*.safetensors``, not the trainer's ``*.state.safetensors``)."""
+    from .errors import ConfigError
+
+    root = Path(folder)
+    if names is not None:
+        files = []
+        for n in names:
+            p = root / f"{n}.safetensors"
+            if not p.is_file():
+                raise ConfigError(f"no checkpoint {p.name} for model {n!r} (train it first)", path=root)
+            files.append(p)
+    else:
+        files = sorted(p for p in root.rglob("*.safetensors") if not p.name.endswith(".state.safetensors"))
+        if not files:
+            raise ConfigError("no model checkpoints (*.safetensors) in this folder", path=root)
+    models: dict = {}
+    for f in files:
+        model, _meta = load_checkpoint(f)
+        models.setdefault(model.name, model)
+    return models

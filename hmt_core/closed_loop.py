@@ -219,11 +219,9 @@ def _max_run(flags: list[bool]) -> int:
 
 def plot_steering(curves: dict, spans: dict, path: Path, title: str) -> Path:
     """Steering over normalized lap distance, pilot vs expert, one panel per direction."""
-    import matplotlib
+    from .train_plots import _plt, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     fig, axes = plt.subplots(len(curves), 1, figsize=(10, 3.2 * len(curves)), squeeze=False, sharex=True)
     for ax, (direction, c) in zip(axes[:, 0], curves.items()):
         for a, b, color, label in spans[direction]:
@@ -240,11 +238,8 @@ def plot_steering(curves: dict, spans: dict, path: Path, title: str) -> Path:
         ax.legend(uniq.values(), uniq.keys(), fontsize=7, ncol=4, loc="upper right")
     axes[-1, 0].set_xlabel("normalized distance (lap fraction)")
     fig.suptitle(title, fontsize=11)
-    fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _plain(o):

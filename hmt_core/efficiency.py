@@ -93,7 +93,7 @@ def run(cfg: DictConfig) -> dict:
 
 
 def plot(rows: list[dict], path: Path) -> Path:
-    from .train_plots import _plt
+    from .train_plots import _plt, save_figure
 
     plt = _plt()
     n = [r["base_laps"] for r in rows]
@@ -113,10 +113,7 @@ def plot(rows: list[dict], path: Path) -> Path:
     ax.set_title(f"Data efficiency ({time.strftime('%Y-%m-%d')}); 'Nc' = cones moved closed loop", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 @hydra_app("efficiency")

@@ -24,28 +24,15 @@ import numpy as np
 from omegaconf import DictConfig, open_dict
 
 from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
-from .checkpoint import load_checkpoint
+from .checkpoint import load_models
 from .config import hydra_app
 from .dispatcher import Dispatcher, SingleServant
-from .errors import ConfigError
 from .frames import FramesFile
 from .tasks import get_tasks
-from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions
+from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions, save_figure
 
 log = logging.getLogger(__name__)
 DIRECTIONS = ("cw", "ccw")
-
-
-def load_models(ckpt_dir: str | Path, names: list[str]) -> dict:
-    """{name: model} from ``<ckpt_dir>/<name>.safetensors`` (no pickle, see hmt_core.checkpoint)."""
-    d = Path(ckpt_dir)
-    models = {}
-    for n in names:
-        p = d / f"{n}.safetensors"
-        if not p.is_file():
-            raise ConfigError(f"no checkpoint {p.name} for model {n!r} (train it first)", path=d)
-        models[n], _ = load_checkpoint(p)
-    return models
 
 
 def test_laps(cfg: DictConfig, classifier: str) -> list[Path]:
@@ -76,10 +63,7 @@ def plot_lap(gt: np.ndarray, series: dict[str, np.ndarray], zones: np.ndarray, t
     ax.set_title(title, fontsize=10)
     ax.legend(loc="upper right", fontsize=7, ncol=3)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _direction(path: Path) -> str:

@@ -22,7 +22,7 @@ import h5py
 import numpy as np
 
 from .errors import LapLogError
-from .laplog import CLEAN, DIRECTIONS, _check_attrs, check_dataset, open_hdf5, os_fsync
+from .laplog import CLEAN, DIRECTIONS, _check_attrs, _H5Reader, check_dataset, open_hdf5, os_fsync
 from .preprocess import NET_HW
 
 FORMAT = "hmt-frames"
@@ -165,7 +165,7 @@ def write_frames(path, *, x, steering, zone, throttle_pwm=None, frame_rate=None,
     return Path(path)
 
 
-class FramesFile:
+class FramesFile(_H5Reader):
     """A validated hmt-frames file. ``x`` is the lazy h5py dataset (N, 6, h, w) uint8; ``steering``,
     ``zone``, ``throttle_pwm``, ``frame_rate``, ``timestamp`` are numpy arrays (small, read once);
     ``attrs`` the root attributes as plain values (``direction``, the source lap's, the editor's)."""
@@ -201,23 +201,9 @@ class FramesFile:
             raise LapLogError("dataset 'steering' has values outside [-100, 100]", path)
 
     @property
-    def direction(self) -> str:
-        return self.attrs["direction"]
-
-    @property
     def frame_hw(self) -> tuple[int, int]:
         return tuple(self.x.shape[2:])
 
     def __len__(self) -> int:
         return int(self.x.shape[0])
 
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()

@@ -456,7 +456,31 @@ def check_dataset(f: h5py.File, path: Path, name: str, dtype: np.dtype, ndim: in
     return ds
 
 
-class LapReader:
+class _H5Reader:
+    """What both validated readers (`LapReader`, `hmt_core.frames.FramesFile`) share: the open file,
+    its root attributes, the driving direction, closing, and use as a context manager."""
+
+    path: Path
+    attrs: dict
+    _f: h5py.File | None
+
+    @property
+    def direction(self) -> str:
+        return self.attrs["direction"]
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LapReader(_H5Reader):
     """A validated, read-only hmt-lap file. ``with LapReader(p) as lap: for frame in lap: ...``
 
     Validation happens on open; each problem is its own one-line `LapLogError` naming the file.
@@ -554,20 +578,6 @@ class LapReader:
             raise KeyError(f"{name!r} is not a scalar dataset of a lap log (one of {list(SCALAR_DATASETS)})")
         return self._scalars[name].copy()
 
-    @property
-    def direction(self) -> str:
-        return self.attrs["direction"]
-
-    def close(self) -> None:
-        if self._f is not None:
-            self._f.close()
-            self._f = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
 
 # --- repair ----------------------------------------------------------------------------------------

@@ -17,6 +17,17 @@ def _plt():
     return plt
 
 
+def save_figure(fig, path: str | Path, title: str = "") -> Path:
+    """Title, tight layout, PNG at 110 dpi, close: the end of every plot of the project."""
+    plt = _plt()
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
 def confusion_matrix(labels: np.ndarray, preds: np.ndarray, n: int) -> np.ndarray:
     """Counts: rows = true class, columns = predicted class."""
     cm = np.zeros((n, n), dtype=np.int64)
@@ -44,12 +55,7 @@ def plot_confusion(cms: dict[str, np.ndarray], names: list[str], path: str | Pat
                 if cm[i, j]:
                     ax.text(j, i, str(cm[i, j]), ha="center", va="center", fontsize=7,
                             color="white" if frac[i, j] > 0.5 else "black")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, title)
 
 
 def plot_predictions(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, title: str = "",
@@ -69,9 +75,4 @@ def plot_predictions(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=8)
     axes[-1, 0].set_xlabel("held-out frame (sequential)")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path, title)

@@ -13,7 +13,8 @@ from hmt_core.builder import build_model
 from hmt_core.checkpoint import save_checkpoint
 from hmt_core.config import compose
 from hmt_core.dispatcher import Dispatcher, SingleServant
-from hmt_core.evaluate import evaluate, format_summary, load_models
+from hmt_core.checkpoint import load_models
+from hmt_core.evaluate import evaluate, format_summary
 from hmt_core.frames import FramesFile
 from hmt_core.tasks import get_tasks
 

@@ -3,23 +3,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..checkpoint import load_models
 from ..errors import ConfigError
 
-
-def load_models(folder: str | Path) -> dict:
-    """Every hmt checkpoint (``*.safetensors``, not the trainer's ``*.state.safetensors``) in a folder
-    (searched recursively), by model name."""
-    from ..checkpoint import load_checkpoint
-
-    root = Path(folder)
-    files = sorted(p for p in root.rglob("*.safetensors") if not p.name.endswith(".state.safetensors"))
-    if not files:
-        raise ConfigError("no model checkpoints (*.safetensors) in this folder", path=root)
-    models = {}
-    for f in files:
-        model, _meta = load_checkpoint(f)
-        models.setdefault(model.name, model)
-    return models
+__all__ = ["load_models", "load_pilot"]
 
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
