@@ -61,6 +61,14 @@ def split_laps(frames_paths, n_train_per_direction: int, n_test_per_direction: i
     Laps are shuffled per direction with `seed` (from name order, so the result does not depend on the
     order given); each list alternates cw, ccw. Two files made from the same recorded lap are an error:
     they could otherwise land on both sides."""
+    train, _val, test = split_laps3(frames_paths, n_train_per_direction, 0, n_test_per_direction, seed)
+    return train, test
+
+
+def split_laps3(frames_paths, n_train_per_direction: int, n_val_per_direction: int, n_test_per_direction: int,
+                seed: int = 0) -> tuple[list[Path], list[Path], list[Path]]:
+    """(train, validation, test) laps, as `split_laps`; the test laps are the same whatever the number of
+    validation laps (those come after them in the shuffled order)."""
     info = _lap_info(frames_paths)
     seen: dict[tuple, Path] = {}
     for p, _, ident in info:
@@ -69,16 +77,19 @@ def split_laps(frames_paths, n_train_per_direction: int, n_test_per_direction: i
                            "a split must not see one lap twice", p)
         seen[ident] = p
     rng = np.random.default_rng(seed)
-    train, test = {}, {}
+    train, val, test = {}, {}, {}
     for d in ("cw", "ccw"):
         laps = sorted((p for p, direction, _ in info if direction == d), key=lambda p: (p.name, str(p)))
-        need = n_train_per_direction + n_test_per_direction
+        a, b = n_train_per_direction, n_train_per_direction + n_test_per_direction
+        need = b + n_val_per_direction
         if len(laps) < need:
-            raise ConfigError(f"split: {n_train_per_direction} train + {n_test_per_direction} test {d} laps "
+            what = f" + {n_val_per_direction} validation" if n_val_per_direction else ""
+            raise ConfigError(f"split: {n_train_per_direction} train{what} + {n_test_per_direction} test {d} laps "
                               f"wanted, only {len(laps)} {d} laps given")
         order = [laps[i] for i in rng.permutation(len(laps))]
-        train[d], test[d] = order[:n_train_per_direction], order[n_train_per_direction:need]
-    return _interleave(train["cw"], train["ccw"]), _interleave(test["cw"], test["ccw"])
+        train[d], test[d], val[d] = order[:a], order[a:b], order[b:need]
+    return (_interleave(train["cw"], train["ccw"]), _interleave(val["cw"], val["ccw"]),
+            _interleave(test["cw"], test["ccw"]))
 
 
 def base_laps(train_paths, n: int | None) -> list[Path]:

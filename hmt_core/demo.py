@@ -122,8 +122,10 @@ def run_demo(cfg: DictConfig) -> dict:
     out = Path(str(cfg.out_dir))
     out.mkdir(parents=True, exist_ok=True)
     _say(f"output folder {out}; data folder {cfg.paths.data_dir}")
-    _say(f"1/3 data: {cfg.data.train_laps_per_direction} training + {cfg.data.test_laps_per_direction} held-out "
-         f"laps per direction on track {cfg.data.track} (recorded on first use, reused after)")
+    val = int(cfg.data.get("val_laps_per_direction") or 0)
+    _say(f"1/3 data: {cfg.data.train_laps_per_direction} training + {f'{val} validation + ' if val else ''}"
+         f"{cfg.data.test_laps_per_direction} held-out test laps per direction on track {cfg.data.track} "
+         "(recorded on first use, reused after)")
     tcfg = compose("train", [*forwarded(cfg), f"paths.data_dir={cfg.paths.data_dir}"])
     files = frames_files(tcfg)
     _say(f"    {len(files)} laps ready ({time.time() - t0:.0f} s)")

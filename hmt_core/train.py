@@ -185,7 +185,7 @@ class Job:
     def __init__(self, cfg: DictConfig):
         from .builder import build_model
         from .tasks import get_tasks
-        from .train_data import choose_epochs, frames_files, laps_hash, model_task, split
+        from .train_data import choose_epochs, frames_files, laps_hash, model_task, split3
 
         self.cfg = cfg
         self.info = ddp.env_info()
@@ -211,7 +211,8 @@ class Job:
         files = frames_files(cfg)
         for r in range(self.info.world):  # ranks open the files one after another (see _dataset)
             if r == self.info.rank:
-                self.train_laps, self.test_laps = self._retry(lambda: split(cfg, files, self.model_cfg))
+                self.train_laps, self.val_laps, self.test_laps = self._retry(
+                    lambda: split3(cfg, files, self.model_cfg))
                 self.laps_hash = laps_hash(self.train_laps)
                 self._make_data()
             ddp.barrier()
@@ -267,22 +268,36 @@ class Job:
                                  num_workers=nw, persistent_workers=nw > 0,
                                  worker_init_fn=getattr(self.train_ds, "worker_init_fn", None),
                                  pin_memory=self.device.type == "cuda")
-        self.test_sets = []  # (path, direction, dataset), one per held-out lap
-        for p in self.test_laps:
+        self.test_sets = self._held_out(self.test_laps, "test")  # (path, direction, dataset), one per lap
+        # per-epoch validation and early stopping: the validation laps, or the test laps without them
+        self.val_sets = self._held_out(self.val_laps, "validation") if self.val_laps else self.test_sets
+
+    def _held_out(self, laps, what: str) -> list:
+        sets = []
+        for p in laps:
             ds = self._dataset([p], train=False)
             if len(ds):
-                self.test_sets.append((p, ds.direction[0], ds))
-        if not self.test_sets:
-            raise ConfigError(f"no held-out frames for task {self.task} in the {len(self.test_laps)} test laps")
+                sets.append((p, ds.direction[0], ds))
+        if not sets:
+            raise ConfigError(f"no held-out frames for task {self.task} in the {len(laps)} {what} laps")
+        return sets
 
     # steps ---------------------------------------------------------------------------------------
-    def _batch(self, batch):
-        """(prediction, target, weight mask or None) for one batch, on the device."""
-        dev = self.device
+    def _batch(self, batch, train: bool = False):
+        """(prediction, target, weight mask or None) for one batch, on the device; `train`: augmented
+        as ``trainer.augment`` says."""
+        from .augment import augment_batch
+
+        dev, acfg = self.device, self.cfg.trainer.augment
         if isinstance(batch, dict):
-            x = fit_input(batch["x"].to(dev, non_blocking=True), self.model.input_shape)
-            return segment_predict(self.model, x), batch["y"].to(dev).float(), batch["mask"].to(dev)
+            x, y = batch["x"], batch["y"].float()
+            if train:
+                x, y = augment_batch(x, y, acfg, servant=True)
+            x = fit_input(x.to(dev, non_blocking=True), self.model.input_shape)
+            return segment_predict(self.model, x), y.to(dev), batch["mask"].to(dev)
         x, y = batch
+        if train:
+            x, y = augment_batch(x, y, acfg, servant=self.role == "servant")
         x = fit_input(x.to(dev, non_blocking=True), self.model.input_shape)
         return self.model(x), y.to(dev), None
 
@@ -311,7 +326,7 @@ class Job:
         for i, batch in enumerate(it):
             if t.limit_batches is not None and i >= t.limit_batches:
                 break
-            pred, y, mask = self._batch(batch)
+            pred, y, mask = self._batch(batch, train=True)
             loss, count = self._loss_sum(pred, y, mask)
             # classifiers: mean cross-entropy per batch; servants: TF l2_loss summed over the batch. With
             # data parallelism, gradients are averaged over ranks: scale the sum so the average is the sum.
@@ -335,9 +350,10 @@ class Job:
         return out
 
     @torch.no_grad()
-    def evaluate(self, shard: bool = True, keep: bool = False) -> dict[str, Any]:
-        """Held-out metrics over every test lap. `shard`: each rank takes every world-th item and the
-        sums are all-reduced; `keep`: also return per-direction predictions (for plots)."""
+    def evaluate(self, shard: bool = True, keep: bool = False, sets: list | None = None) -> dict[str, Any]:
+        """Held-out metrics over every test lap (or `sets`, e.g. the validation laps). `shard`: each rank
+        takes every world-th item and the sums are all-reduced; `keep`: also return per-direction
+        predictions (for plots)."""
         from torch.utils.data import DataLoader, Subset
 
         self.model.eval()
@@ -345,7 +361,7 @@ class Job:
         world, rank = (self.info.world, self.info.rank) if shard else (1, 0)
         sums = {"loss": 0.0, "n": 0.0, "sq": 0.0, "correct": 0.0}
         per_dir: dict[str, dict[str, list]] = {}
-        for _path, direction, ds in self.test_sets:
+        for _path, direction, ds in (self.test_sets if sets is None else sets):
             sub = ds if world == 1 else Subset(ds, range(rank, len(ds), world))
             d = per_dir.setdefault(direction, {"y": [], "p": []})
             seg = int(self.cfg.trainer.eval_segment_len)
@@ -533,6 +549,7 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         params.update({
             "derived.task": str(job.task), "derived.epochs": str(job.epochs),
             "derived.base_laps": str(len(job.train_laps)), "derived.test_laps": str(len(job.test_laps)),
+            "derived.val_laps": str(len(job.val_laps)),
             "derived.train_items": str(len(job.train_ds)), "derived.laps_hash": job.laps_hash,
             "derived.world_size": str(job.info.world), "derived.device": str(job.device),
             "derived.n_params": str(job.model.n_params), "derived.step_macs": str(job.model.step_macs()),
@@ -544,9 +561,11 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         tracker.log_text(_summary(job.model), "summary.txt")
         tracker.log_text(OmegaConf.to_yaml(cfg), "config.yaml")
     if main:
-        log.info("training %s (%s%s) on %d base laps, %d held-out laps, %d items, %d epochs, device %s%s",
+        log.info("training %s (%s%s) on %d base laps, %d held-out laps (%s), %d items, %d epochs, device %s%s",
                  job.model.name, job.role, "" if job.task is None else f", task {job.task}",
-                 len(job.train_laps), len(job.test_laps), len(job.train_ds), job.epochs, job.device,
+                 len(job.train_laps), len(job.test_laps),
+                 f"{len(job.val_laps)} validation laps" if job.val_laps else "they also validate",
+                 len(job.train_ds), job.epochs, job.device,
                  f", {job.info.world} processes" if job.info.active else "")
 
     from tqdm import tqdm
@@ -559,9 +578,13 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         lr = sched.lr(epoch)
         row = {"epoch": epoch + 1, "lr": lr}
         row.update(job.train_epoch(epoch, lr, bar))
-        val = job.evaluate(shard=True)
+        val = job.evaluate(shard=True, sets=job.val_sets)
         row.update({f"val_{k}": v for k, v in val.items() if k != "frames"})
         row["epoch_seconds"] = time.time() - te
+        if main and not t.progress:
+            log.info("epoch %d/%d %s (%.1f s)", epoch + 1, job.epochs, " ".join(
+                f"{k} {row[k]:.4g}" for k in ("train_loss", "train_mse", "val_loss", "val_mse", "val_accuracy")
+                if k in row), row["epoch_seconds"])
         if monitor not in row:
             raise ConfigError(f"trainer.early_stopping.monitor: no per-epoch metric {monitor!r} "
                               f"(have: {', '.join(sorted(row))})")
@@ -600,6 +623,7 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         meta = {
             "task": job.task, "metrics": metrics, "history": history,
             "laps": {"train": [p.name for p in job.train_laps], "test": [p.name for p in job.test_laps],
+                     "validation": [p.name for p in job.val_laps],
                      "laps_hash": job.laps_hash},
             "laps_hash": job.laps_hash, "mlflow_run_id": tracker.run_id,
         }

@@ -57,7 +57,8 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True) -> list[P
 
     root = sim_dataset_dir(dcfg, data_dir)
     laps_dir, frames_dir = root / "laps", root / "frames"
-    n = int(dcfg.train_laps_per_direction) + int(dcfg.test_laps_per_direction)
+    n = (int(dcfg.train_laps_per_direction) + int(dcfg.test_laps_per_direction)
+         + int(dcfg.get("val_laps_per_direction") or 0))
     key = (str(root.resolve()), n)
     if key in _PREPARED and all(p.exists() for p in _PREPARED[key]):
         return list(_PREPARED[key])
@@ -162,15 +163,22 @@ def choose_epochs(cfg, model_cfg: dict, default: int = 10) -> int:
 
 def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path]]:
     """(training base laps, held-out test laps) for a model."""
-    from .datasets import base_laps, split_laps
+    train, _val, test = split3(cfg, files, model_cfg)
+    return train, test
+
+
+def split3(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:
+    """(training base laps, validation laps, held-out test laps) for a model; validation laps
+    (``data.val_laps_per_direction``) are empty unless asked for."""
+    from .datasets import base_laps, split_laps3
 
     d = cfg.data
-    train, test = split_laps(files, int(d.train_laps_per_direction), int(d.test_laps_per_direction),
-                             seed=int(d.split_seed))
+    train, val, test = split_laps3(files, int(d.train_laps_per_direction), int(d.get("val_laps_per_direction") or 0),
+                                   int(d.test_laps_per_direction), seed=int(d.split_seed))
     n = choose_base_laps(cfg, model_cfg)
     if n is not None:
         if n > len(train):
             raise ConfigError(f"data.base_laps: model {model_cfg.get('name')} wants {n} base laps but the training "
                               f"split has {len(train)} (raise data.train_laps_per_direction)")
         train = base_laps(train, n)
-    return [Path(p) for p in train], [Path(p) for p in test]
+    return [Path(p) for p in train], [Path(p) for p in val], [Path(p) for p in test]

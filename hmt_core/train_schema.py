@@ -57,6 +57,15 @@ class SchedulerConf:
 
 
 @dataclass
+class AugmentConf:
+    """Training-batch augmentation (hmt_core/augment.py); held-out metrics never see it."""
+
+    mirror: float = 0.0  # probability an item is mirrored (views flipped and swapped, steering negated)
+    brightness: float = 0.0  # relative brightness jitter per item: a factor in [1 - b, 1 + b]
+    erase: float = 0.0  # probability an item has one random rectangle painted its mean colour
+
+
+@dataclass
 class EarlyStoppingConf:
     """Stop when ``monitor`` (a per-epoch held-out metric) has not improved by ``min_delta`` for
     ``patience`` epochs; the best epoch's weights are kept. ``patience: null`` disables it."""
@@ -79,6 +88,7 @@ class TrainerConf:
     optimizer: OptimizerConf = field(default_factory=OptimizerConf)
     scheduler: SchedulerConf = field(default_factory=SchedulerConf)
     early_stopping: EarlyStoppingConf = field(default_factory=EarlyStoppingConf)
+    augment: AugmentConf = field(default_factory=AugmentConf)
     grad_clip: float | None = None  # max gradient norm
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     num_threads: int | None = None  # torch CPU threads; null: torch's default (cores / processes if DDP)
@@ -104,6 +114,7 @@ class DataConf:
     frames_dir: str | None = None  # frames: folder of hmt-frames files
     train_laps_per_direction: int = 4
     test_laps_per_direction: int = 2
+    val_laps_per_direction: int = 0  # per-epoch validation / early stopping laps; 0: the test laps (as the paper)
     split_seed: int = 0
     base_laps: int | None = None  # laps the model trains on (half cw, half ccw); null: schedule/model/all
     cache: bool = False  # keep the frames in memory
@@ -328,6 +339,8 @@ def _check_values(cfg: DictConfig) -> None:
     for key in ("train_laps_per_direction", "test_laps_per_direction"):
         if d[key] < 1:
             raise ConfigError(f"data.{key}: must be >= 1, got {d[key]}")
+    if d.val_laps_per_direction < 0:
+        raise ConfigError(f"data.val_laps_per_direction: must be >= 0, got {d.val_laps_per_direction}")
     if d.base_laps is not None and (d.base_laps < 2 or d.base_laps % 2):
         raise ConfigError(f"data.base_laps: must be an even number >= 2 (half cw, half ccw), got {d.base_laps}")
     if d.source == "frames" and not d.frames_dir:

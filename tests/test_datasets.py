@@ -8,7 +8,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from hmt_core.datasets import ClassifierDataset, SegmentDataset, ServantDataset, base_laps, split_laps
+from hmt_core.datasets import ClassifierDataset, SegmentDataset, ServantDataset, base_laps, split_laps, split_laps3
 from hmt_core.errors import ConfigError, HmtError
 from hmt_core.frames import write_frames
 from hmt_core.tasks import DrivingTask, TaskRegistry
@@ -177,6 +177,17 @@ def test_split_never_shares_a_lap(many_laps):
     assert split_laps(many_laps, 4, 2, seed=0) != split_laps(many_laps, 4, 2, seed=1)
     with pytest.raises(ConfigError, match="only 7 cw laps"):
         split_laps(many_laps, 6, 2)
+
+
+def test_validation_laps_come_after_the_test_laps(many_laps):
+    for seed in range(3):
+        train, test = split_laps(many_laps, 4, 2, seed=seed)
+        train3, val, test3 = split_laps3(many_laps, 4, 1, 2, seed=seed)
+        assert (train3, test3) == (train, test)  # adding validation laps keeps the test laps
+        assert len(val) == 2 and not set(val) & (set(train) | set(test))
+    assert split_laps3(many_laps, 4, 0, 2)[1] == []
+    with pytest.raises(ConfigError, match="4 train \\+ 2 validation \\+ 2 test cw laps wanted, only 7"):
+        split_laps3(many_laps, 4, 2, 2)
 
 
 def test_split_refuses_the_same_lap_twice(many_laps, tmp_path):

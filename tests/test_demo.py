@@ -9,17 +9,21 @@ from hmt_core.train_data import schedule_entry
 from hmt_core.train_schema import validate
 
 
-@pytest.mark.parametrize("experiment,expect", [
-    ("demo", {"mcn": (8, 10), "srn_zone1": (8, 12), "srn_zone4": (8, 8), "pilotnet": (8, 6)}),
-    ("paper", {"mcn": (20, 100), "srn_zone1": (8, 200), "srn_zone2": (20, 200), "srn_zone4": (8, 300)}),
+@pytest.mark.parametrize("experiment,expect,laps,mirror", [
+    ("demo", {"mcn": (8, 10), "srn_zone1": (8, 12), "srn_zone4": (8, 8), "pilotnet": (8, 6)}, (4, 1, 2), 0.5),
+    ("quality", {"mcn": (20, 20), "srn_zone1": (8, 30), "srn_zone2": (20, 40), "srn_zone5": (8, 25),
+                 "pilotnet": (20, 15)}, (10, 1, 3), 0.5),
+    ("paper", {"mcn": (20, 100), "srn_zone1": (8, 200), "srn_zone2": (20, 200), "srn_zone4": (8, 300)},
+     (10, 0, 4), 0.0),
 ])
-def test_experiment_schedule_reaches_each_models_training(experiment, expect):
+def test_experiment_schedule_reaches_each_models_training(experiment, expect, laps, mirror):
     demo = compose("demo", [f"experiment={experiment}", "++trainer.segment_len=24"])
-    laps = 4 if experiment == "demo" else 10
     for model, (base, epochs) in expect.items():
         t = validate(compose("train", [f"model={model}", *forwarded(demo)]))
         assert schedule_entry(t, model) == (base, epochs)
-        assert t.data.train_laps_per_direction == laps and t.trainer.segment_len == 24
+        d = t.data
+        assert (d.train_laps_per_direction, d.val_laps_per_direction, d.test_laps_per_direction) == laps
+        assert t.trainer.segment_len == 24 and t.trainer.augment.mirror == mirror
 
 
 def test_schedule_scale_from_the_demo_command_line():

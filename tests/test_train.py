@@ -98,6 +98,24 @@ def test_recurrent_servant_trains_and_its_checkpoint_round_trips(frames_dir, tmp
         assert torch.equal(model(x), again.eval()(x))
 
 
+def test_validation_laps_select_the_epoch_and_the_test_laps_only_report(frames_dir, tmp_path):
+    """With data.val_laps_per_direction the per-epoch metrics (early stopping, the kept weights) come
+    from the validation laps; the test laps are seen once, at the end. Without, the test laps do both."""
+    common = ["model=srn_zone1", "trainer.epochs=3", "data.train_laps_per_direction=1",
+              "trainer.augment.mirror=0.5", "trainer.augment.brightness=0.1"]
+    res = train(compose("train", small(frames_dir, tmp_path / "val", *common, "data.val_laps_per_direction=1")))
+    meta = read_checkpoint_meta(res["checkpoint"])["laps"]
+    assert len(meta["validation"]) == 2 and len(meta["test"]) == 2 and len(meta["train"]) == 2
+    assert not set(meta["validation"]) & (set(meta["test"]) | set(meta["train"]))
+    best = res["history"][res["metrics"]["best_epoch"] - 1]
+    assert best["val_mse"] != pytest.approx(res["metrics"]["test_mse"])
+    res0 = train(compose("train", small(frames_dir, tmp_path / "noval", *common)))
+    assert read_checkpoint_meta(res0["checkpoint"])["laps"]["validation"] == []
+    assert read_checkpoint_meta(res0["checkpoint"])["laps"]["test"] == meta["test"]  # same test laps
+    best0 = res0["history"][res0["metrics"]["best_epoch"] - 1]
+    assert best0["val_mse"] == pytest.approx(res0["metrics"]["test_mse"], rel=1e-5)
+
+
 def test_checkpoint_refuses_pickles_and_other_files(tmp_path):
     import pickle
 

@@ -7,6 +7,7 @@ sim: {}
 frames_dir: ???
 train_laps_per_direction: 10
 test_laps_per_direction: 4
+val_laps_per_direction: 0     # laps for per-epoch validation and early stopping; 0: the test laps do it
 split_seed: 0
 base_laps: null
 cache: false

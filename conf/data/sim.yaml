@@ -7,6 +7,7 @@ sim: {}                       # extra keyword arguments of hmt_core.sim.record_l
 frames_dir: null
 train_laps_per_direction: 4
 test_laps_per_direction: 2
+val_laps_per_direction: 0     # laps for per-epoch validation and early stopping; 0: the test laps do it (as the paper)
 split_seed: 0
 base_laps: null               # null: the schedule's / the model's / every training lap
 cache: false                  # keep the frames in memory (small sets)

@@ -15,8 +15,13 @@ schedule:
     pilotnet:  {base_laps: 8, epochs: 6}
 data:
   train_laps_per_direction: 4
+  val_laps_per_direction: 1   # early stopping and the kept epoch; the test laps are only seen at the end
   test_laps_per_direction: 2
 trainer:
   segment_len: 48
+  scheduler:
+    name: cosine
+  augment:
+    mirror: 0.5
   early_stopping:
     patience: 4

@@ -23,6 +23,10 @@ early_stopping:
   min_delta: 0.0
   monitor: val_loss       # any per-epoch metric: val_loss, val_mse, val_accuracy (mode: max)
   mode: min
+augment:                  # training batches only (hmt_core/augment.py)
+  mirror: 0.0             # probability an item is mirrored: views flipped and swapped, steering negated
+  brightness: 0.0         # relative brightness jitter per item
+  erase: 0.0              # probability an item has one random rectangle painted its mean colour
 grad_clip: null
 device: auto              # auto | cpu | cuda | cuda:N
 num_threads: null         # torch CPU threads; null: torch's default (OMP_NUM_THREADS), cores / processes with DDP

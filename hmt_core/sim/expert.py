@@ -2,7 +2,10 @@
 
 - **Lane keeping**: pure pursuit on the track's centreline: aim at the centreline point
   ``lookahead = lookahead_base + lookahead_per_speed * speed`` metres ahead (plus the current drift
-  offset, see below), steer on the arc through it.
+  offset, see below), steer on the arc through it. The default look-ahead is a fixed 1 m: then the
+  steering is a function of the pose alone, which one camera frame shows, and not of the speed, which
+  it does not (a speed-dependent look-ahead made the same frame's label vary by up to 70 % between
+  the entry and the exit of the straightaway, and held SRN 1's held-out MSE at 21 instead of 15).
 - **Speed per zone**: the throttle of the registered driving task of the zone ahead (the lowest over
   ``brake_distance + brake_time * speed`` metres, so it slows down before a slow zone like a driver).
 - **Human-like noise**: a smooth Ornstein-Uhlenbeck wobble added to the steering (``noise_std``
@@ -32,8 +35,8 @@ from .vehicle import VehicleModel
 
 @dataclass
 class ExpertParams:
-    lookahead_base: float = 0.55  # m
-    lookahead_per_speed: float = 0.30  # s
+    lookahead_base: float = 1.0  # m
+    lookahead_per_speed: float = 0.0  # s (0: the aim point, so the steering, depends on the pose alone)
     brake_distance: float = 0.6  # m
     brake_time: float = 0.6  # s
     noise_std: float = 2.0  # steering units

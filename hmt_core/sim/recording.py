@@ -38,9 +38,10 @@ class _Progress:
 
 
 # Bumped whenever what the simulator records changes (v2: Slip disturbances instead of expert drift,
-# quieter hands; v3: zone labels 0.5 m ahead of the car), so cached datasets of an older simulator are
-# not reused for training.
-SIM_DATA_VERSION = 3
+# quieter hands; v3: zone labels 0.5 m ahead of the car; v4: the expert's look-ahead no longer grows with
+# speed, so its steering is a function of the pose the camera sees), so cached datasets of an older
+# simulator are not reused for training.
+SIM_DATA_VERSION = 4
 
 
 def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: int = 0, frame_rate: float | None = None,
