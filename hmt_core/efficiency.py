@@ -2,7 +2,8 @@
 
 The hierarchical model (MCN + SRNs) against PilotNet as the number of base laps shrinks: for each
 `base_laps` value (total, half each direction) the five SRNs and PilotNet are trained on that many laps
-(the MCN is trained once, on every training lap, as in the paper), then both are scored on the same
+(the MCN is trained once, on every training lap, as in the paper, or read from
+``classifier_checkpoint``, e.g. the MCN of a demo run on the same laps), then both are scored on the same
 held-out laps: whole-lap steering MSE and, optionally, closed-loop driving on the simulator. Writes
 ``efficiency.png`` and ``efficiency.json`` into the output folder and logs them to MLflow.
 """
@@ -39,8 +40,17 @@ def run(cfg: DictConfig) -> dict:
     out = Path(str(cfg.out_dir))
     out.mkdir(parents=True, exist_ok=True)
     tasks = get_tasks()
-    _say(f"MCN on every training lap -> {out}")
-    mcn, _ = load_checkpoint(_train(cfg, cfg.classifier, out / "mcn", None))
+    if cfg.get("classifier_checkpoint"):
+        ck = Path(str(cfg.classifier_checkpoint))
+        if not ck.is_file():
+            from .errors import ConfigError
+
+            raise ConfigError("classifier_checkpoint: no such checkpoint file", path=ck)
+        _say(f"MCN from {ck}")
+        mcn, _ = load_checkpoint(ck)
+    else:
+        _say(f"MCN on every training lap -> {out}")
+        mcn, _ = load_checkpoint(_train(cfg, cfg.classifier, out / "mcn", None))
     ecfg = compose("evaluate", [f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
                                 *[o for o in forwarded(cfg) if o.startswith("++data.")]])
     laps = test_laps(ecfg, cfg.classifier)

@@ -158,6 +158,8 @@ def closed_loop(pilots: dict, cfg: DictConfig, out: Path) -> dict:
 def write_report(out: Path, res: dict, tasks) -> Path:
     lines = ["# hmt evaluation report", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')}; checkpoints "
              f"`{res['checkpoints']}`; held-out laps: {sum(len(v['laps']) for v in res['directions'].values())}.", ""]
+    if res.get("base_laps"):
+        lines += ["Laps each model trained on: " + ", ".join(f"{n} {k}" for n, k in res["base_laps"].items()) + ".", ""]
     lines += ["## Summary", "", "| direction | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
               + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE |",
               "|---|---:|" + "---:|" * len(tasks) + "---:|---:|"]
@@ -206,6 +208,7 @@ def evaluate(cfg: DictConfig) -> dict:
     log.info("evaluating on %d held-out laps", len(laps))
     res = offline_metrics(dispatcher, baseline, laps, out)
     res["checkpoints"] = str(cfg.checkpoints)
+    res["base_laps"] = base_laps_of(cfg.checkpoints, names)
     if cfg.closed_loop.enabled:
         pilots = {"hierarchical": dispatcher}
         if baseline is not None and cfg.closed_loop.baseline:
@@ -235,10 +238,27 @@ def evaluate(cfg: DictConfig) -> dict:
     return res
 
 
+# the SRNs that the paper (Table 1) trains on 8 base laps; the quality bar asks the same of them
+PAPER_8_LAP_SERVANTS = ("srn_zone1", "srn_zone4", "srn_zone5")
+
+
+def base_laps_of(folder, names) -> dict[str, int]:
+    """{model: the number of laps it was trained on}, from its checkpoint's metadata."""
+    from .checkpoint import read_checkpoint_meta
+
+    out = {}
+    for n in names:
+        laps = (read_checkpoint_meta(Path(str(folder)) / f"{n}.safetensors").get("laps") or {}).get("train")
+        if laps is not None:
+            out[n] = len(laps)
+    return out
+
+
 def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
     """The project's quality bar (issue 6), each (criterion, met, figures): MCN accuracy >= 95% in each
     direction; every SRN at MSE <= 12 on its zone; the hierarchical whole-lap MSE no worse than
-    PilotNet's; the hierarchical model drives 3 clean laps each way closed loop."""
+    PilotNet's; the hierarchical model drives 3 clean laps each way closed loop with SRNs 1, 4 and 5
+    trained on at most 8 base laps (the figures say how many each had)."""
     dirs = res["directions"]
     rows = [("MCN accuracy >= 95% in each direction", all(r["mcn_accuracy"] >= 0.95 for r in dirs.values()),
              ", ".join(f"{d} {100 * r['mcn_accuracy']:.1f}%" for d, r in dirs.items()))]
@@ -254,9 +274,13 @@ def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
                      ", ".join(f"{d} {r['hierarchical_mse']:.1f} vs {r['pilotnet_mse']:.1f}" for d, r in dirs.items())))
     cl = (res.get("closed_loop") or {}).get("hierarchical")
     if cl:
-        rows.append(("hierarchical: 3 laps each way without moving a cone", bool(cl["passed"]),
-                     ", ".join(f"{d} {x['laps_completed']} laps {x['cones_moved']} cones"
-                               for d, x in cl["directions"].items())))
+        laps = res.get("base_laps") or {}
+        few = all(laps.get(n, 0) <= 8 for n in PAPER_8_LAP_SERVANTS if n in laps) and bool(laps)
+        figs = ", ".join(f"{d} {x['laps_completed']} laps {x['cones_moved']} cones" for d, x in cl["directions"].items())
+        figs += "; base laps " + (", ".join(f"{n.replace('srn_', '')} {laps[n]}" for n in PAPER_8_LAP_SERVANTS
+                                           if n in laps) or "unknown")
+        rows.append(("hierarchical: 3 laps each way without moving a cone, SRNs 1, 4, 5 on <= 8 base laps",
+                     bool(cl["passed"]) and few, figs))
     return rows
 
 

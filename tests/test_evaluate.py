@@ -93,3 +93,28 @@ def test_missing_checkpoint_is_one_line(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "mcn.safetensors" in lines[0] and str(tmp_path) in lines[0]
+
+
+def test_quality_bar_criteria():
+    from hmt_core.evaluate import quality_bar
+
+    def res(acc=0.96, mse=10.0, hier=20.0, passed=True, laps=8):
+        d = {"mcn_accuracy": acc, "srn_mse": {f"srn_zone{k}": mse for k in range(1, 6)},
+             "hierarchical_mse": hier, "pilotnet_mse": 21.0}
+        cl = {"passed": passed, "directions": {x: {"laps_completed": 3, "cones_moved": 0} for x in ("cw", "ccw")}}
+        return {"directions": {"cw": d, "ccw": dict(d)}, "closed_loop": {"hierarchical": cl},
+                "base_laps": {"mcn": 20, "srn_zone1": laps, "srn_zone2": 20, "srn_zone4": laps, "srn_zone5": laps}}
+
+    def met(r):
+        return [ok for _, ok, _ in quality_bar(r)]
+
+    assert met(res()) == [True, True, True, True]
+    assert met(res(acc=0.949)) == [False, True, True, True]
+    assert met(res(mse=12.01)) == [True, False, True, True]
+    assert met(res(hier=21.5)) == [True, True, False, True]
+    assert met(res(passed=False)) == [True, True, True, False]
+    assert met(res(laps=20)) == [True, True, True, False]  # SRNs 1, 4, 5 must make do with 8 base laps
+    assert "base laps zone1 20, zone4 20, zone5 20" in quality_bar(res(laps=20))[3][2]
+    unknown = res()
+    unknown["base_laps"] = {}
+    assert met(unknown)[3] is False and quality_bar(unknown)[3][2].endswith("base laps unknown")

@@ -1,0 +1,55 @@
+"""The data-efficiency study end to end on small synthetic laps: SRNs and PilotNet per base-lap count,
+an MCN reused from a checkpoint, the table, the plot and the MLflow run."""
+from __future__ import annotations
+
+import json
+
+import pytest
+from mlflow.tracking import MlflowClient
+from train_synth import make_frames_folder
+
+from hmt_core.config import compose
+from hmt_core.efficiency import run
+from hmt_core.errors import ConfigError
+from hmt_core.train import train
+
+DATA = ["data.source=frames", "data.train_laps_per_direction=1", "++data.val_laps_per_direction=1",
+        "data.test_laps_per_direction=1"]
+
+
+@pytest.fixture(scope="module")
+def frames_dir(tmp_path_factory):
+    return make_frames_folder(tmp_path_factory.mktemp("frames"), laps_per_direction=3, n_frames=112)
+
+
+def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, tmp_path):
+    mcn = train(compose("train", ["model=mcn", "data=frames", f"data.frames_dir={frames_dir}", "data.train_laps_per_direction=1",
+                                  "data.val_laps_per_direction=1", "data.test_laps_per_direction=1",
+                                  "trainer.epochs=1", "trainer.progress=false", "tracking.enabled=false",
+                                  f"paths.run_dir={tmp_path / 'mcn_run'}"]))["checkpoint"]
+    out = tmp_path / "eff"
+    cfg = compose("efficiency", [*DATA, f"++data.frames_dir={frames_dir}", f"out_dir={out}", "base_laps=[2]",
+                                 f"paths.output_dir={tmp_path}", f"classifier_checkpoint={mcn}",
+                                 "schedule.scale=0.05", "closed_loop.enabled=false", "trainer.progress=false"])
+    res = run(cfg)
+    assert not (out / "mcn").exists()  # the MCN came from the checkpoint
+    rows = json.loads((out / "efficiency.json").read_text())
+    assert res["rows"] == rows and [r["base_laps"] for r in rows] == [2]
+    assert all(0 <= r[k] < 1e5 for r in rows for k in ("hierarchical_mse", "pilotnet_mse"))
+    assert (out / "efficiency.png").read_bytes()[:4] == b"\x89PNG"
+    assert "| 2 | " in (out / "efficiency.md").read_text()
+    assert sorted(p.name for p in (out / "laps2").iterdir()) == sorted(
+        ["report", "pilotnet", "srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4", "srn_zone5"])
+    c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    runs = c.search_runs([e.experiment_id for e in c.search_experiments()],
+                         filter_string="tags.`hmt.kind` = 'efficiency'")
+    assert len(runs) == 1
+    hist = c.get_metric_history(runs[0].info.run_id, "hierarchical_mse")
+    assert [(m.step, round(m.value, 4)) for m in hist] == [(2, round(rows[0]["hierarchical_mse"], 4))]
+
+
+def test_a_missing_classifier_checkpoint_is_one_clear_error(frames_dir, tmp_path):
+    cfg = compose("efficiency", [*DATA, f"++data.frames_dir={frames_dir}", f"out_dir={tmp_path}",
+                                 f"classifier_checkpoint={tmp_path / 'nope.safetensors'}", "tracking.enabled=false"])
+    with pytest.raises(ConfigError, match="nope.safetensors.*no such checkpoint file|classifier_checkpoint"):
+        run(cfg)
