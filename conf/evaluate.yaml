@@ -1,10 +1,13 @@
 # python -m hmt_core.evaluate checkpoints=<folder of <model>.safetensors> [data=...] [closed_loop.laps=3]
-# The held-out laps are the data config's test split (the same split training used).
+#   [experiment=demo (default)|quality|paper: the laps of that demo configuration]
+# The held-out laps are the data config's test split (the same split training used: give the same
+# data.* lap counts, or the same experiment; a mismatch with the laps the MCN was tested on is warned).
 defaults:
   - paths: default
   - data: sim
   - tracking: mlflow
   - _self_
+  - experiment: demo         # the laps of the demo (whose checkpoints are the default below)
 
 checkpoints: ${paths.output_dir}/demo/checkpoints
 classifier: mcn

@@ -24,7 +24,7 @@ import numpy as np
 from omegaconf import DictConfig, open_dict
 
 from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
-from .checkpoint import load_models
+from .checkpoint import load_models, read_checkpoint_meta
 from .config import hydra_app
 from .dispatcher import Dispatcher, SingleServant
 from .frames import FramesFile
@@ -36,12 +36,17 @@ DIRECTIONS = ("cw", "ccw")
 
 
 def test_laps(cfg: DictConfig, classifier: str) -> list[Path]:
-    from .train_data import frames_files, split
+    """The held-out test laps of the data config: the same split training made (base laps play no part)."""
+    from .datasets import split_laps3
+    from .train_data import frames_files
 
     with open_dict(cfg):
-        cfg.setdefault("trainer", {"progress": True})
+        cfg.setdefault("trainer", {})
+        cfg.trainer.setdefault("progress", True)
     files = frames_files(cfg)
-    return split(cfg, files, {"name": classifier})[1]
+    d = cfg.data
+    return split_laps3(files, int(d.train_laps_per_direction), int(d.get("val_laps_per_direction") or 0),
+                       int(d.test_laps_per_direction), seed=int(d.split_seed))[2]
 
 
 def plot_lap(gt: np.ndarray, series: dict[str, np.ndarray], zones: np.ndarray, tasks, path: Path, title: str) -> Path:
@@ -206,6 +211,10 @@ def evaluate(cfg: DictConfig) -> dict:
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
     laps = test_laps(cfg, cfg.classifier)
     log.info("evaluating on %d held-out laps", len(laps))
+    tested = (read_checkpoint_meta(Path(str(cfg.checkpoints)) / f"{cfg.classifier}.safetensors").get("laps") or {}).get("test")
+    if tested is not None and sorted(tested) != sorted(p.name for p in laps):
+        log.warning("the held-out laps differ from those %s was tested on in training (%s ...): give evaluate the "
+                    "data.* lap counts (or the experiment) that training used", cfg.classifier, ", ".join(sorted(tested)[:2]))
     res = offline_metrics(dispatcher, baseline, laps, out)
     res["checkpoints"] = str(cfg.checkpoints)
     res["base_laps"] = base_laps_of(cfg.checkpoints, names)
@@ -244,8 +253,6 @@ PAPER_8_LAP_SERVANTS = ("srn_zone1", "srn_zone4", "srn_zone5")
 
 def base_laps_of(folder, names) -> dict[str, int]:
     """{model: the number of laps it was trained on}, from its checkpoint's metadata."""
-    from .checkpoint import read_checkpoint_meta
-
     out = {}
     for n in names:
         laps = (read_checkpoint_meta(Path(str(folder)) / f"{n}.safetensors").get("laps") or {}).get("train")

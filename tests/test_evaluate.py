@@ -10,7 +10,7 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from hmt_core.builder import build_model
-from hmt_core.checkpoint import save_checkpoint
+from hmt_core.checkpoint import load_checkpoint, save_checkpoint
 from hmt_core.config import compose
 from hmt_core.dispatcher import Dispatcher, SingleServant
 from hmt_core.checkpoint import load_models
@@ -118,3 +118,21 @@ def test_quality_bar_criteria():
     unknown = res()
     unknown["base_laps"] = {}
     assert met(unknown)[3] is False and quality_bar(unknown)[3][2].endswith("base laps unknown")
+
+
+def test_evaluating_other_laps_than_training_tested_is_warned(evaluated, tmp_path, caplog):
+    root, cfg, _ = evaluated
+    ckpts = tmp_path / "checkpoints"
+    ckpts.mkdir()
+    for p in (root / "checkpoints").iterdir():
+        (ckpts / p.name).write_bytes(p.read_bytes())
+    model, _ = load_checkpoint(ckpts / "mcn.safetensors")
+    save_checkpoint(model, ckpts / "mcn.safetensors", meta={"laps": {"train": ["a"], "test": ["elsewhere.frames.h5"]}})
+    over = [f"checkpoints={ckpts}", f"out_dir={tmp_path / 'report'}", f"paths.data_dir={root / 'data'}",
+            f"paths.output_dir={tmp_path}", "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
+            "data.test_laps_per_direction=1", "closed_loop.enabled=false", "tracking.enabled=false"]
+    with caplog.at_level("WARNING", logger="hmt_core.evaluate"):
+        res = evaluate(compose("evaluate", over))
+    assert "held-out laps differ from those mcn was tested on" in caplog.text
+    assert res["base_laps"]["mcn"] == 1  # from the metadata's training laps
+    assert "Laps each model trained on: mcn 1" in (tmp_path / "report" / "report.md").read_text()
