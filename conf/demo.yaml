@@ -9,7 +9,7 @@ defaults:
   - _self_
   - experiment: demo
 
-out_dir: ${paths.output_dir}/demo
+out_dir: ${paths.output_dir}/${schedule.name}   # runs/demo, runs/quality, runs/paper
 seed: 0
 plugins: null
 classifier: mcn

@@ -152,6 +152,7 @@ class ScheduleEntry:
 class ScheduleConf:
     """A training schedule (the paper's Table 1): base laps and epochs per model config name."""
 
+    name: str = "custom"  # the schedule's name: the demo's output folder (runs/<name>)
     scale: float = 1.0  # multiplies every model's epochs
     lap_scale: float = 1.0  # multiplies every model's base laps (rounded to an even number >= 2)
     models: dict[str, ScheduleEntry] = field(default_factory=dict)

@@ -3,6 +3,7 @@
 # about 15 minutes on 2 CPU cores. Base laps are totals (half clockwise, half counter-clockwise); as in
 # the paper, the SRNs of zones 1, 4 and 5 train on 8 base laps.
 schedule:
+  name: demo          # the demo writes runs/demo
   scale: 1.0          # multiplies every model's epochs
   lap_scale: 1.0      # multiplies base laps (and the recorded laps of data.*_laps_per_direction below)
   models:

@@ -9,6 +9,7 @@
 # number, at least 2) and the recorded train/test laps per direction. An explicit trainer.epochs or
 # data.base_laps still wins over the schedule.
 schedule:
+  name: paper
   scale: 1.0
   lap_scale: 1.0
   models:

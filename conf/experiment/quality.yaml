@@ -6,6 +6,7 @@
 # final evaluation sees; mirror augmentation and a cosine learning rate.
 #   python -m hmt_core.demo experiment=quality
 schedule:
+  name: quality       # the demo writes runs/quality
   scale: 1.0
   lap_scale: 1.0
   models:
