@@ -12,7 +12,7 @@
   the same place in both views and every frame of a segment) painted the frame's mean colour, so a
   network cannot lean on one cone (the nearest cone of a row pops in and out from frame to frame).
 
-Both draw from torch's global generator, which `train.seed_everything` seeds: the same seed repeats
+All draw from torch's global generator, which `train.seed_everything` seeds: the same seed repeats
 the same augmentation.
 """
 from __future__ import annotations
@@ -30,8 +30,8 @@ def mirror(x: torch.Tensor) -> torch.Tensor:
 
 def augment_batch(x: torch.Tensor, y: torch.Tensor, acfg, servant: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """(x, y) of one training batch -> augmented copies. x: (B, [T,] 6, H, W) uint8; y: (B,) or (B, L)
-    steering for a servant, (B,) class indices for a classifier. `acfg` has ``mirror`` and ``brightness``."""
-    p, b, e = float(acfg.mirror), float(acfg.brightness), float(acfg.get("erase", 0.0))
+    steering for a servant, (B,) class indices for a classifier. `acfg`: ``trainer.augment``."""
+    p, b, e = float(acfg.mirror), float(acfg.brightness), float(acfg.erase)
     if p <= 0 and b <= 0 and e <= 0:
         return x, y
     n = x.shape[0]

@@ -116,16 +116,15 @@ def summary_table(results: dict[str, dict], evaluation: dict) -> str:
 def run_demo(cfg: DictConfig) -> dict:
     from .evaluate import evaluate, format_summary
     from .tracking import Tracker
-    from .train_data import frames_files
+    from .train_data import frames_files, laps_per_direction
 
     t0 = time.time()
     out = Path(str(cfg.out_dir))
     out.mkdir(parents=True, exist_ok=True)
     _say(f"output folder {out}; data folder {cfg.paths.data_dir}")
-    val = int(cfg.data.get("val_laps_per_direction") or 0)
-    _say(f"1/3 data: {cfg.data.train_laps_per_direction} training + {f'{val} validation + ' if val else ''}"
-         f"{cfg.data.test_laps_per_direction} held-out test laps per direction on track {cfg.data.track} "
-         "(recorded on first use, reused after)")
+    n_train, n_val, n_test = laps_per_direction(cfg.data)
+    _say(f"1/3 data: {n_train} training + {f'{n_val} validation + ' if n_val else ''}{n_test} held-out test laps "
+         f"per direction on track {cfg.data.track} (recorded on first use, reused after)")
     tcfg = compose("train", [*forwarded(cfg), f"paths.data_dir={cfg.paths.data_dir}"])
     files = frames_files(tcfg)
     _say(f"    {len(files)} laps ready ({time.time() - t0:.0f} s)")

@@ -53,7 +53,7 @@ def run(cfg: DictConfig) -> dict:
         mcn, _ = load_checkpoint(_train(cfg, cfg.classifier, out / "mcn", None))
     ecfg = compose("evaluate", [f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
                                 *[o for o in forwarded(cfg) if o.startswith("++data.")]])
-    laps = test_laps(ecfg, cfg.classifier)
+    laps = test_laps(ecfg)
     rows = []
     for n in cfg.base_laps:
         _say(f"{n} base laps: training the SRNs and PilotNet")

@@ -35,18 +35,14 @@ log = logging.getLogger(__name__)
 DIRECTIONS = ("cw", "ccw")
 
 
-def test_laps(cfg: DictConfig, classifier: str) -> list[Path]:
+def test_laps(cfg: DictConfig) -> list[Path]:
     """The held-out test laps of the data config: the same split training made (base laps play no part)."""
-    from .datasets import split_laps3
-    from .train_data import frames_files
+    from .train_data import frames_files, split_data
 
     with open_dict(cfg):
         cfg.setdefault("trainer", {})
         cfg.trainer.setdefault("progress", True)
-    files = frames_files(cfg)
-    d = cfg.data
-    return split_laps3(files, int(d.train_laps_per_direction), int(d.get("val_laps_per_direction") or 0),
-                       int(d.test_laps_per_direction), seed=int(d.split_seed))[2]
+    return split_data(cfg, frames_files(cfg))[2]
 
 
 def plot_lap(gt: np.ndarray, series: dict[str, np.ndarray], zones: np.ndarray, tasks, path: Path, title: str) -> Path:
@@ -209,7 +205,7 @@ def evaluate(cfg: DictConfig) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
-    laps = test_laps(cfg, cfg.classifier)
+    laps = test_laps(cfg)
     log.info("evaluating on %d held-out laps", len(laps))
     tested = (read_checkpoint_meta(Path(str(cfg.checkpoints)) / f"{cfg.classifier}.safetensors").get("laps") or {}).get("test")
     if tested is not None and sorted(tested) != sorted(p.name for p in laps):

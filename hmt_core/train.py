@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 
 from . import distributed as ddp
+from .augment import augment_batch
 from .config import hydra_app
 from .errors import ConfigError
 from .train_schema import check_overrides, validate
@@ -185,7 +186,7 @@ class Job:
     def __init__(self, cfg: DictConfig):
         from .builder import build_model
         from .tasks import get_tasks
-        from .train_data import choose_epochs, frames_files, laps_hash, model_task, split3
+        from .train_data import choose_epochs, frames_files, laps_hash, model_task, split
 
         self.cfg = cfg
         self.info = ddp.env_info()
@@ -212,7 +213,7 @@ class Job:
         for r in range(self.info.world):  # ranks open the files one after another (see _dataset)
             if r == self.info.rank:
                 self.train_laps, self.val_laps, self.test_laps = self._retry(
-                    lambda: split3(cfg, files, self.model_cfg))
+                    lambda: split(cfg, files, self.model_cfg))
                 self.laps_hash = laps_hash(self.train_laps)
                 self._make_data()
             ddp.barrier()
@@ -286,8 +287,6 @@ class Job:
     def _batch(self, batch, train: bool = False):
         """(prediction, target, weight mask or None) for one batch, on the device; `train`: augmented
         as ``trainer.augment`` says."""
-        from .augment import augment_batch
-
         dev, acfg = self.device, self.cfg.trainer.augment
         if isinstance(batch, dict):
             x, y = batch["x"], batch["y"].float()

@@ -57,8 +57,7 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True) -> list[P
 
     root = sim_dataset_dir(dcfg, data_dir)
     laps_dir, frames_dir = root / "laps", root / "frames"
-    n = (int(dcfg.train_laps_per_direction) + int(dcfg.test_laps_per_direction)
-         + int(dcfg.get("val_laps_per_direction") or 0))
+    n = sum(laps_per_direction(dcfg))
     key = (str(root.resolve()), n)
     if key in _PREPARED and all(p.exists() for p in _PREPARED[key]):
         return list(_PREPARED[key])
@@ -161,20 +160,24 @@ def choose_epochs(cfg, model_cfg: dict, default: int = 10) -> int:
     return int(model_cfg.get("epochs") or default)
 
 
-def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path]]:
-    """(training base laps, held-out test laps) for a model."""
-    train, _val, test = split3(cfg, files, model_cfg)
-    return train, test
+def laps_per_direction(dcfg) -> tuple[int, int, int]:
+    """(training, validation, test) laps per direction of a data config (validation: 0 if not given)."""
+    return (int(dcfg.train_laps_per_direction), int(dcfg.get("val_laps_per_direction") or 0),
+            int(dcfg.test_laps_per_direction))
 
 
-def split3(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:
-    """(training base laps, validation laps, held-out test laps) for a model; validation laps
-    (``data.val_laps_per_direction``) are empty unless asked for."""
-    from .datasets import base_laps, split_laps3
+def split_data(cfg, files: list[Path]) -> tuple[list[Path], list[Path], list[Path]]:
+    """(training, validation, test) laps of the data config; validation laps are empty unless asked for."""
+    from .datasets import split_laps3
 
-    d = cfg.data
-    train, val, test = split_laps3(files, int(d.train_laps_per_direction), int(d.get("val_laps_per_direction") or 0),
-                                   int(d.test_laps_per_direction), seed=int(d.split_seed))
+    return split_laps3(files, *laps_per_direction(cfg.data), seed=int(cfg.data.split_seed))
+
+
+def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:
+    """(training base laps, validation laps, held-out test laps) for a model."""
+    from .datasets import base_laps
+
+    train, val, test = split_data(cfg, files)
     n = choose_base_laps(cfg, model_cfg)
     if n is not None:
         if n > len(train):
