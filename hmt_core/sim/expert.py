@@ -5,7 +5,7 @@
   offset, see below), steer on the arc through it. The default look-ahead is a fixed 1 m: then the
   steering is a function of the pose alone, which one camera frame shows, and not of the speed, which
   it does not (a speed-dependent look-ahead made the same frame's label vary by up to 70 % between
-  the entry and the exit of the straightaway, and held SRN 1's held-out MSE at 21 instead of 15).
+  the entry and the exit of the straightaway).
 - **Speed per zone**: the throttle of the registered driving task of the zone ahead (the lowest over
   ``brake_distance + brake_time * speed`` metres, so it slows down before a slow zone like a driver).
 - **Human-like noise**: a smooth Ornstein-Uhlenbeck wobble added to the steering (``noise_std``
