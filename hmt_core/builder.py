@@ -6,6 +6,7 @@ A model config (``conf/model/<name>.yaml``, from hmt or any plugin) looks like::
     role: servant            # classifier | servant
     input: [6, 94, 168]      # C, H, W of one frame (overridable: model.input=[3,66,200])
     output_scale: 100        # servants: the head's output times this is steering
+    smoothing: 0.0           # servants: the steering low-pass the dispatcher applies (trainer.smoothing=auto fits it)
     layers:
       - {op: normalize}
       - {op: conv2d, out: 24, kernel: 5, stride: 2}     # ReLU by default (the paper: ReLU throughout)
@@ -36,7 +37,8 @@ from .errors import ConfigError
 from .interfaces import Classifier, Servant
 from .ops import Op, OpError, TensorInfo
 
-MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs"}
+MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs",
+              "smoothing"}
 ROLES = ("classifier", "servant")
 
 
@@ -113,6 +115,10 @@ class GraphModel(nn.Module):
             raise self._err(f"model key 'input' must be [C, H, W] positive integers, got {inp!r}")
         self.input_shape = tuple(inp)
         self.output_scale = float(cfg.get("output_scale", 100.0 if self.role == "servant" else 1.0))
+        sm = cfg.get("smoothing", 0.0)
+        if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not 0.0 <= sm < 1.0:
+            raise self._err(f"model key 'smoothing' must be a number in [0, 1), got {sm!r}")
+        self.smoothing = float(sm)  # servants: steering_t = (1 - s) * output_t + s * steering_(t-1) (dispatcher)
         if n_tasks is None:
             from .tasks import get_tasks
 

@@ -15,6 +15,13 @@ Two paths that give the same steering on the same lap (tests/test_dispatcher.py)
 At a lap's (or run's) start, a window reaching before the first frame repeats the first frame, as
 the datasets do in training.
 
+Steering is low-passed on its way out: ``steering_t = (1 - s) * servant_output_t + s * steering_(t-1)``
+with ``s`` the `smoothing` of the servant that steers at frame t (a model config key, 0 = none;
+``trainer.smoothing=auto`` fits it on the validation laps, see `fit_smoothing`). The filter's state is
+the steering command itself, so it carries across a task switch. The paper's car did the same by
+accident of timing (inference ran faster than the steering update cycle); here it is explicit, per
+servant, and the same in `step`, `run_lap` and closed loop.
+
 A `decide` hook (probabilities -> class index) is where the paper's decision engine, weighing the MCN's
 option set against a queue of user intents (its Figure 2), plugs in; the default is argmax.
 """
@@ -30,6 +37,67 @@ from .builder import GraphModel
 from .errors import ConfigError
 from .interfaces import Decision, Pilot
 from .tasks import TaskRegistry
+
+
+def low_pass(pred, smoothing, starts=None) -> np.ndarray:
+    """The steering filter: ``y_t = (1 - s_t) * pred_t + s_t * y_(t-1)``, restarting (``y_t = pred_t``) at
+    index 0 and wherever `starts` is True. `smoothing`: one number or one per frame, each in [0, 1)."""
+    pred = np.asarray(pred, dtype=np.float32)
+    s = np.broadcast_to(np.asarray(smoothing, dtype=np.float32), pred.shape)
+    if len(pred) == 0 or not s.any():
+        return pred.copy()
+    y = np.empty_like(pred)
+    restart = np.zeros(len(pred), dtype=bool) if starts is None else np.asarray(starts, dtype=bool)
+    prev = 0.0
+    for i in range(len(pred)):
+        prev = float(pred[i]) if i == 0 or restart[i] else float((1.0 - s[i]) * pred[i] + s[i] * prev)
+        y[i] = prev
+    return y
+
+
+def _smoothing(servant) -> float:
+    return float(getattr(servant, "smoothing", 0.0) or 0.0)
+
+
+def run_starts(rows) -> np.ndarray:
+    """True where a sorted array of frame indices starts a new contiguous run."""
+    rows = np.asarray(rows)
+    return np.concatenate([[True], np.diff(rows) != 1]) if len(rows) else np.zeros(0, dtype=bool)
+
+
+def fit_smoothing(pred: list[np.ndarray], target: list[np.ndarray],
+                  grid=tuple(np.round(np.arange(0.0, 0.85, 0.1), 2))) -> tuple[float, dict[float, float]]:
+    """(the smoothing in `grid` with the lowest MSE, {smoothing: MSE}) for a servant's raw outputs on
+    contiguous runs of frames (`pred[i]`, one run each) against the ground-truth steering; ties go to
+    the smaller value, so no gain means no smoothing."""
+    t = np.concatenate(target) if target else np.zeros(0)
+    mse = {float(g): float(np.mean((np.concatenate([low_pass(p, g) for p in pred]) - t) ** 2)) if len(t) else 0.0
+           for g in grid}
+    best = min(mse, key=lambda g: (round(mse[g], 6), g))
+    return best, mse
+
+
+@torch.no_grad()
+def servant_outputs(servant, frames, rows, device="cpu", chunk: int = 256) -> np.ndarray:
+    """A servant's raw steering (clamped, not low-passed) at the sorted frame indices `rows` of a lap
+    (`frames`: (N, 6, H, W), an array or an h5py dataset), each from its own window; only the frames
+    those windows reach are encoded."""
+    n, rows = len(frames), np.asarray(rows, dtype=np.int64)
+    if len(rows) == 0:
+        return np.zeros(0, dtype=np.float32)
+    need = np.zeros(n, dtype=bool)
+    for r in rows:  # each selected frame's window [r - h + 1, r] (clamped at the lap's start)
+        need[max(0, r - servant.history + 1): r + 1] = True
+    need_idx = np.flatnonzero(need)
+    parts = [servant.encode(torch.as_tensor(np.asarray(frames[need_idx[a:a + chunk]]), device=device))
+             for a in range(0, len(need_idx), chunk)]  # (increasing indices: h5py datasets work too)
+    feats = {}
+    for k in servant.handoff:
+        enc = torch.cat([p[k] for p in parts])
+        full = enc.new_zeros((n, *enc.shape[1:]))
+        full[torch.as_tensor(need_idx)] = enc
+        feats[k] = full
+    return servant.decode_windows(feats, rows=torch.as_tensor(rows)).clamp(-100.0, 100.0).cpu().numpy()
 
 
 class _ServantState:
@@ -85,6 +153,7 @@ class Dispatcher(Pilot):
         self.first: torch.Tensor | None = None
         self.raw: OrderedDict[int, torch.Tensor] = OrderedDict()
         self.states = {tid: _ServantState(s) for tid, s in self.servants.items()}
+        self.steering: float | None = None  # the last steering command (the low-pass's state)
 
     def _frame(self, i: int) -> torch.Tensor:
         return self.first if i <= 0 else self.raw[i]
@@ -107,8 +176,11 @@ class Dispatcher(Pilot):
         servant, st = self.servants[task.id], self.states[task.id]
         idx = [max(i, 0) for i in range(t - servant.history + 1, t + 1)]
         window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
-        steering = float(servant.decode(window)[0].clamp(-100.0, 100.0))
-        return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": encoded})
+        raw = float(servant.decode(window)[0].clamp(-100.0, 100.0))
+        sm = _smoothing(servant)
+        steering = raw if self.steering is None else (1.0 - sm) * raw + sm * self.steering
+        self.steering = steering
+        return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": encoded, "raw": raw})
 
     def _update_cache(self, tid: int, t: int) -> int:
         """Encode the frames of servant `tid`'s window at step t that it has not encoded yet; forget
@@ -134,43 +206,33 @@ class Dispatcher(Pilot):
         return np.concatenate(out) if out else np.zeros((0, len(self.tasks)), dtype=np.float32)
 
     @torch.no_grad()
-    def servant_lap(self, task_id: int, frames, rows=None, chunk: int = 256) -> np.ndarray:
-        """What the servant of `task_id` steers at every frame of a lap (or at the frame indices `rows`),
-        each from its own window. Only the frames those windows reach are encoded."""
+    def servant_lap(self, task_id: int, frames, rows=None, chunk: int = 256, smooth: bool = True) -> np.ndarray:
+        """What the servant of `task_id` steers at every frame of a lap (or at the sorted frame indices
+        `rows`), each from its own window; `smooth`: low-passed with its `smoothing` over each contiguous
+        run of `rows` (a run restarts the filter). Only the frames those windows reach are encoded."""
         s = self.servants[int(task_id)]
-        n = len(frames)
-        rows = np.arange(n) if rows is None else np.asarray(rows, dtype=np.int64)
-        if len(rows) == 0:
-            return np.zeros(0, dtype=np.float32)
-        need = np.zeros(n, dtype=bool)
-        for r in rows:  # each selected frame's window [r - h + 1, r] (clamped at the lap's start)
-            need[max(0, r - s.history + 1): r + 1] = True
-        need_idx = np.flatnonzero(need)
-        parts = [s.encode(torch.as_tensor(np.asarray(frames[need_idx[a:a + chunk]]), device=self.device))
-                 for a in range(0, len(need_idx), chunk)]  # (increasing indices: h5py datasets work too)
-        feats = {}
-        for k in s.handoff:
-            enc = torch.cat([p[k] for p in parts])
-            full = enc.new_zeros((n, *enc.shape[1:]))
-            full[torch.as_tensor(need_idx)] = enc
-            feats[k] = full
-        return s.decode_windows(feats, rows=torch.as_tensor(rows)).clamp(-100.0, 100.0).cpu().numpy()
+        rows = np.arange(len(frames)) if rows is None else np.asarray(rows, dtype=np.int64)
+        out = servant_outputs(s, frames, rows, self.device, chunk)
+        return low_pass(out, _smoothing(s), run_starts(rows)) if smooth and _smoothing(s) else out
 
     def _encode(self, model, frames, a, b):
         return model.encode(torch.as_tensor(np.asarray(frames[a:b]), device=self.device))
 
     def run_lap(self, frames, chunk: int = 256) -> dict[str, np.ndarray]:
-        """Every frame of a lap in order -> task ids, probabilities, steering, throttle (arrays)."""
+        """Every frame of a lap in order -> task ids, probabilities, steering (low-passed as `step` does),
+        the servants' raw steering, throttle (arrays)."""
         n = len(frames)
         probs = self.classify_lap(frames, chunk)
         cls = np.array([self.decide(p) for p in probs], dtype=np.int64)
         task_ids = np.array([self.tasks[c].id for c in cls], dtype=np.int64)
-        steering = np.zeros(n, dtype=np.float32)
+        raw = np.zeros(n, dtype=np.float32)
         for tid in np.unique(task_ids):
             sel = np.flatnonzero(task_ids == tid)
-            steering[sel] = self.servant_lap(int(tid), frames, rows=sel, chunk=chunk)
+            raw[sel] = self.servant_lap(int(tid), frames, rows=sel, chunk=chunk, smooth=False)
+        sm = np.array([_smoothing(self.servants[int(t)]) for t in task_ids], dtype=np.float32)
         throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
-        return {"task_id": task_ids, "probs": probs, "steering": steering, "throttle": throttle}
+        return {"task_id": task_ids, "probs": probs, "steering": low_pass(raw, sm), "raw_steering": raw,
+                "throttle": throttle}
 
 
 class SingleServant(Pilot):

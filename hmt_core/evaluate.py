@@ -91,23 +91,17 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
             with FramesFile(lap) as f:
                 x, gt = f.x[:], np.asarray(f.steering[:], dtype=np.float32)
                 zones = np.asarray(f.zone[:], dtype=np.int64)
-            probs = dispatcher.classify_lap(x)
-            pred_cls = np.array([dispatcher.decide(p) for p in probs])
+            run = dispatcher.run_lap(x)  # the hierarchical model, frame by frame as on the car
+            pred_cls = np.array([dispatcher.decide(p) for p in run["probs"]])
             known = (zones >= 0) & (zones < len(lut)) & (lut[np.clip(zones, 0, len(lut) - 1)] >= 0)
             y_cls.append(lut[zones[known]])
             p_cls.append(pred_cls[known])
-            hier = np.zeros_like(gt)
-            for i, t in enumerate(tasks):
-                own, chosen = zones == t.id, pred_cls == i
-                if not (own.any() or chosen.any()):
-                    continue
-                rows = np.flatnonzero(own | chosen)
-                out_rows = np.zeros_like(gt)
-                out_rows[rows] = dispatcher.servant_lap(t.id, x, rows=rows)
-                if own.any():
+            hier = run["steering"]
+            for t in tasks:  # each SRN on its own zone's frames (each run of them filtered from its start)
+                own = np.flatnonzero(zones == t.id)
+                if len(own):
                     zone_true[t.id].append(gt[own])
-                    zone_pred[t.id].append(out_rows[own])
-                hier[chosen] = out_rows[chosen]
+                    zone_pred[t.id].append(dispatcher.servant_lap(t.id, x, rows=own))
             whole["gt"].append(gt)
             whole["hierarchical"].append(hier)
             series = {"hierarchical (MCN + SRNs)": hier}
@@ -161,6 +155,9 @@ def write_report(out: Path, res: dict, tasks) -> Path:
              f"`{res['checkpoints']}`; held-out laps: {sum(len(v['laps']) for v in res['directions'].values())}.", ""]
     if res.get("base_laps"):
         lines += ["Laps each model trained on: " + ", ".join(f"{n} {k}" for n, k in res["base_laps"].items()) + ".", ""]
+    if res.get("smoothing"):
+        lines += ["Steering low-pass of each servant (`smoothing`, applied by the dispatcher): "
+                  + ", ".join(f"{n} {v:g}" for n, v in res["smoothing"].items()) + ".", ""]
     lines += ["## Summary", "", "| direction | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
               + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE |",
               "|---|---:|" + "---:|" * len(tasks) + "---:|---:|"]
@@ -214,6 +211,7 @@ def evaluate(cfg: DictConfig) -> dict:
     res = offline_metrics(dispatcher, baseline, laps, out)
     res["checkpoints"] = str(cfg.checkpoints)
     res["base_laps"] = base_laps_of(cfg.checkpoints, names)
+    res["smoothing"] = {n: float(getattr(m, "smoothing", 0.0)) for n, m in models.items() if m.role == "servant"}
     if cfg.closed_loop.enabled:
         pilots = {"hierarchical": dispatcher}
         if baseline is not None and cfg.closed_loop.baseline:

@@ -209,6 +209,7 @@ class Job:
         self.recurrent = self.role == "servant" and self.model.history > 1
         self.task = model_task(self.model_cfg, self.role, self.tasks)
         self.epochs = choose_epochs(cfg, self.model_cfg, DEFAULT_EPOCHS)
+        self.smoothing_spec = parse_smoothing(cfg.trainer.get("smoothing"))
         files = frames_files(cfg)
         for r in range(self.info.world):  # ranks open the files one after another (see _dataset)
             if r == self.info.rank:
@@ -412,6 +413,89 @@ def _run_dir(cfg: DictConfig) -> Path:
     return Path(str(cfg.paths.output_dir)) / "train" / f"{stamp}_{cfg.model.name}_{os.getpid()}"
 
 
+@torch.no_grad()
+def lap_outputs(job: Job, laps) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """(direction, raw steering, ground truth) for every contiguous run of the servant's task frames in
+    `laps` (every frame of a lap without a task), each output from its own window as the dispatcher
+    computes it on the car."""
+    from .dispatcher import run_starts, servant_outputs
+    from .frames import FramesFile
+
+    model = job.model.eval()
+    runs = []
+    for p in laps:
+        with FramesFile(p) as f:
+            zones, gt, direction = np.asarray(f.zone[:]), np.asarray(f.steering[:], dtype=np.float32), f.direction
+            rows = np.arange(len(zones)) if job.task is None else np.flatnonzero(zones == int(job.task))
+            if not len(rows):
+                continue
+            x = f.x[:]
+        if tuple(x.shape[1:]) != tuple(model.input_shape):
+            x = fit_input(torch.as_tensor(x), model.input_shape)
+        pred = servant_outputs(model, x, rows, job.device)
+        cut = np.flatnonzero(run_starts(rows))[1:]
+        runs += [(direction, a, b) for a, b in zip(np.split(pred, cut), np.split(gt[rows], cut))]
+    return runs
+
+
+def parse_smoothing(v) -> str | float | None:
+    """``trainer.smoothing`` -> None, "auto" or a float in [0, 1); anything else is a ConfigError."""
+    if v is None or str(v).strip().lower() == "auto":
+        return None if v is None else "auto"
+    try:
+        value = float(v)
+    except ValueError:
+        value = -1.0
+    if not 0.0 <= value < 1.0:
+        raise ConfigError(f"trainer.smoothing: expected null, auto or a number in [0, 1), got {v!r}")
+    return value
+
+
+def choose_smoothing(job: Job) -> dict[str, Any] | None:
+    """Apply ``trainer.smoothing`` to a trained servant: null keeps the model config's `smoothing`; a
+    number sets it; ``auto`` fits it on the validation laps (the test laps without them), each run of
+    the servant's frames filtered from its start (`hmt_core.dispatcher.fit_smoothing`). The value goes
+    into the model config the checkpoint stores, so the dispatcher applies it. Returns what was chosen
+    (with the validation MSE of each candidate for auto), or None."""
+    from .dispatcher import fit_smoothing
+
+    v = job.smoothing_spec
+    if v is None or job.role != "servant":
+        return None
+    table = None
+    if v == "auto":
+        runs = lap_outputs(job, job.val_laps or job.test_laps)
+        value, table = fit_smoothing([r[1] for r in runs], [r[2] for r in runs])
+    else:
+        value = v
+    job.model.smoothing = value
+    job.model.cfg["smoothing"] = value
+    return {"smoothing": value, **({"val_mse_by_smoothing": table} if table else {})}
+
+
+def _smoothed_metrics(job: Job, metrics: dict, extra: dict) -> None:
+    """Replace a smoothed servant's held-out MSEs (and plotted series) by those of its low-passed
+    steering, keeping the unfiltered one as ``test_mse_raw``."""
+    from .dispatcher import low_pass
+
+    runs = lap_outputs(job, job.test_laps)
+    by_dir: dict[str, tuple[list, list]] = {}
+    for d, pred, gt in runs:
+        by_dir.setdefault(d, ([], []))
+        by_dir[d][0].append(gt)
+        by_dir[d][1].append(low_pass(pred, job.model.smoothing))
+    series = {d: (np.concatenate(y), np.concatenate(p)) for d, (y, p) in
+              sorted(by_dir.items(), key=lambda kv: _DIR_ORDER.get(kv[0], 9))}
+    metrics["test_mse_raw"] = metrics["test_mse"]
+    err = np.concatenate([(p - y) ** 2 for y, p in series.values()])
+    metrics["test_mse"] = float(err.mean())
+    metrics["test_loss"] = 0.5 * metrics["test_mse"]
+    for d, (y, p) in series.items():
+        metrics[f"test_mse_{d}"] = float(np.mean((y - p) ** 2))
+    metrics["smoothing"] = job.model.smoothing
+    extra["series"] = series
+
+
 def _final_metrics(job: Job, res: dict) -> tuple[dict[str, float], dict]:
     """Held-out metrics by direction and the data for the plots."""
     from .train_plots import confusion_matrix
@@ -613,8 +697,11 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         job.model.load_state_dict({k: v.to(job.device) for k, v in best_state.items()})
     result: dict[str, Any] = {}
     if main:
+        smoothing = choose_smoothing(job)
         final = job.evaluate(shard=False, keep=True)
         metrics, extra = _final_metrics(job, final)
+        if job.role == "servant" and job.model.smoothing:
+            _smoothed_metrics(job, metrics, extra)
         metrics["best_epoch"] = stopper.state["best_epoch"] + 1
         metrics["epochs_run"] = len(history)
         metrics["train_minutes"] = (time.time() - t0) / 60.0
@@ -625,6 +712,7 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
                      "validation": [p.name for p in job.val_laps],
                      "laps_hash": job.laps_hash},
             "laps_hash": job.laps_hash, "mlflow_run_id": tracker.run_id,
+            **({"smoothing": smoothing} if smoothing else {}),
         }
         save_checkpoint(job.model, ckpt, cfg, meta)
         pngs = []

@@ -101,6 +101,7 @@ class TrainerConf:
     save_every: int = 1  # write the training state every N epochs
     progress: bool = True  # tqdm bars
     limit_batches: int | None = None  # at most this many training batches per epoch (smoke runs)
+    smoothing: str | None = None  # servants' steering low-pass: null keeps the model's, auto fits it, or a number in [0, 1)
 
 
 @dataclass

@@ -96,3 +96,52 @@ def test_single_servant_pilotnet(models):
     frames = np.random.default_rng(1).integers(0, 256, (5, 6, 94, 168), dtype=np.uint8)
     live = [p.step(f).steering for f in frames]
     np.testing.assert_allclose(live, p.run_lap(frames)["steering"], atol=1e-3)
+
+
+def test_low_pass_and_fit_smoothing():
+    from hmt_core.dispatcher import fit_smoothing, low_pass, run_starts
+
+    np.testing.assert_allclose(low_pass([10, 0, 0, 8], 0.5), [10, 5, 2.5, 5.25])
+    np.testing.assert_allclose(low_pass([10, 0, 0, 8], 0.5, starts=[0, 0, 1, 0]), [10, 5, 0, 4])
+    np.testing.assert_allclose(low_pass([10, 0, 4], [0.0, 0.5, 0.0]), [10, 5, 4])  # per-frame values
+    np.testing.assert_array_equal(low_pass([3, 4], 0.0), [3, 4])
+    assert list(run_starts([3, 4, 5, 9, 10, 20])) == [True, False, False, True, False, True]
+    rng = np.random.default_rng(0)
+    target = [30 * np.sin(np.linspace(0, 3, 200)) for _ in range(3)]
+    noisy = [t + rng.normal(0, 6, len(t)) for t in target]  # white noise on a slow curve: filtering helps
+    best, table = fit_smoothing(noisy, target)
+    assert best >= 0.5 and table[best] < 0.3 * table[0.0] and len(table) == 9
+    best_exact, table_exact = fit_smoothing(target, target)  # already right: no filter
+    assert best_exact == 0.0 and table_exact[0.0] < 1e-9
+
+
+def test_smoothing_same_in_step_and_batched_and_carries_across_switches(models):
+    from hmt_core.dispatcher import low_pass, run_starts
+
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    tasks = get_tasks()
+    values = {t.servant: s for t, s in zip(tasks, (0.5, 0.0, 0.3, 0.7, 0.2))}
+    try:
+        for name, s in values.items():
+            models[name].smoothing = s
+        d = Dispatcher.from_registry(models, decide=Schedule(SEQ))
+        live = [d.step(f) for f in frames]
+        d.decide = Schedule(SEQ)
+        lap = d.run_lap(frames, chunk=16)
+        np.testing.assert_allclose([x.steering for x in live], lap["steering"], atol=1e-3)
+        np.testing.assert_allclose([x.extra["raw"] for x in live], lap["raw_steering"], atol=1e-3)
+        per_frame = [values[tasks[i].servant] for i in SEQ]
+        np.testing.assert_allclose(lap["steering"], low_pass(lap["raw_steering"], per_frame), atol=1e-4)
+        assert np.abs(lap["steering"] - lap["raw_steering"]).max() > 1e-3
+        # one servant over chosen rows: each contiguous run restarts the filter
+        rows = np.array([0, 1, 2, 3, 10, 11, 12, 30])
+        raw = d.servant_lap(4, frames, rows=rows, smooth=False)
+        np.testing.assert_allclose(d.servant_lap(4, frames, rows=rows), low_pass(raw, 0.7, run_starts(rows)), atol=1e-5)
+        d.reset()
+        assert d.steering is None
+        first = d.step(frames[5])  # after a reset the filter starts from the servant's own output
+        assert first.steering == pytest.approx(first.extra["raw"])
+    finally:
+        for name in values:
+            models[name].smoothing = 0.0

@@ -21,6 +21,9 @@ from hmt_core.tasks import get_tasks
 from conftest import randomize_head
 
 
+SMOOTHED = {"srn_zone1": 0.4, "srn_zone4": 0.3, "pilotnet": 0.2}
+
+
 @pytest.fixture(scope="module")
 def evaluated(tmp_path_factory):
     root = tmp_path_factory.mktemp("eval")
@@ -29,7 +32,10 @@ def evaluated(tmp_path_factory):
     ckpts.mkdir()
     names = ["mcn", *[t.servant for t in get_tasks()], "pilotnet"]
     for i, n in enumerate(names):
-        save_checkpoint(randomize_head(build_model(n), std=0.2, seed=i), ckpts / f"{n}.safetensors")
+        model = randomize_head(build_model(n), std=0.2, seed=i)
+        if n in SMOOTHED:  # a steering low-pass, as trainer.smoothing=auto leaves in a checkpoint
+            model.smoothing = model.cfg["smoothing"] = SMOOTHED[n]
+        save_checkpoint(model, ckpts / f"{n}.safetensors")
     cfg = compose("evaluate", [f"checkpoints={ckpts}", f"out_dir={root / 'report'}", f"paths.data_dir={root / 'data'}",
                                f"paths.output_dir={root / 'runs'}", "+data.sim.frame_rate=5",
                                "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
@@ -44,6 +50,9 @@ def test_report_numbers_match_the_dispatcher(evaluated):
     pn = SingleServant(models["pilotnet"])
     tasks = get_tasks()
     assert set(res["directions"]) == {"cw", "ccw"}
+    assert {n: v for n, v in res["smoothing"].items() if v} == SMOOTHED == {
+        n: m.smoothing for n, m in models.items() if getattr(m, "smoothing", 0)}
+    assert "Steering low-pass of each servant" in (root / "report" / "report.md").read_text()
     for r in res["directions"].values():
         (lap,) = [p for p in (root / "data").rglob("*.frames.h5") if p.name in r["laps"]]
         f = FramesFile(lap)
@@ -58,6 +67,8 @@ def test_report_numbers_match_the_dispatcher(evaluated):
         for t in tasks:  # each SRN on the frames of its own zone
             own = np.flatnonzero(zones == t.id)
             mine = d.servant_lap(t.id, x, rows=own)
+            if t.servant in SMOOTHED:  # filtered: not the servant's raw output
+                assert np.abs(mine - d.servant_lap(t.id, x, rows=own, smooth=False)).max() > 1e-3
             assert r["srn_mse"][t.servant] == pytest.approx(float(np.mean((mine - gt[own]) ** 2)), rel=1e-4)
             assert r["srn_frames"][t.servant] == len(own)
 

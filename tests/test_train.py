@@ -116,6 +116,46 @@ def test_validation_laps_select_the_epoch_and_the_test_laps_only_report(frames_d
     assert best0["val_mse"] == pytest.approx(res0["metrics"]["test_mse"], rel=1e-5)
 
 
+def test_smoothing_is_fitted_on_validation_laps_and_travels_in_the_checkpoint(frames_dir, tmp_path):
+    """trainer.smoothing=auto picks the low-pass with the lowest validation MSE; the checkpoint carries
+    it, the dispatcher applies it, and the reported test MSE is that of the filtered steering."""
+    import numpy as np
+
+    from hmt_core.builder import build_model
+    from hmt_core.dispatcher import Dispatcher, low_pass, run_starts
+    from hmt_core.frames import FramesFile
+    from hmt_core.tasks import get_tasks
+
+    common = ["model=srn_zone1", "trainer.epochs=2", "data.train_laps_per_direction=1", "data.val_laps_per_direction=1"]
+    res = train(compose("train", small(frames_dir, tmp_path / "auto", *common, "trainer.smoothing=auto")))
+    meta = read_checkpoint_meta(res["checkpoint"])
+    table = {float(k): v for k, v in meta["smoothing"]["val_mse_by_smoothing"].items()}
+    chosen = meta["smoothing"]["smoothing"]
+    assert len(table) == 9 and chosen == min(table, key=lambda k: (round(table[k], 6), k))
+    assert meta["model_config"]["smoothing"] == chosen and load_checkpoint(res["checkpoint"])[0].smoothing == chosen
+
+    fixed = train(compose("train", small(frames_dir, tmp_path / "fixed", *common, "trainer.smoothing=0.6")))
+    m = fixed["metrics"]
+    model, _ = load_checkpoint(fixed["checkpoint"])
+    assert model.smoothing == 0.6 and m["smoothing"] == 0.6 and m["test_mse"] != pytest.approx(m["test_mse_raw"])
+    # the same figure as the dispatcher's filtered steering over each run of zone-1 frames of the test laps
+    models = {"mcn": build_model("mcn", input_shape=(6, 47, 84)), **{t.servant: model for t in get_tasks()}}
+    d = Dispatcher.from_registry(models)
+    err = []
+    by_name = {p.name: p for p in frames_dir.rglob("*.h5")}
+    for name in read_checkpoint_meta(fixed["checkpoint"])["laps"]["test"]:
+        with FramesFile(by_name[name]) as f:
+            x, gt, z = f.x[:], np.asarray(f.steering[:]), np.asarray(f.zone[:])
+        x = torch.nn.functional.interpolate(torch.as_tensor(x).float(), size=(47, 84), mode="area").round().clamp(0, 255).to(torch.uint8)
+        rows = np.flatnonzero(z == 1)
+        raw = d.servant_lap(1, x.numpy(), rows=rows, smooth=False)
+        assert np.allclose(d.servant_lap(1, x.numpy(), rows=rows), low_pass(raw, 0.6, run_starts(rows)), atol=1e-4)
+        err.append((d.servant_lap(1, x.numpy(), rows=rows) - gt[rows]) ** 2)
+    assert m["test_mse"] == pytest.approx(float(np.concatenate(err).mean()), rel=1e-4)
+    with pytest.raises(ConfigError, match="trainer.smoothing"):
+        train(compose("train", small(frames_dir, tmp_path / "bad", *common, "trainer.smoothing=1.5")))
+
+
 def test_checkpoint_refuses_pickles_and_other_files(tmp_path):
     import pickle
 

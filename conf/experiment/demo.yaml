@@ -20,6 +20,7 @@ data:
   test_laps_per_direction: 2
 trainer:
   segment_len: 48
+  smoothing: auto     # each servant's steering low-pass, fitted on the validation laps (0 where it does not help)
   scheduler:
     name: cosine
   augment:

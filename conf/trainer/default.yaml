@@ -39,3 +39,5 @@ resume: null              # path of a run's checkpoints/last.state.safetensors
 save_every: 1
 progress: true
 limit_batches: null
+smoothing: null           # servants' steering low-pass (hmt_core.dispatcher.low_pass): null keeps the model config's
+                          # `smoothing`; auto fits it on the validation laps (0 when it does not help); or a number in [0, 1)
