@@ -743,8 +743,10 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
             "laps_hash": job.laps_hash,
         }
         key = "test_accuracy" if job.role == "classifier" else "test_mse"
-        log.info("%s: %s %.4g on %d held-out frames (%s); checkpoint %s", job.model.name, key, metrics[key],
-                 metrics["test_frames"], stop_reason, ckpt)
+        log.info("%s: %s %.4g on %d held-out frames (%s%s); checkpoint %s", job.model.name, key, metrics[key],
+                 metrics["test_frames"], stop_reason,
+                 f"; steering low-pass {job.model.smoothing:g}, unfiltered {metrics['test_mse_raw']:.4g}"
+                 if "test_mse_raw" in metrics else "", ckpt)
     ddp.barrier()
     return result
 
