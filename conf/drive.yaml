@@ -11,6 +11,7 @@ mode: autonomous          # manual | recording | autonomous
 pilot: expert             # expert (simulator only) | folder of checkpoints (mcn + servants) | one servant's .safetensors
 classifier: mcn           # the classifier's model name in a checkpoint folder
 pilot_throttle: 0.5       # throttle of a servant driving alone (PilotNet)
+smoothing: null           # steering low-pass of every servant: null keeps each checkpoint's (trainer.smoothing); 0 turns it off
 eager: true               # car: every servant encodes every frame (constant latency, no catch-up at a task switch)
 out_dir: data/drive       # recording mode: lap logs go here
 max_seconds: 0            # stop after this long (simulated time on sim, wall time on the car); 0: no limit

@@ -13,6 +13,7 @@ checkpoints: ${paths.output_dir}/demo/checkpoints
 classifier: mcn
 baseline: pilotnet          # null: no baseline
 baseline_throttle: 0.5
+smoothing: null             # steering low-pass of every servant: null keeps each checkpoint's; 0 compares without it
 out_dir: null               # null: <checkpoints>/../report
 plugins: null
 closed_loop:

@@ -59,6 +59,22 @@ def _smoothing(servant) -> float:
     return float(getattr(servant, "smoothing", 0.0) or 0.0)
 
 
+def set_smoothing(models: dict, value) -> None:
+    """Override the steering low-pass of every servant among `models` (a drive or evaluate option):
+    None leaves each checkpoint's own value; 0 turns the filter off."""
+    if value is None:
+        return
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = -1.0
+    if not 0.0 <= v < 1.0:
+        raise ConfigError(f"smoothing: expected null or a number in [0, 1), got {value!r}")
+    for m in models.values():
+        if getattr(m, "role", None) == "servant":
+            m.smoothing = v
+
+
 def run_starts(rows) -> np.ndarray:
     """True where a sorted array of frame indices starts a new contiguous run."""
     rows = np.asarray(rows)

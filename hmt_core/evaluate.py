@@ -26,7 +26,7 @@ from omegaconf import DictConfig, open_dict
 from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
 from .checkpoint import load_models, read_checkpoint_meta
 from .config import hydra_app
-from .dispatcher import Dispatcher, SingleServant
+from .dispatcher import Dispatcher, SingleServant, set_smoothing
 from .frames import FramesFile
 from .tasks import get_tasks
 from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions, save_figure
@@ -198,6 +198,7 @@ def evaluate(cfg: DictConfig) -> dict:
     tasks = get_tasks()
     names = [cfg.classifier, *[t.servant for t in tasks]] + ([cfg.baseline] if cfg.baseline else [])
     models = load_models(cfg.checkpoints, names)
+    set_smoothing(models, cfg.get("smoothing"))
     out = Path(str(cfg.out_dir)) if cfg.out_dir else Path(str(cfg.checkpoints)).parent / "report"
     out.mkdir(parents=True, exist_ok=True)
     dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)

@@ -315,3 +315,26 @@ def test_drive_cli_on_the_car_records_from_the_zed_and_the_arduino(tmp_path):
         assert (pwm == 1733).sum() >= 15  # the receiver's pulses, as the Arduino reported them
         assert set(lap.array("throttle_pwm")[pwm == 1733]) == {1650}
         assert set(lap.array("zone")) == {-1}  # the car does not know the zone: the editor labels it
+
+
+def test_pilot_keeps_the_checkpoints_low_pass_unless_told(tmp_path):
+    from hmt_core.builder import build_model
+    from hmt_core.checkpoint import save_checkpoint
+    from hmt_core.drive import load_pilot
+    from hmt_core.tasks import get_tasks
+
+    names = ["mcn", *[t.servant for t in get_tasks()]]
+    for n in names:
+        m = build_model(n, input_shape=(6, 47, 84))
+        if m.role == "servant":
+            m.smoothing = m.cfg["smoothing"] = 0.4
+        save_checkpoint(m, tmp_path / f"{n}.safetensors")
+    assert {s.smoothing for s in load_pilot(tmp_path).servants.values()} == {0.4}
+    assert {s.smoothing for s in load_pilot(tmp_path, smoothing=0).servants.values()} == {0.0}
+    single = load_pilot(tmp_path / "srn_zone1.safetensors", smoothing=0.25)
+    assert [s.smoothing for s in single.inner.servants.values()] == [0.25]
+    with pytest.raises(ConfigError, match="smoothing"):
+        load_pilot(tmp_path, smoothing=1.5)
+    r = subprocess.run([sys.executable, "-m", "hmt_core.drive", f"pilot={tmp_path}", "smoothing=2"],
+                       check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "smoothing" in r.stderr

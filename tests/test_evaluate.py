@@ -141,9 +141,13 @@ def test_evaluating_other_laps_than_training_tested_is_warned(evaluated, tmp_pat
     save_checkpoint(model, ckpts / "mcn.safetensors", meta={"laps": {"train": ["a"], "test": ["elsewhere.frames.h5"]}})
     over = [f"checkpoints={ckpts}", f"out_dir={tmp_path / 'report'}", f"paths.data_dir={root / 'data'}",
             f"paths.output_dir={tmp_path}", "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
-            "data.test_laps_per_direction=1", "closed_loop.enabled=false", "tracking.enabled=false"]
+            "data.test_laps_per_direction=1", "closed_loop.enabled=false", "tracking.enabled=false",
+            "smoothing=0"]  # and without the checkpoints' steering low-pass
     with caplog.at_level("WARNING", logger="hmt_core.evaluate"):
         res = evaluate(compose("evaluate", over))
+    assert set(res["smoothing"].values()) == {0.0}
+    srn1 = res["directions"]["cw"]["srn_mse"]["srn_zone1"]  # the same laps, unfiltered: another figure
+    assert srn1 != pytest.approx(evaluated[2]["directions"]["cw"]["srn_mse"]["srn_zone1"])
     assert "held-out laps differ from those mcn was tested on" in caplog.text
     assert res["base_laps"]["mcn"] == 1  # from the metadata's training laps
     assert "Laps each model trained on: mcn 1" in (tmp_path / "report" / "report.md").read_text()

@@ -10,11 +10,12 @@ __all__ = ["load_models", "load_pilot"]
 
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
-               seed: int = 0, eager: bool = False):
+               seed: int = 0, eager: bool = False, smoothing: float | None = None):
     """``expert`` (needs the simulator's track and vehicle), a folder of checkpoints (the hierarchical
     model if it holds the classifier, else its single servant), or one servant checkpoint file.
-    `eager`: the dispatcher encodes each frame for every servant (constant latency, see Dispatcher)."""
-    from ..dispatcher import Dispatcher, SingleServant
+    `eager`: the dispatcher encodes each frame for every servant (constant latency, see Dispatcher);
+    `smoothing`: overrides every servant's steering low-pass (None: each checkpoint's own; 0: off)."""
+    from ..dispatcher import Dispatcher, SingleServant, set_smoothing
 
     if str(spec) == "expert":
         if track is None or vehicle is None:
@@ -25,6 +26,7 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
     p = Path(str(spec))
     if p.is_dir():
         models = load_models(p)
+        set_smoothing(models, smoothing)
         if classifier in models:
             return Dispatcher.from_registry(models, classifier=classifier, eager=eager)
         servants = [m for m in models.values() if m.role == "servant"]
@@ -38,5 +40,6 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         model, _ = load_checkpoint(p)
         if model.role != "servant":
             raise ConfigError(f"model {model.name!r} is a {model.role}; a single checkpoint must be a servant", path=p)
+        set_smoothing({model.name: model}, smoothing)
         return SingleServant(model, throttle=throttle)
     raise ConfigError(f"pilot must be 'expert', a folder of checkpoints or a checkpoint file; {str(spec)!r} is none")
