@@ -42,6 +42,18 @@ MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "descri
 ROLES = ("classifier", "servant")
 
 
+def smoothing_value(value, what: str, path=None) -> float:
+    """A steering low-pass coefficient (a model's `smoothing`, `trainer.smoothing`, drive/evaluate
+    `smoothing=`) as a float in [0, 1); anything else is a one-line ConfigError naming `what`."""
+    try:
+        v = -1.0 if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError):
+        v = -1.0
+    if not 0.0 <= v < 1.0:
+        raise ConfigError(f"{what} must be a number in [0, 1), got {value!r}", path=path)
+    return v
+
+
 @dataclass
 class Layer:
     name: str
@@ -115,10 +127,8 @@ class GraphModel(nn.Module):
             raise self._err(f"model key 'input' must be [C, H, W] positive integers, got {inp!r}")
         self.input_shape = tuple(inp)
         self.output_scale = float(cfg.get("output_scale", 100.0 if self.role == "servant" else 1.0))
-        sm = cfg.get("smoothing", 0.0)
-        if isinstance(sm, bool) or not isinstance(sm, (int, float)) or not 0.0 <= sm < 1.0:
-            raise self._err(f"model key 'smoothing' must be a number in [0, 1), got {sm!r}")
-        self.smoothing = float(sm)  # servants: steering_t = (1 - s) * output_t + s * steering_(t-1) (dispatcher)
+        # servants: steering_t = (1 - s) * output_t + s * steering_(t-1) (hmt_core.dispatcher.low_pass)
+        self.smoothing = smoothing_value(cfg.get("smoothing", 0.0), "model key 'smoothing'", source)
         if n_tasks is None:
             from .tasks import get_tasks
 

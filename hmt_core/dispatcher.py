@@ -33,7 +33,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from .builder import GraphModel
+from .builder import GraphModel, smoothing_value
 from .errors import ConfigError
 from .interfaces import Decision, Pilot
 from .tasks import TaskRegistry
@@ -55,23 +55,14 @@ def low_pass(pred, smoothing, starts=None) -> np.ndarray:
     return y
 
 
-def _smoothing(servant) -> float:
-    return float(getattr(servant, "smoothing", 0.0) or 0.0)
-
-
 def set_smoothing(models: dict, value) -> None:
     """Override the steering low-pass of every servant among `models` (a drive or evaluate option):
     None leaves each checkpoint's own value; 0 turns the filter off."""
     if value is None:
         return
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        v = -1.0
-    if not 0.0 <= v < 1.0:
-        raise ConfigError(f"smoothing: expected null or a number in [0, 1), got {value!r}")
+    v = smoothing_value(value, "smoothing (null keeps the checkpoints')")
     for m in models.values():
-        if getattr(m, "role", None) == "servant":
+        if m.role == "servant":
             m.smoothing = v
 
 
@@ -193,7 +184,7 @@ class Dispatcher(Pilot):
         idx = [max(i, 0) for i in range(t - servant.history + 1, t + 1)]
         window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
         raw = float(servant.decode(window)[0].clamp(-100.0, 100.0))
-        sm = _smoothing(servant)
+        sm = servant.smoothing
         steering = raw if self.steering is None else (1.0 - sm) * raw + sm * self.steering
         self.steering = steering
         return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": encoded, "raw": raw})
@@ -229,7 +220,7 @@ class Dispatcher(Pilot):
         s = self.servants[int(task_id)]
         rows = np.arange(len(frames)) if rows is None else np.asarray(rows, dtype=np.int64)
         out = servant_outputs(s, frames, rows, self.device, chunk)
-        return low_pass(out, _smoothing(s), run_starts(rows)) if smooth and _smoothing(s) else out
+        return low_pass(out, s.smoothing, run_starts(rows)) if smooth and s.smoothing else out
 
     def _encode(self, model, frames, a, b):
         return model.encode(torch.as_tensor(np.asarray(frames[a:b]), device=self.device))
@@ -245,7 +236,7 @@ class Dispatcher(Pilot):
         for tid in np.unique(task_ids):
             sel = np.flatnonzero(task_ids == tid)
             raw[sel] = self.servant_lap(int(tid), frames, rows=sel, chunk=chunk, smooth=False)
-        sm = np.array([_smoothing(self.servants[int(t)]) for t in task_ids], dtype=np.float32)
+        sm = np.array([self.servants[int(t)].smoothing for t in task_ids], dtype=np.float32)
         throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
         return {"task_id": task_ids, "probs": probs, "steering": low_pass(raw, sm), "raw_steering": raw,
                 "throttle": throttle}

@@ -212,7 +212,7 @@ def evaluate(cfg: DictConfig) -> dict:
     res = offline_metrics(dispatcher, baseline, laps, out)
     res["checkpoints"] = str(cfg.checkpoints)
     res["base_laps"] = base_laps_of(cfg.checkpoints, names)
-    res["smoothing"] = {n: float(getattr(m, "smoothing", 0.0)) for n, m in models.items() if m.role == "servant"}
+    res["smoothing"] = {n: m.smoothing for n, m in models.items() if m.role == "servant"}
     if cfg.closed_loop.enabled:
         pilots = {"hierarchical": dispatcher}
         if baseline is not None and cfg.closed_loop.baseline:

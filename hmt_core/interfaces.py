@@ -27,10 +27,12 @@ class Classifier:
 
 class Servant:
     """Marker interface of a steering regressor. Attributes: `input_shape`, `history` (frames of the
-    window it needs: the current frame and history - 1 before it). Call: (B, history, C, H, W) ->
-    steering (B,) (not yet clamped; the dispatcher clamps to [-100, 100])."""
+    window it needs: the current frame and history - 1 before it), `smoothing` (the steering low-pass
+    the dispatcher applies, 0: none). Call: (B, history, C, H, W) -> steering (B,) (not yet clamped; the
+    dispatcher clamps to [-100, 100])."""
 
     role = "servant"
+    smoothing = 0.0
 
 
 @dataclass
@@ -40,7 +42,7 @@ class Decision:
     task_id: int  # zone id of the chosen task
     task_name: str
     probs: np.ndarray  # MCN softmax over registered tasks (registry order)
-    steering: float  # servant output clamped to [-100, 100]
+    steering: float  # servant output clamped to [-100, 100], then low-passed (extra["raw"]: before the filter)
     throttle: float  # the chosen task's throttle, in [0, 1]
     extra: dict = field(default_factory=dict)
 

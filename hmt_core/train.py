@@ -440,15 +440,11 @@ def lap_outputs(job: Job, laps) -> list[tuple[str, np.ndarray, np.ndarray]]:
 
 def parse_smoothing(v) -> str | float | None:
     """``trainer.smoothing`` -> None, "auto" or a float in [0, 1); anything else is a ConfigError."""
+    from .builder import smoothing_value
+
     if v is None or str(v).strip().lower() == "auto":
         return None if v is None else "auto"
-    try:
-        value = float(v)
-    except ValueError:
-        value = -1.0
-    if not 0.0 <= value < 1.0:
-        raise ConfigError(f"trainer.smoothing: expected null, auto or a number in [0, 1), got {v!r}")
-    return value
+    return smoothing_value(v, "trainer.smoothing (null, auto or a number)")
 
 
 def choose_smoothing(job: Job) -> dict[str, Any] | None:
