@@ -201,6 +201,15 @@ def _zones_at(zone: list[np.ndarray], fis: np.ndarray, idx: np.ndarray) -> np.nd
     return out
 
 
+def zone_mask(z: np.ndarray, task_id: int | None, margin: int = 0) -> np.ndarray:
+    """Frames of zone `task_id` (None: all) in one lap, widened by `margin` frames either side of each
+    run of them (training a servant on the transitions the classifier may hand it)."""
+    inside = np.ones(len(z), bool) if task_id is None else (np.asarray(z) == int(task_id))
+    if margin > 0 and inside.any():
+        inside = np.convolve(inside.astype(np.int32), np.ones(2 * int(margin) + 1, np.int32), "same") > 0
+    return inside
+
+
 def _history_indices(i: int, history: int) -> np.ndarray:
     """Frame i and its history - 1 predecessors, oldest first, the lap's first frame repeated before 0."""
     return np.clip(np.arange(i - history + 1, i + 1), 0, None)
@@ -245,14 +254,14 @@ class ServantDataset(_Frames):
     y float32 steering of the newest frame). x is the frame and its history - 1 predecessors in the
     same lap, oldest first; they may belong to other zones; at a lap's start the first frame repeats."""
 
-    def __init__(self, paths, task_id: int | None, history: int, cache: bool = False):
+    def __init__(self, paths, task_id: int | None, history: int, cache: bool = False, margin: int = 0):
         super().__init__(paths, cache)
-        if int(history) < 1:
-            raise ConfigError(f"history must be >= 1, got {history}")
+        if int(history) < 1 or int(margin) < 0:
+            raise ConfigError(f"history must be >= 1 and margin >= 0, got {history} and {margin}")
         self.task_id, self.history = task_id, int(history)
         fis, idx = [], []
         for fi, z in enumerate(self.zone):
-            keep = np.arange(len(z)) if task_id is None else np.flatnonzero(z == int(task_id))
+            keep = np.flatnonzero(zone_mask(z, task_id, int(margin)))
             fis.append(np.full(len(keep), fi, np.int64))
             idx.append(keep)
         self._fi, self._i = np.concatenate(fis), np.concatenate(idx)
@@ -282,14 +291,16 @@ class SegmentDataset(_Frames):
     zeros after a short segment's end), ``y`` float32 (segment_len,), ``mask`` bool (segment_len,)
     (False on padding). Window j is ``x[j : j + history]`` with target ``y[j]``."""
 
-    def __init__(self, paths, task_id: int | None, history: int, segment_len: int, cache: bool = False):
+    def __init__(self, paths, task_id: int | None, history: int, segment_len: int, cache: bool = False,
+                 margin: int = 0):
         super().__init__(paths, cache)
-        if int(history) < 1 or int(segment_len) < 1:
-            raise ConfigError(f"history and segment_len must be >= 1, got {history} and {segment_len}")
+        if int(history) < 1 or int(segment_len) < 1 or int(margin) < 0:
+            raise ConfigError(f"history and segment_len must be >= 1 and margin >= 0, got {history}, "
+                              f"{segment_len} and {margin}")
         self.task_id, self.history, self.segment_len = task_id, int(history), int(segment_len)
         segs = []  # (file, first frame, frames)
         for fi, z in enumerate(self.zone):
-            inside = np.ones(len(z), bool) if task_id is None else (z == int(task_id))
+            inside = zone_mask(z, task_id, int(margin))
             edges = np.diff(np.concatenate([[0], inside.astype(np.int8), [0]]))
             for start, end in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1), strict=True):
                 for s in range(start, end, self.segment_len):

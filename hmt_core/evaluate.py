@@ -86,6 +86,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         zone_true = {t.id: [] for t in tasks}
         zone_pred = {t.id: [] for t in tasks}
         whole = {"gt": [], "hierarchical": [], "pilotnet": []}
+        per_lap = []
         first_lap_plot = None
         for lap in lap_files:
             with FramesFile(lap) as f:
@@ -97,11 +98,15 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
             y_cls.append(lut[zones[known]])
             p_cls.append(pred_cls[known])
             hier = run["steering"]
+            lap_res: dict[str, Any] = {"lap": Path(lap).name, "frames": len(gt),
+                                       "mcn_accuracy": float(np.mean(y_cls[-1] == p_cls[-1])) if known.any() else None,
+                                       "srn_mse": {}, "hierarchical_mse": float(np.mean((hier - gt) ** 2))}
             for t in tasks:  # each SRN on its own zone's frames (each run of them filtered from its start)
                 own = np.flatnonzero(zones == t.id)
                 if len(own):
                     zone_true[t.id].append(gt[own])
                     zone_pred[t.id].append(dispatcher.servant_lap(t.id, x, rows=own))
+                    lap_res["srn_mse"][t.servant] = float(np.mean((zone_pred[t.id][-1] - gt[own]) ** 2))
             whole["gt"].append(gt)
             whole["hierarchical"].append(hier)
             series = {"hierarchical (MCN + SRNs)": hier}
@@ -109,6 +114,8 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
                 pn = baseline.run_lap(x)["steering"]
                 whole["pilotnet"].append(pn)
                 series["PilotNet"] = pn
+                lap_res["pilotnet_mse"] = float(np.mean((pn - gt) ** 2))
+            per_lap.append(lap_res)
             if first_lap_plot is None:
                 first_lap_plot = plot_lap(gt, series, zones, tasks, out / f"whole_lap_{d}.png",
                                           f"{d}: whole-lap steering on held-out lap {Path(lap).name}")
@@ -116,7 +123,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         cms[d] = cm
         dres: dict[str, Any] = {"laps": [Path(p).name for p in lap_files],
                                 "mcn_accuracy": float(np.trace(cm) / max(1, cm.sum())),
-                                "confusion": cm.tolist(), "srn_mse": {}, "srn_frames": {}}
+                                "confusion": cm.tolist(), "srn_mse": {}, "srn_frames": {}, "per_lap": per_lap}
         for t in tasks:
             if zone_true[t.id]:
                 yt, yp = np.concatenate(zone_true[t.id]), np.concatenate(zone_pred[t.id])
@@ -150,6 +157,25 @@ def closed_loop(pilots: dict, cfg: DictConfig, out: Path) -> dict:
     return results
 
 
+def _per_lap_table(res: dict, tasks) -> list[str]:
+    """The summary's figures lap by lap: how much of a direction's MSE one lap carries."""
+    rows = [(d, r) for d, dr in res["directions"].items() for r in dr.get("per_lap", [])]
+    if not rows:
+        return []
+    def f(v, pct=False):
+        return "-" if v is None else (f"{100 * v:.1f}%" if pct else f"{v:.2f}")
+    lines = ["", "## Per held-out lap", "",
+             "The summary's figures for each lap: a direction's MSE is the frame-weighted mean of its laps'.", "",
+             "| direction | lap | frames | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
+             + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE |",
+             "|---|---|---:|---:|" + "---:|" * len(tasks) + "---:|---:|"]
+    for d, r in rows:
+        srn = " | ".join(f(r["srn_mse"].get(t.servant)) for t in tasks)
+        lines.append(f"| {d} | {r['lap']} | {r['frames']} | {f(r['mcn_accuracy'], True)} | {srn} | "
+                     f"{f(r['hierarchical_mse'])} | {f(r.get('pilotnet_mse'))} |")
+    return lines
+
+
 def write_report(out: Path, res: dict, tasks) -> Path:
     lines = ["# hmt evaluation report", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')}; checkpoints "
              f"`{res['checkpoints']}`; held-out laps: {sum(len(v['laps']) for v in res['directions'].values())}.", ""]
@@ -166,6 +192,7 @@ def write_report(out: Path, res: dict, tasks) -> Path:
         lines.append(f"| {d} | {100 * r['mcn_accuracy']:.1f}% | {srn} | {r['hierarchical_mse']:.2f} | "
                      f"{r.get('pilotnet_mse', float('nan')):.2f} |")
     lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
+    lines += _per_lap_table(res, tasks)
     lines += ["", "## MCN confusion matrices", "", "![confusion](confusion_matrix.png)", ""]
     lines += ["## SRN sample predictions", ""]
     lines += [f"![srn {d}](srn_predictions_{d}.png)" for d in res["directions"]]

@@ -244,10 +244,11 @@ class Job:
         c = self.cfg
         if self.role == "classifier":
             return D.ClassifierDataset(paths, self.tasks, cache=bool(c.data.cache))
+        margin = int(c.trainer.zone_margin) if train else 0  # validation and test stay on the zone
         if self.recurrent:
             seg = int(c.trainer.segment_len if train else c.trainer.eval_segment_len)
-            return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=bool(c.data.cache))
-        return D.ServantDataset(paths, self.task, self.model.history, cache=bool(c.data.cache))
+            return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=bool(c.data.cache), margin=margin)
+        return D.ServantDataset(paths, self.task, self.model.history, cache=bool(c.data.cache), margin=margin)
 
     def _make_data(self):
         from torch.utils.data import DataLoader, DistributedSampler

@@ -85,6 +85,7 @@ class TrainerConf:
     eval_batch_size: int = 64  # the same for held-out evaluation (with eval_segment_len)
     segment_len: int = 16  # recurrent servants: consecutive windows per training item
     eval_segment_len: int = 64
+    zone_margin: int = 0  # servants: also train on this many frames either side of each run of their zone
     optimizer: OptimizerConf = field(default_factory=OptimizerConf)
     scheduler: SchedulerConf = field(default_factory=SchedulerConf)
     early_stopping: EarlyStoppingConf = field(default_factory=EarlyStoppingConf)
@@ -336,6 +337,8 @@ def _check_values(cfg: DictConfig) -> None:
             raise ConfigError(f"trainer.{key}: must be >= 1, got {t[key]}")
     if t.epochs is not None and t.epochs < 1:
         raise ConfigError(f"trainer.epochs: must be >= 1, got {t.epochs}")
+    if t.zone_margin < 0:
+        raise ConfigError(f"trainer.zone_margin: must be >= 0 frames, got {t.zone_margin}")
     if t.optimizer.lr <= 0 or not math.isfinite(t.optimizer.lr):
         raise ConfigError(f"trainer.optimizer.lr: must be > 0, got {t.optimizer.lr}")
     for key in ("train_laps_per_direction", "test_laps_per_direction"):

@@ -126,6 +126,19 @@ def test_segment_runs_and_padding(two_laps):
     assert ids(first["x"][:3]) == [(1, 0)] * 3  # lap start: the first frame repeated
 
 
+def test_zone_margin_widens_each_run(two_laps):
+    # zone 2 runs at frames 10..17 and 30..32; a margin of 2 adds 8, 9, 18, 19 and 28, 29 (the lap ends at 32)
+    want = [*range(8, 20), *range(28, 33)]
+    srv = ServantDataset(two_laps, task_id=2, history=3, margin=2)
+    assert len(srv) == 2 * len(want) and [ids(srv[k][0])[-1] for k in range(len(want))] == [(1, i) for i in want]
+    assert srv.frames_per_zone() == {1: 8, 2: 22, 3: 4}
+    seg = SegmentDataset(two_laps, task_id=2, history=3, segment_len=20, margin=2)
+    assert len(seg) == 4 and seg.n_frames == len(srv)  # still two runs per lap, each one segment
+    assert float(seg[0]["y"][0]) == steering_of(1, 8) and int(seg[0]["mask"].sum()) == 12
+    with pytest.raises(ConfigError, match="margin"):
+        ServantDataset(two_laps, task_id=2, history=3, margin=-1)
+
+
 def test_cache_gives_the_same_items(two_laps):
     for make in (lambda c: ClassifierDataset(two_laps, TASKS, cache=c),
                  lambda c: ServantDataset(two_laps, 2, 7, cache=c),

@@ -71,6 +71,13 @@ def test_report_numbers_match_the_dispatcher(evaluated):
                 assert np.abs(mine - d.servant_lap(t.id, x, rows=own, smooth=False)).max() > 1e-3
             assert r["srn_mse"][t.servant] == pytest.approx(float(np.mean((mine - gt[own]) ** 2)), rel=1e-4)
             assert r["srn_frames"][t.servant] == len(own)
+        (one,) = r["per_lap"]  # one held-out lap per direction: its figures are the direction's
+        assert one["lap"] == lap.name and one["frames"] == len(gt)
+        assert one["hierarchical_mse"] == pytest.approx(r["hierarchical_mse"], rel=1e-6)
+        assert one["pilotnet_mse"] == pytest.approx(r["pilotnet_mse"], rel=1e-6)
+        assert one["mcn_accuracy"] == pytest.approx(r["mcn_accuracy"])
+        assert one["srn_mse"] == pytest.approx(r["srn_mse"], rel=1e-6)
+        assert f"| {lap.name} | {len(gt)} |" in (root / "report" / "report.md").read_text()
 
 
 def test_report_files_closed_loop_and_mlflow(evaluated):

@@ -213,6 +213,7 @@ def test_config_errors_are_one_line(frames_dir, tmp_path):
         (["data.base_laps=3"], "data.base_laps: must be an even number"),
         (["data.base_laps=10"], "wants 10 base laps but the training split has 4"),
         (["trainer.device=tpu"], "trainer.device: must be"),
+        (["trainer.zone_margin=-2"], "trainer.zone_margin: must be >= 0 frames"),
     ]
     for extra, msg in cases:
         with pytest.raises(ConfigError) as e:

@@ -24,6 +24,7 @@ data:
 trainer:
   segment_len: 48
   smoothing: auto     # each servant's steering low-pass, fitted on the validation laps (0 where it does not help)
+  zone_margin: 10     # each SRN also trains on the 10 frames either side of its zone's runs (the transitions)
   scheduler:
     name: cosine
   augment:

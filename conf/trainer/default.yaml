@@ -4,6 +4,8 @@ batch_size: 32            # samples per step: frames, or windows of a recurrent 
 eval_batch_size: 64       # the same for held-out evaluation (with eval_segment_len)
 segment_len: 16           # recurrent servants: consecutive windows per training item
 eval_segment_len: 64
+zone_margin: 0            # servants: also train on this many frames either side of each run of their zone (the
+                          # transitions the MCN may hand them early or late); validation and test stay on the zone
 optimizer:
   name: adam              # adam | adamw | sgd | rmsprop
   lr: 1.0e-3
