@@ -9,6 +9,7 @@ list's order, so a smaller base set is a subset of a larger one.
 - `ServantDataset`: the frames of one zone (or every frame: PilotNet) -> (x (history, 6, H, W) uint8 =
   the frame and its history - 1 predecessors from the same lap, oldest first, y steering float32). The
   history may reach back across a zone boundary; before a lap's first frame, the first frame repeats.
+  ``margin=m`` (training, ``trainer.zone_margin``) adds the m frames either side of each run of the zone.
 - `SegmentDataset`: runs of up to `segment_len` consecutive frames of one zone, with their history
   prepended once, for fast recurrent training: window j = x[j : j + history] has target y[j], exactly
   the `ServantDataset` item of that frame.

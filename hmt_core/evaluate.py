@@ -9,8 +9,9 @@ For each driving direction (clockwise, counter-clockwise) of the held-out test l
 4. closed-loop driving on the simulator in both directions: laps, cones moved, steering against the
    expert (the paper's test-drive figure; `hmt_core.closed_loop`), for the hierarchical model and
    for PilotNet.
-Everything lands in a report folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an
-MLflow run. `evaluate(cfg)` is the library entry the demo calls.
+The report also gives steps 1-3's figures lap by lap (``per_lap`` in ``metrics.json``): a direction's
+MSE can be one bad lap. Everything lands in a report folder (``report.md`` with the PNGs, the MP4,
+``metrics.json``) and in an MLflow run. `evaluate(cfg)` is the library entry the demo calls.
 """
 from __future__ import annotations
 

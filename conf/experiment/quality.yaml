@@ -3,7 +3,8 @@
 # epochs a 2-core CPU gets through in about an hour. 10 training laps per direction (20 base laps for the
 # MCN, SRN 2, SRN 3 and PilotNet; 8 for SRNs 1, 4 and 5, as in the paper), 1 validation lap per
 # direction for early stopping and the kept epoch, 3 held-out test laps per direction that only the
-# final evaluation sees; mirror augmentation and a cosine learning rate.
+# final evaluation sees; mirror augmentation, a cosine learning rate, each SRN trained on its zone's runs
+# widened by 10 frames either side (trainer.zone_margin) and each servant's steering low-pass.
 #   python -m hmt_core.demo experiment=quality
 schedule:
   name: quality       # the demo writes runs/quality
