@@ -89,7 +89,8 @@ def test_paper_architecture_facts():
 
 def test_output_layer_starts_at_zero():
     m = build_model("srn_zone5")
-    assert float(m(torch.randint(0, 256, (2, 40, 6, 94, 168), dtype=torch.uint8)).abs().max()) == 0.0
+    with torch.no_grad():
+        assert float(m(torch.randint(0, 256, (2, 40, 6, 94, 168), dtype=torch.uint8)).abs().max()) == 0.0
 
 
 def test_input_shape_override_and_file_lookup():
