@@ -15,6 +15,7 @@ from their features, about ``history`` times less work than encoding every windo
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -125,6 +126,49 @@ class EarlyStopping:
         return self.c.patience is not None and self.state["bad"] >= int(self.c.patience)
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights (``trainer.ema_epochs``), the weights that
+    validation, early stopping and the checkpoint then see. After step k the average is
+    ``a = d_k * a + (1 - d_k) * w`` with ``d_k = min(1 - 1 / (epochs * steps_per_epoch), k / (k + 1))``:
+    the plain mean of every step's weights until the horizon of about `epochs` epochs is reached, so the
+    random initial weights are forgotten at once. Non-float entries (counters) are copied."""
+
+    def __init__(self, model: torch.nn.Module, epochs: float, steps_per_epoch: int):
+        self.decay = 1.0 - 1.0 / max(1.0, float(epochs) * max(1, int(steps_per_epoch)))
+        self.steps = 0
+        self.avg = {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        self.steps += 1
+        d = min(self.decay, (self.steps - 1) / self.steps)
+        for k, v in model.state_dict().items():
+            a = self.avg[k]
+            if a.is_floating_point():
+                a.mul_(d).add_(v.detach(), alpha=1.0 - d)
+            else:
+                a.copy_(v)
+
+    @contextlib.contextmanager
+    def swapped_in(self, model: torch.nn.Module):
+        """The averaged weights in `model` for the block, the trained ones back after it."""
+        own = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        model.load_state_dict(self.avg)
+        try:
+            yield
+        finally:
+            model.load_state_dict(own)
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {f"ema/{k}": v.detach().cpu() for k, v in self.avg.items()}
+
+    def load(self, tensors: dict[str, torch.Tensor], steps: int) -> None:
+        for k in self.avg:
+            if f"ema/{k}" in tensors:
+                self.avg[k].copy_(tensors[f"ema/{k}"])
+        self.steps = int(steps)
+
+
 def make_optimizer(ocfg, params) -> torch.optim.Optimizer:
     n = ocfg.name
     if n == "adam":
@@ -210,6 +254,7 @@ class Job:
         self.task = model_task(self.model_cfg, self.role, self.tasks)
         self.epochs = choose_epochs(cfg, self.model_cfg, DEFAULT_EPOCHS)
         self.smoothing_spec = parse_smoothing(cfg.trainer.get("smoothing"))
+        self.ema: WeightAverage | None = None  # trainer.ema_epochs > 0: set by the run, after the data
         files = frames_files(cfg)
         for r in range(self.info.world):  # ranks open the files one after another (see _dataset)
             if r == self.info.rank:
@@ -338,6 +383,8 @@ class Job:
             if t.grad_clip:
                 torch.nn.utils.clip_grad_norm_(params, float(t.grad_clip))
             self.opt.step()
+            if self.ema is not None:
+                self.ema.update(self.model)
             tot += float(loss.detach())
             n += count
             if self.role == "servant":
@@ -603,6 +650,9 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
     job.opt = make_optimizer(t.optimizer, [p for p in job.model.parameters() if p.requires_grad])
     sched = LrSchedule(t.scheduler, t.optimizer.lr, job.epochs)
     stopper = EarlyStopping(t.early_stopping)
+    if float(t.ema_epochs) > 0:
+        steps = len(job.loader) if t.limit_batches is None else min(len(job.loader), int(t.limit_batches))
+        job.ema = WeightAverage(job.model, float(t.ema_epochs), steps)
     history: list[dict] = []
     start_epoch, resumed_run = 0, None
     best_state = None
@@ -613,6 +663,8 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         resumed_run = st.get("mlflow_run_id")
         best = {k[len("best/"):]: v for k, v in st["extra_tensors"].items() if k.startswith("best/")}
         best_state = best or None
+        if job.ema is not None:
+            job.ema.load(st["extra_tensors"], st.get("ema_steps", 0))
         log.info("resumed from %s at epoch %d", t.resume, start_epoch + 1)
     monitor = str(t.early_stopping.monitor)
 
@@ -658,19 +710,21 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         lr = sched.lr(epoch)
         row = {"epoch": epoch + 1, "lr": lr}
         row.update(job.train_epoch(epoch, lr, bar))
-        val = job.evaluate(shard=True, sets=job.val_sets)
-        row.update({f"val_{k}": v for k, v in val.items() if k != "frames"})
+        # validation, early stopping and the kept epoch see the averaged weights when there are some
+        with job.ema.swapped_in(job.model) if job.ema is not None else contextlib.nullcontext():
+            val = job.evaluate(shard=True, sets=job.val_sets)
+            row.update({f"val_{k}": v for k, v in val.items() if k != "frames"})
+            if monitor not in row:
+                raise ConfigError(f"trainer.early_stopping.monitor: no per-epoch metric {monitor!r} "
+                                  f"(have: {', '.join(sorted(row))})")
+            if stopper.update(float(row[monitor]), epoch):
+                best_state = {k: v.detach().cpu().clone() for k, v in job.model.state_dict().items()}
+        sched.observe(row["val_loss"])
         row["epoch_seconds"] = time.time() - te
         if main and not t.progress:
             log.info("epoch %d/%d %s (%.1f s)", epoch + 1, job.epochs, " ".join(
                 f"{k} {row[k]:.4g}" for k in ("train_loss", "train_mse", "val_loss", "val_mse", "val_accuracy")
                 if k in row), row["epoch_seconds"])
-        if monitor not in row:
-            raise ConfigError(f"trainer.early_stopping.monitor: no per-epoch metric {monitor!r} "
-                              f"(have: {', '.join(sorted(row))})")
-        sched.observe(row["val_loss"])
-        if stopper.update(float(row[monitor]), epoch):
-            best_state = {k: v.detach().cpu().clone() for k, v in job.model.state_dict().items()}
         history.append(row)
         tracker.log_metrics({k: v for k, v in row.items() if k != "epoch"}, step=epoch + 1)
         bar.set_postfix({k: f"{row[k]:.4g}" for k in ("train_loss", "val_loss") if k in row})
@@ -680,8 +734,11 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         if main and ((epoch + 1) % int(t.save_every) == 0 or last or over_time):
             st = {"epoch": epoch, "history": history, "lr_schedule": sched.state,
                   "early_stopping": stopper.state, "mlflow_run_id": tracker.run_id,
-                  "model": job.model.name, "best_weights": best_state is not None}
+                  "model": job.model.name, "best_weights": best_state is not None,
+                  "ema_steps": job.ema.steps if job.ema is not None else 0}
             extra = {f"best/{k}": v for k, v in (best_state or {}).items()}
+            if job.ema is not None:
+                extra.update(job.ema.state())
             save_training_state(state_path, job.model, job.opt, st, extra)
         if stopper.should_stop:
             stop_reason = f"early stopping (best epoch {stopper.state['best_epoch'] + 1})"

@@ -86,6 +86,7 @@ class TrainerConf:
     segment_len: int = 16  # recurrent servants: consecutive windows per training item
     eval_segment_len: int = 64
     zone_margin: int = 0  # servants: also train on this many frames either side of each run of their zone
+    ema_epochs: float = 0.0  # validate, keep and save a moving average of the weights over ~this many epochs; 0: off
     optimizer: OptimizerConf = field(default_factory=OptimizerConf)
     scheduler: SchedulerConf = field(default_factory=SchedulerConf)
     early_stopping: EarlyStoppingConf = field(default_factory=EarlyStoppingConf)
@@ -337,6 +338,8 @@ def _check_values(cfg: DictConfig) -> None:
             raise ConfigError(f"trainer.{key}: must be >= 1, got {t[key]}")
     if t.epochs is not None and t.epochs < 1:
         raise ConfigError(f"trainer.epochs: must be >= 1, got {t.epochs}")
+    if not (t.ema_epochs >= 0 and math.isfinite(t.ema_epochs)):
+        raise ConfigError(f"trainer.ema_epochs: must be a number of epochs >= 0 (0: off), got {t.ema_epochs}")
     if t.zone_margin < 0:
         raise ConfigError(f"trainer.zone_margin: must be >= 0 frames, got {t.zone_margin}")
     if t.optimizer.lr <= 0 or not math.isfinite(t.optimizer.lr):

@@ -13,7 +13,7 @@ from train_synth import make_frames_folder
 from hmt_core.checkpoint import load_checkpoint, read_checkpoint_meta
 from hmt_core.config import compose
 from hmt_core.errors import ConfigError
-from hmt_core.train import LrSchedule, objective_value, train
+from hmt_core.train import LrSchedule, WeightAverage, objective_value, train
 from hmt_core.train_data import choose_base_laps, choose_epochs, schedule_entry
 from hmt_core.train_schema import validate
 
@@ -202,6 +202,49 @@ def test_seed_repeats_exactly_and_resume_continues(frames_dir, tmp_path):
     assert steps == [1, 2, 3]
 
 
+def test_weight_average_is_the_running_mean_then_an_exponential_average():
+    m = torch.nn.Linear(2, 1)
+    ws = [torch.full_like(m.weight, v) for v in (1.0, 2.0, 6.0, 10.0)]
+    avg = WeightAverage(m, epochs=1.5, steps_per_epoch=2)  # horizon 3 steps: decay 2/3
+    for w in ws:
+        with torch.no_grad():
+            m.weight.copy_(w)
+        avg.update(m)
+    # steps 1-3: the plain mean (1, 1.5, 3); step 4: 2/3 * 3 + 1/3 * 10
+    assert torch.allclose(avg.avg["weight"], torch.full_like(m.weight, 2 / 3 * 3 + 10 / 3))
+    with avg.swapped_in(m):
+        assert torch.equal(m.weight, avg.avg["weight"])
+    assert torch.equal(m.weight, ws[-1])  # the trained weights are back
+
+
+def test_ema_weights_are_validated_kept_and_resumed(frames_dir, tmp_path):
+    """With trainer.ema_epochs the checkpoint holds the averaged weights of the kept epoch, not the
+    trained ones, and a resumed run continues the average bit for bit."""
+    from hmt_core.builder import build_model
+    from hmt_core.checkpoint import load_training_state
+    from hmt_core.train import make_optimizer
+
+    base = small(frames_dir, tmp_path, "model=srn_zone1", "trainer.batch_size=16", "seed=3",
+                 "trainer.ema_epochs=2", "tracking.enabled=false",
+                 "trainer.early_stopping.monitor=epoch", "trainer.early_stopping.mode=max")  # keep the last epoch
+    full = train(compose("train", base + ["trainer.epochs=3"]))
+    model = build_model(load_checkpoint(full["checkpoint"])[0].cfg)
+    st = load_training_state(full["state"], model, make_optimizer(compose("train", base).trainer.optimizer,
+                                                                   list(model.parameters())))
+    kept, raw = load_checkpoint(full["checkpoint"])[0].state_dict(), model.state_dict()
+    assert all(torch.equal(kept[k], st["extra_tensors"][f"ema/{k}"]) for k in kept)
+    assert not all(torch.equal(kept[k], raw[k]) for k in kept)
+    assert st["ema_steps"] > 0 and st["ema_steps"] % 3 == 0  # every step of the three epochs
+    part = train(compose("train", base + ["trainer.epochs=2"]))
+    rest = train(compose("train", base + ["trainer.epochs=3", f"trainer.resume={part['state']}"]))
+    wr = load_checkpoint(rest["checkpoint"])[0].state_dict()
+    assert all(torch.equal(kept[k], wr[k]) for k in kept)
+    assert rest["metrics"]["test_mse"] == full["metrics"]["test_mse"]
+    plain = train(compose("train", base + ["trainer.epochs=3", "trainer.ema_epochs=0"]))
+    assert plain["history"][-1]["train_loss"] == full["history"][-1]["train_loss"]  # training itself unchanged
+    assert plain["history"][-1]["val_mse"] != full["history"][-1]["val_mse"]  # validation saw other weights
+
+
 def test_config_errors_are_one_line(frames_dir, tmp_path):
     cases = [
         (["+trainer.epoch=3"], "trainer.epoch: unknown key (did you mean 'epochs'?"),
@@ -214,6 +257,7 @@ def test_config_errors_are_one_line(frames_dir, tmp_path):
         (["data.base_laps=10"], "wants 10 base laps but the training split has 4"),
         (["trainer.device=tpu"], "trainer.device: must be"),
         (["trainer.zone_margin=-2"], "trainer.zone_margin: must be >= 0 frames"),
+        (["trainer.ema_epochs=-1"], "trainer.ema_epochs: must be a number of epochs >= 0"),
     ]
     for extra, msg in cases:
         with pytest.raises(ConfigError) as e:

@@ -2,9 +2,10 @@
 # The quality bar's configuration (README, "Quality bar"): the paper's Table 1 lap counts at a number of
 # epochs a 2-core CPU gets through in about an hour. 10 training laps per direction (20 base laps for the
 # MCN, SRN 2, SRN 3 and PilotNet; 8 for SRNs 1, 4 and 5, as in the paper), 1 validation lap per
-# direction for early stopping and the kept epoch, 3 held-out test laps per direction that only the
-# final evaluation sees; mirror augmentation, a cosine learning rate, each SRN trained on its zone's runs
-# widened by 10 frames either side (trainer.zone_margin) and each servant's steering low-pass.
+# direction for early stopping and the kept epoch, 4 held-out test laps per direction that only the
+# final evaluation sees (the paper's "four in each direction"); mirror augmentation, a cosine learning
+# rate, each SRN trained on its zone's runs widened by 10 frames either side (trainer.zone_margin) and
+# each servant's steering low-pass.
 #   python -m hmt_core.demo experiment=quality
 schedule:
   name: quality       # the demo writes runs/quality
@@ -21,7 +22,7 @@ schedule:
 data:
   train_laps_per_direction: 10
   val_laps_per_direction: 1
-  test_laps_per_direction: 3
+  test_laps_per_direction: 4
 trainer:
   segment_len: 48
   smoothing: auto     # each servant's steering low-pass, fitted on the validation laps (0 where it does not help)

@@ -6,6 +6,8 @@ segment_len: 16           # recurrent servants: consecutive windows per training
 eval_segment_len: 64
 zone_margin: 0            # servants: also train on this many frames either side of each run of their zone (the
                           # transitions the MCN may hand them early or late); validation and test stay on the zone
+ema_epochs: 0             # >0: validation, early stopping and the checkpoint use an exponential moving average of
+                          # the weights over about this many epochs (hmt_core.train.WeightAverage); 0: the raw weights
 optimizer:
   name: adam              # adam | adamw | sgd | rmsprop
   lr: 1.0e-3
