@@ -129,7 +129,7 @@ class EarlyStopping:
 class WeightAverage:
     """An exponential moving average of a model's weights (``trainer.ema_epochs``), the weights that
     validation, early stopping and the checkpoint then see. After step k the average is
-    ``a = d_k * a + (1 - d_k) * w`` with ``d_k = min(1 - 1 / (epochs * steps_per_epoch), k / (k + 1))``:
+    ``a = d_k * a + (1 - d_k) * w`` with ``d_k = min(1 - 1 / (epochs * steps_per_epoch), (k - 1) / k)``:
     the plain mean of every step's weights until the horizon of about `epochs` epochs is reached, so the
     random initial weights are forgotten at once. Non-float entries (counters) are copied."""
 
