@@ -75,16 +75,21 @@ def test_pilotnet_matches_published_parameter_count():
 def test_paper_architecture_facts():
     h = {n: build_model(n).history for n in ("srn_zone1", "srn_zone2", "srn_zone3", "srn_zone5")}
     assert h == {"srn_zone1": 1, "srn_zone2": 20, "srn_zone3": 30, "srn_zone5": 40}
-    z4 = build_model("srn_zone4")
-    assert z4.history >= 30 and z4.layers[1].op.out > build_model("srn_zone2").layers[1].op.out
+    z2, z4 = build_model("srn_zone2"), build_model("srn_zone4")
+    convs = {n: [lay.op.out for lay in m.layers if lay.op_name == "conv2d"] for n, m in (("z2", z2), ("z4", z4))}
+    # Zone 4: Zone 2's network with a very deep initial convolution in front, and a longer RNN
+    assert z4.history >= 30 and convs["z4"][1:] == convs["z2"] and convs["z4"][0] > convs["z2"][0]
     z5 = build_model("srn_zone5")
     by = {lay.name: lay for lay in z5.layers}
     assert by["conv1"].op.out == 24 and by["conv2"].op.out == 36 and by["conv2"].inputs == ["conv1"]
     assert by["memory"].inputs == ["rnn_a", "rnn_b"] and by["fc"].info.shape == (100,)
     assert sorted(z5.handoff) == ["flat_a", "flat_b"]
-    # one fully connected layer per SRN (the output), Zone 5's FC-100 before its output node
-    for n in ("srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4"):
-        assert [lay.op_name for lay in build_model(n).layers].count("linear") == 1
+    # the RNN servants: only Zone 5 has a fully connected layer besides the output ("used in
+    # conjunction with fully-connected layers only in one SRN model"); Zone 1 (no RNN) has one hidden
+    linears = {n: [lay.info.shape for lay in build_model(n).layers if lay.op_name == "linear"]
+               for n in ("srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4", "srn_zone5")}
+    assert linears == {"srn_zone1": [(50,), (1,)], "srn_zone2": [(1,)], "srn_zone3": [(1,)], "srn_zone4": [(1,)],
+                       "srn_zone5": [(100,), (1,)]}
 
 
 def test_output_layer_starts_at_zero():

@@ -1,5 +1,6 @@
-# SRN Zone 4, the gradual turn: Zone 2's network with a very deep first convolution (64 kernels)
-# and an RNN over a long sequence (40 past frames).
+# SRN Zone 4, the gradual turn: "builds on the Zone 2 SRN by simply including a very deep initial
+# convolutional layer" (64 kernels) in front of Zone 2's convolution (24 kernels), and an RNN over a
+# long sequence (40 past frames).
 name: srn_zone4
 role: servant
 task: gradual_turn
@@ -7,8 +8,9 @@ input: [6, 94, 168]
 output_scale: 100
 layers:
   - {op: normalize}
-  - {op: conv2d, name: conv1, out: 64, kernel: 5, stride: 2}
-  - {op: maxpool, kernel: 4}
+  - {op: conv2d, name: conv0, out: 64, kernel: 5, stride: 2}
+  - {op: conv2d, name: conv1, out: 24, kernel: 5, stride: 2}
+  - {op: maxpool, kernel: 2}
   - {op: flatten}
   - {op: rnn, hidden: 64, frames: 40}
   - {op: linear, out: 1}
