@@ -5,7 +5,11 @@ The hierarchical model (MCN + SRNs) against PilotNet as the number of base laps 
 (the MCN is trained once, on every training lap, as in the paper, or read from
 ``classifier_checkpoint``, e.g. the MCN of a demo run on the same laps), then both are scored on the same
 held-out laps: whole-lap steering MSE and, optionally, closed-loop driving on the simulator. Writes
-``efficiency.png`` and ``efficiency.json`` into the output folder and logs them to MLflow.
+``efficiency.png``, ``efficiency.json`` and ``efficiency.md`` into the output folder and logs them to MLflow.
+
+A point of the curve only says something about data if its models finished learning. Each row lists
+the models whose validation loss was still falling when their schedule ended (`still_improving`), so
+a point that more epochs would move is marked as such rather than read as a data-efficiency figure.
 """
 from __future__ import annotations
 
@@ -21,6 +25,17 @@ from .demo import _say, forwarded
 from .tasks import get_tasks
 
 
+def still_improving(history: list[dict], epochs: int = 3, drop: float = 0.1) -> bool:
+    """True when a training run's validation loss fell at each of its last `epochs` epochs and by more
+    than the fraction `drop` over them: its schedule stopped it while it was still learning. A noisy
+    curve that goes up and down at the end is not flagged, nor a run too short to tell."""
+    v = [float(r["val_loss"]) for r in history if r.get("val_loss") is not None]
+    if len(v) <= epochs:
+        return False
+    tail = v[-epochs - 1:]
+    return all(b < a for a, b in zip(tail, tail[1:])) and tail[-1] < (1.0 - drop) * tail[0]
+
+
 def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path:
     from .train import train
 
@@ -33,7 +48,7 @@ def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path
 
 
 def run(cfg: DictConfig) -> dict:
-    from .checkpoint import load_checkpoint
+    from .checkpoint import load_checkpoint, read_checkpoint_meta
     from .dispatcher import Dispatcher, SingleServant
     from .evaluate import offline_metrics, test_laps
 
@@ -58,16 +73,20 @@ def run(cfg: DictConfig) -> dict:
     for n in cfg.base_laps:
         _say(f"{n} base laps: training the SRNs and PilotNet")
         d = out / f"laps{n}"
-        models = {cfg.classifier: mcn}
+        models, improving = {cfg.classifier: mcn}, []
         for name in [*[t.servant for t in tasks], cfg.baseline]:
-            models[name], _ = load_checkpoint(_train(cfg, name, d / name, int(n)))
+            ck = _train(cfg, name, d / name, int(n))
+            models[name], _ = load_checkpoint(ck)
+            if still_improving(read_checkpoint_meta(ck).get("history") or []):
+                improving.append(name)
         disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
         base = SingleServant(models[cfg.baseline], throttle=0.5)
         (d / "report").mkdir(parents=True, exist_ok=True)
         res = offline_metrics(disp, base, laps, d / "report")
         row = {"base_laps": int(n),
                "hierarchical_mse": float(np.mean([r["hierarchical_mse"] for r in res["directions"].values()])),
-               "pilotnet_mse": float(np.mean([r["pilotnet_mse"] for r in res["directions"].values()]))}
+               "pilotnet_mse": float(np.mean([r["pilotnet_mse"] for r in res["directions"].values()])),
+               "still_improving": improving}
         if cfg.closed_loop.enabled:
             from .closed_loop import run_closed_loop
 
@@ -81,13 +100,16 @@ def run(cfg: DictConfig) -> dict:
         rows.append(row)
     (out / "efficiency.json").write_text(json.dumps(rows, indent=1))
     plot(rows, out / "efficiency.png")
-    table = ["| base laps | hierarchical whole-lap MSE | PilotNet whole-lap MSE | closed loop (hier. / PilotNet) |",
-             "|---:|---:|---:|---|"]
+    table = ["| base laps | hierarchical whole-lap MSE | PilotNet whole-lap MSE | closed loop (hier. / PilotNet) "
+             "| still improving at the last epoch |", "|---:|---:|---:|---|---|"]
     for r in rows:
         cl = (f"{r['hierarchical_laps']} laps {r['hierarchical_cones']} cones / {r['pilotnet_laps']} laps "
               f"{r['pilotnet_cones']} cones") if "hierarchical_laps" in r else "-"
-        table.append(f"| {r['base_laps']} | {r['hierarchical_mse']:.1f} | {r['pilotnet_mse']:.1f} | {cl} |")
-    (out / "efficiency.md").write_text("\n".join(table) + "\n\n![efficiency](efficiency.png)\n")
+        table.append(f"| {r['base_laps']} | {r['hierarchical_mse']:.1f} | {r['pilotnet_mse']:.1f} | {cl} "
+                     f"| {', '.join(r['still_improving']) or '-'} |")
+    note = ("\n\"Still improving\": the model's validation loss fell at each of its last 3 epochs, by more than "
+            "10% in all; more epochs would move that point.\n")
+    (out / "efficiency.md").write_text("\n".join(table) + "\n" + note + "\n![efficiency](efficiency.png)\n")
     if cfg.tracking.enabled:
         from .tracking import Tracker
 

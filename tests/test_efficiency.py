@@ -9,7 +9,7 @@ from mlflow.tracking import MlflowClient
 from train_synth import make_frames_folder
 
 from hmt_core.config import compose
-from hmt_core.efficiency import run
+from hmt_core.efficiency import run, still_improving
 from hmt_core.errors import ConfigError
 from hmt_core.train import train
 
@@ -37,7 +37,10 @@ def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, t
     assert res["rows"] == rows and [r["base_laps"] for r in rows] == [2]
     assert all(0 <= r[k] < 1e5 for r in rows for k in ("hierarchical_mse", "pilotnet_mse"))
     assert (out / "efficiency.png").read_bytes()[:4] == b"\x89PNG"
-    assert "| 2 | " in (out / "efficiency.md").read_text()
+    models = {"pilotnet", "srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4", "srn_zone5"}
+    assert all(set(r["still_improving"]) <= models for r in rows)
+    md = (out / "efficiency.md").read_text()
+    assert "| 2 | " in md and "still improving at the last epoch" in md
     assert sorted(p.name for p in (out / "laps2").iterdir()) == sorted(
         ["report", "pilotnet", "srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4", "srn_zone5"])
     c = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
@@ -53,3 +56,22 @@ def test_a_missing_classifier_checkpoint_is_one_clear_error(frames_dir, tmp_path
                                  f"classifier_checkpoint={tmp_path / 'nope.safetensors'}", "tracking.enabled=false"])
     with pytest.raises(ConfigError, match="nope.safetensors.*no such checkpoint file|classifier_checkpoint"):
         run(cfg)
+
+
+def _hist(val):
+    return [{"epoch": i + 1, "train_loss": v, "val_loss": v} for i, v in enumerate(val)]
+
+
+def test_still_improving_flags_a_curve_still_falling_at_its_end():
+    # the 8-lap PilotNet of an efficiency run whose 8 epochs were too few (its validation MSE per epoch)
+    assert still_improving(_hist([634, 402, 284, 218, 181, 164, 152, 148]))
+    # converged: falling 3% over the last 3 epochs
+    assert not still_improving(_hist([829, 274, 108, 68, 53, 32, 19.8, 19.5, 19.2, 19.0]))
+    # noisy at the end (down, up, down): not monotone, not flagged
+    assert not still_improving(_hist([450, 90, 44, 25, 18, 21, 19, 16]))
+    # too short to tell, flat, and validation missing
+    assert not still_improving(_hist([500, 200, 100]))
+    assert not still_improving(_hist([30, 30, 30, 30, 30]))
+    assert not still_improving([{"epoch": 1, "train_loss": 1.0}] * 6)
+    # the thresholds are parameters
+    assert still_improving(_hist([100, 99, 98, 97]), drop=0.02) and not still_improving(_hist([100, 99, 98, 97]))
