@@ -100,16 +100,8 @@ def run(cfg: DictConfig) -> dict:
         rows.append(row)
     (out / "efficiency.json").write_text(json.dumps(rows, indent=1))
     plot(rows, out / "efficiency.png")
-    table = ["| base laps | hierarchical whole-lap MSE | PilotNet whole-lap MSE | closed loop (hier. / PilotNet) "
-             "| still improving at the last epoch |", "|---:|---:|---:|---|---|"]
-    for r in rows:
-        cl = (f"{r['hierarchical_laps']} laps {r['hierarchical_cones']} cones / {r['pilotnet_laps']} laps "
-              f"{r['pilotnet_cones']} cones") if "hierarchical_laps" in r else "-"
-        table.append(f"| {r['base_laps']} | {r['hierarchical_mse']:.1f} | {r['pilotnet_mse']:.1f} | {cl} "
-                     f"| {', '.join(r['still_improving']) or '-'} |")
-    note = ("\n\"Still improving\": the model's validation loss fell at each of its last 3 epochs, by more than "
-            "10% in all; more epochs would move that point.\n")
-    (out / "efficiency.md").write_text("\n".join(table) + "\n" + note + "\n![efficiency](efficiency.png)\n")
+    table = markdown_table(rows)
+    (out / "efficiency.md").write_text(table + "\n" + STILL_IMPROVING_NOTE + "\n![efficiency](efficiency.png)\n")
     if cfg.tracking.enabled:
         from .tracking import Tracker
 
@@ -120,8 +112,28 @@ def run(cfg: DictConfig) -> dict:
         for p in ("efficiency.png", "efficiency.json", "efficiency.md"):
             tr.log_artifact(out / p)
         tr.end()
-    print("\n".join(table))
+    print(table)
     return {"rows": rows, "plot": str(out / "efficiency.png")}
+
+
+STILL_IMPROVING_NOTE = ("\n\"Still improving\": the model's validation loss fell at each of its last 3 epochs, "
+                        "by more than 10% in all; more epochs would move that point.\n")
+
+
+def markdown_table(rows: list[dict]) -> str:
+    """efficiency.md's table: one row per base-lap count."""
+    table = ["| base laps | hierarchical whole-lap MSE | PilotNet whole-lap MSE | closed loop (hierarchical / PilotNet) "
+             "| still improving at the last epoch |", "|---:|---:|---:|---|---|"]
+    for r in rows:
+        cl = " / ".join(f"{_n(r[p + '_laps'], 'lap')}, {_n(r[p + '_cones'], 'cone')}"
+                        for p in ("hierarchical", "pilotnet")) if "hierarchical_laps" in r else "-"
+        table.append(f"| {r['base_laps']} | {r['hierarchical_mse']:.1f} | {r['pilotnet_mse']:.1f} | {cl} "
+                     f"| {', '.join(r.get('still_improving') or []) or '-'} |")
+    return "\n".join(table)
+
+
+def _n(k: int, word: str) -> str:
+    return f"{k} {word}{'' if k == 1 else 's'}"
 
 
 def plot(rows: list[dict], path: Path) -> Path:

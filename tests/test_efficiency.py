@@ -9,7 +9,7 @@ from mlflow.tracking import MlflowClient
 from train_synth import make_frames_folder
 
 from hmt_core.config import compose
-from hmt_core.efficiency import run, still_improving
+from hmt_core.efficiency import markdown_table, run, still_improving
 from hmt_core.errors import ConfigError
 from hmt_core.train import train
 
@@ -75,3 +75,13 @@ def test_still_improving_flags_a_curve_still_falling_at_its_end():
     assert not still_improving([{"epoch": 1, "train_loss": 1.0}] * 6)
     # the thresholds are parameters
     assert still_improving(_hist([100, 99, 98, 97]), drop=0.02) and not still_improving(_hist([100, 99, 98, 97]))
+
+
+def test_markdown_table_with_closed_loop_and_flags():
+    rows = [{"base_laps": 2, "hierarchical_mse": 26.04, "pilotnet_mse": 13.99, "still_improving": ["srn_zone3", "srn_zone5"],
+             "hierarchical_laps": 1, "hierarchical_cones": 1, "pilotnet_laps": 2, "pilotnet_cones": 0},
+            {"base_laps": 8, "hierarchical_mse": 9.14, "pilotnet_mse": 123.03, "still_improving": []}]
+    lines = markdown_table(rows).splitlines()
+    assert len(lines) == 4 and lines[0].count("|") == lines[1].count("|") == lines[2].count("|") == 6
+    assert lines[2] == "| 2 | 26.0 | 14.0 | 1 lap, 1 cone / 2 laps, 0 cones | srn_zone3, srn_zone5 |"
+    assert lines[3] == "| 8 | 9.1 | 123.0 | - | - |"
