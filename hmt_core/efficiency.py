@@ -25,7 +25,10 @@ from .demo import _say, forwarded
 from .tasks import get_tasks
 
 
-def still_improving(history: list[dict], epochs: int = 3, drop: float = 0.1) -> bool:
+IMPROVING_EPOCHS, IMPROVING_DROP = 3, 0.1  # still_improving's defaults, also quoted in efficiency.md
+
+
+def still_improving(history: list[dict], epochs: int = IMPROVING_EPOCHS, drop: float = IMPROVING_DROP) -> bool:
     """True when a training run's validation loss fell at each of its last `epochs` epochs and by more
     than the fraction `drop` over them: its schedule stopped it while it was still learning. A noisy
     curve that goes up and down at the end is not flagged, nor a run too short to tell."""
@@ -48,7 +51,7 @@ def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path
 
 
 def run(cfg: DictConfig) -> dict:
-    from .checkpoint import load_checkpoint, read_checkpoint_meta
+    from .checkpoint import load_checkpoint
     from .dispatcher import Dispatcher, SingleServant
     from .evaluate import offline_metrics, test_laps
 
@@ -75,9 +78,8 @@ def run(cfg: DictConfig) -> dict:
         d = out / f"laps{n}"
         models, improving = {cfg.classifier: mcn}, []
         for name in [*[t.servant for t in tasks], cfg.baseline]:
-            ck = _train(cfg, name, d / name, int(n))
-            models[name], _ = load_checkpoint(ck)
-            if still_improving(read_checkpoint_meta(ck).get("history") or []):
+            models[name], meta = load_checkpoint(_train(cfg, name, d / name, int(n)))
+            if still_improving(meta.get("history") or []):
                 improving.append(name)
         disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
         base = SingleServant(models[cfg.baseline], throttle=0.5)
@@ -116,8 +118,9 @@ def run(cfg: DictConfig) -> dict:
     return {"rows": rows, "plot": str(out / "efficiency.png")}
 
 
-STILL_IMPROVING_NOTE = ("\n\"Still improving\": the model's validation loss fell at each of its last 3 epochs, "
-                        "by more than 10% in all; more epochs would move that point.\n")
+STILL_IMPROVING_NOTE = (f"\n\"Still improving\": the model's validation loss fell at each of its last "
+                        f"{IMPROVING_EPOCHS} epochs, by more than {IMPROVING_DROP:.0%} in all; more epochs would "
+                        "move that point.\n")
 
 
 def markdown_table(rows: list[dict]) -> str:
