@@ -11,8 +11,8 @@ from hmt_core.train_schema import validate
 
 @pytest.mark.parametrize("experiment,expect,laps,mirror", [
     ("demo", {"mcn": (8, 10), "srn_zone1": (8, 12), "srn_zone4": (8, 8), "pilotnet": (8, 6)}, (4, 1, 2), 0.5),
-    ("quality", {"mcn": (20, 20), "srn_zone1": (8, 30), "srn_zone2": (20, 40), "srn_zone5": (8, 25),
-                 "pilotnet": (20, 15)}, (10, 1, 4), 0.5),
+    ("quality", {"mcn": (20, 20), "srn_zone1": (8, 30), "srn_zone2": (20, 40), "srn_zone4": (8, 50),
+                 "srn_zone5": (8, 50), "pilotnet": (20, 20)}, (10, 2, 8), 0.5),
     ("paper", {"mcn": (20, 100), "srn_zone1": (8, 200), "srn_zone2": (20, 200), "srn_zone4": (8, 300)},
      (10, 0, 4), 0.0),
 ])
