@@ -1,6 +1,6 @@
 # @package _global_
 # The quality bar's configuration (README, "Quality bar"): the paper's Table 1 lap counts at a number of
-# epochs a 2-core CPU gets through in about an hour. 10 training laps per direction (20 base laps for the
+# epochs a 2-core CPU gets through in one to two hours. 10 training laps per direction (20 base laps for the
 # MCN, SRN 2, SRN 3 and PilotNet; 8 for SRNs 1, 4 and 5, as in the paper), 2 validation laps per
 # direction for early stopping, the kept epoch and each servant's low-pass, 8 held-out test laps per
 # direction that only the final evaluation sees. The paper tests on four laps each way, but its laps
