@@ -7,6 +7,12 @@ The hierarchical model (MCN + SRNs) against PilotNet as the number of base laps 
 held-out laps: whole-lap steering MSE and, optionally, closed-loop driving on the simulator. Writes
 ``efficiency.png``, ``efficiency.json`` and ``efficiency.md`` into the output folder and logs them to MLflow.
 
+Each point's models land in ``<out_dir>/laps<N>/<model>``. With ``reuse_models=true`` a model whose
+checkpoint is already there is loaded instead of trained (and the MCN from ``<out_dir>/mcn``), so a
+stopped study resumes where it stopped and a finished one gains a base-lap count
+(``base_laps=[2,4,8,20] reuse_models=true`` trains only the 20-lap point); every point is evaluated
+again, which is deterministic, and the table and plot cover every count asked for.
+
 A point of the curve only says something about data if its models finished learning. Each row lists
 the models whose validation loss was still falling when their schedule ended (`still_improving`), so
 a point that more epochs would move is marked as such rather than read as a data-efficiency figure.
@@ -42,6 +48,10 @@ def still_improving(history: list[dict], epochs: int = IMPROVING_EPOCHS, drop: f
 def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path:
     from .train import train
 
+    ck = out / f"{name}.safetensors"  # where train writes it (paths.run_dir=out)
+    if cfg.get("reuse_models") and ck.is_file():
+        _say(f"    {name}: reusing {ck}")
+        return ck
     over = [f"model={name}", f"paths.run_dir={out}", f"seed={cfg.seed}", f"paths.data_dir={cfg.paths.data_dir}",
             f"paths.output_dir={cfg.paths.output_dir}", f"tracking.enabled={cfg.tracking.enabled}",
             f"tracking.run_name={name}@{base_laps or 'all'}", *forwarded(cfg)]

@@ -22,15 +22,13 @@ def frames_dir(tmp_path_factory):
     return make_frames_folder(tmp_path_factory.mktemp("frames"), laps_per_direction=3, n_frames=112)
 
 
-def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, tmp_path):
+def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, tmp_path, capsys):
     mcn = train(compose("train", ["model=mcn", "data=frames", f"data.frames_dir={frames_dir}", "data.train_laps_per_direction=1",
                                   "data.val_laps_per_direction=1", "data.test_laps_per_direction=1",
                                   "trainer.epochs=1", "trainer.progress=false", "tracking.enabled=false",
                                   f"paths.run_dir={tmp_path / 'mcn_run'}"]))["checkpoint"]
     out = tmp_path / "eff"
-    cfg = compose("efficiency", [*DATA, f"++data.frames_dir={frames_dir}", f"out_dir={out}", "base_laps=[2]",
-                                 f"paths.output_dir={tmp_path}", f"classifier_checkpoint={mcn}",
-                                 "schedule.scale=0.05", "closed_loop.enabled=false", "trainer.progress=false"])
+    cfg = compose("efficiency", cfg_overrides(frames_dir, out, tmp_path, mcn))
     res = run(cfg)
     assert not (out / "mcn").exists()  # the MCN came from the checkpoint
     rows = json.loads((out / "efficiency.json").read_text())
@@ -49,6 +47,21 @@ def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, t
     assert len(runs) == 1
     hist = c.get_metric_history(runs[0].info.run_id, "hierarchical_mse")
     assert [(m.step, round(m.value, 4)) for m in hist] == [(2, round(rows[0]["hierarchical_mse"], 4))]
+
+    # reuse_models=true: the point's checkpoints are loaded, not retrained, and evaluate to the same row
+    cks = sorted((out / "laps2").glob("*/*.safetensors"))
+    assert len(cks) == len(models)
+    stamps = [p.stat().st_mtime_ns for p in cks]
+    again = run(compose("efficiency", [*cfg_overrides(frames_dir, out, tmp_path, mcn), "reuse_models=true",
+                                       "tracking.enabled=false"]))
+    assert [p.stat().st_mtime_ns for p in cks] == stamps
+    assert again["rows"] == rows
+    assert capsys.readouterr().out.count("reusing") == len(models)
+
+
+def cfg_overrides(frames_dir, out, tmp_path, mcn):
+    return [*DATA, f"++data.frames_dir={frames_dir}", f"out_dir={out}", "base_laps=[2]", f"paths.output_dir={tmp_path}",
+            f"classifier_checkpoint={mcn}", "schedule.scale=0.05", "closed_loop.enabled=false", "trainer.progress=false"]
 
 
 def test_a_missing_classifier_checkpoint_is_one_clear_error(frames_dir, tmp_path):
