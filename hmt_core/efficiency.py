@@ -46,9 +46,9 @@ def still_improving(history: list[dict], epochs: int = IMPROVING_EPOCHS, drop: f
 
 
 def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path:
-    from .train import train
+    from .train import checkpoint_path, train
 
-    ck = out / f"{name}.safetensors"  # where train writes it (paths.run_dir=out)
+    ck = checkpoint_path(out, name)
     if cfg.get("reuse_models") and ck.is_file():
         _say(f"    {name}: reusing {ck}")
         return ck

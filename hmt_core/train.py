@@ -450,6 +450,11 @@ class Job:
 # --- run -------------------------------------------------------------------------------------------
 
 
+def checkpoint_path(run_dir: Path, model_name: str) -> Path:
+    """Where a training run in `run_dir` writes its model checkpoint."""
+    return Path(run_dir) / f"{model_name}.safetensors"
+
+
 def _run_dir(cfg: DictConfig) -> Path:
     if cfg.paths.run_dir:
         return Path(str(cfg.paths.run_dir))
@@ -759,7 +764,7 @@ def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
         metrics["best_epoch"] = stopper.state["best_epoch"] + 1
         metrics["epochs_run"] = len(history)
         metrics["train_minutes"] = (time.time() - t0) / 60.0
-        ckpt = run_dir / f"{job.model.name}.safetensors"
+        ckpt = checkpoint_path(run_dir, job.model.name)
         meta = {
             "task": job.task, "metrics": metrics, "history": history,
             "laps": {"train": [p.name for p in job.train_laps], "test": [p.name for p in job.test_laps],
