@@ -162,28 +162,38 @@ class Linear(Op):
         return self.in_f * self.out
 
 
-class ElmanRNN(nn.Module):
-    """Unidirectional Elman RNN with ReLU over the last `frames` frames; returns the last hidden state.
-    h_t = relu(W x_t + W_h h_{t-1} + b), h_0 = 0 (the paper's RNN layer)."""
+RNN_CELLS = ("elman", "gru", "lstm")
 
-    def __init__(self, in_f: int, hidden: int, frames: int):
+
+class WindowRNN(nn.Module):
+    """Unidirectional RNN over the last `frames` frames; returns the last hidden state, h_0 = 0.
+    ``elman`` (the paper's RNN layer): h_t = relu(W x_t + W_h h_(t-1) + b); ``gru`` and ``lstm``: the
+    gated cells of torch.nn.GRU / torch.nn.LSTM (for the architecture search)."""
+
+    def __init__(self, in_f: int, hidden: int, frames: int, cell: str = "elman"):
         super().__init__()
         self.frames = frames
-        self.rnn = nn.RNN(in_f, hidden, nonlinearity="relu", batch_first=True)
+        if cell == "elman":
+            self.rnn = nn.RNN(in_f, hidden, nonlinearity="relu", batch_first=True)
+        else:
+            self.rnn = {"gru": nn.GRU, "lstm": nn.LSTM}[cell](in_f, hidden, batch_first=True)
 
     def forward(self, x):  # (B, T, F) with T >= frames
         if x.shape[1] < self.frames:
             raise ValueError(f"rnn needs {self.frames} frames of history, got {x.shape[1]}")
         _, h = self.rnn(x[:, -self.frames:])
-        return h[-1]
+        return (h[0] if isinstance(h, tuple) else h)[-1]
 
 
 class Rnn(Op):
-    keys = {"hidden": (int, REQUIRED), "frames": (int, REQUIRED)}
+    keys = {"hidden": (int, REQUIRED), "frames": (int, REQUIRED), "cell": (str, "elman")}
+    GATES = {"elman": 1, "gru": 3, "lstm": 4}
 
     def validate(self):
         if self.frames < 1 or self.hidden < 1:
             raise OpError("keys 'hidden' and 'frames' must be >= 1")
+        if self.cell not in RNN_CELLS:
+            raise OpError(f"key 'cell' must be one of {RNN_CELLS}, got {self.cell!r}")
 
     def infer(self, inputs):
         x = inputs[0]
@@ -195,10 +205,10 @@ class Rnn(Op):
         return TensorInfo((self.hidden,), False)
 
     def module(self):
-        return ElmanRNN(self.in_f, self.hidden, self.frames)
+        return WindowRNN(self.in_f, self.hidden, self.frames, self.cell)
 
     def macs(self, inputs, out):
-        return self.frames * (self.in_f * self.hidden + self.hidden * self.hidden)
+        return self.GATES[self.cell] * self.frames * (self.in_f * self.hidden + self.hidden * self.hidden)
 
 
 class Flatten(Op):

@@ -3,6 +3,8 @@ import subprocess
 import sys
 
 import pytest
+import torch
+from conftest import randomize_head
 
 from hmt_core.builder import build_model
 from hmt_core.errors import ConfigError
@@ -34,6 +36,8 @@ def write(tmp_path, layers, head=BASE):
      "  - {op: concat, from: [a, r]}\n  - {op: linear, out: 1}\n", "concat inputs mix per-frame and per-sample"),
     ("  - {op: flatten}\n  - {op: linear, out: 3}\n", "a servant must output 1 value(s) per sample, this one outputs 3"),
     ("  - {op: flatten}\n  - {op: linear, out: 1, act: tanh}\n", "key 'act' must be one of"),
+    ("  - {op: flatten}\n  - {op: rnn, hidden: 4, frames: 3, cell: transformer}\n  - {op: linear, out: 1}\n",
+     "op rnn: key 'cell' must be one of ('elman', 'gru', 'lstm'), got 'transformer'"),
 ])
 def test_builder_errors_name_file_layer_and_problem(tmp_path, layers, needle):
     p = write(tmp_path, layers)
@@ -62,6 +66,29 @@ def test_default_input_and_split_graph(tmp_path):
     m = build_model(p)
     assert m.history == 5 and m.handoff == ["f", "g"]
     assert m.layers[-1].op.spec["act"] == "none" and m.layers[0].op.spec["act"] == "relu"
+
+
+@pytest.mark.parametrize("cell,gates", [("elman", 1), ("gru", 3), ("lstm", 4)])
+def test_rnn_cells_read_only_their_window(tmp_path, cell, gates):
+    """Each rnn cell has its torch parameter count (and MACs to match) and reads only its last `frames`
+    frames of the window: frames older than that do not change the output."""
+    cell_key = "" if cell == "elman" else f", cell: {cell}"
+    p = write(tmp_path, "  - {op: conv2d, out: 2, kernel: 5, stride: 4}\n  - {op: flatten, name: f}\n"
+                        f"  - {{op: rnn, name: r, hidden: 6, frames: 3{cell_key}}}\n  - {{op: linear, out: 1}}\n")
+    m = build_model(p)
+    rnn = m.mods["r"]
+    in_f = 2 * 23 * 41
+    assert sum(q.numel() for q in rnn.parameters()) == gates * (in_f * 6 + 6 * 6 + 2 * 6)
+    assert m.layers[2].macs == gates * 3 * (in_f * 6 + 6 * 6)
+    randomize_head(m)
+    g = torch.Generator().manual_seed(0)
+    x = torch.randint(0, 256, (2, 5, 6, 94, 168), generator=g).float()
+    y = m(x)
+    x2 = x.clone()
+    x2[:, :2] = torch.randint(0, 256, (2, 2, 6, 94, 168), generator=g).float()  # outside the 3-frame window
+    x3 = x.clone()
+    x3[:, 3] = torch.randint(0, 256, (6, 94, 168), generator=g).float()  # inside it
+    assert torch.equal(m(x2), y) and not torch.allclose(m(x3), y)
 
 
 def test_summary_cli_bad_model_is_one_line(tmp_path):
