@@ -177,6 +177,10 @@ class WindowRNN(nn.Module):
             self.rnn = nn.RNN(in_f, hidden, nonlinearity="relu", batch_first=True)
         else:
             self.rnn = {"gru": nn.GRU, "lstm": nn.LSTM}[cell](in_f, hidden, batch_first=True)
+            # torch draws every RNN weight from U(+-1/sqrt(hidden)); on a flattened feature map of
+            # thousands of inputs that saturates the gates from the first step (SRN 3's 6,840 inputs:
+            # no learning at all). The input weights get nn.Linear's fan-in bound instead.
+            nn.init.uniform_(self.rnn.weight_ih_l0, -in_f ** -0.5, in_f ** -0.5)
 
     def forward(self, x):  # (B, T, F) with T >= frames
         if x.shape[1] < self.frames:

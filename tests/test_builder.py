@@ -89,6 +89,11 @@ def test_rnn_cells_read_only_their_window(tmp_path, cell, gates):
     x3 = x.clone()
     x3[:, 3] = torch.randint(0, 256, (6, 94, 168), generator=g).float()  # inside it
     assert torch.equal(m(x2), y) and not torch.allclose(m(x3), y)
+    w_ih = rnn.rnn.weight_ih_l0.abs().max().item()
+    if cell == "elman":  # torch's own init, as the paper's layer has always been trained
+        assert w_ih > in_f ** -0.5
+    else:  # gated cells: nn.Linear's fan-in bound on the input weights, or the gates saturate
+        assert w_ih <= in_f ** -0.5
 
 
 def test_summary_cli_bad_model_is_one_line(tmp_path):
