@@ -162,7 +162,8 @@ class Linear(Op):
         return self.in_f * self.out
 
 
-RNN_CELLS = ("elman", "gru", "lstm")
+RNN_GATES = {"elman": 1, "gru": 3, "lstm": 4}  # the rnn cells, and the weight blocks each one has
+RNN_CELLS = tuple(RNN_GATES)
 
 
 class WindowRNN(nn.Module):
@@ -191,7 +192,6 @@ class WindowRNN(nn.Module):
 
 class Rnn(Op):
     keys = {"hidden": (int, REQUIRED), "frames": (int, REQUIRED), "cell": (str, "elman")}
-    GATES = {"elman": 1, "gru": 3, "lstm": 4}
 
     def validate(self):
         if self.frames < 1 or self.hidden < 1:
@@ -212,7 +212,7 @@ class Rnn(Op):
         return WindowRNN(self.in_f, self.hidden, self.frames, self.cell)
 
     def macs(self, inputs, out):
-        return self.GATES[self.cell] * self.frames * (self.in_f * self.hidden + self.hidden * self.hidden)
+        return RNN_GATES[self.cell] * self.frames * (self.in_f * self.hidden + self.hidden * self.hidden)
 
 
 class Flatten(Op):
