@@ -12,7 +12,7 @@ A model config (``conf/model/<name>.yaml``, from hmt or any plugin) looks like::
       - {op: conv2d, out: 24, kernel: 5, stride: 2}     # ReLU by default (the paper: ReLU throughout)
       - {op: maxpool, kernel: 4}
       - {op: flatten}
-      - {op: rnn, hidden: 64, frames: 20}               # Elman RNN over the 20 past frames (cell: gru | lstm)
+      - {op: rnn, hidden: 64, frames: 20}               # RNN over the 20 past frames (cell: elman | gru | lstm)
       - {op: linear, out: 1}                            # the last layer has no activation by default
 
 The output layer (a linear one) is initialized to zero, so an untrained servant steers straight

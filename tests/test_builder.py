@@ -110,7 +110,7 @@ def test_summary_cli_bad_model_is_one_line(tmp_path):
 def test_summary_cli_prints_table():
     r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=srn_zone5"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "rnn_a" in r.stdout and "total parameters: 822,389" in r.stdout
+    assert "rnn_a" in r.stdout and "total parameters: 2,390,645" in r.stdout
     r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=pilotnet", "model.input=[3,66,200]"],
                        capture_output=True, text=True)
     assert "total parameters: 252,219" in r.stdout

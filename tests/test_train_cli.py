@@ -82,6 +82,8 @@ def test_optuna_search_runs_and_is_listed(frames_dir, tmp_path):
     assert len(parent) == 1 and len(trials) == 3
     assert "best_objective" in parent[0].data.metrics
     assert all("objective" in r.data.metrics for r in trials)
+    # the search space includes the rnn cell: every trial records the one it sampled
+    assert {r.data.params["model.layers.4.cell"] for r in trials} <= {"elman", "gru"}
     assert min(r.data.metrics["objective"] for r in trials) == pytest.approx(parent[0].data.metrics["best_objective"])
     p = run("hmt_core.runs", f"paths.output_dir={tmp_path}", "format=markdown")
     assert p.returncode == 0 and "best_objective=" in p.stdout

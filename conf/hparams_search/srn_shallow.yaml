@@ -10,7 +10,7 @@
 # the fewest parameters wins. The best trial is in <sweep dir>/optimization_results.yaml and on the
 # MLflow parent run (tags best.*); python -m hmt_core.runs lists every trial.
 # Layer keys are list indices of conf/model/srn_zone2.yaml (python -m hmt_core.summary model=srn_zone2):
-#   1 conv1 (out), 2 maxpool (kernel), 4 rnn (hidden).
+#   1 conv1 (out), 2 maxpool (kernel), 4 rnn (hidden, cell: a GRU has 3x an Elman cell's weights).
 defaults:
   - override /model: srn_zone2
   - override /hydra/sweeper: optuna
@@ -37,3 +37,4 @@ hydra:
       model.layers.1.out: choice(4, 8, 12, 16, 24)
       model.layers.2.kernel: choice(4, 6, 8)
       model.layers.4.hidden: choice(8, 16, 32, 64)
+      model.layers.4.cell: choice(elman, gru)

@@ -1,5 +1,6 @@
-# SRN Zone 2, the swerve: one convolution and state memory, an Elman RNN (ReLU) over the 20 past
-# frames ("20 frames in the past tense proving optimal"), then the output.
+# SRN Zone 2, the swerve: one convolution and state memory, an RNN over the 20 past frames ("20 frames
+# in the past tense proving optimal"), then the output. The paper does not name the cell; a GRU
+# (cell: gru) beat the Elman cell here on the quality configuration (docs/training.md).
 name: srn_zone2
 role: servant
 task: swerve
@@ -10,5 +11,5 @@ layers:
   - {op: conv2d, name: conv1, out: 24, kernel: 5, stride: 2}
   - {op: maxpool, kernel: 4}
   - {op: flatten}
-  - {op: rnn, hidden: 64, frames: 20}
+  - {op: rnn, hidden: 64, frames: 20, cell: gru}
   - {op: linear, out: 1}
