@@ -5,7 +5,9 @@ For each driving direction (clockwise, counter-clockwise) of the held-out test l
 2. each SRN's MSE on the frames of its own zone, with predicted against ground-truth steering over
    sequential frames (the paper's SRN sample-prediction figures, one per direction);
 3. whole-lap steering of the hierarchical model (MCN + SRNs, `Dispatcher.run_lap`) against the ground
-   truth and against PilotNet trained on the same laps, with both MSEs (the multi-task figure);
+   truth and against PilotNet trained on the same laps, with both MSEs (the multi-task figure), and
+   the same whole lap with the ground-truth zone choosing the SRN (``zone_routed_mse``: what a
+   perfect MCN would give, so the gap to ``hierarchical_mse`` is what the MCN's routing costs);
 4. closed-loop driving on the simulator in both directions: laps, cones moved, steering against the
    expert (the paper's test-drive figure; `hmt_core.closed_loop`), for the hierarchical model and
    for PilotNet.
@@ -86,7 +88,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         y_cls, p_cls = [], []
         zone_true = {t.id: [] for t in tasks}
         zone_pred = {t.id: [] for t in tasks}
-        whole = {"gt": [], "hierarchical": [], "pilotnet": []}
+        whole = {"gt": [], "hierarchical": [], "pilotnet": [], "zone_routed": []}
         per_lap = []
         first_lap_plot = None
         for lap in lap_files:
@@ -99,6 +101,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
             y_cls.append(lut[zones[known]])
             p_cls.append(pred_cls[known])
             hier = run["steering"]
+            routed = hier.copy()  # the SRN of the ground-truth zone at every frame: what a perfect MCN would give
             lap_res: dict[str, Any] = {"lap": Path(lap).name, "frames": len(gt),
                                        "mcn_accuracy": float(np.mean(y_cls[-1] == p_cls[-1])) if known.any() else None,
                                        "srn_mse": {}, "hierarchical_mse": float(np.mean((hier - gt) ** 2))}
@@ -108,8 +111,11 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
                     zone_true[t.id].append(gt[own])
                     zone_pred[t.id].append(dispatcher.servant_lap(t.id, x, rows=own))
                     lap_res["srn_mse"][t.servant] = float(np.mean((zone_pred[t.id][-1] - gt[own]) ** 2))
+                    routed[own] = zone_pred[t.id][-1]
+            lap_res["zone_routed_mse"] = float(np.mean((routed - gt) ** 2))
             whole["gt"].append(gt)
             whole["hierarchical"].append(hier)
+            whole["zone_routed"].append(routed)
             series = {"hierarchical (MCN + SRNs)": hier}
             if baseline is not None:
                 pn = baseline.run_lap(x)["steering"]
@@ -133,6 +139,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
                 srn_series[d][f"zone {t.id} {t.name} ({t.servant})"] = (yt[:400], yp[:400])
         gt_all = np.concatenate(whole["gt"])
         dres["hierarchical_mse"] = float(np.mean((np.concatenate(whole["hierarchical"]) - gt_all) ** 2))
+        dres["zone_routed_mse"] = float(np.mean((np.concatenate(whole["zone_routed"]) - gt_all) ** 2))
         if whole["pilotnet"]:
             dres["pilotnet_mse"] = float(np.mean((np.concatenate(whole["pilotnet"]) - gt_all) ** 2))
         dres["frames"] = len(gt_all)
@@ -168,12 +175,12 @@ def _per_lap_table(res: dict, tasks) -> list[str]:
     lines = ["", "## Per held-out lap", "",
              "The summary's figures for each lap: a direction's MSE is the frame-weighted mean of its laps'.", "",
              "| direction | lap | frames | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
-             + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE |",
-             "|---|---|---:|---:|" + "---:|" * len(tasks) + "---:|---:|"]
+             + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE | ground-truth routing |",
+             "|---|---|---:|---:|" + "---:|" * len(tasks) + "---:|---:|---:|"]
     for d, r in rows:
         srn = " | ".join(f(r["srn_mse"].get(t.servant)) for t in tasks)
         lines.append(f"| {d} | {r['lap']} | {r['frames']} | {f(r['mcn_accuracy'], True)} | {srn} | "
-                     f"{f(r['hierarchical_mse'])} | {f(r.get('pilotnet_mse'))} |")
+                     f"{f(r['hierarchical_mse'])} | {f(r.get('pilotnet_mse'))} | {f(r.get('zone_routed_mse'))} |")
     return lines
 
 
@@ -186,12 +193,14 @@ def write_report(out: Path, res: dict, tasks) -> Path:
         lines += ["Steering low-pass of each servant (`smoothing`, applied by the dispatcher): "
                   + ", ".join(f"{n} {v:g}" for n, v in res["smoothing"].items()) + ".", ""]
     lines += ["## Summary", "", "| direction | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
-              + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE |",
-              "|---|---:|" + "---:|" * len(tasks) + "---:|---:|"]
+              + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE | whole lap, ground-truth routing |",
+              "|---|---:|" + "---:|" * len(tasks) + "---:|---:|---:|"]
     for d, r in res["directions"].items():
         srn = " | ".join(f"{r['srn_mse'][t.servant]:.2f}" if t.servant in r["srn_mse"] else "-" for t in tasks)
         lines.append(f"| {d} | {100 * r['mcn_accuracy']:.1f}% | {srn} | {r['hierarchical_mse']:.2f} | "
-                     f"{r.get('pilotnet_mse', float('nan')):.2f} |")
+                     f"{r.get('pilotnet_mse', float('nan')):.2f} | {r['zone_routed_mse']:.2f} |")
+    lines += ["", "Ground-truth routing: the same SRNs, each on the frames of its own zone (the MCN's choice only "
+              "where no task's zone is labelled); the gap to the hierarchical MSE is what the MCN's routing costs."]
     lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
     lines += _per_lap_table(res, tasks)
     lines += ["", "## MCN confusion matrices", "", "![confusion](confusion_matrix.png)", ""]
@@ -254,6 +263,7 @@ def evaluate(cfg: DictConfig) -> dict:
         for d, r in res["directions"].items():
             flat[f"mcn_accuracy_{d}"] = r["mcn_accuracy"]
             flat[f"hierarchical_mse_{d}"] = r["hierarchical_mse"]
+            flat[f"zone_routed_mse_{d}"] = r["zone_routed_mse"]
             if "pilotnet_mse" in r:
                 flat[f"pilotnet_mse_{d}"] = r["pilotnet_mse"]
             flat.update({f"{k}_mse_{d}": v for k, v in r["srn_mse"].items()})
@@ -319,7 +329,8 @@ def format_summary(res: dict) -> str:
     for d, r in res["directions"].items():
         srn = ", ".join(f"{k.replace('srn_', '')} {v:.1f}" for k, v in r["srn_mse"].items())
         rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "
-                    f"{r['hierarchical_mse']:.1f} vs PilotNet {r.get('pilotnet_mse', float('nan')):.1f}")
+                    f"{r['hierarchical_mse']:.1f} vs PilotNet {r.get('pilotnet_mse', float('nan')):.1f} "
+                    f"(ground-truth routing {r['zone_routed_mse']:.1f})")
     for name, r in (res.get("closed_loop") or {}).items():
         per = "; ".join(f"{d} {dr['laps_completed']} laps, {dr['cones_moved']} cones" for d, dr in r["directions"].items())
         rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")

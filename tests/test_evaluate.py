@@ -64,17 +64,25 @@ def test_report_numbers_match_the_dispatcher(evaluated):
         assert cm.sum() == len(gt) and np.trace(cm) / cm.sum() == pytest.approx(r["mcn_accuracy"])
         pred = np.array([tasks.index_of(t) for t in lap_out["task_id"]])
         assert np.trace(cm) == int((pred == tasks.label_map()[zones]).sum())
+        routed = lap_out["steering"].copy()  # ground-truth routing: each zone's frames from its own SRN
         for t in tasks:  # each SRN on the frames of its own zone
             own = np.flatnonzero(zones == t.id)
             mine = d.servant_lap(t.id, x, rows=own)
+            routed[own] = mine
             if t.servant in SMOOTHED:  # filtered: not the servant's raw output
                 assert np.abs(mine - d.servant_lap(t.id, x, rows=own, smooth=False)).max() > 1e-3
             assert r["srn_mse"][t.servant] == pytest.approx(float(np.mean((mine - gt[own]) ** 2)), rel=1e-4)
             assert r["srn_frames"][t.servant] == len(own)
+        assert r["zone_routed_mse"] == pytest.approx(float(np.mean((routed - gt) ** 2)), rel=1e-4)
+        # every simulated frame is labelled, so it is the SRN MSEs weighted by their zones' frames
+        assert sum(r["srn_frames"].values()) == len(gt)
+        assert r["zone_routed_mse"] == pytest.approx(
+            sum(r["srn_mse"][k] * n for k, n in r["srn_frames"].items()) / len(gt), rel=1e-4)
         (one,) = r["per_lap"]  # one held-out lap per direction: its figures are the direction's
         assert one["lap"] == lap.name and one["frames"] == len(gt)
         assert one["hierarchical_mse"] == pytest.approx(r["hierarchical_mse"], rel=1e-6)
         assert one["pilotnet_mse"] == pytest.approx(r["pilotnet_mse"], rel=1e-6)
+        assert one["zone_routed_mse"] == pytest.approx(r["zone_routed_mse"], rel=1e-6)
         assert one["mcn_accuracy"] == pytest.approx(r["mcn_accuracy"])
         assert one["srn_mse"] == pytest.approx(r["srn_mse"], rel=1e-6)
         assert f"| {lap.name} | {len(gt)} |" in (root / "report" / "report.md").read_text()
@@ -97,6 +105,7 @@ def test_report_files_closed_loop_and_mlflow(evaluated):
     client = MlflowClient(tracking_uri=f"sqlite:///{root / 'runs'}/mlflow.db")
     run = client.get_run(res["run_id"])
     assert "mcn_accuracy_cw" in run.data.metrics and "closed_loop_hierarchical_passed" in run.data.metrics
+    assert run.data.metrics["zone_routed_mse_ccw"] == pytest.approx(res["directions"]["ccw"]["zone_routed_mse"])
     arts = {a.path for a in client.list_artifacts(res["run_id"])}
     assert {"report.md", "confusion_matrix.png"} <= arts
     assert "closed loop hierarchical" in format_summary(res)
