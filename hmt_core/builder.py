@@ -35,7 +35,7 @@ from torch import nn
 
 from .errors import ConfigError
 from .interfaces import Classifier, Servant
-from .ops import Op, OpError, TensorInfo
+from .ops import Op, OpError, TensorInfo, WindowRNN
 
 MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs",
               "smoothing"}
@@ -198,11 +198,17 @@ class GraphModel(nn.Module):
                 nn.init.zeros_(head[-1].bias)
         rnns = [lay for lay in self.layers if lay.op_name == "rnn"]
         self.history = max([lay.op.frames for lay in rnns], default=1)
-        # frame stage = layers whose output is per frame; the encoder hands over those read by a
-        # per-sample layer (the rnn inputs), or the output itself when the model has no rnn.
+        # frame stage = layers whose output is per frame; the encoder hands over what a per-sample
+        # layer reads of it: for an rnn its input already projected by the rnn's input weights (the
+        # per-frame half of the rnn, key "<rnn>:in"; see ops.WindowRNN), for any other op the tensor
+        # itself; or the output when the model has no rnn.
         self.frame_layers = [lay for lay in self.layers if lay.info.seq]
         per_sample = [lay for lay in self.layers if not lay.info.seq]
-        handoff = {s for lay in per_sample for s in lay.inputs if s == "input" or infos[s].seq}
+        self.projected = {lay.name: (f"{lay.name}:in", lay.inputs[0]) for lay in per_sample
+                          if isinstance(self.mods[lay.name], WindowRNN)}
+        handoff = {s for lay in per_sample if lay.name not in self.projected
+                   for s in lay.inputs if s == "input" or infos[s].seq}
+        handoff |= {key for key, _ in self.projected.values()}
         if out.info.seq:
             handoff.add(out.name)
         self.handoff = sorted(handoff)
@@ -211,13 +217,17 @@ class GraphModel(nn.Module):
     # --- compute -------------------------------------------------------------------------------
     def _run(self, layers, values):
         for lay in layers:
-            args = [values[s] for s in lay.inputs]
-            values[lay.name] = self.mods[lay.name](*args)
+            if lay.name in self.projected:  # an rnn of the window stage: it reads its projected frames
+                values[lay.name] = self.mods[lay.name].recur(values[self.projected[lay.name][0]])
+            else:
+                values[lay.name] = self.mods[lay.name](*[values[s] for s in lay.inputs])
         return values
 
     def encode(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
         """Per-frame part: (N, C, H, W) -> {handoff name: (N, ...)}. Run once per frame."""
         values = self._run(self.frame_layers, {"input": frames})
+        for name, (key, src) in self.projected.items():
+            values[key] = self.mods[name].project(values[src])
         return {k: values[k] for k in self.handoff}
 
     def decode(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -259,7 +269,7 @@ class GraphModel(nn.Module):
 
     def window_macs(self) -> int:
         """MACs of one sample computed from scratch: the frame stage on every frame of the window."""
-        return sum(lay.macs * (self.history if lay.info.seq else 1) for lay in self.layers)
+        return sum(lay.op.macs_from_scratch(lay.macs, self.history, lay.info.seq) for lay in self.layers)
 
 
 class ClassifierNet(GraphModel, Classifier):

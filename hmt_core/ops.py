@@ -6,7 +6,9 @@ Every op is a class with:
     ``REQUIRED`` makes the key mandatory. Unknown keys, missing keys and wrong types are errors.
   - ``infer(inputs) -> TensorInfo``: checks input shapes and returns the output's;
   - ``module()``: the ``torch.nn.Module`` that computes it;
-  - ``macs(inputs, out)``: multiply-accumulates for one frame (per-frame ops) or one sample.
+  - ``macs(inputs, out)``: multiply-accumulates for one frame (per-frame ops) or one live step of a
+    sample (per-sample ops; past frames' per-frame work cached), and ``macs_from_scratch`` for one
+    sample computed from nothing.
 
 Shapes exclude the batch axis. A tensor is either *per frame* (``seq=True``: the model sees a window of
 frames, and per-frame ops run on each frame) or *per sample* (after an ``rnn`` folded the window).
@@ -83,6 +85,11 @@ class Op:
 
     def macs(self, inputs: list[TensorInfo], out: TensorInfo) -> int:
         return 0
+
+    def macs_from_scratch(self, macs: int, history: int, seq: bool) -> int:
+        """MACs of this layer for one sample computed from nothing (`macs` is what `macs()` gave):
+        a per-frame op runs on each of the window's `history` frames, a per-sample op once."""
+        return macs * history if seq else macs
 
     def _act(self, m: nn.Module) -> nn.Module:
         if self.spec.get("act", "none") == "relu":
@@ -168,12 +175,20 @@ RNN_CELLS = tuple(RNN_GATES)
 
 class WindowRNN(nn.Module):
     """Unidirectional RNN over the last `frames` frames; returns the last hidden state, h_0 = 0.
-    ``elman`` (the paper's RNN layer): h_t = relu(W x_t + W_h h_(t-1) + b); ``gru`` and ``lstm``: the
-    gated cells of torch.nn.GRU / torch.nn.LSTM (for the architecture search)."""
+    ``elman`` (the paper's RNN layer): h_t = relu(W x_t + b + W_h h_(t-1) + b_h); ``gru`` and ``lstm``:
+    the gated cells of torch.nn.GRU / torch.nn.LSTM (same parameters, same equations).
+
+    Split in two, as the model is: `project` is the input term W x_t + b, which depends on one frame
+    only, so the model's frame stage computes it once per frame (and the dispatcher caches it with the
+    frame's other features); `recur` folds a window of projected frames. Every window shares its
+    frames' projections instead of multiplying each frame's thousands of features by W once per
+    window it is in (40 times over for a 40-frame rnn); what is left per window is the
+    hidden-to-hidden product. The weights live in the torch module (``self.rnn``), so checkpoints and
+    initialization are torch's."""
 
     def __init__(self, in_f: int, hidden: int, frames: int, cell: str = "elman"):
         super().__init__()
-        self.frames = frames
+        self.frames, self.hidden, self.cell = frames, hidden, cell
         if cell == "elman":
             self.rnn = nn.RNN(in_f, hidden, nonlinearity="relu", batch_first=True)
         else:
@@ -183,11 +198,36 @@ class WindowRNN(nn.Module):
             # no learning at all). The input weights get nn.Linear's fan-in bound instead.
             nn.init.uniform_(self.rnn.weight_ih_l0, -in_f ** -0.5, in_f ** -0.5)
 
-    def forward(self, x):  # (B, T, F) with T >= frames
-        if x.shape[1] < self.frames:
-            raise ValueError(f"rnn needs {self.frames} frames of history, got {x.shape[1]}")
-        _, h = self.rnn(x[:, -self.frames:])
-        return (h[0] if isinstance(h, tuple) else h)[-1]
+    def project(self, x: torch.Tensor) -> torch.Tensor:
+        """Per frame: (N, F) -> (N, gates * hidden), the input term of every gate."""
+        return nn.functional.linear(x, self.rnn.weight_ih_l0, self.rnn.bias_ih_l0)
+
+    def recur(self, p: torch.Tensor) -> torch.Tensor:
+        """Per window: projected frames (B, T, gates * hidden), T >= frames -> last hidden state (B, hidden)."""
+        if p.shape[1] < self.frames:
+            raise ValueError(f"rnn needs {self.frames} frames of history, got {p.shape[1]}")
+        w, b = self.rnn.weight_hh_l0, self.rnn.bias_hh_l0
+        h = c = None  # h_0 = c_0 = 0: the first step has no hidden-to-hidden term but its bias
+        for t in range(p.shape[1] - self.frames, p.shape[1]):
+            g = p[:, t]
+            gh = b.expand_as(g) if h is None else nn.functional.linear(h, w, b)
+            if self.cell == "elman":
+                h = torch.relu(g + gh)
+            elif self.cell == "gru":  # torch.nn.GRU: r, z, n
+                ir, iz, inn = g.chunk(3, 1)
+                hr, hz, hn = gh.chunk(3, 1)
+                r, z = torch.sigmoid(ir + hr), torch.sigmoid(iz + hz)
+                n = torch.tanh(inn + r * hn)
+                h = (1 - z) * n if h is None else n + z * (h - n)
+            else:  # torch.nn.LSTM: i, f, g, o
+                i, f, gg, o = (g + gh).chunk(4, 1)
+                c = torch.sigmoid(i) * torch.tanh(gg) + (0 if c is None else torch.sigmoid(f) * c)
+                h = torch.sigmoid(o) * torch.tanh(c)
+        return h
+
+    def forward(self, x):  # (B, T, F) raw per-frame features with T >= frames
+        x = x[:, -self.frames:]
+        return self.recur(self.project(x.flatten(0, 1)).unflatten(0, x.shape[:2]))
 
 
 class Rnn(Op):
@@ -212,6 +252,10 @@ class Rnn(Op):
         return WindowRNN(self.in_f, self.hidden, self.frames, self.cell)
 
     def macs(self, inputs, out):
+        """A live step: the newest frame's projection (the window's others are cached) + the recurrence."""
+        return RNN_GATES[self.cell] * (self.in_f * self.hidden + self.frames * self.hidden * self.hidden)
+
+    def macs_from_scratch(self, macs, history, seq):
         return RNN_GATES[self.cell] * self.frames * (self.in_f * self.hidden + self.hidden * self.hidden)
 
 

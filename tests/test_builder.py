@@ -64,7 +64,10 @@ def test_default_input_and_split_graph(tmp_path):
                         "  - {op: flatten, name: g}\n  - {op: rnn, name: r2, hidden: 8, frames: 3}\n"
                         "  - {op: concat, from: [r1, r2]}\n  - {op: linear, out: 1}\n")
     m = build_model(p)
-    assert m.history == 5 and m.handoff == ["f", "g"]
+    # the frame stage hands each rnn its input already projected by the rnn's input weights
+    assert m.history == 5 and m.handoff == ["r1:in", "r2:in"]
+    feats = m.encode(torch.zeros(7, 6, 94, 168))
+    assert feats["r1:in"].shape == feats["r2:in"].shape == (7, 8)
     assert m.layers[-1].op.spec["act"] == "none" and m.layers[0].op.spec["act"] == "relu"
 
 
@@ -79,7 +82,9 @@ def test_rnn_cells_read_only_their_window(tmp_path, cell, gates):
     rnn = m.mods["r"]
     in_f = 2 * 23 * 41
     assert sum(q.numel() for q in rnn.parameters()) == gates * (in_f * 6 + 6 * 6 + 2 * 6)
-    assert m.layers[2].macs == gates * 3 * (in_f * 6 + 6 * 6)
+    # a live step projects the newest frame only; from scratch every frame of the window
+    assert m.layers[2].macs == gates * (in_f * 6 + 3 * 6 * 6)
+    assert m.window_macs() - m.step_macs() == gates * 2 * in_f * 6 + 2 * m.layers[0].macs
     randomize_head(m)
     g = torch.Generator().manual_seed(0)
     x = torch.randint(0, 256, (2, 5, 6, 94, 168), generator=g).float()
@@ -94,6 +99,21 @@ def test_rnn_cells_read_only_their_window(tmp_path, cell, gates):
         assert w_ih > in_f ** -0.5
     else:  # gated cells: nn.Linear's fan-in bound on the input weights, or the gates saturate
         assert w_ih <= in_f ** -0.5
+
+
+@pytest.mark.parametrize("cell", ["elman", "gru", "lstm"])
+def test_rnn_split_computes_torchs_cell(cell):
+    """project (per frame) + recur (per window) is torch.nn.RNN / GRU / LSTM on the window's last frames."""
+    from hmt_core.ops import WindowRNN
+
+    torch.manual_seed(0)
+    m = WindowRNN(50, 8, 5, cell).double()
+    x = torch.randn(3, 7, 50, dtype=torch.double)
+    _, h = m.rnn(x[:, -5:])
+    want = (h[0] if isinstance(h, tuple) else h)[-1]
+    assert torch.allclose(m(x), want, atol=1e-12)
+    p = m.project(x.flatten(0, 1)).unflatten(0, (3, 7))
+    assert torch.allclose(m.recur(p), want, atol=1e-12)
 
 
 def test_summary_cli_bad_model_is_one_line(tmp_path):

@@ -83,7 +83,7 @@ def test_paper_architecture_facts():
     by = {lay.name: lay for lay in z5.layers}
     assert by["conv1"].op.out == 24 and by["conv2"].op.out == 36 and by["conv2"].inputs == ["conv1"]
     assert by["memory"].inputs == ["rnn_a", "rnn_b"] and by["fc"].info.shape == (100,)
-    assert sorted(z5.handoff) == ["flat_a", "flat_b"]
+    assert sorted(z5.handoff) == ["rnn_a:in", "rnn_b:in"]
     # the RNN servants: only Zone 5 has a fully connected layer besides the output ("used in
     # conjunction with fully-connected layers only in one SRN model"); Zone 1 (no RNN) has one hidden
     linears = {n: [lay.info.shape for lay in build_model(n).layers if lay.op_name == "linear"]
