@@ -5,9 +5,10 @@ same run; the README's Performance section is their output.
 """
 import sys
 
-from benchmarks import dispatch, loader, sim
+from benchmarks import dispatch, loader, sim, train_step
 
-for name, mod in (("dispatcher", dispatch), ("simulator", sim), ("data loader", loader)):
+for name, mod in (("dispatcher", dispatch), ("simulator", sim), ("data loader", loader),
+                  ("training step", train_step)):
     print(f"\n## {name}\n", flush=True)
     rc = mod.main([])
     if rc:

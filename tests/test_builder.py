@@ -134,3 +134,19 @@ def test_summary_cli_prints_table():
     r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=pilotnet", "model.input=[3,66,200]"],
                        capture_output=True, text=True)
     assert "total parameters: 252,219" in r.stdout
+
+
+def test_train_step_benchmark_compares_the_same_function():
+    """benchmarks/train_step.py's baseline (raw features, torch's fused rnn in every window) computes
+    what the model computes, so its ratio is the split's speed alone."""
+    from benchmarks.train_step import per_window
+
+    m = randomize_head(build_model("srn_zone2"))
+    base = per_window(m)
+    assert base.handoff == ["flatten3"] and m.handoff == ["rnn4:in"]
+    g = torch.Generator().manual_seed(0)
+    frames = torch.randint(0, 256, (24, 6, 94, 168), generator=g).float()
+    rows = torch.arange(19, 24)
+    with torch.no_grad():
+        want, got = base.decode_windows(base.encode(frames), rows=rows), m.decode_windows(m.encode(frames), rows=rows)
+    assert got.abs().max() > 0 and torch.allclose(got, want, atol=1e-3)
