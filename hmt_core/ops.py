@@ -188,7 +188,7 @@ class WindowRNN(nn.Module):
 
     def __init__(self, in_f: int, hidden: int, frames: int, cell: str = "elman"):
         super().__init__()
-        self.frames, self.hidden, self.cell = frames, hidden, cell
+        self.frames, self.cell = frames, cell
         if cell == "elman":
             self.rnn = nn.RNN(in_f, hidden, nonlinearity="relu", batch_first=True)
         else:
