@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 from mlflow.tracking import MlflowClient
 from train_synth import make_frames_folder
 
@@ -82,7 +83,10 @@ def test_optuna_search_runs_and_is_listed(frames_dir, tmp_path):
     assert len(parent) == 1 and len(trials) == 3
     assert "best_objective" in parent[0].data.metrics
     assert all("objective" in r.data.metrics for r in trials)
-    # the search space includes the rnn cell: every trial records the one it sampled
+    # the search space includes the rnn cell: Optuna reports it among the best parameters, and every
+    # trial records the one it ran with
+    best = yaml.safe_load(results[0].read_text())["best_params"]
+    assert best["model.layers.4.cell"] in ("elman", "gru")
     assert {r.data.params["model.layers.4.cell"] for r in trials} <= {"elman", "gru"}
     assert min(r.data.metrics["objective"] for r in trials) == pytest.approx(parent[0].data.metrics["best_objective"])
     p = run("hmt_core.runs", f"paths.output_dir={tmp_path}", "format=markdown")
