@@ -12,7 +12,9 @@ For each driving direction (clockwise, counter-clockwise) of the held-out test l
    expert (the paper's test-drive figure; `hmt_core.closed_loop`), for the hierarchical model and
    for PilotNet.
 The report also gives steps 1-3's figures lap by lap (``per_lap`` in ``metrics.json``): a direction's
-MSE can be one bad lap. Everything lands in a report folder (``report.md`` with the PNGs, the MP4,
+MSE can be one bad lap; and the whole-lap MSEs by each frame's distance to the nearest zone boundary
+(``by_boundary``): where a servant hands over to the next is where a hierarchy of zone specialists is
+weakest, and this table says how much of the gap to PilotNet lies there. Everything lands in a report folder (``report.md`` with the PNGs, the MP4,
 ``metrics.json``) and in an MLflow run. `evaluate(cfg)` is the library entry the demo calls.
 """
 from __future__ import annotations
@@ -36,6 +38,38 @@ from .train_plots import _plt, confusion_matrix, plot_confusion, plot_prediction
 
 log = logging.getLogger(__name__)
 DIRECTIONS = ("cw", "ccw")
+# frames from the nearest zone boundary: the report's rows are [0, 5), [5, 10), [10, 20) and [20, ...)
+BOUNDARY_BINS = (0, 5, 10, 20)
+NEAR_BOUNDARY = 10  # the summary line's split: within 10 frames of a boundary (2/3 s at 15 fps) or not
+
+
+def boundary_distance(zones: np.ndarray) -> np.ndarray:
+    """Frames from each frame of a lap to the nearest zone change: the two frames either side of a
+    change are at 0, the next ones out at 1; a lap of one zone is ``len(zones)`` frames from any."""
+    z = np.asarray(zones)
+    n = len(z)
+    first = np.flatnonzero(np.diff(z) != 0) + 1  # the first frame of each new run
+    if not len(first):
+        return np.full(n, n, dtype=np.int64)
+    i = np.arange(n)[:, None]
+    return np.min(np.where(i >= first[None], i - first[None], first[None] - 1 - i), axis=1).astype(np.int64)
+
+
+def mse_by_boundary(dist: np.ndarray, gt: np.ndarray, series: dict[str, np.ndarray]) -> list[dict]:
+    """Each series' MSE over the frames of each `BOUNDARY_BINS` band of distance to a zone boundary,
+    and each band's share of the whole-lap MSE (its squared errors over all frames: the shares add up
+    to the whole-lap MSE, so the bands say where a gap between two series comes from)."""
+    edges = [*BOUNDARY_BINS, None]
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (dist >= lo) & (dist < hi) if hi is not None else dist >= lo
+        row: dict[str, Any] = {"from": lo, "to": hi, "frames": int(sel.sum())}
+        for name, pred in series.items():
+            err = (pred[sel] - gt[sel]) ** 2
+            row[f"{name}_mse"] = float(err.mean()) if sel.any() else None
+            row[f"{name}_share"] = float(err.sum() / max(1, len(gt)))
+        rows.append(row)
+    return rows
 
 
 def test_laps(cfg: DictConfig) -> list[Path]:
@@ -88,7 +122,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         y_cls, p_cls = [], []
         zone_true = {t.id: [] for t in tasks}
         zone_pred = {t.id: [] for t in tasks}
-        whole = {"gt": [], "hierarchical": [], "pilotnet": [], "zone_routed": []}
+        whole = {"gt": [], "hierarchical": [], "pilotnet": [], "zone_routed": [], "dist": []}
         per_lap = []
         first_lap_plot = None
         for lap in lap_files:
@@ -116,6 +150,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
             whole["gt"].append(gt)
             whole["hierarchical"].append(hier)
             whole["zone_routed"].append(routed)
+            whole["dist"].append(boundary_distance(zones))
             series = {"hierarchical (MCN + SRNs)": hier}
             if baseline is not None:
                 pn = baseline.run_lap(x)["steering"]
@@ -143,6 +178,9 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         if whole["pilotnet"]:
             dres["pilotnet_mse"] = float(np.mean((np.concatenate(whole["pilotnet"]) - gt_all) ** 2))
         dres["frames"] = len(gt_all)
+        dres["by_boundary"] = mse_by_boundary(np.concatenate(whole["dist"]), gt_all,
+                                              {k: np.concatenate(whole[k]) for k in ("hierarchical", "pilotnet",
+                                                                                     "zone_routed") if whole[k]})
         res["directions"][d] = dres
         if srn_series[d]:
             plot_predictions(srn_series[d], out / f"srn_predictions_{d}.png",
@@ -184,6 +222,38 @@ def _per_lap_table(res: dict, tasks) -> list[str]:
     return lines
 
 
+def _boundary_table(res: dict) -> list[str]:
+    """The whole-lap MSEs by distance to the nearest zone boundary (`mse_by_boundary`)."""
+    rows = [(d, b) for d, dr in res["directions"].items() for b in dr.get("by_boundary", [])]
+    if not rows:
+        return []
+    def f(v):
+        return "-" if v is None else f"{v:.2f}"
+    lines = ["", "## Whole lap by distance to a zone boundary", "",
+             "Each band's MSE over its own frames, and in brackets its share of the whole-lap MSE (its squared "
+             "errors over all of the direction's frames; a column's shares add up to its whole-lap MSE).", "",
+             "| direction | frames from a boundary | frames | hierarchical | PilotNet | ground-truth routing |",
+             "|---|---|---:|---:|---:|---:|"]
+    for d, b in rows:
+        band = f"{b['from']}-{b['to'] - 1}" if b["to"] is not None else f"{b['from']}+"
+        cells = [f"{f(b.get(k + '_mse'))} ({f(b.get(k + '_share'))})" if k + "_mse" in b else "-"
+                 for k in ("hierarchical", "pilotnet", "zone_routed")]
+        lines.append(f"| {d} | {band} | {b['frames']} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def near_boundary(dres: dict, name: str) -> tuple[float | None, float | None]:
+    """(MSE within `NEAR_BOUNDARY` frames of a zone boundary, MSE elsewhere) of one series of a direction."""
+    parts = {True: [0.0, 0], False: [0.0, 0]}
+    for b in dres.get("by_boundary", []):
+        if b.get(f"{name}_mse") is None:
+            continue
+        near = b["to"] is not None and b["to"] <= NEAR_BOUNDARY
+        parts[near][0] += b[f"{name}_mse"] * b["frames"]
+        parts[near][1] += b["frames"]
+    return tuple(parts[k][0] / parts[k][1] if parts[k][1] else None for k in (True, False))
+
+
 def write_report(out: Path, res: dict, tasks) -> Path:
     lines = ["# hmt evaluation report", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')}; checkpoints "
              f"`{res['checkpoints']}`; held-out laps: {sum(len(v['laps']) for v in res['directions'].values())}.", ""]
@@ -202,6 +272,7 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     lines += ["", "Ground-truth routing: the same SRNs, each on the frames of its own zone (the MCN's choice only "
               "where no task's zone is labelled); the gap to the hierarchical MSE is what the MCN's routing costs."]
     lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
+    lines += _boundary_table(res)
     lines += _per_lap_table(res, tasks)
     lines += ["", "## MCN confusion matrices", "", "![confusion](confusion_matrix.png)", ""]
     lines += ["## SRN sample predictions", ""]
@@ -266,6 +337,12 @@ def evaluate(cfg: DictConfig) -> dict:
             flat[f"zone_routed_mse_{d}"] = r["zone_routed_mse"]
             if "pilotnet_mse" in r:
                 flat[f"pilotnet_mse_{d}"] = r["pilotnet_mse"]
+            for name in ("hierarchical", "pilotnet"):
+                near, far = near_boundary(r, name)
+                if near is not None:
+                    flat[f"{name}_mse_near_boundary_{d}"] = near
+                if far is not None:
+                    flat[f"{name}_mse_off_boundary_{d}"] = far
             flat.update({f"{k}_mse_{d}": v for k, v in r["srn_mse"].items()})
         for name, r in (res.get("closed_loop") or {}).items():
             flat[f"closed_loop_{name}_passed"] = float(bool(r["passed"]))
@@ -331,6 +408,11 @@ def format_summary(res: dict) -> str:
         rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "
                     f"{r['hierarchical_mse']:.1f} vs PilotNet {r.get('pilotnet_mse', float('nan')):.1f} "
                     f"(ground-truth routing {r['zone_routed_mse']:.1f})")
+        if "pilotnet_mse" in r and r.get("by_boundary"):
+            (hn, hf), (pn, pf) = near_boundary(r, "hierarchical"), near_boundary(r, "pilotnet")
+            if None not in (hn, hf, pn, pf):
+                rows.append(f"{d}: within {NEAR_BOUNDARY} frames of a zone boundary hierarchical {hn:.1f} vs PilotNet "
+                            f"{pn:.1f}; elsewhere {hf:.1f} vs {pf:.1f}")
     for name, r in (res.get("closed_loop") or {}).items():
         per = "; ".join(f"{d} {dr['laps_completed']} laps, {dr['cones_moved']} cones" for d, dr in r["directions"].items())
         rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")

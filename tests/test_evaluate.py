@@ -14,7 +14,7 @@ from hmt_core.checkpoint import load_checkpoint, save_checkpoint
 from hmt_core.config import compose
 from hmt_core.dispatcher import Dispatcher, SingleServant
 from hmt_core.checkpoint import load_models
-from hmt_core.evaluate import evaluate, format_summary
+from hmt_core.evaluate import BOUNDARY_BINS, boundary_distance, evaluate, format_summary, near_boundary
 from hmt_core.frames import FramesFile
 from hmt_core.tasks import get_tasks
 
@@ -86,6 +86,28 @@ def test_report_numbers_match_the_dispatcher(evaluated):
         assert one["mcn_accuracy"] == pytest.approx(r["mcn_accuracy"])
         assert one["srn_mse"] == pytest.approx(r["srn_mse"], rel=1e-6)
         assert f"| {lap.name} | {len(gt)} |" in (root / "report" / "report.md").read_text()
+        # the whole lap by distance to a zone boundary: each band from the dispatcher's own steering
+        dist = boundary_distance(zones)
+        bands = r["by_boundary"]
+        assert [b["from"] for b in bands] == list(BOUNDARY_BINS) and bands[-1]["to"] is None
+        assert sum(b["frames"] for b in bands) == len(gt) and bands[0]["frames"] > 0
+        for b in bands:
+            sel = (dist >= b["from"]) & (dist < (b["to"] or len(gt) + 1))
+            if sel.any():
+                assert b["hierarchical_mse"] == pytest.approx(
+                    float(np.mean((lap_out["steering"][sel] - gt[sel]) ** 2)), rel=1e-4)
+        for k in ("hierarchical", "pilotnet", "zone_routed"):  # the shares add up to the whole lap
+            assert sum(b[f"{k}_share"] for b in bands) == pytest.approx(r[f"{k}_mse"], rel=1e-5)
+        near, far = near_boundary(r, "hierarchical")
+        close = dist < 10
+        assert near == pytest.approx(float(np.mean((lap_out["steering"][close] - gt[close]) ** 2)), rel=1e-4)
+        assert far == pytest.approx(float(np.mean((lap_out["steering"][~close] - gt[~close]) ** 2)), rel=1e-4)
+
+
+def test_boundary_distance():
+    assert boundary_distance(np.array([1, 1, 1, 2, 2, 3, 3, 3, 3])).tolist() == [2, 1, 0, 0, 0, 0, 1, 2, 3]
+    assert boundary_distance(np.array([4, 4, 4])).tolist() == [3, 3, 3]  # one zone: no boundary within the lap
+    assert boundary_distance(np.array([5, 1])).tolist() == [0, 0]
 
 
 def test_report_files_closed_loop_and_mlflow(evaluated):
@@ -108,7 +130,11 @@ def test_report_files_closed_loop_and_mlflow(evaluated):
     assert run.data.metrics["zone_routed_mse_ccw"] == pytest.approx(res["directions"]["ccw"]["zone_routed_mse"])
     arts = {a.path for a in client.list_artifacts(res["run_id"])}
     assert {"report.md", "confusion_matrix.png"} <= arts
-    assert "closed loop hierarchical" in format_summary(res)
+    assert run.data.metrics["hierarchical_mse_near_boundary_cw"] == pytest.approx(
+        near_boundary(res["directions"]["cw"], "hierarchical")[0])
+    assert "frames from a boundary" in report
+    summary = format_summary(res)
+    assert "closed loop hierarchical" in summary and "within 10 frames of a zone boundary" in summary
 
 
 def test_missing_checkpoint_is_one_line(tmp_path):
