@@ -4,7 +4,11 @@
 - `HmtSearchPathPlugin` appends every loaded plugin's config folder (hook ``hmt_config_dirs``), so
   ``model=srn_zone5`` finds YAML shipped by a plugin package. It is registered with Hydra
   programmatically on import of this module (no namespace-package scanning needed).
-- `hydra_app(config_name)` is the decorator every app uses: Hydra main + one-line errors.
+- `hydra_app(config_name, forwards=...)` is the decorator every app uses: Hydra main + one-line errors.
+  An app that forwards ``trainer.``/``data.`` keys to the training configs it composes (the demo, the
+  data-efficiency study) names those sections in `forwards`: a command-line ``trainer.grad_clip=5`` is
+  then checked against the training schema (an unknown key is one line, exit 2) and set whether or not
+  the app's own YAML already holds the key, as ``++trainer.grad_clip=5`` would.
 - `compose(config_name, overrides)` is the same composition for tests and library code.
 """
 from __future__ import annotations
@@ -37,8 +41,25 @@ Plugins.instance().register(HmtSearchPathPlugin)
 from . import train_schema  # noqa: E402,F401  (registers the ${hmt.project:} / ${hmt.scaled:} resolvers)
 
 
-def hydra_app(config_name: str):
-    """Decorator: a Hydra main over hmt's config folder whose bad input ends in one line, exit 2."""
+def forward_overrides(args: list[str], sections: tuple[str, ...]) -> list[str]:
+    """`args` with each plain ``<section>.key=value`` override (section among `sections`) made a force-add
+    (``++``), after checking every one against the training schema (ConfigError on an unknown key).
+    Other arguments, and ``+``/``++``/``~`` ones, pass unchanged."""
+    from .train_schema import check_overrides
+
+    check_overrides(args)
+    out = []
+    for a in args:
+        head = a.split("=", 1)[0]
+        if "=" in a and "." in head and head.split(".", 1)[0] in sections:
+            a = "++" + a
+        out.append(a)
+    return out
+
+
+def hydra_app(config_name: str, forwards: tuple[str, ...] = ()):
+    """Decorator: a Hydra main over hmt's config folder whose bad input ends in one line, exit 2.
+    `forwards`: the config sections whose keys the app passes on to training configs (`forward_overrides`)."""
 
     def deco(fn):
         @functools.wraps(fn)
@@ -63,6 +84,9 @@ def hydra_app(config_name: str):
             for arg in sys.argv[1:]:
                 if arg.startswith("plugins=") and arg.split("=", 1)[1] not in ("", "null"):
                     os.environ[ENV_VAR] = arg.split("=", 1)[1].strip("[]'\"")
+            if forwards:
+                with cli_errors():
+                    sys.argv[1:] = forward_overrides(sys.argv[1:], forwards)
             return hydra_main(*args, **kwargs)
 
         return entry

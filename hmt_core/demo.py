@@ -148,7 +148,7 @@ def run_demo(cfg: DictConfig) -> dict:
     return {"train": results, "evaluation": evaluation, "seconds": time.time() - t0}
 
 
-@hydra_app("demo")
+@hydra_app("demo", forwards=("data", "trainer"))
 def main(cfg: DictConfig) -> None:
     run_demo(cfg)
 

@@ -173,7 +173,7 @@ def plot(rows: list[dict], path: Path) -> Path:
     return save_figure(fig, path)
 
 
-@hydra_app("efficiency")
+@hydra_app("efficiency", forwards=("data", "trainer"))
 def main(cfg: DictConfig) -> None:
     run(cfg)
 

@@ -1,9 +1,13 @@
 """The demo's configuration reaches every model's training config, and (slow) the demo runs end to end."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import pytest
 
-from hmt_core.config import compose
+from hmt_core.config import compose, forward_overrides
 from hmt_core.demo import forwarded, run_demo
 from hmt_core.train_data import schedule_entry
 from hmt_core.train_schema import validate
@@ -47,3 +51,40 @@ def test_demo_end_to_end_small(tmp_path):
     assert (tmp_path / "runs" / "demo" / "report" / "report.md").is_file()
     assert (tmp_path / "runs" / "demo" / "summary.md").read_text().count("| srn_zone") == 5
     assert set(res["evaluation"]["directions"]) == {"cw", "ccw"}
+
+
+@pytest.mark.parametrize("app", ["demo", "efficiency"])
+def test_any_trainer_key_on_the_command_line_reaches_training(app):
+    # demo.yaml / efficiency.yaml hold only trainer.progress: a plain trainer.grad_clip=5 used to be
+    # refused by Hydra ("not in struct"); the apps forward it as ++trainer.grad_clip=5
+    args = forward_overrides(["experiment=quality", "trainer.grad_clip=5", "trainer.optimizer.lr=0.002",
+                              "data.val_laps_per_direction=1", "+trainer.ema_epochs=2", "closed_loop.laps=1"],
+                             ("data", "trainer"))
+    assert args[1:4] == ["++trainer.grad_clip=5", "++trainer.optimizer.lr=0.002", "++data.val_laps_per_direction=1"]
+    assert args[4:] == ["+trainer.ema_epochs=2", "closed_loop.laps=1"]
+    with pytest.raises(Exception, match="Could not override .trainer.grad_clip"):  # Hydra alone: refused
+        compose(app, ["trainer.grad_clip=5"])
+    cfg = compose(app, args)
+    t = validate(compose("train", ["model=srn_zone4", *forwarded(cfg)]))
+    assert t.trainer.grad_clip == 5 and t.trainer.optimizer.lr == 0.002 and t.trainer.ema_epochs == 2
+    assert t.data.val_laps_per_direction == 1 and t.trainer.zone_margin == 10  # the bundle's keys stay
+
+
+def test_the_quality_bundle_clips_gradients_and_the_demo_does_not():
+    for experiment, clip in (("quality", 5), ("demo", None)):
+        t = validate(compose("train", ["model=srn_zone4", *forwarded(compose("demo", [f"experiment={experiment}"]))]))
+        assert t.trainer.grad_clip == clip
+
+
+def test_an_unknown_forwarded_key_is_one_line_and_exit_2(tmp_path):
+    for app in ("hmt_core.demo", "hmt_core.efficiency"):
+        p = subprocess.run([sys.executable, "-m", app, "trainer.gard_clip=5"], capture_output=True, text=True,
+                           cwd=tmp_path, env={**os.environ, "HMT_OUTPUT": str(tmp_path / "runs")})
+        assert p.returncode == 2, p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: trainer.gard_clip: unknown key (did you mean 'grad_clip'?")
+    ok = subprocess.run([sys.executable, "-m", "hmt_core.demo", "trainer.grad_clip=5", "--cfg", "job"],
+                        capture_output=True, text=True, cwd=tmp_path, env={**os.environ, "HMT_OUTPUT": str(tmp_path)})
+    assert ok.returncode == 0, ok.stderr
+    assert "grad_clip: 5" in ok.stdout
+    assert not (tmp_path / "demo").exists()  # --cfg job composes only

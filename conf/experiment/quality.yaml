@@ -32,6 +32,8 @@ trainer:
   segment_len: 48
   smoothing: auto     # each servant's steering low-pass, fitted on the validation laps (0 where it does not help)
   zone_margin: 10     # each SRN also trains on the 10 frames either side of its zone's runs (the transitions)
+  grad_clip: 5        # max gradient norm: without it SRN 4 on 20 base laps (the data-efficiency study) collapsed in
+                      # its first 20 steps to a constant output (test MSE 285; with the clip 4.65)
   scheduler:
     name: cosine
   augment:
