@@ -16,9 +16,10 @@ A model config (``conf/model/<name>.yaml``, from hmt or any plugin) looks like::
       - {op: linear, out: 1}                            # the last layer has no activation by default
 
 The output layer (a linear one) is initialized to zero, so an untrained servant steers straight
-ahead and an untrained classifier is uniform. Each layer takes the previous layer's output unless it names its input(s) with ``from:`` (a layer
-``name`` or a list of names; ``input`` is the model's input). Layers get the default name
-``<op><index>`` unless they set ``name:``. The model's output is the last layer.
+ahead and an untrained classifier is uniform. Each layer takes the previous layer's output unless it
+names its input(s) with ``from:`` (a layer ``name`` or a list of names; ``input`` is the model's
+input). Layers get the default name ``<op><index>`` unless they set ``name:``. The model's output is
+the last layer.
 
 Time: a model consumes a window of ``history`` frames (the longest ``rnn.frames``; 1 without rnn).
 Layers before an rnn run per frame; an rnn folds the window into one vector per sample. This split

@@ -15,7 +15,8 @@ The report also gives steps 1-3's figures lap by lap (``per_lap`` in ``metrics.j
 MSE can be one bad lap; and the whole-lap MSEs by each frame's distance to the nearest zone boundary
 (``by_boundary``): where a servant hands over to the next is where a hierarchy of zone specialists is
 weakest, and this table says how much of the gap to PilotNet lies there. Everything lands in a
-report folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an MLflow run. `evaluate(cfg)` is the library entry the demo calls.
+report folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an MLflow run.
+`evaluate(cfg)` is the library entry the demo calls.
 """
 from __future__ import annotations
 
