@@ -6,7 +6,8 @@
   programmatically on import of this module (no namespace-package scanning needed).
 - `hydra_app(config_name, forwards=...)` is the decorator every app uses: Hydra main + one-line errors.
   An app that forwards ``trainer.``/``data.`` keys to the training configs it composes (the demo, the
-  data-efficiency study) names those sections in `forwards`: a command-line ``trainer.grad_clip=5`` is
+  data-efficiency study), or reads them from an experiment bundle (evaluate), names those sections in
+  `forwards`: a command-line ``trainer.grad_clip=5`` is
   then checked against the training schema (an unknown key is one line, exit 2) and set whether or not
   the app's own YAML already holds the key, as ``++trainer.grad_clip=5`` would.
 - `compose(config_name, overrides)` is the same composition for tests and library code.

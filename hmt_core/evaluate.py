@@ -423,7 +423,7 @@ def format_summary(res: dict) -> str:
     return "\n".join(rows)
 
 
-@hydra_app("evaluate")
+@hydra_app("evaluate", forwards=("data", "trainer"))
 def main(cfg: DictConfig) -> None:
     res = evaluate(cfg)
     print(format_summary(res))
