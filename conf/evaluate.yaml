@@ -2,6 +2,8 @@
 #   [experiment=demo (default)|quality|paper: the laps of that demo configuration]
 # The held-out laps are the data config's test split (the same split training used: give the same
 # data.* lap counts, or the same experiment; a mismatch with the laps the MCN was tested on is warned).
+# A test set no training saw at all: laps of another simulator seed, every one held out:
+#   data.seed=1 data.train_laps_per_direction=0 data.val_laps_per_direction=0 data.test_laps_per_direction=24
 defaults:
   - paths: default
   - data: sim

@@ -203,6 +203,12 @@ def test_validation_laps_come_after_the_test_laps(many_laps):
         split_laps3(many_laps, 4, 2, 2)
 
 
+def test_an_evaluation_only_set_is_all_test_laps(many_laps):
+    # python -m hmt_core.evaluate ... data.train_laps_per_direction=0: laps of another seed, all held out
+    train, val, test = split_laps3(many_laps, 0, 0, 7, seed=4)
+    assert train == [] and val == [] and sorted(test) == sorted(many_laps)
+
+
 def test_split_refuses_the_same_lap_twice(many_laps, tmp_path):
     copy = tmp_path / "copy.frames.h5"  # the same recording edited again into another file
     make_lap(copy, 3, "cw", zones=[1, 2], hw=(4, 4))
