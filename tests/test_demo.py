@@ -55,23 +55,23 @@ def test_demo_end_to_end_small(tmp_path):
 
 @pytest.mark.parametrize("app", ["demo", "efficiency"])
 def test_any_trainer_key_on_the_command_line_reaches_training(app):
-    # demo.yaml / efficiency.yaml hold only trainer.progress: a plain trainer.grad_clip=5 used to be
-    # refused by Hydra ("not in struct"); the apps forward it as ++trainer.grad_clip=5
+    # demo.yaml / efficiency.yaml hold only trainer.progress (and the bundle's keys): a plain
+    # trainer.optimizer.lr=... used to be refused by Hydra; the apps forward it as ++trainer.optimizer.lr=...
     args = forward_overrides(["experiment=quality", "trainer.grad_clip=5", "trainer.optimizer.lr=0.002",
                               "data.val_laps_per_direction=1", "+trainer.ema_epochs=2", "closed_loop.laps=1"],
                              ("data", "trainer"))
     assert args[1:4] == ["++trainer.grad_clip=5", "++trainer.optimizer.lr=0.002", "++data.val_laps_per_direction=1"]
     assert args[4:] == ["+trainer.ema_epochs=2", "closed_loop.laps=1"]
-    with pytest.raises(Exception, match="Could not override .trainer.grad_clip"):  # Hydra alone: refused
-        compose(app, ["trainer.grad_clip=5"])
+    with pytest.raises(Exception, match="Could not override .trainer.optimizer"):  # Hydra alone: refused
+        compose(app, ["experiment=quality", "trainer.optimizer.lr=0.002"])
     cfg = compose(app, args)
     t = validate(compose("train", ["model=srn_zone4", *forwarded(cfg)]))
     assert t.trainer.grad_clip == 5 and t.trainer.optimizer.lr == 0.002 and t.trainer.ema_epochs == 2
     assert t.data.val_laps_per_direction == 1 and t.trainer.zone_margin == 10  # the bundle's keys stay
 
 
-def test_the_quality_bundle_clips_gradients_and_the_demo_does_not():
-    for experiment, clip in (("quality", 5), ("demo", None)):
+def test_the_demo_and_quality_bundles_clip_gradients_and_paper_does_not():
+    for experiment, clip in (("quality", 5), ("demo", 5), ("paper", None)):
         t = validate(compose("train", ["model=srn_zone4", *forwarded(compose("demo", [f"experiment={experiment}"]))]))
         assert t.trainer.grad_clip == clip
 

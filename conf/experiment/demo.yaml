@@ -21,6 +21,7 @@ data:
 trainer:
   segment_len: 48
   smoothing: auto     # each servant's steering low-pass, fitted on the validation laps (0 where it does not help)
+  grad_clip: 5        # max gradient norm, as experiment=quality (docs/training.md)
   scheduler:
     name: cosine
   augment:
