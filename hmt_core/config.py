@@ -4,12 +4,13 @@
 - `HmtSearchPathPlugin` appends every loaded plugin's config folder (hook ``hmt_config_dirs``), so
   ``model=srn_zone5`` finds YAML shipped by a plugin package. It is registered with Hydra
   programmatically on import of this module (no namespace-package scanning needed).
-- `hydra_app(config_name, forwards=...)` is the decorator every app uses: Hydra main + one-line errors.
-  An app that forwards ``trainer.``/``data.`` keys to the training configs it composes (the demo, the
-  data-efficiency study), or reads them from an experiment bundle (evaluate), names those sections in
-  `forwards`: a command-line ``trainer.grad_clip=5`` is
-  then checked against the training schema (an unknown key is one line, exit 2) and set whether or not
-  the app's own YAML already holds the key, as ``++trainer.grad_clip=5`` would.
+- `hydra_app(config_name, check_schema=..., forwards=...)` is the decorator every app uses: Hydra main
+  + one-line errors. ``check_schema=True`` (train) checks the command line's ``trainer.``/``data.``/...
+  keys against the training schema first, so a mistyped key is one line and exit 2. An app that
+  forwards such keys to the training configs it composes (the demo, the data-efficiency study), or
+  reads them from an experiment bundle (evaluate), names those sections in `forwards`: they are checked
+  the same way and set whether or not the app's own YAML holds the key (``trainer.ema_epochs=2`` acts
+  as ``++trainer.ema_epochs=2``).
 - `compose(config_name, overrides)` is the same composition for tests and library code.
 """
 from __future__ import annotations
@@ -58,9 +59,11 @@ def forward_overrides(args: list[str], sections: tuple[str, ...]) -> list[str]:
     return out
 
 
-def hydra_app(config_name: str, forwards: tuple[str, ...] = ()):
+def hydra_app(config_name: str, check_schema: bool = False, forwards: tuple[str, ...] = ()):
     """Decorator: a Hydra main over hmt's config folder whose bad input ends in one line, exit 2.
-    `forwards`: the config sections whose keys the app passes on to training configs (`forward_overrides`)."""
+    `check_schema`: check the command line's schema keys first (`train_schema.check_overrides`);
+    `forwards`: also the config sections whose keys the app passes on to training configs
+    (`forward_overrides`, which checks them too)."""
 
     def deco(fn):
         @functools.wraps(fn)
@@ -85,7 +88,7 @@ def hydra_app(config_name: str, forwards: tuple[str, ...] = ()):
             for arg in sys.argv[1:]:
                 if arg.startswith("plugins=") and arg.split("=", 1)[1] not in ("", "null"):
                     os.environ[ENV_VAR] = arg.split("=", 1)[1].strip("[]'\"")
-            if forwards:
+            if check_schema or forwards:
                 with cli_errors():
                     sys.argv[1:] = forward_overrides(sys.argv[1:], forwards)
             return hydra_main(*args, **kwargs)

@@ -35,7 +35,7 @@ from . import distributed as ddp
 from .augment import augment_batch
 from .config import hydra_app
 from .errors import ConfigError
-from .train_schema import check_overrides, validate
+from .train_schema import validate
 
 log = logging.getLogger("hmt_core.train")
 DEFAULT_EPOCHS = 10
@@ -851,7 +851,7 @@ def train(cfg: DictConfig) -> dict:
     return run_training(cfg)
 
 
-@hydra_app("train")
+@hydra_app("train", check_schema=True)
 def main(cfg: DictConfig):
     result = train(cfg)
     if not result:  # a data-parallel rank other than 0
@@ -868,14 +868,5 @@ def main(cfg: DictConfig):
     return value
 
 
-def cli() -> None:
-    """Entry point: one-line errors for unknown config keys on the command line, then the Hydra app."""
-    from .errors import cli_errors
-
-    with cli_errors():
-        check_overrides(sys.argv[1:])
-    main()
-
-
 if __name__ == "__main__":
-    cli()
+    main()

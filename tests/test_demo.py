@@ -83,7 +83,7 @@ def test_an_unknown_forwarded_key_is_one_line_and_exit_2(tmp_path):
         assert p.returncode == 2, p.stderr
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: trainer.gard_clip: unknown key (did you mean 'grad_clip'?")
-    for app, arg, shown in (("hmt_core.demo", "trainer.grad_clip=5", "grad_clip: 5"),
+    for app, arg, shown in (("hmt_core.demo", "trainer.optimizer.lr=0.0005", "lr: 0.0005"),
                             ("hmt_core.evaluate", "trainer.progress=false", "progress: false")):
         ok = subprocess.run([sys.executable, "-m", app, "experiment=quality", arg, "--cfg", "job"],
                             capture_output=True, text=True, cwd=tmp_path, env={**os.environ, "HMT_OUTPUT": str(tmp_path)})
