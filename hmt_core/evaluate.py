@@ -11,8 +11,10 @@ For each driving direction (clockwise, counter-clockwise) of the held-out test l
 4. closed-loop driving on the simulator in both directions: laps, cones moved, steering against the
    expert (the paper's test-drive figure; `hmt_core.closed_loop`), for the hierarchical model and
    for PilotNet.
-The report also gives steps 1-3's figures lap by lap (``per_lap`` in ``metrics.json``): a direction's
-MSE can be one bad lap; and the whole-lap MSEs by each frame's distance to the nearest zone boundary
+The report also sets each SRN against PilotNet on the frames of the SRN's zone (``pilotnet_zone_mse``,
+with each zone's share of the whole-lap difference: which servant a gap to PilotNet is in); gives
+steps 1-3's figures lap by lap (``per_lap`` in ``metrics.json``): a direction's MSE can be one bad
+lap; and the whole-lap MSEs by each frame's distance to the nearest zone boundary
 (``by_boundary``): where a servant hands over to the next is where a hierarchy of zone specialists is
 weakest, and this table says how much of the gap to PilotNet lies there. Everything lands in a
 report folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an MLflow run.
@@ -123,6 +125,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         y_cls, p_cls = [], []
         zone_true = {t.id: [] for t in tasks}
         zone_pred = {t.id: [] for t in tasks}
+        zone_base = {t.id: [] for t in tasks}  # PilotNet's whole-lap steering on the same frames
         whole = {"gt": [], "hierarchical": [], "pilotnet": [], "zone_routed": [], "dist": []}
         per_lap = []
         first_lap_plot = None
@@ -136,6 +139,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
             y_cls.append(lut[zones[known]])
             p_cls.append(pred_cls[known])
             hier = run["steering"]
+            pn = baseline.run_lap(x)["steering"] if baseline is not None else None
             routed = hier.copy()  # the SRN of the ground-truth zone at every frame: what a perfect MCN would give
             lap_res: dict[str, Any] = {"lap": Path(lap).name, "frames": len(gt),
                                        "mcn_accuracy": float(np.mean(y_cls[-1] == p_cls[-1])) if known.any() else None,
@@ -147,14 +151,15 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
                     zone_pred[t.id].append(dispatcher.servant_lap(t.id, x, rows=own))
                     lap_res["srn_mse"][t.servant] = float(np.mean((zone_pred[t.id][-1] - gt[own]) ** 2))
                     routed[own] = zone_pred[t.id][-1]
+                    if pn is not None:
+                        zone_base[t.id].append(pn[own])
             lap_res["zone_routed_mse"] = float(np.mean((routed - gt) ** 2))
             whole["gt"].append(gt)
             whole["hierarchical"].append(hier)
             whole["zone_routed"].append(routed)
             whole["dist"].append(boundary_distance(zones))
             series = {"hierarchical (MCN + SRNs)": hier}
-            if baseline is not None:
-                pn = baseline.run_lap(x)["steering"]
+            if pn is not None:
                 whole["pilotnet"].append(pn)
                 series["PilotNet"] = pn
                 lap_res["pilotnet_mse"] = float(np.mean((pn - gt) ** 2))
@@ -172,6 +177,9 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
                 yt, yp = np.concatenate(zone_true[t.id]), np.concatenate(zone_pred[t.id])
                 dres["srn_mse"][t.servant] = float(np.mean((yt - yp) ** 2))
                 dres["srn_frames"][t.servant] = len(yt)
+                if zone_base[t.id]:
+                    dres.setdefault("pilotnet_zone_mse", {})[t.servant] = float(
+                        np.mean((np.concatenate(zone_base[t.id]) - yt) ** 2))
                 srn_series[d][f"zone {t.id} {t.name} ({t.servant})"] = (yt[:400], yp[:400])
         gt_all = np.concatenate(whole["gt"])
         dres["hierarchical_mse"] = float(np.mean((np.concatenate(whole["hierarchical"]) - gt_all) ** 2))
@@ -255,6 +263,23 @@ def near_boundary(dres: dict, name: str) -> tuple[float | None, float | None]:
     return tuple(parts[k][0] / parts[k][1] if parts[k][1] else None for k in (True, False))
 
 
+def _zone_table(res: dict, tasks) -> list[str]:
+    """Each SRN against PilotNet on the frames of its zone; the last column is the difference weighted
+    by the zone's share of the direction's frames, so a direction's column adds up to the ground-truth
+    routing's whole-lap MSE minus PilotNet's (every frame labelled): which servant the gap is in."""
+    rows = [(d, t, r) for d, r in res["directions"].items() for t in tasks if t.servant in r.get("pilotnet_zone_mse", {})]
+    if not rows:
+        return []
+    lines = ["", "## Each SRN against PilotNet on its zone", "",
+             "| direction | zone | frames | SRN MSE | PilotNet MSE | share of the whole-lap difference |",
+             "|---|---|---:|---:|---:|---:|"]
+    for d, t, r in rows:
+        srn, pn, n = r["srn_mse"][t.servant], r["pilotnet_zone_mse"][t.servant], r["srn_frames"][t.servant]
+        lines.append(f"| {d} | {t.id} {t.name} ({t.servant}) | {n} | {srn:.2f} | {pn:.2f} | "
+                     f"{(srn - pn) * n / r['frames']:+.2f} |")
+    return lines
+
+
 def write_report(out: Path, res: dict, tasks) -> Path:
     lines = ["# hmt evaluation report", "", f"Generated {time.strftime('%Y-%m-%d %H:%M:%S')}; checkpoints "
              f"`{res['checkpoints']}`; held-out laps: {sum(len(v['laps']) for v in res['directions'].values())}.", ""]
@@ -273,6 +298,7 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     lines += ["", "Ground-truth routing: the same SRNs, each on the frames of its own zone (the MCN's choice only "
               "where no task's zone is labelled); the gap to the hierarchical MSE is what the MCN's routing costs."]
     lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
+    lines += _zone_table(res, tasks)
     lines += _boundary_table(res)
     lines += _per_lap_table(res, tasks)
     lines += ["", "## MCN confusion matrices", "", "![confusion](confusion_matrix.png)", ""]
@@ -345,6 +371,7 @@ def evaluate(cfg: DictConfig) -> dict:
                 if far is not None:
                     flat[f"{name}_mse_off_boundary_{d}"] = far
             flat.update({f"{k}_mse_{d}": v for k, v in r["srn_mse"].items()})
+            flat.update({f"pilotnet_on_{k}_mse_{d}": v for k, v in r.get("pilotnet_zone_mse", {}).items()})
         for name, r in (res.get("closed_loop") or {}).items():
             flat[f"closed_loop_{name}_passed"] = float(bool(r["passed"]))
             for d, dr in r["directions"].items():
@@ -409,6 +436,9 @@ def format_summary(res: dict) -> str:
         rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "
                     f"{r['hierarchical_mse']:.1f} vs PilotNet {r.get('pilotnet_mse', float('nan')):.1f} "
                     f"(ground-truth routing {r['zone_routed_mse']:.1f})")
+        if r.get("pilotnet_zone_mse"):
+            rows.append(f"{d}: each SRN against PilotNet on its zone: " + ", ".join(
+                f"{k.replace('srn_', '')} {r['srn_mse'][k]:.1f} vs {v:.1f}" for k, v in r["pilotnet_zone_mse"].items()))
         if "pilotnet_mse" in r and r.get("by_boundary"):
             (hn, hf), (pn, pf) = near_boundary(r, "hierarchical"), near_boundary(r, "pilotnet")
             if None not in (hn, hf, pn, pf):

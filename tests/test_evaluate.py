@@ -74,6 +74,19 @@ def test_report_numbers_match_the_dispatcher(evaluated):
             assert r["srn_mse"][t.servant] == pytest.approx(float(np.mean((mine - gt[own]) ** 2)), rel=1e-4)
             assert r["srn_frames"][t.servant] == len(own)
         assert r["zone_routed_mse"] == pytest.approx(float(np.mean((routed - gt) ** 2)), rel=1e-4)
+        pn_lap = pn.run_lap(x)["steering"]  # PilotNet on each SRN's frames: its whole-lap steering there
+        for t in tasks:
+            own = zones == t.id
+            assert r["pilotnet_zone_mse"][t.servant] == pytest.approx(float(np.mean((pn_lap[own] - gt[own]) ** 2)),
+                                                                      rel=1e-4)
+        # the report's last column adds up to the ground-truth routing's gap to PilotNet
+        shares = {t.servant: (r["srn_mse"][t.servant] - r["pilotnet_zone_mse"][t.servant]) * r["srn_frames"][t.servant]
+                  / r["frames"] for t in tasks}
+        assert sum(shares.values()) == pytest.approx(r["zone_routed_mse"] - r["pilotnet_mse"], rel=1e-4, abs=1e-6)
+        report = (root / "report" / "report.md").read_text()
+        for t in tasks:
+            assert f"({t.servant}) | {r['srn_frames'][t.servant]} | {r['srn_mse'][t.servant]:.2f} | " \
+                   f"{r['pilotnet_zone_mse'][t.servant]:.2f} | {shares[t.servant]:+.2f} |" in report
         # every simulated frame is labelled, so it is the SRN MSEs weighted by their zones' frames
         assert sum(r["srn_frames"].values()) == len(gt)
         assert r["zone_routed_mse"] == pytest.approx(
@@ -135,6 +148,10 @@ def test_report_files_closed_loop_and_mlflow(evaluated):
     assert "frames from a boundary" in report
     summary = format_summary(res)
     assert "closed loop hierarchical" in summary and "within 10 frames of a zone boundary" in summary
+    ccw = res["directions"]["ccw"]
+    assert run.data.metrics["pilotnet_on_srn_zone3_mse_ccw"] == pytest.approx(ccw["pilotnet_zone_mse"]["srn_zone3"])
+    assert (f"ccw: each SRN against PilotNet on its zone: zone1 {ccw['srn_mse']['srn_zone1']:.1f} vs "
+            f"{ccw['pilotnet_zone_mse']['srn_zone1']:.1f}, zone2") in summary
 
 
 def test_missing_checkpoint_is_one_line(tmp_path):
