@@ -149,6 +149,9 @@ class PathsConf:
 class ScheduleEntry:
     base_laps: int | None = None
     epochs: int | None = None
+    # trainer keys for this model alone, merged over `trainer` (and over the command line's trainer.*:
+    # change them as schedule.models.<name>.trainer.<key>=...), e.g. {scheduler: {warmup_epochs: 1}}
+    trainer: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -315,8 +318,22 @@ def validate(cfg: DictConfig) -> DictConfig:
     for name in ("schedule", "search"):
         if plain.get(name) is not None:
             out[name] = validate_section(name, plain.get(name))
+    _apply_schedule_trainer(out, str((plain.get("model") or {}).get("name")))
     _check_values(out)
     return out
+
+
+def _apply_schedule_trainer(cfg: DictConfig, model: str) -> None:
+    """Merge the schedule entry's ``trainer`` keys for this model over ``cfg.trainer`` (checked against
+    the trainer schema: a wrong key names ``schedule.models.<model>.trainer``)."""
+    s = cfg.get("schedule")
+    if s is None or model not in s.models or not s.models[model].trainer:
+        return
+    try:
+        cfg.trainer = OmegaConf.merge(OmegaConf.structured(TrainerConf), OmegaConf.to_container(cfg.trainer),
+                                      OmegaConf.to_container(s.models[model].trainer))
+    except OmegaConfBaseException as e:
+        raise _plain_error(e, f"schedule.models.{model}.trainer.", TrainerConf) from None
 
 
 def _choice(value, allowed, key):

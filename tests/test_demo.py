@@ -9,6 +9,7 @@ import pytest
 
 from hmt_core.config import compose, forward_overrides
 from hmt_core.demo import forwarded, run_demo
+from hmt_core.errors import ConfigError
 from hmt_core.train_data import schedule_entry
 from hmt_core.train_schema import validate
 
@@ -34,6 +35,20 @@ def test_schedule_scale_from_the_demo_command_line():
     demo = compose("demo", ["schedule.scale=0.5", "data.test_laps_per_direction=1"])
     t = validate(compose("train", ["model=srn_zone1", *forwarded(demo)]))
     assert schedule_entry(t, "srn_zone1") == (8, 6) and t.data.test_laps_per_direction == 1
+
+
+def test_schedule_entry_trainer_keys_reach_that_model_alone():
+    # experiment=quality warms PilotNet's learning rate up (schedule.models.pilotnet.trainer) and no other model's
+    demo = compose("demo", ["experiment=quality", "++trainer.scheduler.warmup_epochs=3"])
+    for model, warmup in [("pilotnet", 1), ("srn_zone1", 3), ("mcn", 3)]:
+        t = validate(compose("train", [f"model={model}", *forwarded(demo)])).trainer
+        assert t.scheduler.warmup_epochs == warmup and t.scheduler.name == "cosine" and t.grad_clip == 5
+    demo = compose("demo", ["experiment=quality", "schedule.models.pilotnet.trainer.scheduler.warmup_epochs=0"])
+    assert validate(compose("train", ["model=pilotnet", *forwarded(demo)])).trainer.scheduler.warmup_epochs == 0
+    bad = compose("train", ["model=pilotnet", "+schedule.models.pilotnet.trainer={scheduler: {warmup: 1}}"])
+    with pytest.raises(ConfigError, match=r"^schedule\.models\.pilotnet\.trainer\.scheduler\.warmup: unknown key "
+                                          r"\(did you mean 'warmup_epochs'\?"):
+        validate(bad)
 
 
 @pytest.mark.slow

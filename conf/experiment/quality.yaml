@@ -23,7 +23,10 @@ schedule:
     srn_zone3: {base_laps: 20, epochs: 20}
     srn_zone4: {base_laps: 8, epochs: 50}
     srn_zone5: {base_laps: 8, epochs: 50}
-    pilotnet:  {base_laps: 20, epochs: 20}
+    pilotnet:  {base_laps: 20, epochs: 20, trainer: {scheduler: {warmup_epochs: 1}}}
+    # PilotNet's learning rate warms up over its first epoch (from lr/10): its five convolutions and
+    # three hidden layers, untrained, can stall in their first steps. In the data-efficiency study, on
+    # 8 base laps, without the warm-up its validation MSE was still 122 after 10 epochs; with it, 13.
 data:
   train_laps_per_direction: 10
   val_laps_per_direction: 2
