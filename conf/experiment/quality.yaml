@@ -24,9 +24,11 @@ schedule:
     srn_zone4: {base_laps: 8, epochs: 50}
     srn_zone5: {base_laps: 8, epochs: 50}
     pilotnet:  {base_laps: 20, epochs: 20, trainer: {scheduler: {warmup_epochs: 1}}}
-    # PilotNet's learning rate warms up over its first epoch (from lr/10): its five convolutions and
+    # PilotNet's first epoch runs at a tenth of the learning rate (a warm-up of one epoch; the rate is
+    # set per epoch, from lr/10 towards lr over warmup_epochs), then the cosine: its five convolutions and
     # three hidden layers, untrained, can stall in their first steps. In the data-efficiency study, on
     # 8 base laps, without the warm-up its validation MSE was still 122 after 10 epochs; with it, 13.
+    # On 20 base laps it costs PilotNet a little (README: the quality run and the study's 20-lap point).
 data:
   train_laps_per_direction: 10
   val_laps_per_direction: 2
