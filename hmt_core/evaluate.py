@@ -14,7 +14,8 @@ For each driving direction (clockwise, counter-clockwise) of the held-out test l
 The report also sets each SRN against PilotNet on the frames of the SRN's zone (``pilotnet_zone_mse``,
 with each zone's share of the whole-lap difference: which servant a gap to PilotNet is in); gives
 steps 1-3's figures lap by lap (``per_lap`` in ``metrics.json``): a direction's MSE can be one bad
-lap; and the whole-lap MSEs by each frame's distance to the nearest zone boundary
+lap, and the per-lap differences give the whole-lap difference to PilotNet a standard error and a count
+of laps won (``lap_difference``); and the whole-lap MSEs by each frame's distance to the nearest zone boundary
 (``by_boundary``): where a servant hands over to the next is where a hierarchy of zone specialists is
 weakest, and this table says how much of the gap to PilotNet lies there. Everything lands in a
 report folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an MLflow run.
@@ -73,6 +74,29 @@ def mse_by_boundary(dist: np.ndarray, gt: np.ndarray, series: dict[str, np.ndarr
             row[f"{name}_share"] = float(err.sum() / max(1, len(gt)))
         rows.append(row)
     return rows
+
+
+def lap_difference(per_lap: list[dict]) -> dict | None:
+    """Hierarchical minus PilotNet lap by lap (None without PilotNet): ``mean``, the frame-weighted mean
+    of the per-lap differences (which is the whole-lap ``hierarchical_mse - pilotnet_mse``); ``se``, its
+    standard error from the spread of the per-lap differences (sd / sqrt(laps); None for one lap);
+    ``ahead``, the laps on which the hierarchical model has the lower MSE, of ``laps``."""
+    rows = [r for r in per_lap if r.get("pilotnet_mse") is not None]
+    if not rows:
+        return None
+    d = np.array([r["hierarchical_mse"] - r["pilotnet_mse"] for r in rows])
+    w = np.array([r["frames"] for r in rows], dtype=np.float64)
+    return {"mean": float((d * w).sum() / w.sum()), "se": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else None,
+            "ahead": int((d < 0).sum()), "laps": len(d)}
+
+
+def _difference_text(r: dict) -> str | None:
+    """'+0.25 ± 0.56 (one standard error over 8 laps); the hierarchical model ahead on 3 of 8 laps'."""
+    ld = r.get("lap_difference")
+    if not ld:
+        return None
+    se = f" ± {ld['se']:.2f} (one standard error over {ld['laps']} laps)" if ld["se"] is not None else ""
+    return f"{ld['mean']:+.2f}{se}; the hierarchical model ahead on {ld['ahead']} of {ld['laps']} lap" + "s" * (ld["laps"] > 1)
 
 
 def test_laps(cfg: DictConfig) -> list[Path]:
@@ -186,6 +210,7 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         dres["zone_routed_mse"] = float(np.mean((np.concatenate(whole["zone_routed"]) - gt_all) ** 2))
         if whole["pilotnet"]:
             dres["pilotnet_mse"] = float(np.mean((np.concatenate(whole["pilotnet"]) - gt_all) ** 2))
+            dres["lap_difference"] = lap_difference(per_lap)
         dres["frames"] = len(gt_all)
         dres["by_boundary"] = mse_by_boundary(np.concatenate(whole["dist"]), gt_all,
                                               {k: np.concatenate(whole[k]) for k in ("hierarchical", "pilotnet",
@@ -297,6 +322,10 @@ def write_report(out: Path, res: dict, tasks) -> Path:
                      f"{r.get('pilotnet_mse', float('nan')):.2f} | {r['zone_routed_mse']:.2f} |")
     lines += ["", "Ground-truth routing: the same SRNs, each on the frames of its own zone (the MCN's choice only "
               "where no task's zone is labelled); the gap to the hierarchical MSE is what the MCN's routing costs."]
+    diffs = [(d, text) for d, r in res["directions"].items() if (text := _difference_text(r))]
+    if diffs:
+        lines += ["", "Whole-lap MSE, hierarchical minus PilotNet (the standard error is that of the per-lap "
+                  "differences' mean; the per-lap table is below): " + "; ".join(f"{d} {t}" for d, t in diffs) + "."]
     lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
     lines += _zone_table(res, tasks)
     lines += _boundary_table(res)
@@ -364,6 +393,10 @@ def evaluate(cfg: DictConfig) -> dict:
             flat[f"zone_routed_mse_{d}"] = r["zone_routed_mse"]
             if "pilotnet_mse" in r:
                 flat[f"pilotnet_mse_{d}"] = r["pilotnet_mse"]
+            if r.get("lap_difference"):
+                flat[f"laps_ahead_of_pilotnet_{d}"] = r["lap_difference"]["ahead"]
+                if r["lap_difference"]["se"] is not None:
+                    flat[f"whole_lap_difference_se_{d}"] = r["lap_difference"]["se"]
             for name in ("hierarchical", "pilotnet"):
                 near, far = near_boundary(r, name)
                 if near is not None:
@@ -436,6 +469,8 @@ def format_summary(res: dict) -> str:
         rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "
                     f"{r['hierarchical_mse']:.1f} vs PilotNet {r.get('pilotnet_mse', float('nan')):.1f} "
                     f"(ground-truth routing {r['zone_routed_mse']:.1f})")
+        if _difference_text(r):
+            rows.append(f"{d}: whole lap, hierarchical minus PilotNet {_difference_text(r)}")
         if r.get("pilotnet_zone_mse"):
             rows.append(f"{d}: each SRN against PilotNet on its zone: " + ", ".join(
                 f"{k.replace('srn_', '')} {r['srn_mse'][k]:.1f} vs {v:.1f}" for k, v in r["pilotnet_zone_mse"].items()))

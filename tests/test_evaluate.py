@@ -3,6 +3,7 @@ in the report agrees with the dispatcher's own paths, and the report, plots, vid
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,7 +15,8 @@ from hmt_core.checkpoint import load_checkpoint, save_checkpoint
 from hmt_core.config import compose
 from hmt_core.dispatcher import Dispatcher, SingleServant
 from hmt_core.checkpoint import load_models
-from hmt_core.evaluate import BOUNDARY_BINS, boundary_distance, evaluate, format_summary, near_boundary
+from hmt_core.evaluate import (BOUNDARY_BINS, boundary_distance, evaluate, format_summary, lap_difference,
+                               near_boundary)
 from hmt_core.frames import FramesFile
 from hmt_core.tasks import get_tasks
 
@@ -149,9 +151,31 @@ def test_report_files_closed_loop_and_mlflow(evaluated):
     summary = format_summary(res)
     assert "closed loop hierarchical" in summary and "within 10 frames of a zone boundary" in summary
     ccw = res["directions"]["ccw"]
+    assert run.data.metrics["laps_ahead_of_pilotnet_cw"] == res["directions"]["cw"]["lap_difference"]["ahead"]
     assert run.data.metrics["pilotnet_on_srn_zone3_mse_ccw"] == pytest.approx(ccw["pilotnet_zone_mse"]["srn_zone3"])
     assert (f"ccw: each SRN against PilotNet on its zone: zone1 {ccw['srn_mse']['srn_zone1']:.1f} vs "
             f"{ccw['pilotnet_zone_mse']['srn_zone1']:.1f}, zone2") in summary
+
+
+def test_lap_difference_is_the_whole_lap_difference_with_its_standard_error(evaluated):
+    rng = np.random.default_rng(0)
+    laps = [(rng.normal(size=n), rng.normal(size=n) * s, rng.normal(size=n)) for n, s in ((300, 1.0), (500, 0.5), (400, 2.0))]
+    per_lap = [{"frames": len(gt), "hierarchical_mse": float(np.mean((h - gt) ** 2)),
+                "pilotnet_mse": float(np.mean((p - gt) ** 2))} for gt, h, p in laps]
+    ld = lap_difference(per_lap)
+    gt, h, p = (np.concatenate(a) for a in zip(*laps))
+    assert ld["mean"] == pytest.approx(np.mean((h - gt) ** 2) - np.mean((p - gt) ** 2))  # the pooled whole-lap gap
+    d = [r["hierarchical_mse"] - r["pilotnet_mse"] for r in per_lap]
+    assert ld["se"] == pytest.approx(np.std(d, ddof=1) / np.sqrt(3)) and ld["laps"] == 3
+    assert ld["ahead"] == sum(x < 0 for x in d) and 0 < ld["ahead"] < 3  # laps 2 and 3 go opposite ways
+    assert lap_difference([{"frames": 5, "hierarchical_mse": 1.0}]) is None  # no PilotNet
+    _, _, res = evaluated  # one test lap a direction: the difference, no standard error
+    for d, r in res["directions"].items():
+        ld = r["lap_difference"]
+        assert ld["mean"] == pytest.approx(r["hierarchical_mse"] - r["pilotnet_mse"]) and ld["se"] is None
+        assert (f"{d}: whole lap, hierarchical minus PilotNet {ld['mean']:+.2f}; the hierarchical model ahead on "
+                f"{ld['ahead']} of 1 lap") in format_summary(res)
+    assert "Whole-lap MSE, hierarchical minus PilotNet" in Path(res["report"]).read_text()
 
 
 def test_missing_checkpoint_is_one_line(tmp_path):
