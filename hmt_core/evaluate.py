@@ -469,8 +469,8 @@ def format_summary(res: dict) -> str:
         rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "
                     f"{r['hierarchical_mse']:.1f} vs PilotNet {r.get('pilotnet_mse', float('nan')):.1f} "
                     f"(ground-truth routing {r['zone_routed_mse']:.1f})")
-        if _difference_text(r):
-            rows.append(f"{d}: whole lap, hierarchical minus PilotNet {_difference_text(r)}")
+        if text := _difference_text(r):
+            rows.append(f"{d}: whole lap, hierarchical minus PilotNet {text}")
         if r.get("pilotnet_zone_mse"):
             rows.append(f"{d}: each SRN against PilotNet on its zone: " + ", ".join(
                 f"{k.replace('srn_', '')} {r['srn_mse'][k]:.1f} vs {v:.1f}" for k, v in r["pilotnet_zone_mse"].items()))
