@@ -134,7 +134,7 @@ def run_demo(cfg: DictConfig) -> dict:
     _say("3/3 evaluating on held-out laps and driving closed loop")
     ecfg = compose("evaluate", [f"checkpoints={out / 'checkpoints'}", f"out_dir={out / 'report'}",
                                 f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
-                                f"tracking.enabled={cfg.tracking.enabled}",
+                                f"tracking.enabled={cfg.tracking.enabled}", f"handover={int(cfg.get('handover') or 0)}",
                                 *[f"++data.{k}={_value(v)}" for k, v in _flat(cfg.data)],
                                 *[f"closed_loop.{k}={v}" for k, v in _flat(cfg.closed_loop)]])
     if parent:

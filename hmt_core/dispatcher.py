@@ -22,6 +22,12 @@ the steering command itself, so it carries across a task switch. The paper's car
 accident of timing (inference ran faster than the steering update cycle); here it is explicit, per
 servant, and the same in `step`, `run_lap` and closed loop.
 
+``handover=w`` (0, the paper's, by default): for the w frames from a task switch on, the steering is
+the mean of the outgoing and the incoming servant's outputs (and the low-pass uses the mean of their
+`smoothing`), so that the servant that drove the last frames shares the first frames of the next
+zone, where each servant has seen the fewest examples; a second switch within them starts a new
+handover from the servant that was steering. The same in `step`, `run_lap` and closed loop.
+
 A `decide` hook (probabilities -> class index) is where the paper's decision engine, weighing the MCN's
 option set against a queue of user intents (its Figure 2), plugs in; the default is argmax.
 """
@@ -107,6 +113,21 @@ def servant_outputs(servant, frames, rows, device="cpu", chunk: int = 256) -> np
     return servant.decode_windows(feats, rows=torch.as_tensor(rows)).clamp(-100.0, 100.0).cpu().numpy()
 
 
+def handover_servants(task_ids: np.ndarray, frames: int) -> np.ndarray:
+    """For each frame, the task whose servant shares the steering in a handover (`Dispatcher`'s
+    ``handover``): the task that was steering before the latest switch, for `frames` frames from the
+    switch on; -1 elsewhere."""
+    out = np.full(len(task_ids), -1, dtype=np.int64)
+    current, outgoing, switched = None, None, 0
+    for i, tid in enumerate(task_ids):
+        if current is not None and tid != current:
+            outgoing, switched = current, i
+        current = tid
+        if outgoing is not None and i - switched < frames:
+            out[i] = outgoing
+    return out
+
+
 class _ServantState:
     """Per-servant feature cache for live stepping: frame index -> {handoff: tensor}."""
 
@@ -117,7 +138,8 @@ class _ServantState:
 
 class Dispatcher(Pilot):
     def __init__(self, classifier: GraphModel, servants: dict[int, GraphModel], tasks: TaskRegistry,
-                 device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None, eager: bool = False):
+                 device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None, eager: bool = False,
+                 handover: int = 0):
         if classifier.role != "classifier":
             raise ConfigError(f"model {classifier.name!r} is a {classifier.role}, not a classifier")
         if classifier.n_tasks != len(tasks):
@@ -135,6 +157,9 @@ class Dispatcher(Pilot):
         self.tasks = tasks
         self.decide = decide or (lambda p: int(np.argmax(p)))
         self.eager = eager
+        if int(handover) < 0:
+            raise ConfigError(f"handover must be a number of frames >= 0, got {handover!r}")
+        self.handover = int(handover)
         self.max_history = max(s.history for s in self.servants.values())
         self.reset()
 
@@ -161,6 +186,9 @@ class Dispatcher(Pilot):
         self.raw: OrderedDict[int, torch.Tensor] = OrderedDict()
         self.states = {tid: _ServantState(s) for tid, s in self.servants.items()}
         self.steering: float | None = None  # the last steering command (the low-pass's state)
+        self.current: int | None = None  # the task steering, the one it took over from, and when
+        self.outgoing: int | None = None
+        self.switched = 0
 
     def _frame(self, i: int) -> torch.Tensor:
         return self.first if i <= 0 else self.raw[i]
@@ -177,17 +205,27 @@ class Dispatcher(Pilot):
             self.raw.popitem(last=False)
         probs = torch.softmax(self.classifier(x[None, None]), dim=1)[0].cpu().numpy()
         task = self.tasks[self.decide(probs)]
+        if self.current is not None and task.id != self.current:
+            self.outgoing, self.switched = self.current, t
+        self.current = task.id
+        steer_ids = [task.id]
+        if self.outgoing is not None and t - self.switched < self.handover:
+            steer_ids.append(self.outgoing)
         encoded = 0
-        for tid in (self.servants if self.eager else (task.id,)):
+        for tid in (self.servants if self.eager else steer_ids):
             encoded += self._update_cache(tid, t)
-        servant, st = self.servants[task.id], self.states[task.id]
-        idx = [max(i, 0) for i in range(t - servant.history + 1, t + 1)]
-        window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
-        raw = float(servant.decode(window)[0].clamp(-100.0, 100.0))
-        sm = servant.smoothing
+        raw = float(np.mean([self._decode(tid, t) for tid in steer_ids]))
+        sm = float(np.mean([self.servants[tid].smoothing for tid in steer_ids]))
         steering = raw if self.steering is None else (1.0 - sm) * raw + sm * self.steering
         self.steering = steering
         return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": encoded, "raw": raw})
+
+    def _decode(self, tid: int, t: int) -> float:
+        """Servant `tid`'s steering at step t from its cached window."""
+        servant, st = self.servants[tid], self.states[tid]
+        idx = [max(i, 0) for i in range(t - servant.history + 1, t + 1)]
+        window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
+        return float(servant.decode(window)[0].clamp(-100.0, 100.0))
 
     def _update_cache(self, tid: int, t: int) -> int:
         """Encode the frames of servant `tid`'s window at step t that it has not encoded yet; forget
@@ -237,6 +275,11 @@ class Dispatcher(Pilot):
             sel = np.flatnonzero(task_ids == tid)
             raw[sel] = self.servant_lap(int(tid), frames, rows=sel, chunk=chunk, smooth=False)
         sm = np.array([self.servants[int(t)].smoothing for t in task_ids], dtype=np.float32)
+        outgoing = handover_servants(task_ids, self.handover)
+        for tid in np.unique(outgoing[outgoing >= 0]):
+            sel = np.flatnonzero(outgoing == tid)
+            raw[sel] = 0.5 * (raw[sel] + self.servant_lap(int(tid), frames, rows=sel, chunk=chunk, smooth=False))
+            sm[sel] = 0.5 * (sm[sel] + self.servants[int(tid)].smoothing)
         throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
         return {"task_id": task_ids, "probs": probs, "steering": low_pass(raw, sm), "raw_steering": raw,
                 "throttle": throttle}

@@ -91,7 +91,8 @@ def run(cfg: DictConfig) -> dict:
             models[name], meta = load_checkpoint(_train(cfg, name, d / name, int(n)))
             if still_improving(meta.get("history") or []):
                 improving.append(name)
-        disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
+        disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks,
+                                        handover=int(cfg.get("handover") or 0))
         base = SingleServant(models[cfg.baseline], throttle=0.5)
         (d / "report").mkdir(parents=True, exist_ok=True)
         res = offline_metrics(disp, base, laps, d / "report")

@@ -313,6 +313,9 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     if res.get("smoothing"):
         lines += ["Steering low-pass of each servant (`smoothing`, applied by the dispatcher): "
                   + ", ".join(f"{n} {v:g}" for n, v in res["smoothing"].items()) + ".", ""]
+    if res.get("handover"):
+        lines += [f"Handover (`handover`): for {res['handover']} frames from each task switch on, the outgoing and "
+                  "the incoming servant share the steering (their mean).", ""]
     lines += ["## Summary", "", "| direction | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
               + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE | whole lap, ground-truth routing |",
               "|---|---:|" + "---:|" * len(tasks) + "---:|---:|---:|"]
@@ -365,7 +368,8 @@ def evaluate(cfg: DictConfig) -> dict:
     set_smoothing(models, cfg.get("smoothing"))
     out = Path(str(cfg.out_dir)) if cfg.out_dir else Path(str(cfg.checkpoints)).parent / "report"
     out.mkdir(parents=True, exist_ok=True)
-    dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
+    dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks,
+                                          handover=int(cfg.get("handover") or 0))
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
     laps = test_laps(cfg)
     log.info("evaluating on %d held-out laps", len(laps))
@@ -377,6 +381,7 @@ def evaluate(cfg: DictConfig) -> dict:
     res["checkpoints"] = str(cfg.checkpoints)
     res["base_laps"] = base_laps_of(cfg.checkpoints, names)
     res["smoothing"] = {n: m.smoothing for n, m in models.items() if m.role == "servant"}
+    res["handover"] = dispatcher.handover
     if cfg.closed_loop.enabled:
         pilots = {"hierarchical": dispatcher}
         if baseline is not None and cfg.closed_loop.baseline:

@@ -145,3 +145,50 @@ def test_smoothing_same_in_step_and_batched_and_carries_across_switches(models):
     finally:
         for name in values:
             models[name].smoothing = 0.0
+
+
+def test_handover_shares_the_first_frames_after_a_switch_same_in_step_and_batched(models):
+    from hmt_core.dispatcher import handover_servants
+
+    tasks = get_tasks()
+    ids = np.array([tasks[i].id for i in SEQ])
+    out = handover_servants(ids, 4)
+    # SEQ switches at frames 8, 20, 40, ...: the outgoing task for 4 frames from each switch on
+    assert list(out[:8]) == [-1] * 8 and list(out[8:12]) == [ids[0]] * 4 and out[12] == -1
+    assert list(out[20:24]) == [ids[8]] * 4 and out[24] == -1
+    # frames 55-57 are a 3-frame run: its handover from task 3 is cut by the switch at 58, which starts
+    # a new one from the task that was steering (the 3-frame run's)
+    assert list(out[55:58]) == [ids[54]] * 3 and list(out[58:62]) == [ids[55]] * 4
+    assert list(out[62:66]) == [ids[58]] * 4 and list(out[66:]) == [-1] * 4
+    assert (handover_servants(ids, 0) == -1).all()
+    rng = np.random.default_rng(4)
+    frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    values = {t.servant: s for t, s in zip(tasks, (0.5, 0.0, 0.3, 0.7, 0.2))}
+    try:
+        for name, s in values.items():
+            models[name].smoothing = s
+        plain = Dispatcher.from_registry(models, decide=Schedule(SEQ)).run_lap(frames, chunk=16)
+        for eager in (False, True):
+            d = Dispatcher.from_registry(models, decide=Schedule(SEQ), handover=4, eager=eager)
+            live = [d.step(f) for f in frames]
+            d.decide = Schedule(SEQ)
+            lap = d.run_lap(frames, chunk=16)
+            np.testing.assert_allclose([x.steering for x in live], lap["steering"], atol=1e-3)
+            np.testing.assert_allclose([x.extra["raw"] for x in live], lap["raw_steering"], atol=1e-3)
+        shared = np.flatnonzero(out >= 0)
+        own = np.flatnonzero(out < 0)
+        np.testing.assert_allclose(lap["raw_steering"][own], plain["raw_steering"][own], atol=1e-5)
+        for i in shared:  # the mean of the two servants, each on its own window
+            both = [d.servant_lap(int(t), frames, rows=[i], smooth=False)[0] for t in (ids[i], out[i])]
+            assert lap["raw_steering"][i] == pytest.approx(np.mean(both), abs=1e-4)
+        assert np.abs(lap["raw_steering"][shared] - plain["raw_steering"][shared]).max() > 1e-3
+        per_frame = [np.mean([values[tasks.by_id(int(t)).servant] for t in ((ids[i], out[i]) if out[i] >= 0 else (ids[i],))])
+                     for i in range(len(SEQ))]
+        from hmt_core.dispatcher import low_pass
+
+        np.testing.assert_allclose(lap["steering"], low_pass(lap["raw_steering"], per_frame), atol=1e-4)
+    finally:
+        for name in values:
+            models[name].smoothing = 0.0
+    with pytest.raises(ConfigError, match="handover must be a number of frames >= 0"):
+        Dispatcher.from_registry(models, handover=-1)

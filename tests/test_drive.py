@@ -335,6 +335,7 @@ def test_pilot_keeps_the_checkpoints_low_pass_unless_told(tmp_path):
     assert [s.smoothing for s in single.inner.servants.values()] == [0.25]
     with pytest.raises(ConfigError, match="smoothing"):
         load_pilot(tmp_path, smoothing=1.5)
+    assert load_pilot(tmp_path).handover == 0 and load_pilot(tmp_path, handover=6).handover == 6
     r = subprocess.run([sys.executable, "-m", "hmt_core.drive", f"pilot={tmp_path}", "smoothing=2"],
                        check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "smoothing" in r.stderr

@@ -225,10 +225,11 @@ def test_evaluating_other_laps_than_training_tested_is_warned(evaluated, tmp_pat
     over = [f"checkpoints={ckpts}", f"out_dir={tmp_path / 'report'}", f"paths.data_dir={root / 'data'}",
             f"paths.output_dir={tmp_path}", "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
             "data.test_laps_per_direction=1", "closed_loop.enabled=false", "tracking.enabled=false",
-            "smoothing=0"]  # and without the checkpoints' steering low-pass
+            "smoothing=0", "handover=5"]  # without the checkpoints' steering low-pass, with a handover
     with caplog.at_level("WARNING", logger="hmt_core.evaluate"):
         res = evaluate(compose("evaluate", over))
-    assert set(res["smoothing"].values()) == {0.0}
+    assert set(res["smoothing"].values()) == {0.0} and res["handover"] == 5 and evaluated[2]["handover"] == 0
+    assert "Handover (`handover`): for 5 frames" in (tmp_path / "report" / "report.md").read_text()
     srn1 = res["directions"]["cw"]["srn_mse"]["srn_zone1"]  # the same laps, unfiltered: another figure
     assert srn1 != pytest.approx(evaluated[2]["directions"]["cw"]["srn_mse"]["srn_zone1"])
     assert "held-out laps differ from those mcn was tested on" in caplog.text

@@ -10,11 +10,12 @@ __all__ = ["load_models", "load_pilot"]
 
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
-               seed: int = 0, eager: bool = False, smoothing: float | None = None):
+               seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int = 0):
     """``expert`` (needs the simulator's track and vehicle), a folder of checkpoints (the hierarchical
     model if it holds the classifier, else its single servant), or one servant checkpoint file.
     `eager`: the dispatcher encodes each frame for every servant (constant latency, see Dispatcher);
-    `smoothing`: overrides every servant's steering low-pass (None: each checkpoint's own; 0: off)."""
+    `smoothing`: overrides every servant's steering low-pass (None: each checkpoint's own; 0: off);
+    `handover`: the dispatcher's handover frames at a task switch (0: a hard switch)."""
     from ..dispatcher import Dispatcher, SingleServant, set_smoothing
 
     if str(spec) == "expert":
@@ -28,7 +29,7 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         models = load_models(p)
         set_smoothing(models, smoothing)
         if classifier in models:
-            return Dispatcher.from_registry(models, classifier=classifier, eager=eager)
+            return Dispatcher.from_registry(models, classifier=classifier, eager=eager, handover=handover)
         servants = [m for m in models.values() if m.role == "servant"]
         if len(servants) == 1:
             return SingleServant(servants[0], throttle=throttle)
