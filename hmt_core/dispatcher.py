@@ -208,14 +208,14 @@ class Dispatcher(Pilot):
         if self.current is not None and task.id != self.current:
             self.outgoing, self.switched = self.current, t
         self.current = task.id
-        steer_ids = [task.id]
-        if self.outgoing is not None and t - self.switched < self.handover:
-            steer_ids.append(self.outgoing)
+        sharing = self.outgoing is not None and t - self.switched < self.handover
         encoded = 0
-        for tid in (self.servants if self.eager else steer_ids):
+        for tid in (self.servants if self.eager else (task.id, self.outgoing) if sharing else (task.id,)):
             encoded += self._update_cache(tid, t)
-        raw = float(np.mean([self._decode(tid, t) for tid in steer_ids]))
-        sm = float(np.mean([self.servants[tid].smoothing for tid in steer_ids]))
+        raw, sm = self._decode(task.id, t), self.servants[task.id].smoothing
+        if sharing:  # the handover: the outgoing servant's output and low-pass averaged in
+            raw = 0.5 * (raw + self._decode(self.outgoing, t))
+            sm = 0.5 * (sm + self.servants[self.outgoing].smoothing)
         steering = raw if self.steering is None else (1.0 - sm) * raw + sm * self.steering
         self.steering = steering
         return Decision(task.id, task.name, probs, steering, float(task.throttle), {"encoded": encoded, "raw": raw})
