@@ -14,7 +14,8 @@ seed: 0
 plugins: null
 classifier: mcn
 baseline: pilotnet
-handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering (Dispatcher); 0: the paper's hard switch
+handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering
+                           # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best
 reuse_models: false        # true: keep checkpoints already in out_dir/checkpoints
 data:                      # simulated laps, recorded once into paths.data_dir and reused
   source: sim

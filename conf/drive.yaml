@@ -12,7 +12,8 @@ pilot: expert             # expert (simulator only) | folder of checkpoints (mcn
 classifier: mcn           # the classifier's model name in a checkpoint folder
 pilot_throttle: 0.5       # throttle of a servant driving alone (PilotNet)
 smoothing: null           # steering low-pass of every servant: null keeps each checkpoint's (trainer.smoothing); 0 turns it off
-handover: 0               # frames from a task switch on in which the outgoing and the incoming servant share the steering (Dispatcher)
+handover: 0               # frames from a task switch on in which the outgoing and the incoming servant share the steering
+                          # (Dispatcher); auto: the value evaluate fitted for these checkpoints (their handover.json)
 eager: true               # car: every servant encodes every frame (constant latency, no catch-up at a task switch)
 out_dir: data/drive       # recording mode: lap logs go here
 max_seconds: 0            # stop after this long (simulated time on sim, wall time on the car); 0: no limit

@@ -15,7 +15,8 @@ checkpoints: ${paths.output_dir}/demo/checkpoints
 classifier: mcn
 baseline: pilotnet          # null: no baseline
 baseline_throttle: 0.5
-handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering (Dispatcher); 0: the paper's hard switch
+handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering
+                           # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best
 smoothing: null             # steering low-pass of every servant: null keeps each checkpoint's; 0 compares without it
 out_dir: null               # null: <checkpoints>/../report
 plugins: null

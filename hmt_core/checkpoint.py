@@ -299,3 +299,53 @@ def load_models(folder: str | Path, names: list[str] | None = None) -> dict:
         model, _meta = load_checkpoint(f)
         models.setdefault(model.name, model)
     return models
+
+
+# --- the hierarchy's fitted handover ---------------------------------------------------------------
+HANDOVER_FILE = "handover.json"
+
+
+def _digest(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save_handover_fit(folder: str | Path, names: list[str], fit: dict) -> Path:
+    """Write ``<folder>/handover.json``: the handover ``handover=auto`` fitted on the validation laps
+    (``fit``: chosen, mse, laps) with the SHA-256 of each checkpoint of the hierarchy it was fitted for
+    (``names``), so that evaluate on laps with no validation split, and drive, use the same value."""
+    root = Path(folder)
+    doc = {**fit, "checkpoints": {n: _digest(root / f"{n}.safetensors") for n in names}}
+    path = root / HANDOVER_FILE
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1))
+    os.replace(tmp, path)
+    return path
+
+
+def load_handover_fit(folder: str | Path, names: list[str]) -> dict:
+    """The fit `save_handover_fit` wrote for exactly these checkpoints; a missing, unreadable or stale
+    file (a checkpoint retrained since) is a one-line `ConfigError` naming it."""
+    from .errors import ConfigError
+
+    path = Path(folder) / HANDOVER_FILE
+    if not path.is_file():
+        raise ConfigError("handover=auto: no fitted handover here; evaluate these checkpoints with handover=auto "
+                          "on laps that have a validation split (it writes this file), or give a number of frames",
+                          path=path)
+    try:
+        doc = json.loads(path.read_text())
+        chosen, digests = int(doc["chosen"]), dict(doc["checkpoints"])
+    except (ValueError, KeyError, TypeError):
+        raise ConfigError("not a handover fit (JSON with 'chosen' and 'checkpoints')", path=path) from None
+    stale = [n for n in names if digests.get(n) != _digest(Path(folder) / f"{n}.safetensors")]
+    if stale:
+        raise ConfigError(f"handover=auto: fitted for other checkpoints of {', '.join(stale)} (retrained since); "
+                          "evaluate again with handover=auto on laps with a validation split", path=path)
+    doc["chosen"] = chosen
+    return doc

@@ -132,9 +132,11 @@ def run_demo(cfg: DictConfig) -> dict:
     _say("2/3 training the MCN, the SRNs and PilotNet")
     results = train_all(cfg, out, parent.run_id if parent else None)
     _say("3/3 evaluating on held-out laps and driving closed loop")
+    from .dispatcher import handover_value
+
     ecfg = compose("evaluate", [f"checkpoints={out / 'checkpoints'}", f"out_dir={out / 'report'}",
                                 f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
-                                f"tracking.enabled={cfg.tracking.enabled}", f"handover={int(cfg.get('handover') or 0)}",
+                                f"tracking.enabled={cfg.tracking.enabled}", f"handover={handover_value(cfg.get('handover'), allow_auto=True)}",
                                 *[f"++data.{k}={_value(v)}" for k, v in _flat(cfg.data)],
                                 *[f"closed_loop.{k}={v}" for k, v in _flat(cfg.closed_loop)]])
     if parent:

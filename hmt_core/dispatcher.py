@@ -27,6 +27,8 @@ the mean of the outgoing and the incoming servant's outputs (and the low-pass us
 `smoothing`), so that the servant that drove the last frames shares the first frames of the next
 zone, where each servant has seen the fewest examples; a second switch within them starts a new
 handover from the servant that was steering. The same in `step`, `run_lap` and closed loop.
+`fit_handover` scores each value of a grid on validation laps (``handover=auto`` in evaluate, which
+saves the fit beside the checkpoints: `hmt_core.checkpoint.save_handover_fit`).
 
 A `decide` hook (probabilities -> class index) is where the paper's decision engine, weighing the MCN's
 option set against a queue of user intents (its Figure 2), plugs in; the default is argmax.
@@ -113,6 +115,29 @@ def servant_outputs(servant, frames, rows, device="cpu", chunk: int = 256) -> np
     return servant.decode_windows(feats, rows=torch.as_tensor(rows)).clamp(-100.0, 100.0).cpu().numpy()
 
 
+HANDOVER_GRID = (0, 2, 4, 6, 8, 10, 12, 15, 20)  # the frames ``handover=auto`` chooses from
+
+
+def handover_value(value, allow_auto: bool = False) -> int | str:
+    """A config's ``handover``: a number of frames >= 0 (null: 0), or ``auto`` where `allow_auto`
+    (evaluate, the demo and the study fit it on the validation laps: `Dispatcher.fit_handover`)."""
+    if value is None:
+        return 0
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        if allow_auto:
+            return "auto"
+        raise ConfigError("handover=auto is fitted on validation laps by evaluate (its report names the value); "
+                          "give that number of frames here")
+    try:
+        w = int(value)
+    except (TypeError, ValueError):
+        w = -1
+    if w < 0 or (isinstance(value, float) and value != w):
+        raise ConfigError("handover must be a number of frames >= 0" + (" or auto" if allow_auto else "") +
+                          f", got {value!r}")
+    return w
+
+
 def handover_servants(task_ids: np.ndarray, frames: int) -> np.ndarray:
     """For each frame, the task whose servant shares the steering in a handover (`Dispatcher`'s
     ``handover``): the task that was steering before the latest switch, for `frames` frames from the
@@ -157,9 +182,7 @@ class Dispatcher(Pilot):
         self.tasks = tasks
         self.decide = decide or (lambda p: int(np.argmax(p)))
         self.eager = eager
-        if int(handover) < 0:
-            raise ConfigError(f"handover must be a number of frames >= 0, got {handover!r}")
-        self.handover = int(handover)
+        self.handover = handover_value(handover)
         self.max_history = max(s.history for s in self.servants.values())
         self.reset()
 
@@ -266,23 +289,52 @@ class Dispatcher(Pilot):
     def run_lap(self, frames, chunk: int = 256) -> dict[str, np.ndarray]:
         """Every frame of a lap in order -> task ids, probabilities, steering (low-passed as `step` does),
         the servants' raw steering, throttle (arrays)."""
-        n = len(frames)
         probs = self.classify_lap(frames, chunk)
-        cls = np.array([self.decide(p) for p in probs], dtype=np.int64)
-        task_ids = np.array([self.tasks[c].id for c in cls], dtype=np.int64)
-        raw = np.zeros(n, dtype=np.float32)
+        task_ids = self.task_ids(probs)
+        raw, steering = self.blend(task_ids, lambda tid, rows: self.servant_lap(tid, frames, rows=rows, chunk=chunk,
+                                                                                smooth=False), self.handover)
+        throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
+        return {"task_id": task_ids, "probs": probs, "steering": steering, "raw_steering": raw, "throttle": throttle}
+
+    def task_ids(self, probs: np.ndarray) -> np.ndarray:
+        """The task id `decide` picks at each frame from the MCN's probabilities (N, n_tasks)."""
+        return np.array([self.tasks[self.decide(p)].id for p in probs], dtype=np.int64)
+
+    def blend(self, task_ids: np.ndarray, raw_of: Callable[[int, np.ndarray], np.ndarray],
+              handover: int) -> tuple[np.ndarray, np.ndarray]:
+        """(raw steering, low-passed steering) of a lap whose frames go to `task_ids`, with a `handover`
+        of that many frames at each switch; ``raw_of(task_id, rows)`` gives that task's servant's raw
+        output at the sorted frame indices `rows`. `run_lap` and `fit_handover` both steer through it."""
+        raw = np.zeros(len(task_ids), dtype=np.float32)
         for tid in np.unique(task_ids):
             sel = np.flatnonzero(task_ids == tid)
-            raw[sel] = self.servant_lap(int(tid), frames, rows=sel, chunk=chunk, smooth=False)
+            raw[sel] = raw_of(int(tid), sel)
         sm = np.array([self.servants[int(t)].smoothing for t in task_ids], dtype=np.float32)
-        outgoing = handover_servants(task_ids, self.handover)
+        outgoing = handover_servants(task_ids, handover)
         for tid in np.unique(outgoing[outgoing >= 0]):
             sel = np.flatnonzero(outgoing == tid)
-            raw[sel] = 0.5 * (raw[sel] + self.servant_lap(int(tid), frames, rows=sel, chunk=chunk, smooth=False))
+            raw[sel] = 0.5 * (raw[sel] + raw_of(int(tid), sel))
             sm[sel] = 0.5 * (sm[sel] + self.servants[int(tid)].smoothing)
-        throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
-        return {"task_id": task_ids, "probs": probs, "steering": low_pass(raw, sm), "raw_steering": raw,
-                "throttle": throttle}
+        return raw, low_pass(raw, sm)
+
+    def fit_handover(self, laps, grid=HANDOVER_GRID, chunk: int = 256) -> tuple[int, dict[int, float]]:
+        """(the handover in `grid` with the lowest whole-lap steering MSE, {handover: MSE}) over `laps`,
+        pairs (frames (N, 6, H, W), ground-truth steering (N,)), the validation laps (``handover=auto``
+        in evaluate). Every servant the MCN picks on a lap runs once on all its frames; each candidate
+        then only re-blends. Ties go to the smaller value, so no gain means the paper's hard switch."""
+        err = {int(w): 0.0 for w in grid}
+        n = 0
+        for frames, gt in laps:
+            task_ids = self.task_ids(self.classify_lap(frames, chunk))
+            full = {int(t): self.servant_lap(int(t), frames, chunk=chunk, smooth=False) for t in np.unique(task_ids)}
+            gt = np.asarray(gt, dtype=np.float32)
+            for w in err:
+                err[w] += float(np.sum((self.blend(task_ids, lambda tid, rows, full=full: full[tid][rows], w)[1] - gt) ** 2))
+            n += len(gt)
+        if not n:
+            raise ConfigError("handover=auto: no validation frames to fit the handover on")
+        mse = {w: e / n for w, e in err.items()}
+        return min(mse, key=lambda w: (round(mse[w], 6), w)), mse
 
 
 class SingleServant(Pilot):

@@ -63,7 +63,7 @@ def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path
 def run(cfg: DictConfig) -> dict:
     from .checkpoint import load_checkpoint
     from .dispatcher import Dispatcher, SingleServant
-    from .evaluate import offline_metrics, test_laps
+    from .evaluate import offline_metrics, set_handover, test_laps
 
     out = Path(str(cfg.out_dir))
     out.mkdir(parents=True, exist_ok=True)
@@ -91,15 +91,17 @@ def run(cfg: DictConfig) -> dict:
             models[name], meta = load_checkpoint(_train(cfg, name, d / name, int(n)))
             if still_improving(meta.get("history") or []):
                 improving.append(name)
-        disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks,
-                                        handover=int(cfg.get("handover") or 0))
+        disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
+        fit = set_handover(disp, cfg.get("handover"), ecfg)
         base = SingleServant(models[cfg.baseline], throttle=0.5)
         (d / "report").mkdir(parents=True, exist_ok=True)
         res = offline_metrics(disp, base, laps, d / "report")
         row = {"base_laps": int(n),
                "hierarchical_mse": float(np.mean([r["hierarchical_mse"] for r in res["directions"].values()])),
                "pilotnet_mse": float(np.mean([r["pilotnet_mse"] for r in res["directions"].values()])),
-               "still_improving": improving}
+               "still_improving": improving, "handover": disp.handover}
+        if fit:
+            row["handover_fit"] = fit["mse"]
         if cfg.closed_loop.enabled:
             from .closed_loop import run_closed_loop
 
@@ -136,13 +138,14 @@ STILL_IMPROVING_NOTE = (f"\n\"Still improving\": the model's validation loss fel
 
 def markdown_table(rows: list[dict]) -> str:
     """efficiency.md's table: one row per base-lap count."""
+    ho = any(r.get("handover") or "handover_fit" in r for r in rows)  # a column where a handover is used or fitted
     table = ["| base laps | hierarchical whole-lap MSE | PilotNet whole-lap MSE | closed loop (hierarchical / PilotNet) "
-             "| still improving at the last epoch |", "|---:|---:|---:|---|---|"]
+             "| still improving at the last epoch |" + " handover (frames) |" * ho, "|---:|---:|---:|---|---|" + "---:|" * ho]
     for r in rows:
         cl = " / ".join(f"{_n(r[p + '_laps'], 'lap')}, {_n(r[p + '_cones'], 'cone')}"
                         for p in ("hierarchical", "pilotnet")) if "hierarchical_laps" in r else "-"
         table.append(f"| {r['base_laps']} | {r['hierarchical_mse']:.1f} | {r['pilotnet_mse']:.1f} | {cl} "
-                     f"| {', '.join(r.get('still_improving') or []) or '-'} |")
+                     f"| {', '.join(r.get('still_improving') or []) or '-'} |" + f" {r.get('handover', 0)} |" * ho)
     return "\n".join(table)
 
 

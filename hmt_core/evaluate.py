@@ -35,7 +35,7 @@ from omegaconf import DictConfig, open_dict
 from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
 from .checkpoint import load_models, read_checkpoint_meta
 from .config import hydra_app
-from .dispatcher import Dispatcher, SingleServant, set_smoothing
+from .dispatcher import Dispatcher, SingleServant, handover_value, set_smoothing
 from .frames import FramesFile
 from .tasks import get_tasks
 from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions, save_figure
@@ -99,14 +99,55 @@ def _difference_text(r: dict) -> str | None:
     return f"{ld['mean']:+.2f}{se}; the hierarchical model ahead on {ld['ahead']} of {ld['laps']} lap" + "s" * (ld["laps"] > 1)
 
 
-def test_laps(cfg: DictConfig) -> list[Path]:
-    """The held-out test laps of the data config: the same split training made (base laps play no part)."""
+def test_laps(cfg: DictConfig, split: int = 2) -> list[Path]:
+    """The held-out test laps of the data config: the same split training made (base laps play no part);
+    ``split=1``: its validation laps instead."""
     from .train_data import frames_files, split_data
 
     with open_dict(cfg):
         cfg.setdefault("trainer", {})
         cfg.trainer.setdefault("progress", True)
-    return split_data(cfg, frames_files(cfg))[2]
+    return split_data(cfg, frames_files(cfg))[split]
+
+
+def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Path | None = None,
+                 names: list[str] = ()) -> dict | None:
+    """Apply a config's ``handover`` to `dispatcher`: a number of frames, or ``auto``: the value of
+    `HANDOVER_GRID` with the lowest whole-lap MSE on the data config's validation laps (the laps that
+    chose each model's kept epoch and low-pass; never the test laps). With `checkpoints` (the folder of
+    the hierarchy's models `names`) the fit is saved there (``handover.json``), and laps with no
+    validation split (another simulator seed, all held out) use the saved fit. Returns the fit, or None."""
+    from .checkpoint import load_handover_fit, save_handover_fit
+
+    w = handover_value(value, allow_auto=True)
+    if w != "auto":
+        dispatcher.handover = w
+        return None
+    laps = test_laps(cfg, split=1)
+    if not laps:
+        if checkpoints is None:
+            from .errors import ConfigError
+
+            raise ConfigError("handover=auto fits the handover on the validation laps, and the data config has none "
+                              "(data.val_laps_per_direction=0): give a number of frames")
+        fit = load_handover_fit(checkpoints, list(names))
+        dispatcher.handover = fit["chosen"]
+        log.info("handover=auto: %d frames, as fitted on %d validation laps (%s)", dispatcher.handover,
+                 len(fit.get("laps") or []), Path(checkpoints) / "handover.json")
+        return fit
+
+    def read():
+        for lap in laps:
+            with FramesFile(lap) as f:
+                yield f.x[:], np.asarray(f.steering[:], dtype=np.float32)
+
+    dispatcher.handover, mse = dispatcher.fit_handover(read())
+    log.info("handover=auto: %d frames (whole-lap MSE on %d validation laps: %s)", dispatcher.handover, len(laps),
+             ", ".join(f"{k} {v:.3f}" for k, v in mse.items()))
+    fit = {"chosen": dispatcher.handover, "mse": mse, "laps": [p.name for p in laps]}
+    if checkpoints is not None:
+        save_handover_fit(checkpoints, list(names), fit)
+    return fit
 
 
 def plot_lap(gt: np.ndarray, series: dict[str, np.ndarray], zones: np.ndarray, tasks, path: Path, title: str) -> Path:
@@ -313,9 +354,12 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     if res.get("smoothing"):
         lines += ["Steering low-pass of each servant (`smoothing`, applied by the dispatcher): "
                   + ", ".join(f"{n} {v:g}" for n, v in res["smoothing"].items()) + ".", ""]
-    if res.get("handover"):
+    fit = res.get("handover_fit")
+    if res.get("handover") or fit:
         lines += [f"Handover (`handover`): for {res['handover']} frames from each task switch on, the outgoing and "
-                  "the incoming servant share the steering (their mean).", ""]
+                  "the incoming servant share the steering (their mean)" + ("." if not fit else
+                  f"; `auto`: fitted on the {len(fit['laps'])} validation laps, whole-lap MSE by frames "
+                  + ", ".join(f"{k}: {v:.3f}" for k, v in fit["mse"].items()) + "."), ""]
     lines += ["## Summary", "", "| direction | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
               + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE | whole lap, ground-truth routing |",
               "|---|---:|" + "---:|" * len(tasks) + "---:|---:|---:|"]
@@ -368,8 +412,9 @@ def evaluate(cfg: DictConfig) -> dict:
     set_smoothing(models, cfg.get("smoothing"))
     out = Path(str(cfg.out_dir)) if cfg.out_dir else Path(str(cfg.checkpoints)).parent / "report"
     out.mkdir(parents=True, exist_ok=True)
-    dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks,
-                                          handover=int(cfg.get("handover") or 0))
+    dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
+    handover_fit = set_handover(dispatcher, cfg.get("handover"), cfg, Path(str(cfg.checkpoints)),
+                                [cfg.classifier, *[t.servant for t in tasks]])
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
     laps = test_laps(cfg)
     log.info("evaluating on %d held-out laps", len(laps))
@@ -382,6 +427,8 @@ def evaluate(cfg: DictConfig) -> dict:
     res["base_laps"] = base_laps_of(cfg.checkpoints, names)
     res["smoothing"] = {n: m.smoothing for n, m in models.items() if m.role == "servant"}
     res["handover"] = dispatcher.handover
+    if handover_fit:
+        res["handover_fit"] = handover_fit
     if cfg.closed_loop.enabled:
         pilots = {"hierarchical": dispatcher}
         if baseline is not None and cfg.closed_loop.baseline:

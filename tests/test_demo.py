@@ -105,3 +105,12 @@ def test_an_unknown_forwarded_key_is_one_line_and_exit_2(tmp_path):
         assert ok.returncode == 0, ok.stderr
         assert shown in ok.stdout
     assert not (tmp_path / "quality").exists()  # --cfg job composes only
+
+
+def test_the_quality_bundle_fits_the_handover_and_the_others_switch_outright():
+    """experiment=quality sets ``handover: auto`` for evaluate, the demo and the study; train composes the
+    same bundle (the key is there for the bundle, training does not read it)."""
+    for experiment, value in (("quality", "auto"), ("demo", 0), ("paper", 0)):
+        for app in ("evaluate", "demo", "efficiency"):
+            assert compose(app, [f"experiment={experiment}"]).handover == value, (app, experiment)
+        assert validate(compose("train", ["model=srn_zone1", f"experiment={experiment}"])).handover == value

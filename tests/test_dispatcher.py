@@ -192,3 +192,45 @@ def test_handover_shares_the_first_frames_after_a_switch_same_in_step_and_batche
             models[name].smoothing = 0.0
     with pytest.raises(ConfigError, match="handover must be a number of frames >= 0"):
         Dispatcher.from_registry(models, handover=-1)
+
+
+def test_fit_handover_scores_each_value_as_run_lap_steers_it(models):
+    """``handover=auto``'s fit: each candidate's MSE is that of `run_lap` with that handover; the
+    lowest wins, ties go to the smaller value."""
+    rng = np.random.default_rng(7)
+    frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    values = {t.servant: s for t, s in zip(get_tasks(), (0.5, 0.0, 0.3, 0.7, 0.2))}
+    try:
+        for name, s in values.items():
+            models[name].smoothing = s
+        runs = {w: Dispatcher.from_registry(models, decide=Schedule(SEQ), handover=w).run_lap(frames, chunk=16)["steering"]
+                for w in (0, 2, 4, 8)}
+        for target in (0, 4):  # a ground truth that one handover steers exactly
+            gt = runs[target].copy()
+            d = Dispatcher.from_registry(models, decide=Schedule(SEQ))
+            best, mse = d.fit_handover([(frames, gt), (frames, gt)], grid=(0, 2, 4, 8), chunk=16)
+            assert best == target and mse[target] == pytest.approx(0.0, abs=1e-6)
+            for w, y in runs.items():
+                assert mse[w] == pytest.approx(float(np.mean((y - gt) ** 2)), rel=1e-4, abs=1e-6)
+            assert d.handover == 0  # the fit does not set it; evaluate does
+        # one task all lap: no switch, so every handover steers the same, and the smallest wins
+        best, mse = Dispatcher.from_registry(models, decide=lambda p: 2).fit_handover(
+            [(frames, rng.normal(0, 30, len(SEQ)))], grid=(8, 3, 2), chunk=16)
+        assert best == 2 and sorted(mse) == [2, 3, 8] and len({round(v, 6) for v in mse.values()}) == 1
+    finally:
+        for name in values:
+            models[name].smoothing = 0.0
+    with pytest.raises(ConfigError, match="no validation frames"):
+        Dispatcher.from_registry(models).fit_handover([])
+
+
+def test_handover_value_refuses_what_is_not_a_number_of_frames():
+    from hmt_core.dispatcher import handover_value
+
+    assert handover_value(None) == 0 and handover_value(6) == 6 and handover_value("4") == 4
+    assert handover_value("auto", allow_auto=True) == "auto" and handover_value(" AUTO ", allow_auto=True) == "auto"
+    with pytest.raises(ConfigError, match="fitted on validation laps by evaluate"):
+        handover_value("auto")
+    for bad in (-1, "x", 2.5, [3]):
+        with pytest.raises(ConfigError, match="handover must be a number of frames >= 0"):
+            handover_value(bad, allow_auto=True)

@@ -57,6 +57,14 @@ def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, t
     assert [p.stat().st_mtime_ns for p in cks] == stamps
     assert again["rows"] == rows
     assert capsys.readouterr().out.count("reusing") == len(models)
+    # handover=auto: each point's dispatcher handover fitted on the validation laps, in its row and table
+    from hmt_core.dispatcher import HANDOVER_GRID
+
+    auto = run(compose("efficiency", [*cfg_overrides(frames_dir, out, tmp_path, mcn), "reuse_models=true",
+                                      "tracking.enabled=false", "handover=auto"]))["rows"][0]
+    assert set(auto["handover_fit"]) == set(HANDOVER_GRID)
+    assert auto["handover"] == min(auto["handover_fit"], key=lambda w: (round(auto["handover_fit"][w], 6), w))
+    assert rows[0]["handover"] == 0 and "handover (frames)" in (out / "efficiency.md").read_text()
 
 
 def cfg_overrides(frames_dir, out, tmp_path, mcn):
@@ -98,3 +106,7 @@ def test_markdown_table_with_closed_loop_and_flags():
     assert len(lines) == 4 and lines[0].count("|") == lines[1].count("|") == lines[2].count("|") == 6
     assert lines[2] == "| 2 | 26.0 | 14.0 | 1 lap, 1 cone / 2 laps, 0 cones | srn_zone3, srn_zone5 |"
     assert lines[3] == "| 8 | 9.1 | 123.0 | - | - |"
+    rows[1]["handover"] = 4  # a column for the dispatcher's handover once a point uses one
+    lines = markdown_table(rows).splitlines()
+    assert lines[0].endswith("| handover (frames) |") and lines[1].count("|") == 7
+    assert lines[2].endswith("| 0 |") and lines[3] == "| 8 | 9.1 | 123.0 | - | - | 4 |"

@@ -235,3 +235,50 @@ def test_evaluating_other_laps_than_training_tested_is_warned(evaluated, tmp_pat
     assert "held-out laps differ from those mcn was tested on" in caplog.text
     assert res["base_laps"]["mcn"] == 1  # from the metadata's training laps
     assert "Laps each model trained on: mcn 1" in (tmp_path / "report" / "report.md").read_text()
+
+
+def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluated, tmp_path):
+    """``handover=auto``: the value of the grid that steers the validation laps best (never the test
+    laps), saved beside the checkpoints for evaluations without a validation split and for drive; a
+    checkpoint retrained since makes the saved fit stale."""
+    from hmt_core.checkpoint import load_handover_fit
+    from hmt_core.dispatcher import HANDOVER_GRID
+    from hmt_core.drive import load_pilot
+    from hmt_core.errors import ConfigError
+    from hmt_core.evaluate import test_laps
+
+    root, _, _ = evaluated
+    ckpts = tmp_path / "checkpoints"
+    ckpts.mkdir()
+    for p in (root / "checkpoints").iterdir():
+        (ckpts / p.name).write_bytes(p.read_bytes())
+    base = [f"checkpoints={ckpts}", f"paths.data_dir={root / 'data'}", f"paths.output_dir={tmp_path}",
+            "+data.sim.frame_rate=5", "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+            "closed_loop.enabled=false", "tracking.enabled=false", "handover=auto"]
+    cfg = compose("evaluate", [*base, "data.val_laps_per_direction=1", f"out_dir={tmp_path / 'report'}"])
+    res = evaluate(cfg)
+    fit = res["handover_fit"]
+    assert res["handover"] == fit["chosen"] and set(fit["mse"]) == set(HANDOVER_GRID)
+    val = test_laps(cfg, split=1)
+    assert sorted(fit["laps"]) == sorted(p.name for p in val) and not set(fit["laps"]) & set(
+        n for r in res["directions"].values() for n in r["laps"])  # validation laps, not the test laps
+    models = load_models(ckpts, ["mcn", *[t.servant for t in get_tasks()]])
+    laps = []
+    for p in val:
+        with FramesFile(p) as f:
+            laps.append((f.x[:], np.asarray(f.steering[:], dtype=np.float32)))
+    best, mse = Dispatcher.from_registry(models).fit_handover(laps)
+    assert best == fit["chosen"] and mse == pytest.approx(fit["mse"])
+    assert "`auto`: fitted on the 2 validation laps" in (tmp_path / "report" / "report.md").read_text()
+    assert load_handover_fit(ckpts, ["mcn"])["chosen"] == best
+    # laps with no validation split (as another simulator seed's, all held out) reuse the saved fit
+    res2 = evaluate(compose("evaluate", [*base, "data.val_laps_per_direction=0", f"out_dir={tmp_path / 'r2'}"]))
+    assert res2["handover"] == best and res2["handover_fit"]["chosen"] == best
+    assert load_pilot(ckpts, handover="auto").handover == best
+    model, _ = load_checkpoint(ckpts / "srn_zone3.safetensors")  # retrained: the saved fit no longer holds
+    save_checkpoint(randomize_head(model, seed=99), ckpts / "srn_zone3.safetensors")
+    with pytest.raises(ConfigError, match="fitted for other checkpoints of srn_zone3"):
+        evaluate(compose("evaluate", [*base, "data.val_laps_per_direction=0", f"out_dir={tmp_path / 'r3'}"]))
+    (ckpts / "handover.json").unlink()
+    with pytest.raises(ConfigError, match="no fitted handover here"):
+        load_pilot(ckpts, handover="auto")

@@ -29,6 +29,8 @@ schedule:
     # three hidden layers, untrained, can stall in their first steps. In the data-efficiency study, on
     # 8 base laps, without the warm-up its validation MSE was still 122 after 10 epochs; with it, 13.
     # On 20 base laps it costs PilotNet a little (README: the quality run and the study's 20-lap point).
+handover: auto        # the dispatcher's handover at a task switch (Dispatcher), fitted on the validation laps by
+                      # evaluate (and the data-efficiency study, per point); handover=0 is the paper's hard switch
 data:
   train_laps_per_direction: 10
   val_laps_per_direction: 2

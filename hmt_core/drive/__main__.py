@@ -46,7 +46,7 @@ def build_sim(cfg: DictConfig):
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            track=setup.track, vehicle=setup.vehicle, seed=int(s.seed), smoothing=cfg.get("smoothing"),
-                           handover=int(cfg.get("handover") or 0))
+                           handover=cfg.get("handover"))
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir))
@@ -83,7 +83,7 @@ def build_car(cfg: DictConfig):
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            eager=bool(cfg.get("eager", True)), smoothing=cfg.get("smoothing"),
-                           handover=int(cfg.get("handover") or 0))
+                           handover=cfg.get("handover"))
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir)) / f"car_{_stamp()}.h5"

@@ -10,13 +10,14 @@ __all__ = ["load_models", "load_pilot"]
 
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
-               seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int = 0):
+               seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int | str = 0):
     """``expert`` (needs the simulator's track and vehicle), a folder of checkpoints (the hierarchical
     model if it holds the classifier, else its single servant), or one servant checkpoint file.
     `eager`: the dispatcher encodes each frame for every servant (constant latency, see Dispatcher);
     `smoothing`: overrides every servant's steering low-pass (None: each checkpoint's own; 0: off);
-    `handover`: the dispatcher's handover frames at a task switch (0: a hard switch)."""
-    from ..dispatcher import Dispatcher, SingleServant, set_smoothing
+    `handover`: the dispatcher's handover frames at a task switch (0: a hard switch; ``auto``: the
+    value evaluate fitted for these checkpoints, from the folder's ``handover.json``)."""
+    from ..dispatcher import Dispatcher, SingleServant, handover_value, set_smoothing
 
     if str(spec) == "expert":
         if track is None or vehicle is None:
@@ -29,6 +30,11 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         models = load_models(p)
         set_smoothing(models, smoothing)
         if classifier in models:
+            if handover_value(handover, allow_auto=True) == "auto":
+                from ..checkpoint import load_handover_fit
+                from ..tasks import get_tasks
+
+                handover = load_handover_fit(p, [classifier, *[t.servant for t in get_tasks()]])["chosen"]
             return Dispatcher.from_registry(models, classifier=classifier, eager=eager, handover=handover)
         servants = [m for m in models.values() if m.role == "servant"]
         if len(servants) == 1:
