@@ -438,7 +438,7 @@ def evaluate(cfg: DictConfig) -> dict:
     (out / "metrics.json").write_text(json.dumps(res, indent=1, default=str))
     if cfg.tracking.enabled:
         tr = Tracker.start(cfg.tracking, run_name="evaluate", tags={"hmt.kind": "evaluate"})
-        flat = {}
+        flat = {"handover_frames": res["handover"]}  # the dispatcher's handover (fitted where handover=auto)
         for d, r in res["directions"].items():
             flat[f"mcn_accuracy_{d}"] = r["mcn_accuracy"]
             flat[f"hierarchical_mse_{d}"] = r["hierarchical_mse"]
@@ -516,6 +516,10 @@ def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
 
 def format_summary(res: dict) -> str:
     rows = []
+    fit = res.get("handover_fit")
+    if res.get("handover") or fit:
+        rows.append(f"handover at a task switch: {res['handover']} frames" + (
+            f" (auto: fitted on {len(fit.get('laps') or [])} validation laps)" if fit else ""))
     for d, r in res["directions"].items():
         srn = ", ".join(f"{k.replace('srn_', '')} {v:.1f}" for k, v in r["srn_mse"].items())
         rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "

@@ -153,6 +153,7 @@ def test_report_files_closed_loop_and_mlflow(evaluated):
     ccw = res["directions"]["ccw"]
     assert run.data.metrics["laps_ahead_of_pilotnet_cw"] == res["directions"]["cw"]["lap_difference"]["ahead"]
     assert run.data.metrics["pilotnet_on_srn_zone3_mse_ccw"] == pytest.approx(ccw["pilotnet_zone_mse"]["srn_zone3"])
+    assert run.data.metrics["handover_frames"] == res["handover"] == 0
     assert (f"ccw: each SRN against PilotNet on its zone: zone1 {ccw['srn_mse']['srn_zone1']:.1f} vs "
             f"{ccw['pilotnet_zone_mse']['srn_zone1']:.1f}, zone2") in summary
 
@@ -270,6 +271,7 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
     best, mse = Dispatcher.from_registry(models).fit_handover(laps)
     assert best == fit["chosen"] and mse == pytest.approx(fit["mse"])
     assert "`auto`: fitted on the 2 validation laps" in (tmp_path / "report" / "report.md").read_text()
+    assert f"handover at a task switch: {best} frames (auto: fitted on 2 validation laps)" in format_summary(res)
     assert load_handover_fit(ckpts, ["mcn"])["chosen"] == best
     # laps with no validation split (as another simulator seed's, all held out) reuse the saved fit
     res2 = evaluate(compose("evaluate", [*base, "data.val_laps_per_direction=0", f"out_dir={tmp_path / 'r2'}"]))
