@@ -113,6 +113,19 @@ def summary_table(results: dict[str, dict], evaluation: dict) -> str:
     return "\n".join(lines)
 
 
+def evaluate_config(cfg: DictConfig, out: Path) -> DictConfig:
+    """The evaluate config of the demo's last step: its checkpoints and report folder under `out`, and
+    the demo's data, closed-loop, tracking and handover settings (an experiment bundle's included)."""
+    from .dispatcher import handover_value
+
+    return compose("evaluate", [f"checkpoints={out / 'checkpoints'}", f"out_dir={out / 'report'}",
+                                f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
+                                f"tracking.enabled={cfg.tracking.enabled}",
+                                f"handover={handover_value(cfg.get('handover'), allow_auto=True)}",
+                                *[f"++data.{k}={_value(v)}" for k, v in _flat(cfg.data)],
+                                *[f"closed_loop.{k}={v}" for k, v in _flat(cfg.closed_loop)]])
+
+
 def run_demo(cfg: DictConfig) -> dict:
     from .evaluate import evaluate, format_summary
     from .tracking import Tracker
@@ -132,13 +145,7 @@ def run_demo(cfg: DictConfig) -> dict:
     _say("2/3 training the MCN, the SRNs and PilotNet")
     results = train_all(cfg, out, parent.run_id if parent else None)
     _say("3/3 evaluating on held-out laps and driving closed loop")
-    from .dispatcher import handover_value
-
-    ecfg = compose("evaluate", [f"checkpoints={out / 'checkpoints'}", f"out_dir={out / 'report'}",
-                                f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
-                                f"tracking.enabled={cfg.tracking.enabled}", f"handover={handover_value(cfg.get('handover'), allow_auto=True)}",
-                                *[f"++data.{k}={_value(v)}" for k, v in _flat(cfg.data)],
-                                *[f"closed_loop.{k}={v}" for k, v in _flat(cfg.closed_loop)]])
+    ecfg = evaluate_config(cfg, out)
     if parent:
         parent.end()
     evaluation = evaluate(ecfg)

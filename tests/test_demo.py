@@ -114,3 +114,13 @@ def test_the_quality_bundle_fits_the_handover_and_the_others_switch_outright():
         for app in ("evaluate", "demo", "efficiency"):
             assert compose(app, [f"experiment={experiment}"]).handover == value, (app, experiment)
         assert validate(compose("train", ["model=srn_zone1", f"experiment={experiment}"])).handover == value
+    # the demo's own evaluation gets the bundle's handover (and a command line's), with its laps
+    from pathlib import Path
+
+    from hmt_core.demo import evaluate_config
+
+    e = evaluate_config(compose("demo", ["experiment=quality"]), Path("/x/quality"))
+    assert e.handover == "auto" and e.checkpoints == "/x/quality/checkpoints"
+    assert (e.data.val_laps_per_direction, e.data.test_laps_per_direction) == (2, 8)
+    assert evaluate_config(compose("demo", ["experiment=quality", "handover=3"]), Path("/x")).handover == 3
+    assert evaluate_config(compose("demo", []), Path("/x")).handover == 0
