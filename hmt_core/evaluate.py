@@ -90,6 +90,18 @@ def lap_difference(per_lap: list[dict]) -> dict | None:
             "ahead": int((d < 0).sum()), "laps": len(d)}
 
 
+def both_directions(dirs: dict) -> dict:
+    """The whole-lap figures over every held-out lap of both directions: ``frames``, the frame-weighted
+    ``hierarchical_mse`` and ``pilotnet_mse`` (as one pooled MSE), and `lap_difference` over all laps."""
+    frames = sum(r["frames"] for r in dirs.values())
+    out = {"frames": frames, "laps": sum(len(r["per_lap"]) for r in dirs.values()),
+           "hierarchical_mse": sum(r["hierarchical_mse"] * r["frames"] for r in dirs.values()) / frames}
+    if all("pilotnet_mse" in r for r in dirs.values()):
+        out["pilotnet_mse"] = sum(r["pilotnet_mse"] * r["frames"] for r in dirs.values()) / frames
+        out["lap_difference"] = lap_difference([x for r in dirs.values() for x in r["per_lap"]])
+    return out
+
+
 def _difference_text(r: dict) -> str | None:
     """'+0.25 ± 0.56 (one standard error over 8 laps); the hierarchical model ahead on 3 of 8 laps'."""
     ld = r.get("lap_difference")
@@ -260,6 +272,8 @@ def offline_metrics(dispatcher: Dispatcher, baseline: SingleServant | None, laps
         if srn_series[d]:
             plot_predictions(srn_series[d], out / f"srn_predictions_{d}.png",
                              title=f"SRNs on their own zones, held-out {d} laps (sequential frames)")
+    if len(res["directions"]) > 1:
+        res["both_directions"] = both_directions(res["directions"])
     names = [t.name for t in tasks]
     plot_confusion(cms, names, out / "confusion_matrix.png", title="MCN on held-out laps")
     (out / "confusion_matrix.json").write_text(json.dumps({"classes": names, **{d: cm.tolist() for d, cm in cms.items()}}))
@@ -370,6 +384,9 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     lines += ["", "Ground-truth routing: the same SRNs, each on the frames of its own zone (the MCN's choice only "
               "where no task's zone is labelled); the gap to the hierarchical MSE is what the MCN's routing costs."]
     diffs = [(d, text) for d, r in res["directions"].items() if (text := _difference_text(r))]
+    both = res.get("both_directions") or {}
+    if diffs and (text := _difference_text(both)):
+        diffs.append((f"both directions ({both['hierarchical_mse']:.2f} vs {both['pilotnet_mse']:.2f})", text))
     if diffs:
         lines += ["", "Whole-lap MSE, hierarchical minus PilotNet (the standard error is that of the per-lap "
                   "differences' mean; the per-lap table is below): " + "; ".join(f"{d} {t}" for d, t in diffs) + "."]
@@ -439,6 +456,8 @@ def evaluate(cfg: DictConfig) -> dict:
     if cfg.tracking.enabled:
         tr = Tracker.start(cfg.tracking, run_name="evaluate", tags={"hmt.kind": "evaluate"})
         flat = {"handover_frames": res["handover"]}  # the dispatcher's handover (fitted where handover=auto)
+        both = res.get("both_directions") or {}
+        flat.update({f"{k}_both": both[k] for k in ("hierarchical_mse", "pilotnet_mse") if k in both})
         for d, r in res["directions"].items():
             flat[f"mcn_accuracy_{d}"] = r["mcn_accuracy"]
             flat[f"hierarchical_mse_{d}"] = r["hierarchical_mse"]
@@ -499,9 +518,12 @@ def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
     rows.append(("every SRN at MSE <= 12 on its zone (worst direction)", all(v <= 12 for v in worst.values()),
                  ", ".join(f"{k.replace('srn_', '')} {v:.1f}" for k, v in worst.items())))
     if all("pilotnet_mse" in r for r in dirs.values()):
-        rows.append(("hierarchical whole-lap MSE <= PilotNet's", all(r["hierarchical_mse"] <= r["pilotnet_mse"]
-                                                                    for r in dirs.values()),
-                     ", ".join(f"{d} {r['hierarchical_mse']:.1f} vs {r['pilotnet_mse']:.1f}" for d, r in dirs.items())))
+        both = res.get("both_directions") or {}
+        rows.append(("hierarchical whole-lap MSE <= PilotNet's in each direction",
+                     all(r["hierarchical_mse"] <= r["pilotnet_mse"] for r in dirs.values()),
+                     ", ".join(f"{d} {r['hierarchical_mse']:.1f} vs {r['pilotnet_mse']:.1f}" for d, r in dirs.items())
+                     + (f" (both directions {both['hierarchical_mse']:.2f} vs {both['pilotnet_mse']:.2f})"
+                        if "pilotnet_mse" in both else "")))
     cl = (res.get("closed_loop") or {}).get("hierarchical")
     if cl:
         laps = res.get("base_laps") or {}
@@ -535,6 +557,10 @@ def format_summary(res: dict) -> str:
             if None not in (hn, hf, pn, pf):
                 rows.append(f"{d}: within {NEAR_BOUNDARY} frames of a zone boundary hierarchical {hn:.1f} vs PilotNet "
                             f"{pn:.1f}; elsewhere {hf:.1f} vs {pf:.1f}")
+    both = res.get("both_directions")
+    if both and "pilotnet_mse" in both:
+        rows.append(f"both directions: whole-lap MSE hierarchical {both['hierarchical_mse']:.2f} vs PilotNet "
+                    f"{both['pilotnet_mse']:.2f}; hierarchical minus PilotNet {_difference_text(both)}")
     for name, r in (res.get("closed_loop") or {}).items():
         per = "; ".join(f"{d} {dr['laps_completed']} laps, {dr['cones_moved']} cones" for d, dr in r["directions"].items())
         rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")

@@ -177,6 +177,17 @@ def test_lap_difference_is_the_whole_lap_difference_with_its_standard_error(eval
         assert (f"{d}: whole lap, hierarchical minus PilotNet {ld['mean']:+.2f}; the hierarchical model ahead on "
                 f"{ld['ahead']} of 1 lap") in format_summary(res)
     assert "Whole-lap MSE, hierarchical minus PilotNet" in Path(res["report"]).read_text()
+    # both directions together: the pooled whole lap of every test lap, its difference over all laps
+    both, dirs = res["both_directions"], res["directions"].values()
+    assert both["frames"] == sum(r["frames"] for r in dirs) and both["laps"] == 2 == both["lap_difference"]["laps"]
+    for k in ("hierarchical_mse", "pilotnet_mse"):
+        per_frame = sum(x[k] * x["frames"] for r in dirs for x in r["per_lap"]) / both["frames"]
+        assert both[k] == pytest.approx(per_frame)
+    assert both["lap_difference"]["mean"] == pytest.approx(both["hierarchical_mse"] - both["pilotnet_mse"])
+    assert both["lap_difference"]["se"] is not None  # two laps: a standard error
+    assert (f"both directions: whole-lap MSE hierarchical {both['hierarchical_mse']:.2f} vs PilotNet "
+            f"{both['pilotnet_mse']:.2f}") in format_summary(res)
+    assert f"(both directions {both['hierarchical_mse']:.2f} vs {both['pilotnet_mse']:.2f})" in format_summary(res)
 
 
 def test_missing_checkpoint_is_one_line(tmp_path):
