@@ -17,7 +17,9 @@ steps 1-3's figures lap by lap (``per_lap`` in ``metrics.json``): a direction's 
 lap, and the per-lap differences give the whole-lap difference to PilotNet a standard error and a count
 of laps won (``lap_difference``); and the whole-lap MSEs by each frame's distance to the nearest zone boundary
 (``by_boundary``): where a servant hands over to the next is where a hierarchy of zone specialists is
-weakest, and this table says how much of the gap to PilotNet lies there. Everything lands in a
+weakest, and this table says how much of the gap to PilotNet lies there. The whole-lap figures are
+also pooled over both directions (``both_directions``). ``handover=auto`` fits the dispatcher's
+handover on the validation laps first (`set_handover`). Everything lands in a
 report folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an MLflow run.
 `evaluate(cfg)` is the library entry the demo calls.
 """
