@@ -113,15 +113,23 @@ def _difference_text(r: dict) -> str | None:
     return f"{ld['mean']:+.2f}{se}; the hierarchical model ahead on {ld['ahead']} of {ld['laps']} lap" + "s" * (ld["laps"] > 1)
 
 
-def test_laps(cfg: DictConfig, split: int = 2) -> list[Path]:
-    """The held-out test laps of the data config: the same split training made (base laps play no part);
-    ``split=1``: its validation laps instead."""
+def _split_laps(cfg: DictConfig, split: int) -> list[Path]:
     from .train_data import frames_files, split_data
 
     with open_dict(cfg):
         cfg.setdefault("trainer", {})
         cfg.trainer.setdefault("progress", True)
     return split_data(cfg, frames_files(cfg))[split]
+
+
+def test_laps(cfg: DictConfig) -> list[Path]:
+    """The held-out test laps of the data config: the same split training made (base laps play no part)."""
+    return _split_laps(cfg, 2)
+
+
+def val_laps(cfg: DictConfig) -> list[Path]:
+    """The validation laps of the same split (each model's kept epoch and low-pass; ``handover=auto``)."""
+    return _split_laps(cfg, 1)
 
 
 def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Path | None = None,
@@ -137,7 +145,7 @@ def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Pa
     if w != "auto":
         dispatcher.handover = w
         return None
-    laps = test_laps(cfg, split=1)
+    laps = val_laps(cfg)
     if not laps:
         if checkpoints is None:
             from .errors import ConfigError
@@ -426,14 +434,14 @@ def evaluate(cfg: DictConfig) -> dict:
     from .tracking import Tracker
 
     tasks = get_tasks()
-    names = [cfg.classifier, *[t.servant for t in tasks]] + ([cfg.baseline] if cfg.baseline else [])
+    hierarchy = [cfg.classifier, *[t.servant for t in tasks]]
+    names = hierarchy + ([cfg.baseline] if cfg.baseline else [])
     models = load_models(cfg.checkpoints, names)
     set_smoothing(models, cfg.get("smoothing"))
     out = Path(str(cfg.out_dir)) if cfg.out_dir else Path(str(cfg.checkpoints)).parent / "report"
     out.mkdir(parents=True, exist_ok=True)
     dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
-    handover_fit = set_handover(dispatcher, cfg.get("handover"), cfg, Path(str(cfg.checkpoints)),
-                                [cfg.classifier, *[t.servant for t in tasks]])
+    handover_fit = set_handover(dispatcher, cfg.get("handover"), cfg, Path(str(cfg.checkpoints)), hierarchy)
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
     laps = test_laps(cfg)
     log.info("evaluating on %d held-out laps", len(laps))

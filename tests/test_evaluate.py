@@ -257,7 +257,7 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
     from hmt_core.dispatcher import HANDOVER_GRID
     from hmt_core.drive import load_pilot
     from hmt_core.errors import ConfigError
-    from hmt_core.evaluate import test_laps
+    from hmt_core.evaluate import val_laps
 
     root, _, _ = evaluated
     ckpts = tmp_path / "checkpoints"
@@ -271,7 +271,7 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
     res = evaluate(cfg)
     fit = res["handover_fit"]
     assert res["handover"] == fit["chosen"] and set(fit["mse"]) == set(HANDOVER_GRID)
-    val = test_laps(cfg, split=1)
+    val = val_laps(cfg)
     assert sorted(fit["laps"]) == sorted(p.name for p in val) and not set(fit["laps"]) & set(
         n for r in res["directions"].values() for n in r["laps"])  # validation laps, not the test laps
     models = load_models(ckpts, ["mcn", *[t.servant for t in get_tasks()]])
