@@ -4,6 +4,7 @@
 # data.* lap counts, or the same experiment; a mismatch with the laps the MCN was tested on is warned).
 # A test set no training saw at all: laps of another simulator seed, every one held out:
 #   data.seed=1 data.train_laps_per_direction=0 data.val_laps_per_direction=0 data.test_laps_per_direction=24
+# (data.seed=[1,2,3]: the laps of three seeds, 24 per direction each, in one report)
 defaults:
   - paths: default
   - data: sim

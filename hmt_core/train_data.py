@@ -5,6 +5,9 @@ By default (``data.source=sim``) the laps are the simulator's: on first use `ens
 (`hmt_core.sim.record_laps`) and turns them into hmt-frames files in ``.../frames``
 (`hmt_core.edit.process_folder`); later runs reuse them (both steps skip what exists). A file lock
 around the two steps serializes parallel jobs of a multirun, so they never record the same lap twice.
+``data.seed`` may also be a list of seeds (`sim_seeds`): each seed is its own dataset, recorded with
+the config's lap counts and split on its own, and each split is the union of the seeds' (a test set
+of several seeds no training saw: ``data.seed=[1,2,3]`` with 0 training and validation laps).
 
 ``data.source=frames`` uses a folder of hmt-frames files instead (for example the car's edited logs).
 
@@ -22,6 +25,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+from omegaconf import ListConfig, OmegaConf
 
 from .errors import ConfigError
 
@@ -33,12 +37,33 @@ def _h5_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix in FRAME_SUFFIXES and not p.name.startswith("."))
 
 
-def sim_dataset_dir(dcfg, data_dir: str | Path) -> Path:
-    """The folder of one simulated dataset (track, seed and record_laps options name it)."""
+def sim_seeds(dcfg) -> list[int]:
+    """The recording seeds of a sim data config: ``data.seed`` is one integer or a list of distinct ones."""
+    value = dcfg.seed
+    seeds = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
+    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
+        raise ConfigError(f"data.seed: must be an integer or a list of distinct integers, got {_plain(value)!r}")
+    return [int(s) for s in seeds]
+
+
+def _plain(value):
+    return OmegaConf.to_container(value) if isinstance(value, ListConfig) else value
+
+
+def _one_seed(dcfg) -> int:
+    seeds = sim_seeds(dcfg)
+    if len(seeds) > 1:
+        raise ConfigError(f"data.seed names {len(seeds)} datasets ({seeds}): say which seed")
+    return seeds[0]
+
+
+def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None) -> Path:
+    """The folder of one simulated dataset (track, seed and record_laps options name it); `seed`: one of
+    `sim_seeds` (None: the only one)."""
     track = Path(str(dcfg.track)).stem if str(dcfg.track).endswith((".yaml", ".yml")) else str(dcfg.track)
     from .sim.recording import SIM_DATA_VERSION
 
-    name = f"{track}-seed{int(dcfg.seed)}-v{SIM_DATA_VERSION}"
+    name = f"{track}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{SIM_DATA_VERSION}"
     extra = dict(dcfg.get("sim") or {})
     if str(dcfg.track).endswith((".yaml", ".yml")):
         extra["track_file"] = str(Path(str(dcfg.track)).resolve())
@@ -47,15 +72,17 @@ def sim_dataset_dir(dcfg, data_dir: str | Path) -> Path:
     return Path(data_dir) / "sim" / name
 
 
-def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path]:
+def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int | None = None) -> list[Path]:
     """Record and edit the simulated laps the config asks for if they are not there yet; returns the
-    hmt-frames files of those laps (train + test laps per direction)."""
+    hmt-frames files of those laps (train + validation + test laps per direction) of one seed (`seed`,
+    as `sim_dataset_dir`)."""
     from filelock import FileLock
 
     from .edit import output_name, process_folder
     from .sim import record_laps
 
-    root = sim_dataset_dir(dcfg, data_dir)
+    seed = _one_seed(dcfg) if seed is None else int(seed)
+    root = sim_dataset_dir(dcfg, data_dir, seed)
     laps_dir, frames_dir = root / "laps", root / "frames"
     n = sum(laps_per_direction(dcfg))
     key = (str(root.resolve()), n)
@@ -66,7 +93,7 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True) -> list[P
     if "progress" in inspect.signature(record_laps).parameters:
         kwargs.setdefault("progress", progress)
     with FileLock(str(root / ".prepare.lock")):  # parallel jobs: one records, the others wait and reuse
-        laps = [Path(p) for p in record_laps(laps_dir, n, track=str(dcfg.track), seed=int(dcfg.seed), **kwargs)]
+        laps = [Path(p) for p in record_laps(laps_dir, n, track=str(dcfg.track), seed=seed, **kwargs)]
         process_folder(laps, frames_dir, progress=progress)
     frames = [frames_dir / output_name(p) for p in laps]
     missing = [p.name for p in frames if not p.is_file()]
@@ -78,10 +105,11 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True) -> list[P
 
 
 def frames_files(cfg) -> list[Path]:
-    """Every hmt-frames file the data config names (recording the simulated laps if needed)."""
+    """Every hmt-frames file the data config names (recording the simulated laps if needed; seed by seed)."""
     d = cfg.data
     if d.source == "sim":
-        return ensure_sim_data(d, cfg.paths.data_dir, progress=bool(cfg.trainer.progress))
+        return [p for seed in sim_seeds(d)
+                for p in ensure_sim_data(d, cfg.paths.data_dir, progress=bool(cfg.trainer.progress), seed=seed)]
     folder = Path(str(d.frames_dir))
     if not folder.is_dir():
         raise ConfigError("data.frames_dir: no such folder", path=folder)
@@ -167,10 +195,17 @@ def laps_per_direction(dcfg) -> tuple[int, int, int]:
 
 
 def split_data(cfg, files: list[Path]) -> tuple[list[Path], list[Path], list[Path]]:
-    """(training, validation, test) laps of the data config; validation laps are empty unless asked for."""
+    """(training, validation, test) laps of the data config; validation laps are empty unless asked for.
+    Each folder of `files` (one per simulator seed; a frames folder is one) is split on its own with the
+    config's lap counts, and each split is the union, in the folders' order: the test laps of
+    ``data.seed=[1,2]`` are those of ``data.seed=1`` followed by those of ``data.seed=2``."""
     from .datasets import split_laps3
 
-    return split_laps3(files, *laps_per_direction(cfg.data), seed=int(cfg.data.split_seed))
+    groups: dict[Path, list[Path]] = {}
+    for p in files:
+        groups.setdefault(Path(p).parent, []).append(Path(p))
+    parts = [split_laps3(g, *laps_per_direction(cfg.data), seed=int(cfg.data.split_seed)) for g in groups.values()]
+    return tuple([p for part in parts for p in part[i]] for i in range(3)) if parts else ([], [], [])
 
 
 def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:

@@ -112,7 +112,7 @@ class DataConf:
 
     source: str = "sim"  # sim: simulated laps recorded on first use | frames: a folder of hmt-frames files
     track: str = "five_zone"  # sim: track name or YAML path
-    seed: int = 0  # sim: recording seed
+    seed: Any = 0  # sim: recording seed, or a list of seeds (one dataset each, split on its own, splits joined)
     sim: dict[str, Any] = field(default_factory=dict)  # sim: extra keyword arguments of record_laps
     frames_dir: str | None = None  # frames: folder of hmt-frames files
     train_laps_per_direction: int = 4
@@ -368,6 +368,10 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"data.val_laps_per_direction: must be >= 0, got {d.val_laps_per_direction}")
     if d.base_laps is not None and (d.base_laps < 2 or d.base_laps % 2):
         raise ConfigError(f"data.base_laps: must be an even number >= 2 (half cw, half ccw), got {d.base_laps}")
+    if d.source == "sim":
+        from .train_data import sim_seeds
+
+        sim_seeds(d)
     if d.source == "frames" and not d.frames_dir:
         raise ConfigError("data.frames_dir: data.source=frames needs a folder of hmt-frames files")
     if not str(cfg.tracking.uri).strip():

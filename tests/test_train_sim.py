@@ -2,10 +2,14 @@
 them into hmt-frames files, a servant trains on them and lands in MLflow; a second use reuses them."""
 from __future__ import annotations
 
+import re
+
+import pytest
 from mlflow.tracking import MlflowClient
 
 from hmt_core import train_data
 from hmt_core.config import compose
+from hmt_core.errors import ConfigError
 from hmt_core.train import train
 from hmt_core.train_schema import validate
 
@@ -30,3 +34,25 @@ def test_simulated_laps_are_recorded_on_first_use_then_reused(tmp_path):
     again = train_data.frames_files(validate(compose("train", overrides)))
     assert sorted(again) == sorted(root / "frames" / p.name for p in frames)
     assert {p: p.stat().st_mtime_ns for p in laps + frames} == stamps  # nothing recorded or edited again
+
+
+def test_a_list_of_seeds_is_one_dataset_per_seed_each_split_on_its_own(tmp_path):
+    data = tmp_path / "data"
+    common = [f"paths.data_dir={data}", "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
+              "data.test_laps_per_direction=1", "trainer.progress=false"]
+    both = validate(compose("train", ["model=srn_zone1", "data.seed=[3,5]", *common]))
+    files = train_data.frames_files(both)
+    assert sorted({p.parent.parent.name for p in files}) == sorted(
+        train_data.sim_dataset_dir(both.data, data, s).name for s in (3, 5))
+    splits = train_data.split_data(both, files)
+    singles = [train_data.split_data(c, train_data.frames_files(c)) for c in (
+        validate(compose("train", ["model=srn_zone1", f"data.seed={s}", *common])) for s in (3, 5))]
+    for i in (0, 2):  # training and test laps: seed 3's split, then seed 5's
+        assert splits[i] == singles[0][i] + singles[1][i] and len(splits[i]) == 4
+    assert splits[1] == []
+    with pytest.raises(ConfigError, match="say which seed"):
+        train_data.sim_dataset_dir(both.data, data)
+    for bad, shown in (("[3,3]", "[3, 3]"), ("[]", "[]"), ("x", "'x'")):
+        with pytest.raises(ConfigError, match=r"data.seed: must be an integer or a list of distinct integers, got "
+                                              + re.escape(shown)):
+            validate(compose("train", ["model=srn_zone1", f"data.seed={bad}", *common]))

@@ -2,7 +2,8 @@
 # use and reused after. Laps are split by lap: train and held-out test laps per direction.
 source: sim
 track: five_zone
-seed: 0
+seed: 0                       # or a list, [1, 2, 3]: one dataset per seed, each recorded with the counts below and
+                              # split on its own; each split is the union of the seeds'
 sim: {}                       # extra keyword arguments of hmt_core.sim.record_laps
 frames_dir: null
 train_laps_per_direction: 4
