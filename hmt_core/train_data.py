@@ -25,7 +25,7 @@ import math
 from pathlib import Path
 
 import numpy as np
-from omegaconf import ListConfig, OmegaConf
+from omegaconf import ListConfig
 
 from .errors import ConfigError
 
@@ -42,12 +42,8 @@ def sim_seeds(dcfg) -> list[int]:
     value = dcfg.seed
     seeds = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
     if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
-        raise ConfigError(f"data.seed: must be an integer or a list of distinct integers, got {_plain(value)!r}")
+        raise ConfigError(f"data.seed: must be an integer or a list of distinct integers, got {value!r}")
     return [int(s) for s in seeds]
-
-
-def _plain(value):
-    return OmegaConf.to_container(value) if isinstance(value, ListConfig) else value
 
 
 def _one_seed(dcfg) -> int:
