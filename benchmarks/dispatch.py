@@ -46,8 +46,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     from benchmarks.common import machine
-    from hmt_core.builder import build_model
-    from hmt_core.dispatcher import Dispatcher
+    from hmt_core.models.builder import build_model
+    from hmt_core.models.dispatcher import Dispatcher
     from hmt_core.tasks import get_tasks
 
     tasks = get_tasks()

@@ -8,7 +8,7 @@ Measured in one run, on this machine:
   processes, shuffled, timed after the first batch (worker start-up excluded). "frames/s" counts every
   6x94x168 frame delivered, history and padding included: that is what the model reads.
 - **training steps** (forward, loss, backward, Adam step; CPU, torch's threads): the largest servant
-  of the zoo (by MACs per sample; built from its YAML by `hmt_core.builder`) on segment batches
+  of the zoo (by MACs per sample; built from its YAML by `hmt_core.models.builder`) on segment batches
   exactly as `hmt_core.train` forms them (every frame encoded once, each window decoded), and the MCN
   on frame batches. If the builder cannot be imported, a hand-written stand-in with the same layer
   sizes as the paper's Zone 5 SRN is used and the table says so.
@@ -34,8 +34,8 @@ from torch.utils.data import DataLoader
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import machine
-from hmt_core.datasets import ClassifierDataset, SegmentDataset
-from hmt_core.frames import write_frames
+from hmt_core.data.datasets import ClassifierDataset, SegmentDataset
+from hmt_core.data.frames import write_frames
 from hmt_core.tasks import DrivingTask, TaskRegistry
 
 ZONE_RUNS = [(1, 120), (2, 60), (3, 80), (4, 100), (5, 60), (1, 80), (3, 40), (4, 60)]  # 600 frames
@@ -102,7 +102,7 @@ class StandInZone5(nn.Module):
 def largest_servant() -> tuple[nn.Module, str, str | None]:
     """(model, description, task name) of the zoo servant with the most MACs per training sample."""
     try:
-        from hmt_core.builder import build_model
+        from hmt_core.models.builder import build_model
         from hmt_core.plugins import get_manager
 
         names = sorted({p.stem for d in get_manager().config_dirs() for p in (Path(d) / "model").glob("*.yaml")})
@@ -113,24 +113,24 @@ def largest_servant() -> tuple[nn.Module, str, str | None]:
                 best = (m, name)
         if best is not None:
             m, name = best
-            from hmt_core.builder import load_model_config
+            from hmt_core.models.builder import load_model_config
 
             task = load_model_config(name)[0].get("task")
-            return m, (f"{name} (hmt_core.builder; history {m.history}, {m.n_params:,} params, "
+            return m, (f"{name} (hmt_core.models.builder; history {m.history}, {m.n_params:,} params, "
                        f"{m.window_macs() / 1e9:.2f} GMAC per window)"), task
     except ImportError:
         pass
     m = StandInZone5()
     n = sum(p.numel() for p in m.parameters())
-    return m, f"stand-in Zone 5 SRN (hmt_core.builder not importable; history 40, {n:,} params)", "chicane"
+    return m, f"stand-in Zone 5 SRN (hmt_core.models.builder not importable; history 40, {n:,} params)", "chicane"
 
 
 def classifier_model():
     try:
-        from hmt_core.builder import build_model
+        from hmt_core.models.builder import build_model
 
         m = build_model("mcn")
-        return m, f"mcn (hmt_core.builder; {m.n_params:,} params)"
+        return m, f"mcn (hmt_core.models.builder; {m.n_params:,} params)"
     except Exception:  # noqa: BLE001
         return None, None
 

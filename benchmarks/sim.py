@@ -44,7 +44,7 @@ def bench_render(setup, frames: int, randomize: bool) -> float:
 
 
 def bench_record(frame_rate: float = 15.0) -> tuple[float, int]:
-    from hmt_core.sim.recording import record_laps
+    from hmt_core.drive.record import record_laps
 
     with tempfile.TemporaryDirectory() as d:
         rep: dict = {}
@@ -93,8 +93,8 @@ def main(argv=None) -> int:
 
     if args.threads:
         torch.set_num_threads(args.threads)
-    from hmt_core.builder import build_model
-    from hmt_core.dispatcher import Dispatcher, SingleServant
+    from hmt_core.models.builder import build_model
+    from hmt_core.models.dispatcher import Dispatcher, SingleServant
     from hmt_core.sim.expert import ExpertPilot
     from hmt_core.sim.setup import SimSetup
     from hmt_core.tasks import get_tasks

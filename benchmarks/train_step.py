@@ -62,7 +62,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     from benchmarks.common import machine
-    from hmt_core.builder import build_model
+    from hmt_core.models.builder import build_model
     from hmt_core.tasks import get_tasks
 
     rows_out = []

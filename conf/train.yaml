@@ -31,4 +31,4 @@ hydra:
     subdir: ${hydra.job.num}
   callbacks:
     mlflow_parent:   # one MLflow parent run per multirun, created before the first job starts
-      _target_: hmt_core.tracking.MultirunParentCallback
+      _target_: hmt_core.train.tracking.MultirunParentCallback

@@ -1,27 +1,29 @@
 """The hmt plugin API. Every hook here is how a plugin adds something to hmt.
 
 A plugin is a Python module (or object) with functions named like the hooks below, decorated with
-`hmt_core.hookimpl`, and published under the entry-point group ``hmt`` in its package metadata::
+`hmt_core.hookimpl` (defined here, re-exported by ``hmt_core``), and published under the entry-point group ``hmt`` in its package metadata::
 
     [project.entry-points.hmt]
     my_task = "my_package.plugin"
 
 hmt's own features use the very same hooks: the paper's networks and five driving tasks come from the
 bundled plugin ``hmt_zoo`` (``plugins/hmt_zoo``), and the builder's layer ops from the core's built-in
-plugin ``hmt_core.ops``. Nothing is special-cased.
+plugin ``hmt_core.models.ops`` (loaded by name, as ``core``). Nothing is special-cased.
 
 Which plugins load can be limited with the environment variable ``HMT_PLUGINS`` (a comma-separated
 allow-list of entry-point names; ``-name`` entries deny instead) or the Hydra key ``plugins`` in any
 app's config. The built-in ``core`` plugin always loads.
 
 Names must be unique across plugins: two plugins registering the same task id, task name or layer op
-end with an error naming both plugins.
+end with an error naming both plugins. A plugin function decorated with `hookimpl` whose name is not a
+hook below (a misspelling) is an error when the plugin loads, not silently ignored.
 """
 from __future__ import annotations
 
 import pluggy
 
 hookspec = pluggy.HookspecMarker("hmt")
+hookimpl = pluggy.HookimplMarker("hmt")
 
 
 @hookspec
@@ -52,7 +54,7 @@ def hmt_config_dirs():
 def hmt_layer_ops():
     """Return a mapping ``op name -> op class`` for the layer builder.
 
-    An op class subclasses ``hmt_core.builder.Op``: it is built from the layer's YAML keys, is told the
+    An op class subclasses ``hmt_core.Op``: it is built from the layer's YAML keys, is told the
     shapes of its inputs, and reports its output shape, its ``torch.nn.Module``, and its
-    multiply-accumulates. See ``hmt_core/ops.py`` for the built-in ops (conv2d, linear, rnn, ...).
+    multiply-accumulates. See ``hmt_core/models/ops.py`` for the built-in ops (conv2d, linear, rnn, ...).
     """

@@ -6,10 +6,10 @@
   steering command in [-100, 100]. The paper's Servant Regression Networks (SRNs) are servants; so is
   PilotNet, used alone as the baseline. A recurrent servant declares `history` > 1 (20, 30, 40 frames).
 
-Both are `torch.nn.Module`s built from YAML by `hmt_core.builder`. Inputs are uint8 or float tensors of
+Both are `torch.nn.Module`s built from YAML by `hmt_core.models.builder`. Inputs are uint8 or float tensors of
 shape (B, T, C, H, W) with T = history (1 for a classifier); normalization is a layer of the model.
 For live driving a model also exposes `encode(frames)` (the per-frame part, run once per frame) and
-`decode(features)` (the part over the window), see `hmt_core.builder.GraphModel`.
+`decode(features)` (the part over the window), see `hmt_core.models.builder.GraphModel`.
 """
 from __future__ import annotations
 

@@ -1,6 +1,9 @@
-"""The plugin manager: loads the ``hmt`` entry points (filtered), and collects what they register."""
+"""The plugin manager: loads the built-in plugins and the ``hmt`` entry points (filtered), and hands out
+each hook's results attributed to the plugin that returned them. It knows nothing of what the hooks mean:
+the consumers (`hmt_core.tasks.get_tasks`, `hmt_core.models.builder.layer_ops`, `hmt_core.config`) do."""
 from __future__ import annotations
 
+import importlib
 import os
 from functools import lru_cache
 from importlib.metadata import entry_points
@@ -10,8 +13,10 @@ import pluggy
 
 from . import hookspecs
 from .errors import ConfigError
+from .hookspecs import hookimpl  # noqa: F401  (kept importable from here)
 
-hookimpl = pluggy.HookimplMarker("hmt")
+# The core's own features, loaded by module name as datasette does (no import of them here).
+DEFAULT_PLUGINS = {"core": "hmt_core.models.ops"}
 ENV_VAR = "HMT_PLUGINS"
 GROUP = "hmt"
 
@@ -30,9 +35,8 @@ class HmtPluginManager:
     def __init__(self, select: str | list[str] | None = None):
         self.pm = pluggy.PluginManager("hmt")
         self.pm.add_hookspecs(hookspecs)
-        from . import ops
-
-        self.pm.register(ops, name="core")
+        for name, module in DEFAULT_PLUGINS.items():
+            self.pm.register(importlib.import_module(module), name=name)
         allow, deny = _selection(select if select is not None else os.environ.get(ENV_VAR))
         self.skipped: list[str] = []
         for ep in sorted(entry_points(group=GROUP), key=lambda e: e.name):
@@ -46,15 +50,26 @@ class HmtPluginManager:
             missing = allow - {n for n, _ in self.pm.list_name_plugin()}
             if missing:
                 raise ConfigError(f"{ENV_VAR}/plugins names plugins that are not installed: {sorted(missing)}")
+        self._check_pending()
+
+    def _check_pending(self) -> None:
+        """A hookimpl with no hookspec (a misspelled hook name) is a ConfigError naming the plugin."""
+        try:
+            self.pm.check_pending()
+        except pluggy.PluginValidationError as e:
+            hooks = ", ".join(sorted(h for h in dir(hookspecs) if h.startswith("hmt_")))
+            raise ConfigError(f"plugin {e.plugin.__name__ if hasattr(e.plugin, '__name__') else e.plugin!r}: "
+                              f"{str(e).splitlines()[0]} (hooks: {hooks})") from None
 
     def register(self, plugin, name: str) -> None:
         """Register a plugin object in-process (tests, notebooks); the same rules as entry points."""
         if self.pm.has_plugin(name):
             raise ConfigError(f"a plugin named {name!r} is already registered")
         self.pm.register(plugin, name=name)
+        self._check_pending()
 
     # --- collection helpers ----------------------------------------------------------------------
-    def _results(self, hook_name: str):
+    def results(self, hook_name: str) -> list[tuple[str, object]]:
         """(plugin name, result) for every implementation of a hook, in a stable order."""
         hook = getattr(self.pm.hook, hook_name)
         out = []
@@ -68,41 +83,11 @@ class HmtPluginManager:
     def names(self) -> list[str]:
         return sorted(n for n, _ in self.pm.list_name_plugin())
 
-    def tasks(self):
-        from .tasks import DrivingTask, TaskRegistry
-
-        owners: dict = {}
-        tasks = []
-        for plugin, items in self._results("hmt_driving_tasks"):
-            for item in items:
-                t = item if isinstance(item, DrivingTask) else DrivingTask(**dict(item))
-                for key in (("id", t.id), ("name", t.name)):
-                    if key in owners:
-                        raise ConfigError(
-                            f"driving task {key[0]} {key[1]!r} is registered twice: by plugin "
-                            f"{owners[key]!r} and by plugin {plugin!r}"
-                        )
-                    owners[key] = plugin
-                tasks.append(t)
-        return TaskRegistry(tasks)
-
     def config_dirs(self) -> list[Path]:
         dirs = []
-        for _plugin, items in self._results("hmt_config_dirs"):
+        for _plugin, items in self.results("hmt_config_dirs"):
             dirs.extend(Path(d) for d in items)
         return dirs
-
-    def layer_ops(self) -> dict:
-        ops: dict = {}
-        owner: dict = {}
-        for plugin, mapping in self._results("hmt_layer_ops"):
-            for name, cls in mapping.items():
-                if name in ops:
-                    raise ConfigError(
-                        f"layer op {name!r} is registered twice: by plugin {owner[name]!r} and by plugin {plugin!r}"
-                    )
-                ops[name], owner[name] = cls, plugin
-        return ops
 
 
 @lru_cache(maxsize=8)

@@ -4,6 +4,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .errors import ConfigError
+from .plugins import HmtPluginManager, get_manager
+
+DIRECTIONS = ("cw", "ccw")  # the two ways round a track; every per-direction table uses this order
 
 
 @dataclass(frozen=True)
@@ -56,6 +59,10 @@ class TaskRegistry:
         """Class index of a zone id in the MCN output."""
         return self.ids.index(self.by_id(task_id).id)
 
+    def servants(self) -> list[str]:
+        """The servant model name of every task, in class order."""
+        return [t.servant for t in self.tasks]
+
     def label_map(self):
         """numpy lookup array: zone id -> class index (-1 for unknown ids)."""
         import numpy as np
@@ -67,6 +74,21 @@ class TaskRegistry:
 
 
 def get_tasks(select=None) -> TaskRegistry:
-    from .plugins import get_manager
-
-    return get_manager(select).tasks()
+    """The registry of every task the selected plugins register (hook ``hmt_driving_tasks``); a task id
+    or name registered twice is a ConfigError naming both plugins. `select`: a plugin selection (see
+    `hmt_core.plugins.get_manager`) or a manager."""
+    pm = select if isinstance(select, HmtPluginManager) else get_manager(select)
+    owners: dict = {}
+    tasks = []
+    for plugin, items in pm.results("hmt_driving_tasks"):
+        for item in items:
+            t = item if isinstance(item, DrivingTask) else DrivingTask(**dict(item))
+            for key in (("id", t.id), ("name", t.name)):
+                if key in owners:
+                    raise ConfigError(
+                        f"driving task {key[0]} {key[1]!r} is registered twice: by plugin "
+                        f"{owners[key]!r} and by plugin {plugin!r}"
+                    )
+                owners[key] = plugin
+            tasks.append(t)
+    return TaskRegistry(tasks)

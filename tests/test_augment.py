@@ -7,7 +7,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from hmt_core.augment import augment_batch, mirror
+from hmt_core.train.augment import augment_batch, mirror
 
 
 def cfg(mirror=0.0, brightness=0.0, erase=0.0):
@@ -17,7 +17,7 @@ def cfg(mirror=0.0, brightness=0.0, erase=0.0):
 @pytest.fixture(scope="module")
 def sim_frames():
     """Two network frames of the simulator: a pose on a left-hand arc, and one on a right-hand arc."""
-    from hmt_core.preprocess import stereo_to_input
+    from hmt_core.data.preprocess import stereo_to_input
     from hmt_core.sim.setup import SimSetup
     from hmt_core.sim.vehicle import CarState
 

@@ -6,7 +6,7 @@ import pytest
 import torch
 from conftest import randomize_head
 
-from hmt_core.builder import build_model
+from hmt_core.models.builder import build_model
 from hmt_core.errors import ConfigError
 
 BASE = "name: t\nrole: servant\ninput: [6, 94, 168]\nlayers:\n"
@@ -104,7 +104,7 @@ def test_rnn_cells_read_only_their_window(tmp_path, cell, gates):
 @pytest.mark.parametrize("cell", ["elman", "gru", "lstm"])
 def test_rnn_split_computes_torchs_cell(cell):
     """project (per frame) + recur (per window) is torch.nn.RNN / GRU / LSTM on the window's last frames."""
-    from hmt_core.ops import WindowRNN
+    from hmt_core.models.ops import WindowRNN
 
     torch.manual_seed(0)
     m = WindowRNN(50, 8, 5, cell).double()

@@ -8,9 +8,9 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from hmt_core.datasets import ClassifierDataset, SegmentDataset, ServantDataset, base_laps, split_laps, split_laps3
+from hmt_core.data.datasets import ClassifierDataset, SegmentDataset, ServantDataset, base_laps, split_laps, split_laps3
 from hmt_core.errors import ConfigError, HmtError
-from hmt_core.frames import write_frames
+from hmt_core.data.frames import write_frames
 from hmt_core.tasks import DrivingTask, TaskRegistry
 
 # one lap: zone 1, then 2 (the boundary at frame 10), back to 1, then 3, then 2 again
@@ -175,7 +175,7 @@ def many_laps(tmp_path_factory) -> list[Path]:
 
 
 def test_split_never_shares_a_lap(many_laps):
-    from hmt_core.frames import FramesFile
+    from hmt_core.data.frames import FramesFile
 
     def direction(p):
         with FramesFile(p) as f:

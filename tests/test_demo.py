@@ -8,10 +8,10 @@ import sys
 import pytest
 
 from hmt_core.config import compose, forward_overrides
-from hmt_core.demo import forwarded, run_demo
+from hmt_core.apps.demo import forwarded, run_demo
 from hmt_core.errors import ConfigError
-from hmt_core.train_data import schedule_entry
-from hmt_core.train_schema import validate
+from hmt_core.train.laps import schedule_entry
+from hmt_core.config.schema import validate
 
 
 @pytest.mark.parametrize("experiment,expect,laps,mirror", [
@@ -117,7 +117,7 @@ def test_the_quality_bundle_fits_the_handover_and_the_others_switch_outright():
     # the demo's own evaluation gets the bundle's handover (and a command line's), with its laps
     from pathlib import Path
 
-    from hmt_core.demo import evaluate_config
+    from hmt_core.apps.demo import evaluate_config
 
     e = evaluate_config(compose("demo", ["experiment=quality"]), Path("/x/quality"))
     assert e.handover == "auto" and e.checkpoints == "/x/quality/checkpoints"

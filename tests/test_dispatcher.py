@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 import torch
 
-from hmt_core.builder import build_model
-from hmt_core.dispatcher import Dispatcher, SingleServant
+from hmt_core.models.builder import build_model
+from hmt_core.models.dispatcher import Dispatcher, SingleServant
 from hmt_core.errors import ConfigError
 from hmt_core.tasks import get_tasks
 
@@ -99,7 +99,7 @@ def test_single_servant_pilotnet(models):
 
 
 def test_low_pass_and_fit_smoothing():
-    from hmt_core.dispatcher import fit_smoothing, low_pass, run_starts
+    from hmt_core.models.dispatcher import fit_smoothing, low_pass, run_starts
 
     np.testing.assert_allclose(low_pass([10, 0, 0, 8], 0.5), [10, 5, 2.5, 5.25])
     np.testing.assert_allclose(low_pass([10, 0, 0, 8], 0.5, starts=[0, 0, 1, 0]), [10, 5, 0, 4])
@@ -116,7 +116,7 @@ def test_low_pass_and_fit_smoothing():
 
 
 def test_smoothing_same_in_step_and_batched_and_carries_across_switches(models):
-    from hmt_core.dispatcher import low_pass, run_starts
+    from hmt_core.models.dispatcher import low_pass, run_starts
 
     rng = np.random.default_rng(3)
     frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
@@ -148,7 +148,7 @@ def test_smoothing_same_in_step_and_batched_and_carries_across_switches(models):
 
 
 def test_handover_shares_the_first_frames_after_a_switch_same_in_step_and_batched(models):
-    from hmt_core.dispatcher import handover_servants
+    from hmt_core.models.dispatcher import handover_servants
 
     tasks = get_tasks()
     ids = np.array([tasks[i].id for i in SEQ])
@@ -184,7 +184,7 @@ def test_handover_shares_the_first_frames_after_a_switch_same_in_step_and_batche
         assert np.abs(lap["raw_steering"][shared] - plain["raw_steering"][shared]).max() > 1e-3
         per_frame = [np.mean([values[tasks.by_id(int(t)).servant] for t in ((ids[i], out[i]) if out[i] >= 0 else (ids[i],))])
                      for i in range(len(SEQ))]
-        from hmt_core.dispatcher import low_pass
+        from hmt_core.models.dispatcher import low_pass
 
         np.testing.assert_allclose(lap["steering"], low_pass(lap["raw_steering"], per_frame), atol=1e-4)
     finally:
@@ -225,7 +225,7 @@ def test_fit_handover_scores_each_value_as_run_lap_steers_it(models):
 
 
 def test_handover_value_refuses_what_is_not_a_number_of_frames():
-    from hmt_core.dispatcher import handover_value
+    from hmt_core.models.dispatcher import handover_value
 
     assert handover_value(None) == 0 and handover_value(6) == 6 and handover_value("4") == 4
     assert handover_value("auto", allow_auto=True) == "auto" and handover_value(" AUTO ", allow_auto=True) == "auto"

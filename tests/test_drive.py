@@ -10,21 +10,11 @@ import cv2
 import numpy as np
 import pytest
 
-from hmt_core.calibration import PwmCalibration
-from hmt_core.drive import (
-    ArduinoSerial,
-    CommandMap,
-    LapRecorderPart,
-    ModeSwitch,
-    SimActuator,
-    SimCamera,
-    Vehicle,
-    ZedCamera,
-    build_vehicle,
-)
+from hmt_core.data.calibration import PwmCalibration
+from hmt_core.drive import ArduinoSerial, CommandMap, LapRecorderPart, ModeSwitch, SimActuator, SimCamera, Vehicle, ZedCamera, build_vehicle
 from hmt_core.errors import ConfigError, HmtError
 from hmt_core.interfaces import Decision, Pilot
-from hmt_core.laplog import LapReader
+from hmt_core.data.laplog import LapReader
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.sim.setup import SimSetup
 
@@ -318,8 +308,8 @@ def test_drive_cli_on_the_car_records_from_the_zed_and_the_arduino(tmp_path):
 
 
 def test_pilot_keeps_the_checkpoints_low_pass_unless_told(tmp_path):
-    from hmt_core.builder import build_model
-    from hmt_core.checkpoint import save_checkpoint
+    from hmt_core.models.builder import build_model
+    from hmt_core.models.checkpoint import save_checkpoint
     from hmt_core.drive import load_pilot
     from hmt_core.tasks import get_tasks
 

@@ -11,12 +11,12 @@ import h5py
 import numpy as np
 import pytest
 
-from hmt_core.calibration import PwmCalibration
-from hmt_core.edit import ZoneSpec, output_name, process_folder, process_lap, zone_table
+from hmt_core.data.calibration import PwmCalibration
+from hmt_core.data.editor import ZoneSpec, output_name, process_folder, process_lap, zone_table
 from hmt_core.errors import ConfigError, HmtError, LapLogError
-from hmt_core.frames import FramesFile, FramesWriter, write_frames
-from hmt_core.laplog import LapRecorder
-from hmt_core.preprocess import stereo_to_input
+from hmt_core.data.frames import FramesFile, FramesWriter, write_frames
+from hmt_core.data.laplog import LapRecorder
+from hmt_core.data.preprocess import stereo_to_input
 
 N = 30
 SHAPE = (376, 672, 3)

@@ -9,9 +9,9 @@ from mlflow.tracking import MlflowClient
 from train_synth import make_frames_folder
 
 from hmt_core.config import compose
-from hmt_core.efficiency import markdown_table, run, still_improving
+from hmt_core.apps.efficiency import markdown_table, run, still_improving
 from hmt_core.errors import ConfigError
-from hmt_core.train import train
+from hmt_core.train.core import train
 
 DATA = ["data.source=frames", "data.train_laps_per_direction=1", "++data.val_laps_per_direction=1",
         "data.test_laps_per_direction=1"]
@@ -58,7 +58,7 @@ def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, t
     assert again["rows"] == rows
     assert capsys.readouterr().out.count("reusing") == len(models)
     # handover=auto: each point's dispatcher handover fitted on the validation laps, in its row and table
-    from hmt_core.dispatcher import HANDOVER_GRID
+    from hmt_core.models.dispatcher import HANDOVER_GRID
 
     auto = run(compose("efficiency", [*cfg_overrides(frames_dir, out, tmp_path, mcn), "reuse_models=true",
                                       "tracking.enabled=false", "handover=auto"]))["rows"][0]

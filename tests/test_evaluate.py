@@ -10,14 +10,13 @@ import pytest
 import torch
 from mlflow.tracking import MlflowClient
 
-from hmt_core.builder import build_model
-from hmt_core.checkpoint import load_checkpoint, save_checkpoint
+from hmt_core.models.builder import build_model
+from hmt_core.models.checkpoint import load_checkpoint, save_checkpoint
 from hmt_core.config import compose
-from hmt_core.dispatcher import Dispatcher, SingleServant
-from hmt_core.checkpoint import load_models
-from hmt_core.evaluate import (BOUNDARY_BINS, boundary_distance, evaluate, format_summary, lap_difference,
-                               near_boundary)
-from hmt_core.frames import FramesFile
+from hmt_core.models.dispatcher import Dispatcher, SingleServant
+from hmt_core.models.checkpoint import load_models
+from hmt_core.evaluate.core import BOUNDARY_BINS, boundary_distance, evaluate, format_summary, lap_difference, near_boundary
+from hmt_core.data.frames import FramesFile
 from hmt_core.tasks import get_tasks
 
 from conftest import randomize_head
@@ -202,7 +201,7 @@ def test_missing_checkpoint_is_one_line(tmp_path):
 
 
 def test_quality_bar_criteria():
-    from hmt_core.evaluate import quality_bar
+    from hmt_core.evaluate.core import quality_bar
 
     def res(acc=0.96, mse=10.0, hier=20.0, passed=True, laps=8):
         d = {"mcn_accuracy": acc, "srn_mse": {f"srn_zone{k}": mse for k in range(1, 6)},
@@ -253,11 +252,11 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
     """``handover=auto``: the value of the grid that steers the validation laps best (never the test
     laps), saved beside the checkpoints for evaluations without a validation split and for drive; a
     checkpoint retrained since makes the saved fit stale."""
-    from hmt_core.checkpoint import load_handover_fit
-    from hmt_core.dispatcher import HANDOVER_GRID
+    from hmt_core.models.checkpoint import load_handover_fit
+    from hmt_core.models.dispatcher import HANDOVER_GRID
     from hmt_core.drive import load_pilot
     from hmt_core.errors import ConfigError
-    from hmt_core.evaluate import val_laps
+    from hmt_core.evaluate.core import val_laps
 
     root, _, _ = evaluated
     ckpts = tmp_path / "checkpoints"

@@ -14,9 +14,9 @@ import h5py
 import numpy as np
 import pytest
 
-from hmt_core.calibration import PwmCalibration
+from hmt_core.data.calibration import PwmCalibration
 from hmt_core.errors import LapLogError
-from hmt_core.laplog import LapReader, LapRecorder, check_and_repair
+from hmt_core.data.laplog import LapReader, LapRecorder, check_and_repair
 
 SMALL = (24, 32, 3)
 META = {"direction": "cw", "track": "five_zone", "vehicle": "xmaxx", "camera": "zed"}
@@ -126,8 +126,8 @@ def test_flush_every_half_second_and_live_reading(tmp_path):
 CHILD = textwrap.dedent("""
     import sys, time
     import numpy as np
-    from hmt_core.calibration import PwmCalibration
-    from hmt_core.laplog import LapRecorder
+    from hmt_core.data.calibration import PwmCalibration
+    from hmt_core.data.laplog import LapRecorder
     path, h, w, n, hang = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5] == "1"
     base = np.arange(h * w * 3, dtype=np.int64).reshape(h, w, 3)
     def frame(i, side):
@@ -276,11 +276,11 @@ def test_check_cli(tmp_path):
     good = record(tmp_path / "good.h5", 5)
     bad = tmp_path / "bad.h5"
     bad.write_text("not a lap")
-    cmd = [sys.executable, "-m", "hmt_core.laplog", "check"]
-    r = subprocess.run([*cmd, str(good), str(crashed)], check=False, capture_output=True, text=True)
+    cmd = [sys.executable, "-m", "hmt_core.laplog", "check"]  # files=[...] below
+    r = subprocess.run([*cmd, f"files=[{good},{crashed}]"], check=False, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.splitlines() == [f"{good}: 5 frames, ok", f"{crashed}: {n} frames, writer had died: repaired"]
-    r = subprocess.run([*cmd, str(bad), str(good)], check=False, capture_output=True, text=True)
+    r = subprocess.run([*cmd, f"files=[{bad},{good}]"], check=False, capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [f"error: {bad}: not an HDF5 file (no HDF5 signature)"]
     assert r.stdout.splitlines() == [f"{good}: 5 frames, ok"]

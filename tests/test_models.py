@@ -3,11 +3,11 @@ and the summary's parameter count equals the module's."""
 import pytest
 import torch
 
-from hmt_core.builder import build_model, find_model_file
+from hmt_core.models.builder import build_model, find_model_file
 from hmt_core.config import CONF_DIR
 from hmt_core.interfaces import Classifier, Servant
 from hmt_core.plugins import get_manager
-from hmt_core.summary import summary_table
+from hmt_core.models.summary import summary_table
 from hmt_core.tasks import get_tasks
 
 from conftest import randomize_head
@@ -108,7 +108,7 @@ def test_input_shape_override_and_file_lookup():
 def test_readme_zoo_table_is_generated():
     from pathlib import Path
 
-    from hmt_core.summary import BEGIN, END, zoo_table
+    from hmt_core.models.summary import BEGIN, END, zoo_table
 
     text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     zoo = [n for n in MODELS if n != "srn_hairpin"]  # the README lists the bundled zoo

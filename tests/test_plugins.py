@@ -12,18 +12,19 @@ import pytest
 from hmt_core import hookimpl
 from hmt_core.errors import ConfigError
 from hmt_core.plugins import HmtPluginManager
-from hmt_core.tasks import DrivingTask
+from hmt_core.models.builder import layer_ops
+from hmt_core.tasks import DrivingTask, get_tasks
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_zoo_registers_the_papers_five_tasks():
     pm = HmtPluginManager("zoo")
-    tasks = pm.tasks()
+    tasks = get_tasks(pm)
     assert [t.name for t in tasks] == ["straightaway", "swerve", "tight_turn", "gradual_turn", "chicane"]
     assert tasks.ids == [1, 2, 3, 4, 5]
     assert [t.servant for t in tasks] == [f"srn_zone{i}" for i in range(1, 6)]
-    assert set(pm.layer_ops()) >= {"conv2d", "linear", "rnn", "flatten", "dropout", "maxpool", "avgpool",
+    assert set(layer_ops(pm)) >= {"conv2d", "linear", "rnn", "flatten", "dropout", "maxpool", "avgpool",
                                    "batchnorm", "concat"}
     assert any(Path(d).name == "conf" and (Path(d) / "model" / "mcn.yaml").exists() for d in pm.config_dirs())
 
@@ -39,7 +40,7 @@ def test_duplicate_task_names_both_plugins():
     pm = HmtPluginManager("zoo")
     pm.register(_plugin(hmt_driving_tasks=lambda: [DrivingTask(3, "drift", 0.5, "k", "srn_zone1")]), "rival")
     with pytest.raises(ConfigError) as e:
-        pm.tasks()
+        get_tasks(pm)
     assert "id 3" in str(e.value) and "'zoo'" in str(e.value) and "'rival'" in str(e.value)
 
 
@@ -47,13 +48,13 @@ def test_duplicate_layer_op_names_both_plugins():
     pm = HmtPluginManager("zoo")
     pm.register(_plugin(hmt_layer_ops=lambda: {"conv2d": object}), "myops")
     with pytest.raises(ConfigError) as e:
-        pm.layer_ops()
+        layer_ops(pm)
     assert "'conv2d'" in str(e.value) and "'core'" in str(e.value) and "'myops'" in str(e.value)
 
 
 def test_filtering_by_selection_and_env():
     assert "zoo" not in HmtPluginManager("-zoo").names
-    assert len(HmtPluginManager("-zoo").tasks()) == 0
+    assert len(get_tasks(HmtPluginManager("-zoo"))) == 0
     with pytest.raises(ConfigError, match="not installed"):
         HmtPluginManager("zoo,nosuchplugin")
     code = "from hmt_core.tasks import get_tasks; print(len(get_tasks()))"
@@ -75,7 +76,7 @@ def test_plugins_config_key_filters(tmp_path):
 PROBE = """
 import json
 from hmt_core.tasks import get_tasks
-from hmt_core.builder import build_model
+from hmt_core.models.builder import build_model
 t = get_tasks()
 print(json.dumps({"tasks": [x.name for x in t], "mcn_out": build_model("mcn").n_tasks,
                   "hairpin_history": build_model(t.by_name("hairpin").servant).history if "hairpin" in [x.name for x in t] else None}))

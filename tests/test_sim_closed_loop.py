@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hmt_core.closed_loop import check_video, run_closed_loop
+from hmt_core.evaluate.closed_loop import check_video, run_closed_loop
 from hmt_core.interfaces import Decision, Pilot
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.sim.setup import SimSetup
@@ -78,8 +78,8 @@ def test_forced_crash_fails_the_criterion(tmp_path):
 
 def test_a_network_pilot_drives_through_the_same_loop(tmp_path):
     """An (untrained) PilotNet from the zoo behind the dispatcher's single-servant pilot."""
-    from hmt_core.builder import build_model
-    from hmt_core.dispatcher import SingleServant
+    from hmt_core.models.builder import build_model
+    from hmt_core.models.dispatcher import SingleServant
 
     pilot = SingleServant(build_model("pilotnet"), throttle=0.4)
     res = run_closed_loop(pilot, laps=1, directions=("cw",), out_dir=tmp_path, video=False)

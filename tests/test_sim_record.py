@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from hmt_core.laplog import LapReader
-from hmt_core.sim.recording import lap_file_name, record_laps
+from hmt_core.data.laplog import LapReader
+from hmt_core.drive.record import lap_file_name, record_laps
 
 RATE = 5.0  # frames per second in these tests (the default is the camera's 15); fewer frames, same code
 

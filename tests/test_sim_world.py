@@ -5,7 +5,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from hmt_core.calibration import PwmCalibration
+from hmt_core.data.calibration import PwmCalibration
 from hmt_core.errors import ConfigError
 from hmt_core.sim.expert import Expert
 from hmt_core.sim.track import Track

@@ -10,12 +10,12 @@ import torch
 from mlflow.tracking import MlflowClient
 from train_synth import make_frames_folder
 
-from hmt_core.checkpoint import load_checkpoint, read_checkpoint_meta
+from hmt_core.models.checkpoint import load_checkpoint, read_checkpoint_meta
 from hmt_core.config import compose
 from hmt_core.errors import ConfigError
-from hmt_core.train import LrSchedule, WeightAverage, objective_value, train
-from hmt_core.train_data import choose_base_laps, choose_epochs, schedule_entry
-from hmt_core.train_schema import validate
+from hmt_core.train.core import LrSchedule, WeightAverage, objective_value, train
+from hmt_core.train.laps import choose_base_laps, choose_epochs, schedule_entry
+from hmt_core.config.schema import validate
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +89,7 @@ def test_recurrent_servant_trains_and_its_checkpoint_round_trips(frames_dir, tmp
     assert meta["model"]["history"] == 20 and meta["model_config"]["layers"][4]["op"] == "rnn"
     assert read_checkpoint_meta(res["checkpoint"])["model"]["n_params"] == model.n_params
     # same outputs as a model rebuilt by hand with the same weights
-    from hmt_core.builder import build_model
+    from hmt_core.models.builder import build_model
 
     again = build_model("srn_zone2", input_shape=(6, 47, 84))
     again.load_state_dict(model.state_dict())
@@ -121,9 +121,9 @@ def test_smoothing_is_fitted_on_validation_laps_and_travels_in_the_checkpoint(fr
     it, the dispatcher applies it, and the reported test MSE is that of the filtered steering."""
     import numpy as np
 
-    from hmt_core.builder import build_model
-    from hmt_core.dispatcher import Dispatcher, low_pass, run_starts
-    from hmt_core.frames import FramesFile
+    from hmt_core.models.builder import build_model
+    from hmt_core.models.dispatcher import Dispatcher, low_pass, run_starts
+    from hmt_core.data.frames import FramesFile
     from hmt_core.tasks import get_tasks
 
     common = ["model=srn_zone1", "trainer.epochs=2", "data.train_laps_per_direction=1", "data.val_laps_per_direction=1"]
@@ -159,8 +159,8 @@ def test_smoothing_is_fitted_on_validation_laps_and_travels_in_the_checkpoint(fr
 def test_checkpoint_refuses_pickles_and_other_files(tmp_path):
     import pickle
 
-    from hmt_core.builder import build_model
-    from hmt_core.checkpoint import save_checkpoint, save_training_state
+    from hmt_core.models.builder import build_model
+    from hmt_core.models.checkpoint import save_checkpoint, save_training_state
     from hmt_core.errors import CheckpointError
 
     model = build_model("srn_zone1", input_shape=(6, 47, 84))
@@ -220,9 +220,9 @@ def test_weight_average_is_the_running_mean_then_an_exponential_average():
 def test_ema_weights_are_validated_kept_and_resumed(frames_dir, tmp_path):
     """With trainer.ema_epochs the checkpoint holds the averaged weights of the kept epoch, not the
     trained ones, and a resumed run continues the average bit for bit."""
-    from hmt_core.builder import build_model
-    from hmt_core.checkpoint import load_training_state
-    from hmt_core.train import make_optimizer
+    from hmt_core.models.builder import build_model
+    from hmt_core.models.checkpoint import load_training_state
+    from hmt_core.train.core import make_optimizer
 
     base = small(frames_dir, tmp_path, "model=srn_zone1", "trainer.batch_size=16", "seed=3",
                  "trainer.ema_epochs=2", "tracking.enabled=false",

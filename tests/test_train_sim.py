@@ -7,11 +7,11 @@ import re
 import pytest
 from mlflow.tracking import MlflowClient
 
-from hmt_core import train_data
+from hmt_core.train import laps as train_data
 from hmt_core.config import compose
 from hmt_core.errors import ConfigError
-from hmt_core.train import train
-from hmt_core.train_schema import validate
+from hmt_core.train.core import train
+from hmt_core.config.schema import validate
 
 
 def test_simulated_laps_are_recorded_on_first_use_then_reused(tmp_path):

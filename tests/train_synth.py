@@ -35,8 +35,8 @@ def lap_arrays(n_frames: int, seed: int, hw=(94, 168)) -> dict[str, np.ndarray]:
 
 
 def write_frames_file(path: Path, direction: str, n_frames: int, seed: int) -> Path:
-    """One lap through the project's own writer (hmt_core.frames.write_frames: validated, atomic)."""
-    from hmt_core.frames import write_frames
+    """One lap through the project's own writer (hmt_core.data.frames.write_frames: validated, atomic)."""
+    from hmt_core.data.frames import write_frames
 
     a = lap_arrays(n_frames, seed)
     attrs = {"direction": direction, "track": "synthetic", "vehicle": "test", "camera": "synthetic",

@@ -4,7 +4,7 @@ source: sim
 track: five_zone
 seed: 0                       # or a list, [1, 2, 3]: one dataset per seed, each recorded with the counts below and
                               # split on its own; each split is the union of the seeds'
-sim: {}                       # extra keyword arguments of hmt_core.sim.record_laps
+sim: {}                       # extra keyword arguments of hmt_core.drive.record_laps
 frames_dir: null
 train_laps_per_direction: 4
 test_laps_per_direction: 2

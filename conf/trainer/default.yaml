@@ -1,4 +1,4 @@
-# The training loop (schema: hmt_core.train_schema.TrainerConf).
+# The training loop (schema: hmt_core.config.schema.TrainerConf).
 epochs: null              # null: the schedule's (experiment=paper_schedule), else the model's, else 10
 batch_size: 32            # samples per step: frames, or windows of a recurrent servant (batch_size // segment_len segments)
 eval_batch_size: 64       # the same for held-out evaluation (with eval_segment_len)
@@ -7,7 +7,7 @@ eval_segment_len: 64
 zone_margin: 0            # servants: also train on this many frames either side of each run of their zone (the
                           # transitions the MCN may hand them early or late); validation and test stay on the zone
 ema_epochs: 0             # >0: validation, early stopping and the checkpoint use an exponential moving average of
-                          # the weights over about this many epochs (hmt_core.train.WeightAverage); 0: the raw weights
+                          # the weights over about this many epochs (hmt_core.train.core.WeightAverage); 0: the raw weights
 optimizer:
   name: adam              # adam | adamw | sgd | rmsprop
   lr: 1.0e-3
@@ -43,5 +43,5 @@ resume: null              # path of a run's checkpoints/last.state.safetensors
 save_every: 1
 progress: true
 limit_batches: null
-smoothing: null           # servants' steering low-pass (hmt_core.dispatcher.low_pass): null keeps the model config's
+smoothing: null           # servants' steering low-pass (hmt_core.models.dispatcher.low_pass): null keeps the model config's
                           # `smoothing`; auto fits it on the validation laps (0 when it does not help); or a number in [0, 1)

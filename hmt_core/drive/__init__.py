@@ -5,9 +5,10 @@
 - `parts`: platform-neutral parts (`PilotPart`, `ModeSwitch`, `LapRecorderPart`, `CommandMap`);
 - `simulator`: the simulator's source and actuator (`SimCamera`, `SimActuator`);
 - `hardware`: the car's (`ZedCamera`, `ArduinoSerial`; the serial line protocol is in docs/deploy.md);
-- `pilots`: `load_pilot` (the expert or trained checkpoints).
+- `pilots`: `load_pilot` (the expert or trained checkpoints);
+- `record`: `record_laps`, the expert driving the simulator in recording mode (the training data).
 
-``python -m hmt_core.drive`` runs it (conf/drive.yaml) on the simulator or the car.
+``hmt drive`` runs it (conf/drive.yaml) on the simulator or the car.
 """
 from __future__ import annotations
 
@@ -15,11 +16,12 @@ _EXPORTS = {
     "Vehicle": "vehicle", "build_vehicle": "vehicle", "MODES": "vehicle", "Profiler": "profiler",
     "PilotPart": "parts", "ModeSwitch": "parts", "LapRecorderPart": "parts", "CommandMap": "parts",
     "SimCamera": "simulator", "SimActuator": "simulator", "ZedCamera": "hardware", "ArduinoSerial": "hardware",
-    "load_pilot": "pilots",
+    "load_pilot": "pilots", "record_laps": "record", "SIM_DATA_VERSION": "record",
 }
 
 __all__ = [
     "MODES",
+    "SIM_DATA_VERSION",
     "ArduinoSerial",
     "CommandMap",
     "LapRecorderPart",
@@ -32,6 +34,7 @@ __all__ = [
     "ZedCamera",
     "build_vehicle",
     "load_pilot",
+    "record_laps",
 ]
 
 

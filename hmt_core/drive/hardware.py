@@ -27,8 +27,8 @@ import time
 import cv2
 import numpy as np
 
-from ..errors import HmtError
-from ..preprocess import stereo_to_input
+from hmt_core.errors import HmtError
+from hmt_core.data.preprocess import stereo_to_input
 from .parts import CommandMap
 
 

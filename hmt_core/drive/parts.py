@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..calibration import PwmCalibration
-from ..errors import HmtError
+from hmt_core.data.calibration import PwmCalibration
+from hmt_core.errors import HmtError
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,7 @@ class ModeSwitch:
 
 
 class LapRecorderPart:
-    """In recording mode, writes every frame through `hmt_core.laplog.LapRecorder`, one file per lap.
+    """In recording mode, writes every frame through `hmt_core.data.laplog.LapRecorder`, one file per lap.
 
     `path_for(lap)` names the file of lap ``record["lap"]`` (None: do not record that lap, e.g. it exists
     already or the frame is from a run-up before the start line). A file is written under a
@@ -133,7 +133,7 @@ class LapRecorderPart:
         return path.with_name(path.stem + ".partial" + path.suffix)
 
     def _open(self, lap: int) -> None:
-        from ..laplog import LapRecorder
+        from hmt_core.data.laplog import LapRecorder
 
         path = self.path_for(lap)
         self._lap = lap

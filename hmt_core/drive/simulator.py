@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from ..preprocess import stereo_to_input
-from ..sim.camera import StereoRenderer
-from ..sim.world import World
+from hmt_core.data.preprocess import stereo_to_input
+from hmt_core.sim.camera import StereoRenderer
+from hmt_core.sim.world import World
 
 
 class SimCamera:

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import time
 
-from ..errors import ConfigError
+from hmt_core.errors import ConfigError
 from .profiler import Profiler
 
 MODES = ("manual", "recording", "autonomous")
@@ -113,7 +113,7 @@ def build_vehicle(source, actuator, mode: str = "manual", pilot=None, user=None,
     `user` is a part producing ``user/*`` (the Arduino's receiver on the car) or a `Pilot` standing in
     for the human (the simulator's expert, wrapped to run in manual and recording modes). `commands`
     (a `CommandMap`) turns commands into the receiver's pulse widths for the recorder and the actuator."""
-    from ..interfaces import Pilot
+    from hmt_core.interfaces import Pilot
     from .parts import ModeSwitch, PilotPart
 
     if mode == "autonomous" and pilot is None:

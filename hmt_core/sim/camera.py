@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ..errors import ConfigError
+from hmt_core.errors import ConfigError
 from . import configs
 from .track import Track
 from .vehicle import CarState

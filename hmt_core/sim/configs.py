@@ -4,15 +4,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-from ..errors import ConfigError
+from hmt_core import config
+from hmt_core.errors import ConfigError
 
 
 def search_dirs(kind: str) -> list[Path]:
     """Folders holding ``<kind>`` configs (track, vehicle, camera): hmt's then every plugin's."""
-    from ..config import CONF_DIR
-    from ..plugins import get_manager
-
-    return [CONF_DIR / "sim" / kind, *(Path(d) / "sim" / kind for d in get_manager().config_dirs())]
+    return config.search_dirs(f"sim/{kind}")
 
 
 def bundled(kind: str) -> list[str]:

@@ -43,7 +43,7 @@ class SimSetup:
     def create(cls, track="five_zone", vehicle="xmaxx", camera="zed", seed: int = 0, randomize: bool = False,
                tasks=None, expert_params: ExpertParams | None = None) -> SimSetup:
         if tasks is None:
-            from ..tasks import get_tasks
+            from hmt_core.tasks import get_tasks
 
             tasks = get_tasks()
         t = track if isinstance(track, Track) else Track.load(track, tasks=tasks)

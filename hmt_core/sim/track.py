@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError
+from hmt_core.errors import ConfigError
 from . import configs
 
 TRACK_KEYS = {"name", "description", "lane_width", "cone_spacing", "cone_radius", "cone_height", "cone_colors",
@@ -139,7 +139,7 @@ class Track:
             if k not in data:
                 raise err(f"missing key {k!r}")
         if tasks is None:
-            from ..tasks import get_tasks
+            from hmt_core.tasks import get_tasks
 
             tasks = get_tasks()
         lane = _num(data, "lane_width", err)

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..calibration import PwmCalibration
-from ..errors import ConfigError
+from hmt_core.data.calibration import PwmCalibration
+from hmt_core.errors import ConfigError
 from . import configs
 
 VEHICLE_KEYS = {"name", "description", "wheelbase", "length", "width", "rear_overhang", "max_steering_deg",

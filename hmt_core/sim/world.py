@@ -190,7 +190,7 @@ class World:
 def check_drivable(track: Track, vehicle: VehicleModel) -> None:
     """Refuse (one ConfigError line naming the track file) a track this car cannot drive cleanly: a lane
     too narrow for the car between the cone rows, or an arc tighter than the car can turn."""
-    from ..errors import ConfigError
+    from hmt_core.errors import ConfigError
 
     free = track.lane_width / 2 - track.cone_radius - vehicle.width / 2
     if free < 0.08:

@@ -11,8 +11,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from ..errors import HmtError
-from .setup import SimSetup
+from hmt_core.errors import HmtError
+from hmt_core.sim.setup import SimSetup
 
 
 def lap_file_name(track: str, direction: str, seed: int, randomize: bool, lap: int) -> str:
@@ -53,10 +53,10 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
     second, cones moved and off-track events while recording, the drive loop's per-part timing."""
     from tqdm import tqdm
 
-    from ..drive.parts import CommandMap, LapRecorderPart
-    from ..drive.simulator import SimActuator, SimCamera
-    from ..drive.vehicle import build_vehicle
-    from .expert import ExpertPilot
+    from .parts import CommandMap, LapRecorderPart
+    from .simulator import SimActuator, SimCamera
+    from .vehicle import build_vehicle
+    from hmt_core.sim.expert import ExpertPilot
 
     out = Path(out_dir)
     setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)

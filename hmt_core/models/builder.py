@@ -31,11 +31,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from .errors import ConfigError
-from .interfaces import Classifier, Servant
+from hmt_core.config import search_dirs, to_plain
+from hmt_core.errors import ConfigError
+from hmt_core.interfaces import Classifier, Servant
+from hmt_core.plugins import HmtPluginManager, get_manager
+from hmt_core.tasks import get_tasks
 from .ops import Op, OpError, TensorInfo, WindowRNN
 
 MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs",
@@ -67,19 +70,35 @@ class Layer:
     spec: dict = field(default_factory=dict)
 
 
-def _plain(x):
-    if isinstance(x, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(x, resolve=True)
-    return x
+def layer_ops(select=None) -> dict:
+    """``op name -> Op class`` from every plugin's ``hmt_layer_ops`` (the core's built-ins first); an op
+    name registered twice is a ConfigError naming both plugins."""
+    pm = select if isinstance(select, HmtPluginManager) else get_manager(select)
+    ops: dict = {}
+    owner: dict = {}
+    for plugin, mapping in pm.results("hmt_layer_ops"):
+        for name, cls in mapping.items():
+            if name in ops:
+                raise ConfigError(
+                    f"layer op {name!r} is registered twice: by plugin {owner[name]!r} and by plugin {plugin!r}"
+                )
+            ops[name], owner[name] = cls, plugin
+    return ops
+
+
+def list_models(role: str | None = None) -> list[str]:
+    """Every model config name on the search path (hmt's ``conf/model`` and each plugin's), sorted; with
+    `role`, only that role's (read from the YAML, nothing built)."""
+    names = sorted({p.stem for d in search_dirs("model") for p in d.glob("*.yaml")})
+    if role is None:
+        return names
+    return [n for n in names if OmegaConf.load(find_model_file(n)).get("role") == role]
 
 
 def find_model_file(name: str) -> Path | None:
     """The YAML file of a model config name on hmt's search path (core conf + plugin conf dirs)."""
-    from .config import CONF_DIR
-    from .plugins import get_manager
-
-    for d in [CONF_DIR, *get_manager().config_dirs()]:
-        p = Path(d) / "model" / f"{name}.yaml"
+    for d in search_dirs("model"):
+        p = d / f"{name}.yaml"
         if p.is_file():
             return p
     return None
@@ -91,8 +110,6 @@ def load_model_config(name_or_path: str | Path) -> tuple[dict, str]:
     if not (p.suffix in (".yaml", ".yml") and p.exists()):
         found = find_model_file(str(name_or_path))
         if found is None:
-            from .plugins import get_manager
-
             raise ConfigError(f"no model config named {name_or_path!r} (plugins loaded: {get_manager().names})")
         p = found
     try:
@@ -128,20 +145,16 @@ class GraphModel(nn.Module):
             raise self._err(f"model key 'input' must be [C, H, W] positive integers, got {inp!r}")
         self.input_shape = tuple(inp)
         self.output_scale = float(cfg.get("output_scale", 100.0 if self.role == "servant" else 1.0))
-        # servants: steering_t = (1 - s) * output_t + s * steering_(t-1) (hmt_core.dispatcher.low_pass)
+        # servants: steering_t = (1 - s) * output_t + s * steering_(t-1) (hmt_core.models.dispatcher.low_pass)
         self.smoothing = smoothing_value(cfg.get("smoothing", 0.0), "model key 'smoothing'", source)
         if n_tasks is None:
-            from .tasks import get_tasks
-
             n_tasks = len(get_tasks())
         self.n_tasks = n_tasks
         self._build(cfg["layers"])
 
     # --- construction --------------------------------------------------------------------------
     def _build(self, specs):
-        from .plugins import get_manager
-
-        ops = get_manager().layer_ops()
+        ops = layer_ops()
         if not isinstance(specs, list) or not specs:
             raise self._err("model key 'layers' must be a non-empty list")
         infos = {"input": TensorInfo(self.input_shape, True)}
@@ -286,7 +299,7 @@ def build_model(model: str | Path | dict | DictConfig, input_shape=None, n_tasks
     if isinstance(model, (str, Path)):
         cfg, source = load_model_config(model)
     else:
-        cfg = _plain(model)
+        cfg = to_plain(model)
         found = find_model_file(str(cfg.get("name", ""))) if isinstance(cfg, dict) else None
         source = str(found) if found else f"<config model={cfg.get('name', '?') if isinstance(cfg, dict) else '?'}>"
     if not isinstance(cfg, dict):

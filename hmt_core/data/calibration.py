@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .errors import ConfigError
+from hmt_core.errors import ConfigError
 
 
 @dataclass(frozen=True)

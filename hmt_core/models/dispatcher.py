@@ -28,7 +28,7 @@ the mean of the outgoing and the incoming servant's outputs (and the low-pass us
 zone, where each servant has seen the fewest examples; a second switch within them starts a new
 handover from the servant that was steering. The same in `step`, `run_lap` and closed loop.
 `fit_handover` scores each value of a grid on validation laps (``handover=auto`` in evaluate, which
-saves the fit beside the checkpoints: `hmt_core.checkpoint.save_handover_fit`).
+saves the fit beside the checkpoints: `hmt_core.models.checkpoint.save_handover_fit`).
 
 A `decide` hook (probabilities -> class index) is where the paper's decision engine, weighing the MCN's
 option set against a queue of user intents (its Figure 2), plugs in; the default is argmax.
@@ -42,9 +42,9 @@ import numpy as np
 import torch
 
 from .builder import GraphModel, smoothing_value
-from .errors import ConfigError
-from .interfaces import Decision, Pilot
-from .tasks import TaskRegistry
+from hmt_core.errors import ConfigError
+from hmt_core.interfaces import Decision, Pilot
+from hmt_core.tasks import TaskRegistry
 
 
 def low_pass(pred, smoothing, starts=None) -> np.ndarray:
@@ -190,7 +190,7 @@ class Dispatcher(Pilot):
     def from_registry(cls, models: dict[str, GraphModel], classifier: str = "mcn", tasks: TaskRegistry | None = None,
                       **kw) -> Dispatcher:
         """Compose from models by config name: the classifier, and each task's `servant` model."""
-        from .tasks import get_tasks
+        from hmt_core.tasks import get_tasks
 
         tasks = tasks or get_tasks()
         if classifier not in models:
@@ -341,7 +341,7 @@ class SingleServant(Pilot):
     """A servant used alone (PilotNet, the baseline) behind the same Pilot interface."""
 
     def __init__(self, servant: GraphModel, throttle: float = 0.5, device: str = "cpu"):
-        from .tasks import DrivingTask, TaskRegistry
+        from hmt_core.tasks import DrivingTask, TaskRegistry
 
         task = DrivingTask(id=1, name=servant.name, throttle=throttle, color="black", servant=servant.name)
         self.inner = _SingleDispatch(servant, TaskRegistry([task]), device)

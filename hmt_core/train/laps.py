@@ -3,7 +3,7 @@
 By default (``data.source=sim``) the laps are the simulator's: on first use `ensure_sim_data` records
 ``train + test`` laps per direction into ``<data_dir>/sim/<track>-seed<seed>[-<sim options hash>]/laps``
 (`hmt_core.sim.record_laps`) and turns them into hmt-frames files in ``.../frames``
-(`hmt_core.edit.process_folder`); later runs reuse them (both steps skip what exists). A file lock
+(`hmt_core.data.editor.process_folder`); later runs reuse them (both steps skip what exists). A file lock
 around the two steps serializes parallel jobs of a multirun, so they never record the same lap twice.
 ``data.seed`` may also be a list of seeds (`sim_seeds`): each seed is its own dataset, recorded with
 the config's lap counts and split on its own, and each split is the union of the seeds' (a test set
@@ -25,9 +25,9 @@ import math
 from pathlib import Path
 
 import numpy as np
-from omegaconf import ListConfig
+from hmt_core.config.schema import sim_seeds
 
-from .errors import ConfigError
+from hmt_core.errors import ConfigError
 
 FRAME_SUFFIXES = (".h5", ".hdf5")
 _PREPARED: dict[tuple[str, int], list[Path]] = {}  # datasets this process has already checked
@@ -35,15 +35,6 @@ _PREPARED: dict[tuple[str, int], list[Path]] = {}  # datasets this process has a
 
 def _h5_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix in FRAME_SUFFIXES and not p.name.startswith("."))
-
-
-def sim_seeds(dcfg) -> list[int]:
-    """The recording seeds of a sim data config: ``data.seed`` is one integer or a list of distinct ones."""
-    value = dcfg.seed
-    seeds = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
-    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
-        raise ConfigError(f"data.seed: must be an integer or a list of distinct integers, got {value!r}")
-    return [int(s) for s in seeds]
 
 
 def _one_seed(dcfg) -> int:
@@ -57,7 +48,7 @@ def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None) -> Path
     """The folder of one simulated dataset (track, seed and record_laps options name it); `seed`: one of
     `sim_seeds` (None: the only one)."""
     track = Path(str(dcfg.track)).stem if str(dcfg.track).endswith((".yaml", ".yml")) else str(dcfg.track)
-    from .sim.recording import SIM_DATA_VERSION
+    from hmt_core.drive.record import SIM_DATA_VERSION
 
     name = f"{track}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{SIM_DATA_VERSION}"
     extra = dict(dcfg.get("sim") or {})
@@ -74,8 +65,8 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
     as `sim_dataset_dir`)."""
     from filelock import FileLock
 
-    from .edit import output_name, process_folder
-    from .sim import record_laps
+    from hmt_core.data.editor import output_name, process_folder
+    from hmt_core.drive.record import record_laps
 
     seed = _one_seed(dcfg) if seed is None else int(seed)
     root = sim_dataset_dir(dcfg, data_dir, seed)
@@ -195,7 +186,7 @@ def split_data(cfg, files: list[Path]) -> tuple[list[Path], list[Path], list[Pat
     Each folder of `files` (one per simulator seed; a frames folder is one) is split on its own with the
     config's lap counts, and each split is the union, in the folders' order: the test laps of
     ``data.seed=[1,2]`` are those of ``data.seed=1`` followed by those of ``data.seed=2``."""
-    from .datasets import split_laps3
+    from hmt_core.data.datasets import split_laps3
 
     groups: dict[Path, list[Path]] = {}
     for p in files:
@@ -206,7 +197,7 @@ def split_data(cfg, files: list[Path]) -> tuple[list[Path], list[Path], list[Pat
 
 def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:
     """(training base laps, validation laps, held-out test laps) for a model."""
-    from .datasets import base_laps
+    from hmt_core.data.datasets import base_laps
 
     train, val, test = split_data(cfg, files)
     n = choose_base_laps(cfg, model_cfg)

@@ -126,7 +126,7 @@ def _worker(rank: int, world: int, port: int, cfg_json: str, result_path: str) -
                        "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank), "LOCAL_WORLD_SIZE": str(world)})
     from omegaconf import OmegaConf
 
-    from .train import run_training
+    from .core import run_training
 
     result = run_training(OmegaConf.create(json.loads(cfg_json)))
     if rank == 0:

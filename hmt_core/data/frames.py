@@ -21,7 +21,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .errors import LapLogError
+from hmt_core.errors import LapLogError
 from .laplog import CLEAN, DIRECTIONS, _check_attrs, _H5Reader, check_dataset, open_hdf5, os_fsync
 from .preprocess import NET_HW
 

@@ -1,9 +1,8 @@
 """Hydra glue shared by every `python -m hmt_core.<verb>` app.
 
-- `CONF_DIR` is hmt's own config folder (``conf/`` in a checkout, ``hmt_core/conf`` in a wheel).
 - `HmtSearchPathPlugin` appends every loaded plugin's config folder (hook ``hmt_config_dirs``), so
   ``model=srn_zone5`` finds YAML shipped by a plugin package. It is registered with Hydra
-  programmatically on import of this module (no namespace-package scanning needed).
+  with Hydra once, by `hmt_core.config` (no namespace-package scanning needed).
 - `hydra_app(config_name, check_schema=..., forwards=...)` is the decorator every app uses: Hydra main
   + one-line errors. ``check_schema=True`` (train) checks the command line's ``trainer.``/``data.``/...
   keys against the training schema first, so a mistyped key is one line and exit 2. An app that
@@ -16,7 +15,8 @@
 from __future__ import annotations
 
 import functools
-from importlib.resources import files
+import os
+import sys
 from pathlib import Path
 
 import hydra
@@ -24,31 +24,29 @@ from hydra.core.config_search_path import ConfigSearchPath
 from hydra.core.plugins import Plugins
 from hydra.plugins.search_path_plugin import SearchPathPlugin
 
-from .errors import cli_errors
+from hmt_core.errors import cli_errors
+from hmt_core.plugins import ENV_VAR, configure_from_cfg, get_manager
 
-CONF_DIR = Path(str(files("hmt_core.conf")))
-VERSION_BASE = "1.3"
+from .paths import CONF_DIR, VERSION_BASE
+from .schema import check_overrides
 
 
 class HmtSearchPathPlugin(SearchPathPlugin):
     def manipulate_search_path(self, search_path: ConfigSearchPath) -> None:
-        from .plugins import get_manager
-
         for d in get_manager().config_dirs():
             search_path.append(provider="hmt-plugin", path=f"file://{Path(d).resolve()}")
 
 
-Plugins.instance().register(HmtSearchPathPlugin)
-
-from . import train_schema  # noqa: E402,F401  (registers the ${hmt.project:} / ${hmt.scaled:} resolvers)
+def register_search_path() -> None:
+    """Register `HmtSearchPathPlugin` with Hydra; idempotent."""
+    if HmtSearchPathPlugin not in Plugins.instance().discover(SearchPathPlugin):
+        Plugins.instance().register(HmtSearchPathPlugin)
 
 
 def forward_overrides(args: list[str], sections: tuple[str, ...]) -> list[str]:
     """`args` with each plain ``<section>.key=value`` override (section among `sections`) made a force-add
     (``++``), after checking every one against the training schema (ConfigError on an unknown key).
     Other arguments, and ``+``/``++``/``~`` ones, pass unchanged."""
-    from .train_schema import check_overrides
-
     check_overrides(args)
     out = []
     for a in args:
@@ -61,7 +59,7 @@ def forward_overrides(args: list[str], sections: tuple[str, ...]) -> list[str]:
 
 def hydra_app(config_name: str, check_schema: bool = False, forwards: tuple[str, ...] = ()):
     """Decorator: a Hydra main over hmt's config folder whose bad input ends in one line, exit 2.
-    `check_schema`: check the command line's schema keys first (`train_schema.check_overrides`);
+    `check_schema`: check the command line's schema keys first (`schema.check_overrides`);
     `forwards`: also the config sections whose keys the app passes on to training configs
     (`forward_overrides`, which checks them too)."""
 
@@ -69,8 +67,6 @@ def hydra_app(config_name: str, check_schema: bool = False, forwards: tuple[str,
         @functools.wraps(fn)
         def task(cfg):
             with cli_errors():
-                from .plugins import configure_from_cfg
-
                 configure_from_cfg(cfg)
                 return fn(cfg)
 
@@ -80,11 +76,6 @@ def hydra_app(config_name: str, check_schema: bool = False, forwards: tuple[str,
         def entry(*args, **kwargs):
             # `plugins=...` on the command line must act before Hydra builds its search path
             # (plugin config folders), so it is applied to the environment first.
-            import os
-            import sys
-
-            from .plugins import ENV_VAR
-
             for arg in sys.argv[1:]:
                 if arg.startswith("plugins=") and arg.split("=", 1)[1] not in ("", "null"):
                     os.environ[ENV_VAR] = arg.split("=", 1)[1].strip("[]'\"")

@@ -9,25 +9,19 @@ an unknown or mistyped key, or a value of the wrong type, ends with one line suc
 The schemas are also registered in Hydra's ConfigStore (group ``schema``) so that
 ``python -m hmt_core.train --info searchpath`` and other Hydra tooling can see them.
 
-Two OmegaConf resolvers are registered on import:
-
-- ``${hmt.project:}``: the project folder: the checkout holding ``conf/`` (when ``pyproject.toml`` sits
-  beside it), otherwise the current directory (an installed wheel);
-- ``${hmt.scaled:n,scale[,minimum]}``: ``max(minimum, round(n * scale))`` (halves round up), used by the paper schedule to
-  scale lap counts for small machines.
+The resolvers that the YAML files use live in `hmt_core.config.resolvers`.
 """
 from __future__ import annotations
 
 import difflib
 import math
 from dataclasses import dataclass, field, fields, is_dataclass
-from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 from omegaconf.errors import ConfigKeyError, OmegaConfBaseException, ValidationError
 
-from .errors import ConfigError
+from hmt_core.errors import ConfigError
 
 # --- schemas ---------------------------------------------------------------------------------------
 
@@ -183,7 +177,8 @@ SCHEMAS: dict[str, type] = {
 }
 
 
-def _register() -> None:
+def register_schemas() -> None:
+    """Store every schema in Hydra's ConfigStore (group ``schema``); idempotent."""
     from hydra.core.config_store import ConfigStore
 
     cs = ConfigStore.instance()
@@ -191,30 +186,13 @@ def _register() -> None:
         cs.store(group="schema", name=name, node=cls, provider="hmt")
 
 
-_register()
-
-
-# --- resolvers -------------------------------------------------------------------------------------
-
-
-def project_dir() -> Path:
-    """The checkout (the folder holding conf/ and pyproject.toml), else the current directory."""
-    from .config import CONF_DIR
-
-    root = CONF_DIR.parent
-    if (root / "pyproject.toml").is_file() and CONF_DIR.name == "conf":
-        return root
-    return Path.cwd()
-
-
-def _scaled(n, scale, minimum=1) -> int:
-    return max(int(minimum), math.floor(float(n) * float(scale) + 0.5))  # half rounds up
-
-
-if not OmegaConf.has_resolver("hmt.project"):
-    OmegaConf.register_new_resolver("hmt.project", lambda: str(project_dir()))
-if not OmegaConf.has_resolver("hmt.scaled"):
-    OmegaConf.register_new_resolver("hmt.scaled", _scaled)
+def sim_seeds(dcfg) -> list[int]:
+    """The recording seeds of a sim data config: ``data.seed`` is one integer or a list of distinct ones."""
+    value = dcfg.seed
+    seeds = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
+    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
+        raise ConfigError(f"data.seed: must be an integer or a list of distinct integers, got {value!r}")
+    return [int(s) for s in seeds]
 
 
 # --- validation ------------------------------------------------------------------------------------
@@ -369,8 +347,6 @@ def _check_values(cfg: DictConfig) -> None:
     if d.base_laps is not None and (d.base_laps < 2 or d.base_laps % 2):
         raise ConfigError(f"data.base_laps: must be an even number >= 2 (half cw, half ccw), got {d.base_laps}")
     if d.source == "sim":
-        from .train_data import sim_seeds
-
         sim_seeds(d)
     if d.source == "frames" and not d.frames_dir:
         raise ConfigError("data.frames_dir: data.source=frames needs a folder of hmt-frames files")

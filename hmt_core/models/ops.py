@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .plugins import hookimpl
+from hmt_core.hookspecs import hookimpl
 
 REQUIRED = object()
 ACTS = ("relu", "none")

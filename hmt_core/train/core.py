@@ -33,9 +33,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from . import distributed as ddp
 from .augment import augment_batch
-from .config import hydra_app
-from .errors import ConfigError
-from .train_schema import validate
+from hmt_core.errors import ConfigError
+from hmt_core.config.schema import validate
 
 log = logging.getLogger("hmt_core.train")
 DEFAULT_EPOCHS = 10
@@ -228,9 +227,9 @@ class Job:
     """Everything one training run holds: config, model, data, optimizer, tracker."""
 
     def __init__(self, cfg: DictConfig):
-        from .builder import build_model
-        from .tasks import get_tasks
-        from .train_data import choose_epochs, frames_files, laps_hash, model_task, split
+        from hmt_core.models.builder import build_model
+        from hmt_core.tasks import get_tasks
+        from .laps import choose_epochs, frames_files, laps_hash, model_task, split
 
         self.cfg = cfg
         self.info = ddp.env_info()
@@ -267,9 +266,9 @@ class Job:
     # data ----------------------------------------------------------------------------------------
     def _retry(self, fn):
         """`fn()`, retried briefly if a concurrent reader's lock probe made a file look "open for writing"
-        (hmt_core.laplog.writer_alive takes a short exclusive flock, so two readers can collide; this
+        (hmt_core.data.laplog.writer_alive takes a short exclusive flock, so two readers can collide; this
         happens with parallel sweep jobs reading the same laps)."""
-        from .errors import LapLogError
+        from hmt_core.errors import LapLogError
 
         for attempt in range(6):
             try:
@@ -284,7 +283,7 @@ class Job:
         return self._retry(lambda: self._make_dataset(paths, train))
 
     def _make_dataset(self, paths, train: bool):
-        from . import datasets as D
+        from hmt_core.data import datasets as D
 
         c = self.cfg
         if self.role == "classifier":
@@ -471,8 +470,8 @@ def lap_outputs(job: Job, laps) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """(direction, raw steering, ground truth) for every contiguous run of the servant's task frames in
     `laps` (every frame of a lap without a task), each output from its own window as the dispatcher
     computes it on the car."""
-    from .dispatcher import run_starts, servant_outputs
-    from .frames import FramesFile
+    from hmt_core.models.dispatcher import run_starts, servant_outputs
+    from hmt_core.data.frames import FramesFile
 
     model = job.model.eval()
     runs = []
@@ -493,7 +492,7 @@ def lap_outputs(job: Job, laps) -> list[tuple[str, np.ndarray, np.ndarray]]:
 
 def parse_smoothing(v) -> str | float | None:
     """``trainer.smoothing`` -> None, "auto" or a float in [0, 1); anything else is a ConfigError."""
-    from .builder import smoothing_value
+    from hmt_core.models.builder import smoothing_value
 
     if v is None or str(v).strip().lower() == "auto":
         return None if v is None else "auto"
@@ -503,10 +502,10 @@ def parse_smoothing(v) -> str | float | None:
 def choose_smoothing(job: Job) -> dict[str, Any] | None:
     """Apply ``trainer.smoothing`` to a trained servant: null keeps the model config's `smoothing`; a
     number sets it; ``auto`` fits it on the validation laps (the test laps without them), each run of
-    the servant's frames filtered from its start (`hmt_core.dispatcher.fit_smoothing`). The value goes
+    the servant's frames filtered from its start (`hmt_core.models.dispatcher.fit_smoothing`). The value goes
     into the model config the checkpoint stores, so the dispatcher applies it. Returns what was chosen
     (with the validation MSE of each candidate for auto), or None."""
-    from .dispatcher import fit_smoothing
+    from hmt_core.models.dispatcher import fit_smoothing
 
     v = job.smoothing_spec
     if v is None or job.role != "servant":
@@ -525,7 +524,7 @@ def choose_smoothing(job: Job) -> dict[str, Any] | None:
 def _smoothed_metrics(job: Job, metrics: dict, extra: dict) -> None:
     """Replace a smoothed servant's held-out MSEs (and plotted series) by those of its low-passed
     steering, keeping the unfiltered one as ``test_mse_raw``."""
-    from .dispatcher import low_pass
+    from hmt_core.models.dispatcher import low_pass
 
     runs = lap_outputs(job, job.test_laps)
     by_dir: dict[str, tuple[list, list]] = {}
@@ -547,7 +546,7 @@ def _smoothed_metrics(job: Job, metrics: dict, extra: dict) -> None:
 
 def _final_metrics(job: Job, res: dict) -> tuple[dict[str, float], dict]:
     """Held-out metrics by direction and the data for the plots."""
-    from .train_plots import confusion_matrix
+    from .plots import confusion_matrix
 
     metrics = {"test_loss": res["loss"], "test_frames": res["frames"]}
     extra: dict[str, Any] = {}
@@ -599,7 +598,7 @@ def objective_value(cfg: DictConfig, result: dict) -> float | None:
 
 
 def _summary(model) -> str:
-    from .summary import summary_table
+    from hmt_core.models.summary import summary_table
 
     return summary_table(model)
 
@@ -642,9 +641,9 @@ class _Resources:
 
 
 def _run(cfg: DictConfig, res: _Resources, t0: float) -> dict:
-    from .checkpoint import load_training_state, save_checkpoint, save_training_state
+    from hmt_core.models.checkpoint import load_training_state, save_checkpoint, save_training_state
     from .tracking import Tracker
-    from .train_plots import plot_confusion, plot_predictions
+    from .plots import plot_confusion, plot_predictions
 
     job = res.job
     main = job.info.is_main
@@ -823,7 +822,7 @@ def prepare(cfg: DictConfig) -> DictConfig:
     """Validate the config and pin what must be decided once, in the launching process: the run folder,
     the MLflow parent run (a multirun's), and the data (recorded now if absent)."""
     from .tracking import multirun_parent_id
-    from .train_data import frames_files
+    from .laps import frames_files
 
     cfg = validate(cfg)
     cfg.paths.run_dir = str(_run_dir(cfg))
@@ -849,24 +848,3 @@ def train(cfg: DictConfig) -> dict:
     if int(cfg.trainer.nproc) > 1 and not ddp.in_distributed_env():
         return ddp.spawn_local(cfg, int(cfg.trainer.nproc))
     return run_training(cfg)
-
-
-@hydra_app("train", check_schema=True)
-def main(cfg: DictConfig):
-    result = train(cfg)
-    if not result:  # a data-parallel rank other than 0
-        return None
-    value = objective_value(cfg, result)
-    if value is not None and result.get("run_id") and cfg.tracking.enabled:
-        from .tracking import get_client
-
-        get_client(str(cfg.tracking.uri)).log_metric(result["run_id"], "objective", value)
-    m = result["metrics"]
-    key = "test_accuracy" if result["role"] == "classifier" else "test_mse"
-    print(f"{result['model']}: {key}={m[key]:.4g} params={result['n_params']:,} checkpoint={result['checkpoint']} "
-          f"mlflow_run={result['run_id']}")
-    return value
-
-
-if __name__ == "__main__":
-    main()

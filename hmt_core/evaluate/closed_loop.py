@@ -34,8 +34,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import HmtError
-from .sim.setup import SimSetup
+from hmt_core.errors import HmtError
+from hmt_core.sim.setup import SimSetup
 
 CRITERION_LAPS = 3
 LOST_OFFSET = 2.0  # x lane width: the car is lost beyond this lateral offset ...
@@ -219,7 +219,7 @@ def _max_run(flags: list[bool]) -> int:
 
 def plot_steering(curves: dict, spans: dict, path: Path, title: str) -> Path:
     """Steering over normalized lap distance, pilot vs expert, one panel per direction."""
-    from .train_plots import _plt, save_figure
+    from hmt_core.train.plots import _plt, save_figure
 
     plt = _plt()
     fig, axes = plt.subplots(len(curves), 1, figsize=(10, 3.2 * len(curves)), squeeze=False, sharex=True)
@@ -261,10 +261,10 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=("cw", "
                     randomize: bool = False, video_lap: int = 0, tasks=None, name: str | None = None,
                     progress: bool = False) -> dict:
     """Drive `pilot` (a `hmt_core.interfaces.Pilot`) `laps` laps each way; report, plot, video, JSON."""
-    from .drive.parts import CommandMap
-    from .drive.simulator import SimActuator, SimCamera
-    from .drive.vehicle import build_vehicle
-    from .sim.expert import Expert
+    from hmt_core.drive.parts import CommandMap
+    from hmt_core.drive.simulator import SimActuator, SimCamera
+    from hmt_core.drive.vehicle import build_vehicle
+    from hmt_core.sim.expert import Expert
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

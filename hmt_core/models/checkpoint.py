@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from .errors import CheckpointError
+from hmt_core.errors import CheckpointError
 
 FORMAT = "hmt-checkpoint"
 STATE_FORMAT = "hmt-train-state"
@@ -119,7 +119,7 @@ def task_dicts(tasks=None) -> list[dict]:
     """The registered tasks as plain dicts (registry order = classifier class order)."""
     from dataclasses import asdict
 
-    from .tasks import get_tasks
+    from hmt_core.tasks import get_tasks
 
     return [asdict(t) for t in (tasks if tasks is not None else get_tasks())]
 
@@ -145,7 +145,7 @@ def save_checkpoint(model, path: str | Path, cfg=None, meta: dict | None = None)
         "torch": torch.__version__,
     }
     try:
-        from . import __version__
+        from hmt_core import __version__
 
         info["hmt"] = __version__
     except ImportError:  # pragma: no cover
@@ -168,7 +168,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
     """(model, meta) from an hmt checkpoint: the GraphModel is rebuilt from the stored model config
     and its weights loaded (strict). Refuses pickles and non-safetensors files (CheckpointError)."""
     from .builder import build_model
-    from .errors import ConfigError
+    from hmt_core.errors import ConfigError
 
     path = Path(path)
     meta = _meta_json(path, _sniff(path), FORMAT)
@@ -280,7 +280,7 @@ def load_models(folder: str | Path, names: list[str] | None = None) -> dict:
     """{model name: model} from a folder of checkpoints. With `names`, exactly those models from
     ``<folder>/<name>.safetensors`` (a missing one is a one-line error naming the file); without, every
     checkpoint found below the folder (``*.safetensors``, not the trainer's ``*.state.safetensors``)."""
-    from .errors import ConfigError
+    from hmt_core.errors import ConfigError
 
     root = Path(folder)
     if names is not None:
@@ -331,7 +331,7 @@ def save_handover_fit(folder: str | Path, names: list[str], fit: dict) -> Path:
 def load_handover_fit(folder: str | Path, names: list[str]) -> dict:
     """The fit `save_handover_fit` wrote for exactly these checkpoints; a missing, unreadable or stale
     file (a checkpoint retrained since) is a one-line `ConfigError` naming it."""
-    from .errors import ConfigError
+    from hmt_core.errors import ConfigError
 
     path = Path(folder) / HANDOVER_FILE
     if not path.is_file():

@@ -9,7 +9,7 @@ For each driving direction (clockwise, counter-clockwise) of the held-out test l
    the same whole lap with the ground-truth zone choosing the SRN (``zone_routed_mse``: what a
    perfect MCN would give, so the gap to ``hierarchical_mse`` is what the MCN's routing costs);
 4. closed-loop driving on the simulator in both directions: laps, cones moved, steering against the
-   expert (the paper's test-drive figure; `hmt_core.closed_loop`), for the hierarchical model and
+   expert (the paper's test-drive figure; `hmt_core.evaluate.closed_loop`), for the hierarchical model and
    for PilotNet.
 The report also sets each SRN against PilotNet on the frames of the SRN's zone (``pilotnet_zone_mse``,
 with each zone's share of the whole-lap difference: which servant a gap to PilotNet is in); gives
@@ -34,13 +34,11 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, open_dict
 
-from . import train_schema  # noqa: F401  (registers the ${hmt.*} resolvers the paths config uses)
-from .checkpoint import load_models, read_checkpoint_meta
-from .config import hydra_app
-from .dispatcher import Dispatcher, SingleServant, handover_value, set_smoothing
-from .frames import FramesFile
-from .tasks import get_tasks
-from .train_plots import _plt, confusion_matrix, plot_confusion, plot_predictions, save_figure
+from hmt_core.models.checkpoint import load_models, read_checkpoint_meta
+from hmt_core.models.dispatcher import Dispatcher, SingleServant, handover_value, set_smoothing
+from hmt_core.data.frames import FramesFile
+from hmt_core.tasks import get_tasks
+from hmt_core.train.plots import _plt, confusion_matrix, plot_confusion, plot_predictions, save_figure
 
 log = logging.getLogger(__name__)
 DIRECTIONS = ("cw", "ccw")
@@ -114,7 +112,7 @@ def _difference_text(r: dict) -> str | None:
 
 
 def _split_laps(cfg: DictConfig, split: int) -> list[Path]:
-    from .train_data import frames_files, split_data
+    from hmt_core.train.laps import frames_files, split_data
 
     with open_dict(cfg):
         cfg.setdefault("trainer", {})
@@ -139,7 +137,7 @@ def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Pa
     chose each model's kept epoch and low-pass; never the test laps). With `checkpoints` (the folder of
     the hierarchy's models `names`) the fit is saved there (``handover.json``), and laps with no
     validation split (another simulator seed, all held out) use the saved fit. Returns the fit, or None."""
-    from .checkpoint import load_handover_fit, save_handover_fit
+    from hmt_core.models.checkpoint import load_handover_fit, save_handover_fit
 
     w = handover_value(value, allow_auto=True)
     if w != "auto":
@@ -148,7 +146,7 @@ def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Pa
     laps = val_laps(cfg)
     if not laps:
         if checkpoints is None:
-            from .errors import ConfigError
+            from hmt_core.errors import ConfigError
 
             raise ConfigError("handover=auto fits the handover on the validation laps, and the data config has none "
                               "(data.val_laps_per_direction=0): give a number of frames")
@@ -431,7 +429,7 @@ def write_report(out: Path, res: dict, tasks) -> Path:
 
 def evaluate(cfg: DictConfig) -> dict:
     """Run the evaluation of a folder of checkpoints; returns the metrics (also in metrics.json)."""
-    from .tracking import Tracker
+    from hmt_core.train.tracking import Tracker
 
     tasks = get_tasks()
     hierarchy = [cfg.classifier, *[t.servant for t in tasks]]
@@ -578,13 +576,3 @@ def format_summary(res: dict) -> str:
     rows += [f"  [{'x' if ok else ' '}] {name}: {figs}" for name, ok, figs in quality_bar(res)]
     rows.append(f"report: {res['report']}")
     return "\n".join(rows)
-
-
-@hydra_app("evaluate", forwards=("data", "trainer"))
-def main(cfg: DictConfig) -> None:
-    res = evaluate(cfg)
-    print(format_summary(res))
-
-
-if __name__ == "__main__":
-    main()

@@ -29,9 +29,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .errors import ConfigError, HmtError
+from hmt_core.errors import ConfigError, HmtError
 from .frames import FramesFile
-from .tasks import TaskRegistry
+from hmt_core.tasks import TaskRegistry
 
 
 # --- splits ----------------------------------------------------------------------------------------

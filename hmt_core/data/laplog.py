@@ -1,0 +1,668 @@
+"""Lap logs (format ``hmt-lap``, version 1): the crash-safe recorder, the validating reader, and repair.
+
+One HDF5 file per lap (spec: ``docs/lap-log.md``). The recorder appends one stereo frame at a time at
+camera rate; the reader gives random access and streaming iteration without loading the lap.
+
+Crash safety
+------------
+The recorder writes in HDF5 SWMR mode (single writer / multiple readers, ``libver='latest'``): the
+library orders its metadata writes so that the file on disk is a consistent HDF5 file at every moment,
+which is what makes a writer killed with SIGKILL survivable. SWMR alone does *not* promise that the
+datasets agree with each other: every dataset grows on its own, a chunk can be flushed before or after
+the extent that covers it, and raw data not yet flushed reads back as fill values. So the recorder
+keeps a commit count, the scalar dataset ``committed``: after every flush (at least every
+``flush_seconds`` of frame timestamps, and of wall-clock time) it writes all data, flushes, and only
+then stores the new count and flushes again. A reader trusts ``committed`` frames, never the dataset
+extents; the extents only have to reach it. Guarantee: after SIGKILL (or any crash of the writing
+process; the operating system still holds what was written) the file opens with `LapReader` and holds
+every frame appended before the last completed flush, intact. Frames after it are not guaranteed and
+are not shown. Power loss is different: only `close()` fsyncs.
+
+Further details that make "at any moment" true:
+- the file is created and laid out (attributes, empty datasets) under a hidden temporary name, closed,
+  then hard-linked into place (never over an existing file), and only then reopened in SWMR-write mode
+  in one open call, so no moment exists where the file is marked "open for writing" without SWMR;
+- a crashed SWMR file is still marked "open for writing"; plain HDF5 readers refuse it, so `LapReader`
+  opens it in SWMR-read mode with a single metadata read attempt (HDF5's default is 100 attempts with
+  back-off, minutes on a damaged file; the writer is known to be dead, so retrying cannot help);
+- the recorder holds a write lock on the file's first byte while it lives (a Linux open-file-description
+  lock, ``F_OFD_SETLK``: independent of the ``flock`` HDF5 uses for its own file locking, released by
+  the kernel when the process dies), so a reader can tell a live recording ("live") from a dead writer
+  ("crashed"), and repair refuses to touch a file that is still being written. Where OFD locks do not
+  exist (macOS, Windows) a file marked open for writing is taken to be a crashed one.
+
+`check_and_repair` turns a crashed file into a clean one (committed frames only, chunks copied
+byte-for-byte) that any HDF5 tool reads; it writes the copy beside the file and renames it over it.
+Command line: ``python -m hmt_core.laplog check PATH...``.
+"""
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import functools
+import os
+import re
+import secrets
+import struct
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from .calibration import PwmCalibration
+from hmt_core.errors import HmtError, LapLogError
+
+try:  # Linux open-file-description locks; without them live and crashed files cannot be told apart
+    import fcntl
+
+    _OFD_SETLK, _OFD_GETLK = fcntl.F_OFD_SETLK, fcntl.F_OFD_GETLK
+except (ImportError, AttributeError):  # pragma: no cover - not Linux
+    fcntl = _OFD_SETLK = _OFD_GETLK = None
+
+FORMAT = "hmt-lap"
+VERSION = 1
+DIRECTIONS = ("cw", "ccw")
+FRAME_DATASETS = ("left", "right")
+SCALAR_DATASETS: dict[str, np.dtype] = {
+    "steering_pwm": np.dtype(np.uint16),
+    "throttle_pwm": np.dtype(np.uint16),
+    "frame_rate": np.dtype(np.float32),
+    "timestamp": np.dtype(np.float64),
+    "zone": np.dtype(np.int8),
+}
+COMMITTED = "committed"
+REQUIRED_ATTRS = ("format", "version", "direction", "track", "vehicle", "camera", "created_utc", "pwm_calibration")
+TEXT_ATTRS = ("direction", "track", "vehicle", "camera", "created_utc", "pwm_calibration")
+COMPRESSION = "lzf"  # measured in docs/lap-log.md: gzip-1 is ~1.7x slower to write camera frames
+SCALAR_CHUNK = 1024
+
+# writer states, as LapReader.writer_state
+CLEAN, LIVE, CRASHED = "clean", "live", "crashed"
+
+
+# --- low-level HDF5 helpers (shared with hmt_core.data.frames) ------------------------------------------
+def text(value) -> str:
+    """An HDF5 string attribute as str (h5py gives str or bytes depending on how it was written)."""
+    if isinstance(value, bytes):
+        return value.decode("utf-8", "replace")
+    if isinstance(value, np.ndarray) and value.shape == ():
+        return text(value[()])
+    return str(value)
+
+
+def plain_attrs(attrs) -> dict:
+    """Root attributes as plain Python values (str, int, float, lists)."""
+    out = {}
+    for k, v in attrs.items():
+        if isinstance(v, (bytes, str)):
+            out[k] = text(v)
+        elif isinstance(v, np.generic):
+            out[k] = v.item()
+        elif isinstance(v, np.ndarray):
+            out[k] = v.tolist()
+        else:
+            out[k] = v
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _metadata_read_attempts_fn():
+    """``H5Pset_metadata_read_attempts`` from the libhdf5 h5py uses (h5py does not wrap it), or None."""
+    candidates = []
+    try:
+        with open("/proc/self/maps") as fh:
+            candidates = [ln.split()[-1] for ln in fh if "libhdf5" in ln and "hdf5_hl" not in ln]
+    except OSError:
+        pass
+    libs_dir = Path(h5py.__file__).resolve().parent.parent / "h5py.libs"
+    if libs_dir.is_dir():
+        candidates += [str(p) for p in libs_dir.glob("libhdf5*") if "hl" not in p.name]
+    for cand in dict.fromkeys(candidates):
+        try:
+            fn = ctypes.CDLL(cand).H5Pset_metadata_read_attempts
+        except (OSError, AttributeError):
+            continue
+        fn.argtypes, fn.restype = [ctypes.c_int64, ctypes.c_uint], ctypes.c_int
+        return fn
+    return None
+
+
+def _fapl(read_attempts: int | None = None, latest: bool = False):
+    fapl = h5py.h5p.create(h5py.h5p.FILE_ACCESS)
+    if latest:
+        fapl.set_libver_bounds(h5py.h5f.LIBVER_LATEST, h5py.h5f.LIBVER_LATEST)
+    if read_attempts is not None:
+        fn = _metadata_read_attempts_fn()
+        if fn is not None:
+            fn(fapl.id, read_attempts)
+    return fapl
+
+
+def _ofd_lock(fd: int, cmd: int, ltype: int) -> int:
+    """An OFD lock request on byte 0; returns the l_type the kernel reports (for F_OFD_GETLK)."""
+    arg = struct.pack("hhqqi4x", ltype, os.SEEK_SET, 0, 1, 0)  # struct flock; l_pid must be 0
+    return struct.unpack("hhqqi4x", fcntl.fcntl(fd, cmd, arg))[0]
+
+
+def hold_writer_lock(path: Path) -> int | None:
+    """Take the "a recorder is writing this file" lock; returns the fd that holds it (None: no locks)."""
+    if _OFD_SETLK is None:
+        return None
+    fd = os.open(path, os.O_RDWR)
+    try:
+        _ofd_lock(fd, _OFD_SETLK, fcntl.F_WRLCK)
+    except OSError:  # another recorder holds it (cannot happen: paths are never reused) or no lock support
+        os.close(fd)
+        raise LapLogError("cannot lock the new lap log (is another recorder writing it?)", path) from None
+    return fd
+
+
+def writer_alive(path: str | Path) -> bool:
+    """True while a `LapRecorder` (in any process, this one included) has this file open."""
+    if _OFD_GETLK is None:
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        return _ofd_lock(fd, _OFD_GETLK, fcntl.F_RDLCK) != fcntl.F_UNLCK
+    except OSError:  # locks unsupported on this filesystem
+        return False
+    finally:
+        os.close(fd)
+
+
+def _short(err: BaseException) -> str:
+    """HDF5's message without h5py's 'Unable to synchronously ...' wrapper."""
+    msg = str(err)
+    m = re.search(r"\((.*)\)\s*$", msg)
+    return m.group(1) if m else msg
+
+
+def _swmr_writing(path: Path) -> bool:
+    """True if the superblock (v2/v3, at offset 0) says a SWMR writer has the file open (or died)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(12)
+    except OSError:
+        return False
+    return len(head) == 12 and head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] >= 3 and (head[11] & 0x05) == 0x05
+
+
+def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
+    """Open an HDF5 file read-only -> (file, writer state). Every way it can fail is a one-line
+    `LapLogError` naming the file: missing, a folder, empty, not HDF5, truncated, unreadable."""
+    if not path.exists():
+        raise LapLogError("no such file", path)
+    if path.is_dir():
+        raise LapLogError("is a folder, not a file", path)
+    try:
+        size = path.stat().st_size
+        is_h5 = size > 0 and h5py.is_hdf5(str(path))
+    except OSError as e:
+        raise LapLogError(f"cannot read ({e.strerror or e})", path) from None
+    if size == 0:
+        raise LapLogError("empty file (0 bytes), not an HDF5 file", path)
+    if not is_h5:
+        raise LapLogError("not an HDF5 file (no HDF5 signature)", path)
+    try:
+        f = h5py.File(h5py.h5f.open(str(path).encode(), h5py.h5f.ACC_RDONLY, fapl=_fapl()))
+        # In the recorder's own process HDF5 shares the writer's open file instead of refusing it.
+        return f, LIVE if writer_check and writer_alive(path) else CLEAN
+    except OSError as e:
+        msg = str(e)
+        m = re.search(r"truncated file: eof = (\d+).*stored_eof = (\d+)", msg)
+        if m and not _swmr_writing(path):  # (a dead SWMR writer's file may end before its stored EOF)
+            raise LapLogError(
+                f"truncated: {m.group(1)} bytes on disk, but HDF5 expects {m.group(2)} (an incomplete copy?)", path
+            ) from None
+        if "unable to lock file" in msg:
+            raise LapLogError("locked by another process (a writer opening it?); try again", path) from None
+        if not m and "already open for write" not in msg and "consistency flags" not in msg:
+            raise LapLogError(f"unreadable HDF5 file ({_short(e)})", path) from None
+    # The file is marked "open for writing": a recorder writing it now, or one that died.
+    live = writer_alive(path) if writer_check else False
+    try:
+        fid = h5py.h5f.open(str(path).encode(), h5py.h5f.ACC_RDONLY | h5py.h5f.ACC_SWMR_READ,
+                            fapl=_fapl(read_attempts=None if live else 1))
+        return h5py.File(fid), LIVE if live else CRASHED
+    except OSError as e:
+        if "already open for write" in str(e):
+            raise LapLogError("marked open for writing by a non-SWMR writer (not written by LapRecorder; "
+                              "clear it with h5clear -s)", path) from None
+        raise LapLogError(f"writer died and the file is damaged ({_short(e)})", path) from None
+
+
+def _frame_ds(f: h5py.File, name: str, shape: tuple[int, ...], compression: str | None):
+    return f.create_dataset(name, shape=(0, *shape), maxshape=(None, *shape), dtype=np.uint8,
+                            chunks=(1, *shape), compression=compression)
+
+
+# --- recorder --------------------------------------------------------------------------------------
+class LapRecorder:
+    """Appends frames of one lap to a new hmt-lap file, crash-safely (see the module docstring).
+
+    ``with LapRecorder(path, direction="cw", track=..., vehicle=..., camera=..., calibration=...) as rec:
+    rec.append(left, right, steering_pwm, throttle_pwm, frame_rate, timestamp, zone)``.
+    Refuses (`LapLogError`) if `path` exists: nothing recorded is ever overwritten. Data is flushed
+    and committed whenever ``flush_seconds`` of frame timestamps (or of wall-clock time) have passed
+    since the oldest unflushed frame, and at `close()`."""
+
+    def __init__(self, path, *, direction: str, track: str, vehicle: str, camera: str,
+                 calibration: PwmCalibration, frame_shape=(376, 672, 3), flush_seconds: float = 0.5):
+        self.path = Path(path)
+        if direction not in DIRECTIONS:
+            raise LapLogError(f"direction must be one of {DIRECTIONS}, got {direction!r}", self.path)
+        frame_shape = tuple(int(s) for s in frame_shape)
+        if len(frame_shape) != 3 or frame_shape[2] != 3 or min(frame_shape) < 1:
+            raise LapLogError(f"frame_shape must be (H, W, 3), got {frame_shape}", self.path)
+        if not flush_seconds > 0:
+            raise LapLogError(f"flush_seconds must be > 0, got {flush_seconds}", self.path)
+        if not isinstance(calibration, PwmCalibration):
+            raise LapLogError(f"calibration must be a PwmCalibration, got {type(calibration).__name__}", self.path)
+        if self.path.exists() or self.path.is_symlink():
+            raise LapLogError("exists already; refusing to overwrite a recorded file", self.path)
+        if not self.path.parent.is_dir():
+            raise LapLogError("the folder does not exist", self.path.parent)
+        self.frame_shape = frame_shape
+        self.flush_seconds = float(flush_seconds)
+        self.calibration = calibration
+        self._n = 0  # frames appended
+        self._committed = 0  # frames flushed and committed
+        self._buf: dict[str, list] = {k: [] for k in SCALAR_DATASETS}
+        self._oldest_ts: float | None = None  # timestamp of the oldest unflushed frame
+        self._last_flush_wall = time.monotonic()
+        self._f = None
+        self._lock_fd = None
+        attrs = {"format": FORMAT, "version": np.int64(VERSION), "direction": direction, "track": str(track),
+                 "vehicle": str(vehicle), "camera": str(camera),
+                 "created_utc": datetime.now(timezone.utc).isoformat(timespec="microseconds"),
+                 "pwm_calibration": calibration.to_json()}
+        self._create(attrs)
+        try:
+            self._start()
+        except BaseException:
+            self._release()
+            raise
+
+    # --- setup ---------------------------------------------------------------------------------
+    def _create(self, attrs: dict) -> None:
+        """Lay the file out under a temporary name, close it, then link it into place (no overwrite)."""
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}-{secrets.token_hex(4)}.init")
+        try:
+            with h5py.File(tmp, "w", libver="latest") as f:
+                f.attrs.update(attrs)
+                for name in FRAME_DATASETS:
+                    _frame_ds(f, name, self.frame_shape, COMPRESSION)
+                for name, dt in SCALAR_DATASETS.items():
+                    f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dt, chunks=(SCALAR_CHUNK,))
+                f.create_dataset(COMMITTED, data=np.int64(0))
+            try:
+                os.link(tmp, self.path)
+            except FileExistsError:
+                raise LapLogError("exists already; refusing to overwrite a recorded file", self.path) from None
+            except OSError:  # no hard links on this filesystem (FAT, some network mounts)
+                if self.path.exists():
+                    raise LapLogError("exists already; refusing to overwrite a recorded file", self.path) from None
+                os.rename(tmp, self.path)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+    def _start(self) -> None:
+        self._lock_fd = hold_writer_lock(self.path)  # taken before SWMR writing begins
+        fid = h5py.h5f.open(str(self.path).encode(), h5py.h5f.ACC_RDWR | h5py.h5f.ACC_SWMR_WRITE,
+                            fapl=_fapl(latest=True))
+        self._f = h5py.File(fid)
+        self._ds = {name: self._f[name] for name in (*FRAME_DATASETS, *SCALAR_DATASETS)}
+        self._commit_ds = self._f[COMMITTED]
+
+    def _release(self) -> None:
+        if self._lock_fd is not None:
+            with contextlib.suppress(OSError):
+                os.fsync(self._lock_fd)
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    # --- writing -------------------------------------------------------------------------------
+    @property
+    def n_frames(self) -> int:
+        """Frames appended so far (committed or not)."""
+        return self._n
+
+    @property
+    def n_committed(self) -> int:
+        """Frames guaranteed to survive a crash of this process (flushed and committed)."""
+        return self._committed
+
+    def _check_frame(self, name: str, a) -> np.ndarray:
+        a = np.asarray(a)
+        if a.shape != self.frame_shape or a.dtype != np.uint8:
+            raise LapLogError(f"frame {self._n}: {name} is {a.dtype}{list(a.shape)}, expected "
+                              f"uint8{list(self.frame_shape)} (H x W x 3 RGB)", self.path)
+        return a
+
+    def append(self, left, right, steering_pwm: int, throttle_pwm: int, frame_rate: float,
+               timestamp: float, zone: int = -1) -> None:
+        """Append one frame: left/right H x W x 3 uint8 RGB, pulse widths in microseconds, the
+        recording frame rate, the capture time in seconds, the zone label (-1: not labelled)."""
+        if self._f is None:
+            raise LapLogError("append() after close()", self.path)
+        left, right = self._check_frame("left", left), self._check_frame("right", right)
+        values = {"steering_pwm": steering_pwm, "throttle_pwm": throttle_pwm, "frame_rate": frame_rate,
+                  "timestamp": timestamp, "zone": zone}
+        for name in ("steering_pwm", "throttle_pwm"):
+            v = values[name]
+            if int(v) != v or not 0 <= int(v) <= 65535:
+                raise LapLogError(f"frame {self._n}: {name} must be an integer in [0, 65535] us, got {v!r}",
+                                  self.path)
+        if int(zone) != zone or not -1 <= int(zone) <= 127:
+            raise LapLogError(f"frame {self._n}: zone must be an integer in [-1, 127], got {zone!r}", self.path)
+        if not (np.isfinite(frame_rate) and np.isfinite(timestamp)):
+            raise LapLogError(f"frame {self._n}: frame_rate and timestamp must be finite", self.path)
+        n = self._n
+        for name, frame in (("left", left), ("right", right)):
+            ds = self._ds[name]
+            ds.resize(n + 1, axis=0)
+            ds[n] = frame
+        for name, v in values.items():
+            self._buf[name].append(v)
+        self._n = n + 1
+        ts = float(timestamp)
+        if self._oldest_ts is None:
+            self._oldest_ts = ts
+        if (abs(ts - self._oldest_ts) >= self.flush_seconds
+                or time.monotonic() - self._last_flush_wall >= self.flush_seconds):
+            self.flush()
+
+    def flush(self) -> None:
+        """Write everything appended, then commit it (called automatically; see the class doc)."""
+        if self._f is None:
+            return
+        n0, n = self._committed, self._n
+        if n > n0:
+            for name, dt in SCALAR_DATASETS.items():
+                ds = self._ds[name]
+                ds.resize(n, axis=0)
+                ds[n0:n] = np.asarray(self._buf[name], dtype=dt)
+                self._buf[name].clear()
+            self._f.flush()  # 1. every frame's data and metadata reach the file ...
+            self._commit_ds[()] = n
+            self._f.flush()  # 2. ... and only then the count that makes them visible
+            self._committed = n
+        self._oldest_ts = None
+        self._last_flush_wall = time.monotonic()
+
+    def close(self) -> None:
+        """Flush, commit, close and fsync. Safe to call twice."""
+        if self._f is None:
+            return
+        try:
+            self.flush()
+        finally:
+            self._f.close()
+            self._f = None
+            self._release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self):  # a forgotten recorder still commits what it has
+        with contextlib.suppress(Exception):
+            self.close()
+
+
+# --- reader ----------------------------------------------------------------------------------------
+def _check_attrs(f: h5py.File, path: Path, fmt: str, version: int, other_formats: dict[str, str]) -> dict:
+    """The root attributes every hmt file needs; raises one LapLogError per problem found first."""
+    attrs = plain_attrs(f.attrs)
+    if "format" not in attrs:
+        raise LapLogError(f"not an {fmt} file: missing root attribute 'format'", path)
+    got = text(attrs["format"])
+    if got != fmt:
+        hint = other_formats.get(got, "")
+        raise LapLogError(f"wrong format {got!r}, expected {fmt!r}{hint}", path)
+    if "version" not in attrs:
+        raise LapLogError("missing root attribute 'version'", path)
+    try:
+        v = int(attrs["version"])
+    except (TypeError, ValueError):
+        v = None
+    if v != version:
+        raise LapLogError(f"unsupported {fmt} version {attrs['version']!r} (this reader knows version {version})", path)
+    return attrs
+
+
+def check_dataset(f: h5py.File, path: Path, name: str, dtype: np.dtype, ndim: int,
+                  tail: tuple | None = None, tail_text: str = "") -> h5py.Dataset:
+    """A dataset that must exist with this dtype, rank and trailing shape."""
+    if name not in f:
+        raise LapLogError(f"missing dataset '{name}'", path)
+    ds = f[name]
+    if not isinstance(ds, h5py.Dataset):
+        raise LapLogError(f"'{name}' is a group, expected a dataset", path)
+    if ds.dtype != dtype:
+        raise LapLogError(f"dataset '{name}' has dtype {ds.dtype}, expected {dtype}", path)
+    if ds.ndim != ndim or (tail is not None and tuple(ds.shape[1:]) != tuple(tail)):
+        raise LapLogError(f"dataset '{name}' has shape {ds.shape}, expected {tail_text or f'{ndim}-D'}", path)
+    return ds
+
+
+class _H5Reader:
+    """What both validated readers (`LapReader`, `hmt_core.data.frames.FramesFile`) share: the open file,
+    its root attributes, the driving direction, closing, and use as a context manager."""
+
+    path: Path
+    attrs: dict
+    _f: h5py.File | None
+
+    @property
+    def direction(self) -> str:
+        return self.attrs["direction"]
+
+    def close(self) -> None:
+        if self._f is not None:
+            self._f.close()
+            self._f = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class LapReader(_H5Reader):
+    """A validated, read-only hmt-lap file. ``with LapReader(p) as lap: for frame in lap: ...``
+
+    Validation happens on open; each problem is its own one-line `LapLogError` naming the file.
+    `len(lap)` is the number of committed frames; frames are read one chunk at a time.
+    ``writer_state`` is "clean" (closed normally), "live" (a recorder is writing it: the frames
+    committed when it was opened are shown) or "crashed" (the writer died: the committed frames are
+    intact; `check_and_repair` makes a clean file of them)."""
+
+    def __init__(self, path, *, _writer_check: bool = True):
+        self.path = Path(path)
+        self._f, self.writer_state = open_hdf5(self.path, writer_check=_writer_check)
+        try:
+            self._validate()
+        except BaseException:
+            self._f.close()
+            raise
+
+    def _validate(self) -> None:
+        f, path = self._f, self.path
+        try:
+            self.attrs = _check_attrs(f, path, FORMAT, VERSION,
+                                      {"hmt-frames": " (this is an edited frames file, not a lap log)"})
+            for key in REQUIRED_ATTRS:
+                if key not in self.attrs:
+                    raise LapLogError(f"missing root attribute '{key}'", path)
+            for key in TEXT_ATTRS:
+                if not isinstance(self.attrs[key], str):
+                    raise LapLogError(f"root attribute '{key}' must be a string, got {self.attrs[key]!r}", path)
+            if self.attrs["direction"] not in DIRECTIONS:
+                raise LapLogError(f"direction must be 'cw' or 'ccw', got {self.attrs['direction']!r}", path)
+            try:
+                self.calibration = PwmCalibration.from_json(self.attrs["pwm_calibration"])
+            except HmtError as e:
+                raise LapLogError(f"root attribute 'pwm_calibration': {e.message}", path) from None
+            left = check_dataset(f, path, "left", np.dtype(np.uint8), 4, tail_text="(N, H, W, 3) RGB")
+            if left.shape[3] != 3:
+                raise LapLogError(f"dataset 'left' has shape {left.shape}, expected (N, H, W, 3) RGB", path)
+            self.frame_shape = tuple(left.shape[1:])
+            h, w, _ = self.frame_shape
+            self._ds = {"left": left, "right": check_dataset(f, path, "right", np.dtype(np.uint8), 4,
+                                                              self.frame_shape, f"(N, {h}, {w}, 3) like 'left'")}
+            for name, dt in SCALAR_DATASETS.items():
+                self._ds[name] = check_dataset(f, path, name, dt, 1, tail_text="(N,)")
+            lengths = {name: ds.shape[0] for name, ds in self._ds.items()}
+            committed = None
+            if COMMITTED in f:
+                c = f[COMMITTED]
+                if not isinstance(c, h5py.Dataset) or c.shape != () or c.dtype.kind not in "iu":
+                    raise LapLogError(f"dataset '{COMMITTED}' must be a scalar integer", path)
+                committed = int(c[()])
+            listing = ", ".join(f"{k}={v}" for k, v in lengths.items())
+            if committed is None or self.writer_state == CLEAN:
+                n = committed if committed is not None else lengths["left"]
+                if any(v != n for v in lengths.values()):
+                    extra = f" ({COMMITTED}={committed})" if committed is not None else ""
+                    raise LapLogError(f"dataset lengths disagree: {listing}{extra}", path)
+            else:  # a live or crashed recording: extents may run ahead of the commit, never behind it
+                n = committed
+                if any(v < n for v in lengths.values()):
+                    raise LapLogError(f"dataset lengths disagree: {listing}, but {COMMITTED}={committed} "
+                                      "(damaged: fewer frames than committed)", path)
+            self._n = n
+            self._scalars = {name: ds[:n] for name, ds in self._ds.items() if name in SCALAR_DATASETS}
+        except LapLogError:
+            raise
+        except (OSError, RuntimeError, KeyError, ValueError) as e:
+            raise LapLogError(f"damaged ({_short(e)})", path) from None
+
+    # --- access --------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, i: int) -> dict:
+        i = int(i)
+        if i < 0:
+            i += self._n
+        if not 0 <= i < self._n:
+            raise IndexError(f"{self.path}: frame {i} out of range (lap has {self._n} frames)")
+        try:
+            left, right = self._ds["left"][i], self._ds["right"][i]
+        except (OSError, RuntimeError) as e:
+            raise LapLogError(f"frame {i}: cannot read ({_short(e)})", self.path) from None
+        s = self._scalars
+        return {"left": left, "right": right, "steering_pwm": int(s["steering_pwm"][i]),
+                "throttle_pwm": int(s["throttle_pwm"][i]), "frame_rate": float(s["frame_rate"][i]),
+                "timestamp": float(s["timestamp"][i]), "zone": int(s["zone"][i])}
+
+    def __iter__(self):
+        for i in range(self._n):
+            yield self[i]
+
+    def array(self, name: str) -> np.ndarray:
+        """A whole scalar dataset (steering_pwm, throttle_pwm, frame_rate, timestamp, zone), committed frames."""
+        if name not in self._scalars:
+            raise KeyError(f"{name!r} is not a scalar dataset of a lap log (one of {list(SCALAR_DATASETS)})")
+        return self._scalars[name].copy()
+
+
+
+# --- repair ----------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _no_writer(path: Path):
+    """Hold a read lock on `path` that no recorder can hold alongside (refuse if one is writing it)."""
+    if _OFD_SETLK is None:  # pragma: no cover - not Linux
+        yield
+        return
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        try:
+            _ofd_lock(fd, _OFD_SETLK, fcntl.F_RDLCK)
+        except (BlockingIOError, PermissionError):
+            raise LapLogError("a recorder is still writing this file; stop it first", path) from None
+        except OSError:  # no lock support on this filesystem
+            pass
+        yield
+    finally:
+        os.close(fd)
+
+
+def _write_clean_copy(lap: LapReader, dst: Path) -> None:
+    n = len(lap)
+    with h5py.File(dst, "w", libver="latest") as out:
+        out.attrs.update({k: v for k, v in lap._f.attrs.items()})
+        for name in FRAME_DATASETS:
+            src = lap._ds[name]
+            ds = out.create_dataset(name, shape=(n, *src.shape[1:]), maxshape=(None, *src.shape[1:]),
+                                    dtype=np.uint8, chunks=src.chunks, compression=src.compression,
+                                    compression_opts=src.compression_opts)
+            chunk_rows = src.chunks[0]
+            zeros = (0,) * (src.ndim - 1)
+            for start in range(0, n, chunk_rows):
+                if start + chunk_rows <= n and src.compression in (None, "lzf", "gzip"):
+                    mask, raw = src.id.read_direct_chunk((start, *zeros))
+                    ds.id.write_direct_chunk((start, *zeros), raw, mask)
+                else:
+                    ds[start:min(n, start + chunk_rows)] = src[start:min(n, start + chunk_rows)]
+        for name, dt in SCALAR_DATASETS.items():
+            out.create_dataset(name, data=lap._scalars[name], maxshape=(None,), dtype=dt,
+                               chunks=(SCALAR_CHUNK,))
+        out.create_dataset(COMMITTED, data=np.int64(n))
+    os_fsync(dst)
+
+
+def os_fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def check_and_repair(path, *, keep_original: bool = False) -> tuple[int, bool]:
+    """Check a lap log; if its writer died, make it a clean file holding every committed frame.
+
+    Returns (frames, repaired). A clean file is left alone. A crashed one is copied (committed frames
+    only, compressed chunks copied as they are) to a hidden file beside it, the copy is verified, then
+    renamed over the original (``keep_original``: the original is kept as ``PATH.crashed``). Refuses a
+    file a recorder is still writing. Any other problem is a `LapLogError`."""
+    path = Path(path)
+    if not path.exists():
+        raise LapLogError("no such file", path)
+    with _no_writer(path) if path.is_file() else contextlib.nullcontext():
+        with LapReader(path, _writer_check=False) as lap:
+            n = len(lap)
+            if lap.writer_state == CLEAN:
+                return n, False
+            tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.repair")
+            try:
+                _write_clean_copy(lap, tmp)
+                with LapReader(tmp, _writer_check=False) as check:
+                    if check.writer_state != CLEAN or len(check) != n:
+                        raise LapLogError("repair: the repaired copy does not verify", path)
+                    for i in {0, n // 2, n - 1} if n else ():
+                        if not np.array_equal(check[i]["left"], lap[i]["left"]):
+                            raise LapLogError(f"repair: frame {i} differs in the repaired copy", path)
+            except BaseException:
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+                raise
+        if keep_original:
+            backup = path.with_name(path.name + ".crashed")
+            if backup.exists():
+                tmp.unlink()
+                raise LapLogError(f"{backup.name} exists already; refusing to overwrite it", path)
+            os.link(path, backup)
+        os.replace(tmp, path)
+    return n, True
