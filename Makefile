@@ -6,7 +6,7 @@ STAMP := $(VENV)/.hmt-setup
 
 .PHONY: setup demo test test-slow bench lint zoo-table clean
 
-$(STAMP): pyproject.toml plugins/hmt_zoo/pyproject.toml
+$(STAMP): pyproject.toml setup.py plugins/hmt_zoo/pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade "pip>=23" "setuptools>=64" wheel
 	# the CPU build of torch first (a bare `torch` requirement would pull a multi-GB CUDA build)
@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml plugins/hmt_zoo/pyproject.toml
 setup: $(STAMP)
 
 demo: setup            ## record, train, evaluate and drive on the simulator (the main job)
-	$(BIN)/python -m hmt_core.demo
+	$(BIN)/hmt demo
 
 test: setup            ## the default suite (fast; < 10 min on 2 cores)
 	$(BIN)/python -m pytest -q -n 2
@@ -28,11 +28,12 @@ test-slow: setup       ## the slow tests only
 bench: setup
 	$(BIN)/python -m benchmarks
 
-lint: setup
+lint: setup            ## ruff, and the layering contracts of pyproject.toml (also checked by make test)
 	$(BIN)/ruff check hmt_core plugins tests benchmarks
+	$(BIN)/lint-imports
 
 zoo-table: setup       ## the README's model table
-	$(BIN)/python -m hmt_core.summary all=true
+	$(BIN)/hmt summary all=true readme=README.md
 
 clean:
 	rm -rf $(VENV) outputs multirun .pytest_cache

@@ -136,7 +136,7 @@ def classifier_model():
 
 
 def segment_predict(model, x):
-    """Same as hmt_core.train.segment_predict: frames encoded once, windows decoded."""
+    """Same as hmt_core.train.job.segment_predict: frames encoded once, windows decoded."""
     b, t = x.shape[:2]
     h = model.history
     n = t - h + 1

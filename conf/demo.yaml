@@ -1,7 +1,7 @@
-# python -m hmt_core.demo: record -> train MCN, SRNs 1-5, PilotNet -> evaluate -> drive closed loop.
+# hmt demo: record -> train MCN, SRNs 1-5, PilotNet -> evaluate -> drive closed loop.
 # The schedule (base laps and epochs per model, laps recorded) is an experiment bundle:
-#   experiment=demo (default: ~15 min on 2 CPU cores) | experiment=quality (the quality bar: Table 1 lap
-#   counts, about an hour on 2 CPU cores) | experiment=paper (Table 1 in full, a larger machine)
+#   experiment=demo (default: sized for 2 CPU cores) | experiment=quality (the quality bar: Table 1 lap
+#   counts) | experiment=paper (Table 1 in full, a larger machine). Run times: docs/results.md
 # Any conf/train.yaml key under data., trainer. or schedule. given here reaches every model's training.
 defaults:
   - paths: default

@@ -1,4 +1,4 @@
-# python -m hmt_core.drive [platform=sim|car] [mode=autonomous|recording|manual] [pilot=expert|<checkpoints>]
+# hmt drive [platform=sim|car] [mode=autonomous|recording|manual] [pilot=expert|<checkpoints>]
 # One drive loop: source (camera) -> pilot -> actuator. On `sim` the simulator is the source and the
 # actuator and the expert stands in for the driver with the transmitter; on `car` it is the ZED and the
 # Arduino (deploy/car.yaml, docs/deploy.md).

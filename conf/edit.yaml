@@ -1,4 +1,4 @@
-# python -m hmt_core.edit input=data/laps output=data/frames [zone_spec=zones.yaml] [key=value ...]
+# hmt edit input=data/laps output=data/frames [zone_spec=zones.yaml] [key=value ...]
 # The post-processing editor: every hmt-lap log of `input` -> one hmt-frames file in `output`
 # (<lap name>.frames.h5). Steering PWM -> [-100, 100], frames -> 6x94x168, zone labels checked.
 # Inputs are never modified; outputs are written atomically; a rerun reuses outputs made from the same

@@ -1,4 +1,4 @@
-# python -m hmt_core.efficiency [base_laps=[2,4,8]] [experiment=demo|paper]
+# hmt efficiency [base_laps=[2,4,8]] [experiment=demo|paper]
 # Hierarchical model vs PilotNet as the base laps shrink (the paper's data-efficiency claim).
 defaults:
   - paths: default

@@ -1,4 +1,4 @@
-# python -m hmt_core.evaluate checkpoints=<folder of <model>.safetensors> [data=...] [closed_loop.laps=3]
+# hmt evaluate checkpoints=<folder of <model>.safetensors> [data=...] [closed_loop.laps=3]
 #   [experiment=demo (default)|quality|paper: the laps of that demo configuration]
 # The held-out laps are the data config's test split (the same split training used: give the same
 # data.* lap counts, or the same experiment; a mismatch with the laps the MCN was tested on is warned).

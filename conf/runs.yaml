@@ -1,4 +1,4 @@
-# python -m hmt_core.runs [limit=50] [model=srn_zone2] [parent=<run id>] [format=table|markdown|csv]
+# hmt runs [limit=50] [model=srn_zone2] [parent=<run id>] [format=table|markdown|csv]
 defaults:
   - paths: default
   - tracking: mlflow

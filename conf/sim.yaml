@@ -1,4 +1,4 @@
-# python -m hmt_core.sim [laps=2] [track=five_zone|path/to/track.yaml] [out_dir=data/laps] [randomize=true]
+# hmt sim [laps=2] [track=five_zone|path/to/track.yaml] [out_dir=data/laps] [randomize=true]
 # Records `laps` laps clockwise and `laps` counter-clockwise with the expert driver, one hmt-lap file per
 # lap (ground-truth zones). Laps whose file exists are skipped: reruns reuse data, nothing is overwritten.
 defaults:

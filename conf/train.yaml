@@ -1,7 +1,7 @@
-# python -m hmt_core.train model=<name> [data=...] [trainer=...] [experiment=paper_schedule] [key=value ...]
+# hmt train model=<name> [data=...] [trainer=...] [experiment=paper_schedule] [key=value ...]
 #   -m ... sweeps (one MLflow parent run, a child per job); hparams_search=srn_shallow runs an Optuna search.
 # Groups: model (the zoo: mcn, srn_zone1..5, pilotnet), paths, data, trainer, tracking, experiment,
-# hparams_search. trainer/data/tracking/paths are checked against the schemas in hmt_core/train_schema.py.
+# hparams_search. trainer/data/tracking/paths are checked against the schemas in hmt_core/config/schema.py.
 # See docs/training.md.
 defaults:
   - _self_

@@ -27,6 +27,11 @@ class LapLogError(HmtError):
     """A lap log (hmt-lap) or processed frames file (hmt-frames) that cannot be read."""
 
 
+class LapLogBusy(LapLogError):
+    """A lap log or frames file marked open for writing: a writer has it (or died with it open), or a
+    concurrent reader's lock probe collided with this open. Readers may retry briefly."""
+
+
 class CheckpointError(HmtError):
     """A checkpoint that cannot be loaded safely."""
 

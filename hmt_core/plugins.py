@@ -3,8 +3,10 @@ each hook's results attributed to the plugin that returned them. It knows nothin
 the consumers (`hmt_core.tasks.get_tasks`, `hmt_core.models.builder.layer_ops`, `hmt_core.config`) do."""
 from __future__ import annotations
 
+import difflib
 import importlib
 import os
+import re
 from functools import lru_cache
 from importlib.metadata import entry_points
 from pathlib import Path
@@ -57,9 +59,15 @@ class HmtPluginManager:
         try:
             self.pm.check_pending()
         except pluggy.PluginValidationError as e:
-            hooks = ", ".join(sorted(h for h in dir(hookspecs) if h.startswith("hmt_")))
-            raise ConfigError(f"plugin {e.plugin.__name__ if hasattr(e.plugin, '__name__') else e.plugin!r}: "
-                              f"{str(e).splitlines()[0]} (hooks: {hooks})") from None
+            name = self.pm.get_name(e.plugin)
+            self.pm.unregister(e.plugin)
+            hooks = sorted(h for h in dir(hookspecs) if h.startswith("hmt_"))
+            m = re.search(r"unknown hook '([^']+)'", str(e))
+            hook = m.group(1) if m else "?"
+            close = difflib.get_close_matches(hook, hooks, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise ConfigError(f"plugin {name!r} implements an unknown hook {hook!r} ({hint}hmt's hooks: "
+                              f"{', '.join(hooks)})") from None
 
     def register(self, plugin, name: str) -> None:
         """Register a plugin object in-process (tests, notebooks); the same rules as entry points."""

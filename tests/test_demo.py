@@ -1,17 +1,25 @@
-"""The demo's configuration reaches every model's training config, and (slow) the demo runs end to end."""
+"""The demo's configuration reaches every model's training config (exactly as the override strings of
+before `hmt_core.train.compose` made it), and (slow) the demo runs end to end."""
 from __future__ import annotations
 
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+from omegaconf import DictConfig, OmegaConf
 
+from hmt_core.apps import demo as demo_app
+from hmt_core.apps import efficiency as efficiency_app
+from hmt_core.apps.demo import evaluate_config, run_demo
 from hmt_core.config import compose, forward_overrides
-from hmt_core.apps.demo import forwarded, run_demo
-from hmt_core.errors import ConfigError
-from hmt_core.train.laps import schedule_entry
 from hmt_core.config.schema import validate
+from hmt_core.errors import ConfigError
+from hmt_core.models.dispatcher import handover_value
+from hmt_core.tasks import get_tasks
+from hmt_core.train.compose import compose_with, study_paths, train_config
+from hmt_core.train.laps import schedule_entry
 
 
 @pytest.mark.parametrize("experiment,expect,laps,mirror", [
@@ -24,7 +32,7 @@ from hmt_core.config.schema import validate
 def test_experiment_schedule_reaches_each_models_training(experiment, expect, laps, mirror):
     demo = compose("demo", [f"experiment={experiment}", "++trainer.segment_len=24"])
     for model, (base, epochs) in expect.items():
-        t = validate(compose("train", [f"model={model}", *forwarded(demo)]))
+        t = train_config(demo, model)
         assert schedule_entry(t, model) == (base, epochs)
         d = t.data
         assert (d.train_laps_per_direction, d.val_laps_per_direction, d.test_laps_per_direction) == laps
@@ -33,7 +41,7 @@ def test_experiment_schedule_reaches_each_models_training(experiment, expect, la
 
 def test_schedule_scale_from_the_demo_command_line():
     demo = compose("demo", ["schedule.scale=0.5", "data.test_laps_per_direction=1"])
-    t = validate(compose("train", ["model=srn_zone1", *forwarded(demo)]))
+    t = train_config(demo, "srn_zone1")
     assert schedule_entry(t, "srn_zone1") == (8, 6) and t.data.test_laps_per_direction == 1
 
 
@@ -41,10 +49,10 @@ def test_schedule_entry_trainer_keys_reach_that_model_alone():
     # experiment=quality warms PilotNet's learning rate up (schedule.models.pilotnet.trainer) and no other model's
     demo = compose("demo", ["experiment=quality", "++trainer.scheduler.warmup_epochs=3"])
     for model, warmup in [("pilotnet", 1), ("srn_zone1", 3), ("mcn", 3)]:
-        t = validate(compose("train", [f"model={model}", *forwarded(demo)])).trainer
+        t = train_config(demo, model).trainer
         assert t.scheduler.warmup_epochs == warmup and t.scheduler.name == "cosine" and t.grad_clip == 5
     demo = compose("demo", ["experiment=quality", "schedule.models.pilotnet.trainer.scheduler.warmup_epochs=0"])
-    assert validate(compose("train", ["model=pilotnet", *forwarded(demo)])).trainer.scheduler.warmup_epochs == 0
+    assert train_config(demo, "pilotnet").trainer.scheduler.warmup_epochs == 0
     bad = compose("train", ["model=pilotnet", "+schedule.models.pilotnet.trainer={scheduler: {warmup: 1}}"])
     with pytest.raises(ConfigError, match=r"^schedule\.models\.pilotnet\.trainer\.scheduler\.warmup: unknown key "
                                           r"\(did you mean 'warmup_epochs'\?"):
@@ -80,14 +88,14 @@ def test_any_trainer_key_on_the_command_line_reaches_training(app):
     with pytest.raises(Exception, match="Could not override .trainer.optimizer"):  # Hydra alone: refused
         compose(app, ["experiment=quality", "trainer.optimizer.lr=0.002"])
     cfg = compose(app, args)
-    t = validate(compose("train", ["model=srn_zone4", *forwarded(cfg)]))
+    t = train_config(cfg, "srn_zone4")
     assert t.trainer.grad_clip == 5 and t.trainer.optimizer.lr == 0.002 and t.trainer.ema_epochs == 2
     assert t.data.val_laps_per_direction == 1 and t.trainer.zone_margin == 10  # the bundle's keys stay
 
 
 def test_the_demo_and_quality_bundles_clip_gradients_and_paper_does_not():
     for experiment, clip in (("quality", 5), ("demo", 5), ("paper", None)):
-        t = validate(compose("train", ["model=srn_zone4", *forwarded(compose("demo", [f"experiment={experiment}"]))]))
+        t = train_config(compose("demo", [f"experiment={experiment}"]), "srn_zone4")
         assert t.trainer.grad_clip == clip
 
 
@@ -115,12 +123,134 @@ def test_the_quality_bundle_fits_the_handover_and_the_others_switch_outright():
             assert compose(app, [f"experiment={experiment}"]).handover == value, (app, experiment)
         assert validate(compose("train", ["model=srn_zone1", f"experiment={experiment}"])).handover == value
     # the demo's own evaluation gets the bundle's handover (and a command line's), with its laps
-    from pathlib import Path
-
-    from hmt_core.apps.demo import evaluate_config
-
     e = evaluate_config(compose("demo", ["experiment=quality"]), Path("/x/quality"))
     assert e.handover == "auto" and e.checkpoints == "/x/quality/checkpoints"
     assert (e.data.val_laps_per_direction, e.data.test_laps_per_direction) == (2, 8)
     assert evaluate_config(compose("demo", ["experiment=quality", "handover=3"]), Path("/x")).handover == 3
     assert evaluate_config(compose("demo", []), Path("/x")).handover == 0
+
+
+# --- the configs of the demo's and the study's steps, against the override strings they replaced -------
+# The reference: demo.forwarded / _value / _flat and the override lists of demo.train_all,
+# demo.evaluate_config, efficiency._train and efficiency.run as they were before hmt_core.train.compose.
+
+
+def _old_value(v) -> str:
+    if isinstance(v, dict):
+        return "{" + ",".join(f"{k}:{_old_value(x)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(_old_value(x) for x in v) + "]"
+    if v is None:
+        return "null"
+    if isinstance(v, str) and not v.replace("_", "").replace("-", "").replace(".", "").replace("/", "").isalnum():
+        return "'" + v.replace("'", "\\'") + "'"
+    return str(v)
+
+
+def _old_flat(d, prefix=""):
+    if d is None:
+        return []
+    d = OmegaConf.to_container(d, resolve=True) if not isinstance(d, dict) else d
+    out: list = []
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out += _old_flat(v, key + ".")
+        else:
+            out.append((key, "null" if v is None else v))
+    return out
+
+
+def _old_forwarded(cfg: DictConfig) -> list[str]:
+    out = [f"++data.{k}={_old_value(v)}" for k, v in _old_flat(cfg.data)]
+    out += [f"++trainer.{k}={_old_value(v)}" for k, v in _old_flat(cfg.get("trainer"))]
+    if cfg.get("schedule") is not None:
+        out.append(f"schedule={_old_value(OmegaConf.to_container(cfg.schedule, resolve=True))}")
+    return out
+
+
+def _old_demo_train(cfg, name, out, parent_run_id):
+    overrides = [f"model={name}", f"paths.run_dir={out / 'train' / name}", f"seed={cfg.seed}",
+                 f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
+                 f"tracking.enabled={cfg.tracking.enabled}", f"tracking.run_name={name}",
+                 *_old_forwarded(cfg)]
+    if parent_run_id:
+        overrides.append(f"tracking.parent_run_id={parent_run_id}")
+    return compose("train", overrides)
+
+
+def _old_efficiency_train(cfg, name, out, base_laps):
+    over = [f"model={name}", f"paths.run_dir={out}", f"seed={cfg.seed}", f"paths.data_dir={cfg.paths.data_dir}",
+            f"paths.output_dir={cfg.paths.output_dir}", f"tracking.enabled={cfg.tracking.enabled}",
+            f"tracking.run_name={name}@{base_laps or 'all'}", *_old_forwarded(cfg)]
+    if base_laps is not None:
+        over.append(f"data.base_laps={base_laps}")
+    return compose("train", over)
+
+
+def _old_demo_evaluate(cfg, out):
+    return compose("evaluate", [f"checkpoints={out / 'checkpoints'}", f"out_dir={out / 'report'}",
+                                f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
+                                f"tracking.enabled={cfg.tracking.enabled}",
+                                f"handover={handover_value(cfg.get('handover'), allow_auto=True)}",
+                                *[f"++data.{k}={_old_value(v)}" for k, v in _old_flat(cfg.data)],
+                                *[f"closed_loop.{k}={v}" for k, v in _old_flat(cfg.closed_loop)]])
+
+
+def _plain(cfg):
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+STUDIES = [[], ["experiment=quality", "trainer.ema_epochs=2", "data.seed=[1,2]"],
+           ["experiment=paper", "schedule.scale=0.5", "trainer.optimizer.lr=0.002", "data.val_laps_per_direction=1",
+            "handover=3", "tracking.enabled=false"]]
+
+
+class _Trained(Exception):
+    pass
+
+
+@pytest.mark.parametrize("args", STUDIES, ids=["demo", "quality", "paper"])
+def test_train_config_is_the_config_the_override_strings_made(args, tmp_path, monkeypatch):
+    """Every model's training config of the demo (`demo.train_all`) and of the data-efficiency study
+    (`efficiency._train`), and the evaluate configs of both, equal those the override strings composed
+    (validated, as `train` validates them), so training, which is deterministic, gives the same figures."""
+    cfg = compose("demo", forward_overrides(args, ("data", "trainer")))
+    names = [cfg.classifier, *get_tasks().servants(), cfg.baseline]
+    seen = {}
+
+    def fake_train(tcfg):  # what train_all hands to training
+        name = tcfg.model.name
+        seen[name] = tcfg
+        ck = tmp_path / f"{name}.safetensors"
+        ck.write_bytes(b"")
+        return {"checkpoint": str(ck), "role": tcfg.model.role, "metrics": {"test_accuracy": 1.0, "test_mse": 0.0},
+                "n_params": 1}
+
+    monkeypatch.setattr(demo_app, "train", fake_train)
+    for parent in (None, "0123abcd"):
+        seen.clear()
+        demo_app.train_all(cfg, tmp_path, parent)
+        assert sorted(seen) == sorted(names)
+        for name in names:
+            new = seen[name]
+            assert _plain(new) == _plain(validate(_old_demo_train(cfg, name, tmp_path, parent))), name
+            assert _plain(validate(new)) == _plain(new)  # train's own validation changes nothing
+    assert _plain(evaluate_config(cfg, tmp_path)) == _plain(_old_demo_evaluate(cfg, tmp_path))
+
+    study = compose("efficiency", forward_overrides([a for a in args if not a.startswith("handover")],
+                                                    ("data", "trainer")))
+
+    def fake_study_train(tcfg):
+        seen[tcfg.model.name] = tcfg
+        raise _Trained
+
+    monkeypatch.setattr(efficiency_app, "train", fake_study_train)
+    for name, base_laps in ((study.classifier, None), ("srn_zone1", 2), (study.baseline, 4)):
+        with pytest.raises(_Trained):
+            efficiency_app._train(study, name, tmp_path / name, base_laps)
+        assert _plain(seen[name]) == _plain(validate(_old_efficiency_train(study, name, tmp_path / name, base_laps)))
+    old_eval = compose("evaluate", [f"paths.data_dir={study.paths.data_dir}", f"paths.output_dir={study.paths.output_dir}",
+                                    *[o for o in _old_forwarded(study) if o.startswith("++data.")]])
+    assert _plain(compose_with("evaluate", paths=study_paths(study), data=study.data)) == _plain(old_eval)
+    assert _plain(train_config(cfg, "mcn", Path("/x"))) != _plain(train_config(cfg, "mcn", Path("/y")))  # not vacuous

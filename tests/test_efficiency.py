@@ -11,7 +11,7 @@ from train_synth import make_frames_folder
 from hmt_core.config import compose
 from hmt_core.apps.efficiency import markdown_table, run, still_improving
 from hmt_core.errors import ConfigError
-from hmt_core.train.core import train
+from hmt_core.train import train
 
 DATA = ["data.source=frames", "data.train_laps_per_direction=1", "++data.val_laps_per_direction=1",
         "data.test_laps_per_direction=1"]

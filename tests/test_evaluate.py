@@ -15,7 +15,8 @@ from hmt_core.models.checkpoint import load_checkpoint, save_checkpoint
 from hmt_core.config import compose
 from hmt_core.models.dispatcher import Dispatcher, SingleServant
 from hmt_core.models.checkpoint import load_models
-from hmt_core.evaluate.core import BOUNDARY_BINS, boundary_distance, evaluate, format_summary, lap_difference, near_boundary
+from hmt_core.evaluate import evaluate, format_summary, pooled_mse, quality_bar, val_laps
+from hmt_core.evaluate.offline import BOUNDARY_BINS, boundary_distance, lap_difference, near_boundary
 from hmt_core.data.frames import FramesFile
 from hmt_core.tasks import get_tasks
 
@@ -31,7 +32,7 @@ def evaluated(tmp_path_factory):
     torch.manual_seed(0)
     ckpts = root / "checkpoints"
     ckpts.mkdir()
-    names = ["mcn", *[t.servant for t in get_tasks()], "pilotnet"]
+    names = ["mcn", *get_tasks().servants(), "pilotnet"]
     for i, n in enumerate(names):
         model = randomize_head(build_model(n), std=0.2, seed=i)
         if n in SMOOTHED:  # a steering low-pass, as trainer.smoothing=auto leaves in a checkpoint
@@ -189,6 +190,19 @@ def test_lap_difference_is_the_whole_lap_difference_with_its_standard_error(eval
     assert f"(both directions {both['hierarchical_mse']:.2f} vs {both['pilotnet_mse']:.2f})" in format_summary(res)
 
 
+def test_pooled_mse_is_one_mse_over_every_frame_of_both_directions():
+    """The both-directions whole-lap MSE (evaluate's ``both_directions``, the data-efficiency study's
+    points): the directions weighted by their frames, not their plain mean."""
+    rng = np.random.default_rng(1)
+    err = {"cw": rng.normal(size=300) * 2.0, "ccw": rng.normal(size=100) * 5.0}  # steering errors, frame by frame
+    dirs = {d: {"frames": len(e), "hierarchical_mse": float(np.mean(e ** 2)), "pilotnet_mse": 1.0} for d, e in err.items()}
+    pooled = pooled_mse(dirs, "hierarchical_mse")
+    assert pooled == pytest.approx(float(np.mean(np.concatenate(list(err.values())) ** 2)))
+    assert pooled != pytest.approx(np.mean([r["hierarchical_mse"] for r in dirs.values()]), rel=0.05)
+    assert pooled_mse(dirs, "pilotnet_mse") == pytest.approx(1.0)
+    assert pooled_mse({"cw": dirs["cw"]}) == dirs["cw"]["hierarchical_mse"]  # one direction: its own figure
+
+
 def test_missing_checkpoint_is_one_line(tmp_path):
     import subprocess
     import sys
@@ -201,8 +215,6 @@ def test_missing_checkpoint_is_one_line(tmp_path):
 
 
 def test_quality_bar_criteria():
-    from hmt_core.evaluate.core import quality_bar
-
     def res(acc=0.96, mse=10.0, hier=20.0, passed=True, laps=8):
         d = {"mcn_accuracy": acc, "srn_mse": {f"srn_zone{k}": mse for k in range(1, 6)},
              "hierarchical_mse": hier, "pilotnet_mse": 21.0}
@@ -256,7 +268,6 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
     from hmt_core.models.dispatcher import HANDOVER_GRID
     from hmt_core.drive import load_pilot
     from hmt_core.errors import ConfigError
-    from hmt_core.evaluate.core import val_laps
 
     root, _, _ = evaluated
     ckpts = tmp_path / "checkpoints"

@@ -52,6 +52,17 @@ def test_duplicate_layer_op_names_both_plugins():
     assert "'conv2d'" in str(e.value) and "'core'" in str(e.value) and "'myops'" in str(e.value)
 
 
+def test_a_misspelled_hook_is_an_error_naming_the_plugin():
+    pm = HmtPluginManager("zoo")
+    with pytest.raises(ConfigError) as e:
+        pm.register(_plugin(hmt_driving_task=lambda: []), "typo")
+    msg = str(e.value)
+    assert msg.splitlines() == [msg]
+    assert "'typo'" in msg and "hmt_driving_task" in msg and "hmt_driving_tasks" in msg
+    assert "typo" not in pm.names  # not left half-registered
+    assert len(get_tasks(pm)) == 5
+
+
 def test_filtering_by_selection_and_env():
     assert "zoo" not in HmtPluginManager("-zoo").names
     assert len(get_tasks(HmtPluginManager("-zoo"))) == 0
@@ -104,3 +115,16 @@ def test_example_plugin_installed_grows_registry_and_mcn(tmp_path):
     filtered = json.loads(subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True,
                                          text=True, check=True).stdout)
     assert filtered == without
+
+
+def test_the_public_api_resolves_and_import_hmt_core_stays_light():
+    code = ("import sys, hmt_core; light = 'torch' not in sys.modules; "
+            "missing = [n for n in hmt_core.__all__ if getattr(hmt_core, n, None) is None]; print(light, missing)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.split() == ["True", "[]"]
+
+
+def test_bundled_plugins_use_only_the_public_api():
+    for plugin in sorted((ROOT / "plugins").glob("*/*/plugin.py")):
+        imports = [line for line in plugin.read_text().splitlines() if "hmt_core" in line and "import" in line]
+        assert imports and all(line.startswith("from hmt_core import ") for line in imports), (plugin, imports)

@@ -151,14 +151,27 @@ def test_self_intersecting_tracks_are_refused(tmp_path):
         Track.load(write(tmp_path, narrow))
 
 
-def test_tracks_are_found_in_plugin_config_folders_too():
+def test_tracks_are_found_in_plugin_config_folders_too(tmp_path):
+    import types
+
+    from hmt_core import hookimpl
     from hmt_core.plugins import get_manager
     from hmt_core.sim import configs
 
-    dirs = configs.search_dirs("track")
-    assert dirs[0].parts[-2:] == ("sim", "track")
-    for d in get_manager().config_dirs():
-        assert d / "sim" / "track" in dirs
+    conf = tmp_path / "conf"
+    (conf / "sim" / "track").mkdir(parents=True)
+    (conf / "sim" / "track" / "plugin_loop.yaml").write_text((configs.find_file("track", "five_zone")).read_text())
+    pm = get_manager()
+    plugin = types.SimpleNamespace(hmt_config_dirs=hookimpl(lambda: [conf]))
+    pm.register(plugin, "track_plugin")
+    try:
+        dirs = configs.search_dirs("track")
+        assert dirs[0].parts[-2:] == ("sim", "track") and conf / "sim" / "track" in dirs
+        assert "plugin_loop" in configs.bundled("track")
+        assert configs.find_file("track", "plugin_loop") == conf / "sim" / "track" / "plugin_loop.yaml"
+    finally:
+        pm.pm.unregister(plugin)
+    assert "plugin_loop" not in configs.bundled("track")
 
 
 def test_unknown_track_name_and_missing_file(tmp_path):

@@ -13,7 +13,7 @@ from train_synth import make_frames_folder
 from hmt_core.models.checkpoint import load_checkpoint, read_checkpoint_meta
 from hmt_core.config import compose
 from hmt_core.errors import ConfigError
-from hmt_core.train.core import LrSchedule, WeightAverage, objective_value, train
+from hmt_core.train import LrSchedule, TrainState, WeightAverage, make_optimizer, objective_value, train
 from hmt_core.train.laps import choose_base_laps, choose_epochs, schedule_entry
 from hmt_core.config.schema import validate
 
@@ -202,6 +202,49 @@ def test_seed_repeats_exactly_and_resume_continues(frames_dir, tmp_path):
     assert steps == [1, 2, 3]
 
 
+def test_train_state_round_trips_through_the_resume_file(tmp_path):
+    """TrainState -> resume file -> TrainState gives the same state; the file keeps the key names that
+    older resume files have, and a file from before the weight average (no ema keys) still reads."""
+    from hmt_core.models.checkpoint import load_training_state, save_training_state
+
+    def resumed(path):
+        model = torch.nn.Linear(3, 2)
+        st = load_training_state(path, model, torch.optim.Adam(model.parameters()))
+        return TrainState.from_tensors(st, st.pop("extra_tensors")), st
+
+    torch.manual_seed(0)
+    model = torch.nn.Linear(3, 2)
+    opt = torch.optim.Adam(model.parameters())
+    weights = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    state = TrainState(
+        model="lin", epoch=4, history=[{"epoch": e + 1, "lr": 1e-3 / (e + 1), "train_loss": 1.0 / 3 + e,
+                                        "val_loss": 0.1 * e} for e in range(5)],
+        lr_schedule={"factor": 0.25, "best": 0.3, "bad": 1}, early_stopping={"best": 0.2, "best_epoch": 2, "bad": 2},
+        best={k: v + 1 for k, v in weights.items()}, ema={k: v * 0.5 for k, v in weights.items()}, ema_steps=15,
+        mlflow_run_id="abc123")
+    save_training_state(tmp_path / "a.safetensors", model, opt, *state.to_tensors())
+    back, st = resumed(tmp_path / "a.safetensors")
+    for f in ("model", "epoch", "history", "lr_schedule", "early_stopping", "ema_steps", "mlflow_run_id"):
+        assert getattr(back, f) == getattr(state, f), f
+    for f in ("best", "ema"):
+        a, b = getattr(state, f), getattr(back, f)
+        assert set(a) == set(b) == set(weights) and all(torch.equal(a[k], b[k]) for k in a), f
+    assert list(st) == ["epoch", "history", "lr_schedule", "early_stopping", "mlflow_run_id", "model",
+                        "best_weights", "ema_steps"] and st["best_weights"] is True
+    assert back.to_tensors()[0] == state.to_tensors()[0]
+
+    # an older resume file: no weight average, no MLflow run, no kept weights yet
+    old = {"epoch": 0, "history": [{"epoch": 1, "lr": 0.01}], "lr_schedule": {"factor": 1.0, "best": None, "bad": 0},
+           "early_stopping": {"best": None, "best_epoch": -1, "bad": 0}}
+    save_training_state(tmp_path / "old.safetensors", model, opt, old)
+    back, _ = resumed(tmp_path / "old.safetensors")
+    assert (back.epoch, back.history, back.best, back.ema, back.ema_steps, back.mlflow_run_id) == (
+        0, old["history"], None, {}, 0, None)
+    assert back.lr_schedule == old["lr_schedule"] and back.early_stopping == old["early_stopping"]
+    fresh = TrainState()
+    assert (fresh.epoch, fresh.lr_schedule, fresh.early_stopping) == (-1, old["lr_schedule"], old["early_stopping"])
+
+
 def test_weight_average_is_the_running_mean_then_an_exponential_average():
     m = torch.nn.Linear(2, 1)
     ws = [torch.full_like(m.weight, v) for v in (1.0, 2.0, 6.0, 10.0)]
@@ -222,7 +265,6 @@ def test_ema_weights_are_validated_kept_and_resumed(frames_dir, tmp_path):
     trained ones, and a resumed run continues the average bit for bit."""
     from hmt_core.models.builder import build_model
     from hmt_core.models.checkpoint import load_training_state
-    from hmt_core.train.core import make_optimizer
 
     base = small(frames_dir, tmp_path, "model=srn_zone1", "trainer.batch_size=16", "seed=3",
                  "trainer.ema_epochs=2", "tracking.enabled=false",

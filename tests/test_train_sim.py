@@ -9,8 +9,9 @@ from mlflow.tracking import MlflowClient
 
 from hmt_core.train import laps as train_data
 from hmt_core.config import compose
+from hmt_core.data.splits import split_data
 from hmt_core.errors import ConfigError
-from hmt_core.train.core import train
+from hmt_core.train import train
 from hmt_core.config.schema import validate
 
 
@@ -31,9 +32,13 @@ def test_simulated_laps_are_recorded_on_first_use_then_reused(tmp_path):
 
     stamps = {p: p.stat().st_mtime_ns for p in laps + frames}
     train_data._PREPARED.clear()  # as a fresh process would: check the folder again
-    again = train_data.frames_files(validate(compose("train", overrides)))
+    again = _files(validate(compose("train", overrides)))
     assert sorted(again) == sorted(root / "frames" / p.name for p in frames)
     assert {p: p.stat().st_mtime_ns for p in laps + frames} == stamps  # nothing recorded or edited again
+
+
+def _files(cfg):
+    return train_data.frames_files(cfg.data, cfg.paths.data_dir, progress=bool(cfg.trainer.progress))
 
 
 def test_a_list_of_seeds_is_one_dataset_per_seed_each_split_on_its_own(tmp_path):
@@ -41,11 +46,11 @@ def test_a_list_of_seeds_is_one_dataset_per_seed_each_split_on_its_own(tmp_path)
     common = [f"paths.data_dir={data}", "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
               "data.test_laps_per_direction=1", "trainer.progress=false"]
     both = validate(compose("train", ["model=srn_zone1", "data.seed=[3,5]", *common]))
-    files = train_data.frames_files(both)
+    files = _files(both)
     assert sorted({p.parent.parent.name for p in files}) == sorted(
         train_data.sim_dataset_dir(both.data, data, s).name for s in (3, 5))
-    splits = train_data.split_data(both, files)
-    singles = [train_data.split_data(c, train_data.frames_files(c)) for c in (
+    splits = split_data(both.data, files)
+    singles = [split_data(c.data, _files(c)) for c in (
         validate(compose("train", ["model=srn_zone1", f"data.seed={s}", *common])) for s in (3, 5))]
     for i in (0, 2):  # training and test laps: seed 3's split, then seed 5's
         assert splits[i] == singles[0][i] + singles[1][i] and len(splits[i]) == 4

@@ -1,5 +1,5 @@
-# A folder of hmt-frames files (python -m hmt_core.edit output, e.g. the car's own laps):
-#   python -m hmt_core.train data=frames data.frames_dir=/path/to/frames
+# A folder of hmt-frames files (hmt edit output, e.g. the car's own laps):
+#   hmt train data=frames data.frames_dir=/path/to/frames
 source: frames
 track: five_zone
 seed: 0

@@ -1,7 +1,7 @@
 # @package _global_
-# The one-command demo's schedule (python -m hmt_core.demo): the paper's Table 1 shape, scaled to run in
-# about 15 minutes on 2 CPU cores. Base laps are totals (half clockwise, half counter-clockwise); as in
-# the paper, the SRNs of zones 1, 4 and 5 train on 8 base laps.
+# The one-command demo's schedule (hmt demo): the paper's Table 1 shape, scaled down for a 2-core
+# CPU (its run times and figures: docs/results.md, "demo"). Base laps are totals (half clockwise, half
+# counter-clockwise); as in the paper, the SRNs of zones 1, 4 and 5 train on 8 base laps.
 schedule:
   name: demo          # the demo writes runs/demo
   scale: 1.0          # multiplies every model's epochs

@@ -3,8 +3,8 @@
 # per model. The paper trained on up to 10 laps per direction and tested on 8 held-out laps (4 per
 # direction). PilotNet "was trained with the same data set as used for the MCN" (epochs not given: the
 # MCN's 100 here).
-#   python -m hmt_core.train model=srn_zone5 experiment=paper_schedule                # the paper's scale
-#   python -m hmt_core.train model=srn_zone5 experiment=paper_schedule schedule.scale=0.1 schedule.lap_scale=0.4
+#   hmt train model=srn_zone5 experiment=paper_schedule                # the paper's scale
+#   hmt train model=srn_zone5 experiment=paper_schedule schedule.scale=0.1 schedule.lap_scale=0.4
 # schedule.scale multiplies every model's epochs; schedule.lap_scale its base laps (rounded to an even
 # number, at least 2) and the recorded train/test laps per direction. An explicit trainer.epochs or
 # data.base_laps still wins over the schedule.

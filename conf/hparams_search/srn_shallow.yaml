@@ -1,15 +1,15 @@
 # @package _global_
 # Architecture search (Optuna, TPE): the shallowest Zone 2 servant whose held-out MSE stays under the
 # paper's bound of 20 ("an MSE greater than 20 ... would indicate further refinement is required").
-#   python -m hmt_core.train hparams_search=srn_shallow            (multirun is implied)
-#   python -m hmt_core.train hparams_search=srn_shallow hydra.sweeper.n_trials=30 trainer.epochs=20
+#   hmt train hparams_search=srn_shallow            (multirun is implied)
+#   hmt train hparams_search=srn_shallow hydra.sweeper.n_trials=30 trainer.epochs=20
 # Each trial trains srn_zone2 with the sampled layer sizes; the app returns objective=shallow:
 #   log10(parameters)                                   if test_mse < 20
 #   log10(parameters) + 10 * (1 + (test_mse - 20) / 20) otherwise
 # so every network under the bound beats every network over it, and among those under it the one with
 # the fewest parameters wins. The best trial is in <sweep dir>/optimization_results.yaml and on the
-# MLflow parent run (tags best.*); python -m hmt_core.runs lists every trial.
-# Layer keys are list indices of conf/model/srn_zone2.yaml (python -m hmt_core.summary model=srn_zone2):
+# MLflow parent run (tags best.*); hmt runs lists every trial.
+# Layer keys are list indices of conf/model/srn_zone2.yaml (hmt summary model=srn_zone2):
 #   1 conv1 (out), 2 maxpool (kernel), 4 rnn (hidden, cell: a GRU has 3x an Elman cell's weights).
 defaults:
   - override /model: srn_zone2

@@ -7,7 +7,7 @@ eval_segment_len: 64
 zone_margin: 0            # servants: also train on this many frames either side of each run of their zone (the
                           # transitions the MCN may hand them early or late); validation and test stay on the zone
 ema_epochs: 0             # >0: validation, early stopping and the checkpoint use an exponential moving average of
-                          # the weights over about this many epochs (hmt_core.train.core.WeightAverage); 0: the raw weights
+                          # the weights over about this many epochs (hmt_core.train.optim.WeightAverage); 0: the raw weights
 optimizer:
   name: adam              # adam | adamw | sgd | rmsprop
   lr: 1.0e-3
@@ -27,18 +27,18 @@ early_stopping:
   min_delta: 0.0
   monitor: val_loss       # any per-epoch metric: val_loss, val_mse, val_accuracy (mode: max)
   mode: min
-augment:                  # training batches only (hmt_core/augment.py)
+augment:                  # training batches only (hmt_core/train/augment.py)
   mirror: 0.0             # probability an item is mirrored: views flipped and swapped, steering negated
   brightness: 0.0         # relative brightness jitter per item
   erase: 0.0              # probability an item has one random rectangle painted its mean colour
-grad_clip: null
+grad_clip: null           # max total gradient norm before each optimizer step; null: no clipping
 device: auto              # auto | cpu | cuda | cuda:N
 num_threads: null         # torch CPU threads; null: torch's default (OMP_NUM_THREADS), cores / processes with DDP
 num_workers: 0
 nproc: 1                  # >1: that many local data-parallel processes (torch.distributed)
 backend: auto             # auto (gloo on CPU, nccl on GPU) | gloo | nccl
 deterministic: true
-max_minutes: null
+max_minutes: null         # wall-clock guard: stop training after this many minutes; null: no limit
 resume: null              # path of a run's checkpoints/last.state.safetensors
 save_every: 1
 progress: true

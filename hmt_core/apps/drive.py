@@ -14,7 +14,15 @@ from pathlib import Path
 from omegaconf import DictConfig
 
 from hmt_core.config import hydra_app
+from hmt_core.data.calibration import PwmCalibration
+from hmt_core.drive.hardware import ArduinoSerial, ZedCamera
+from hmt_core.drive.parts import CommandMap, LapRecorderPart
+from hmt_core.drive.pilots import load_pilot
+from hmt_core.drive.simulator import SimActuator, SimCamera
+from hmt_core.drive.vehicle import build_vehicle
 from hmt_core.errors import ConfigError
+from hmt_core.sim.expert import ExpertPilot
+from hmt_core.sim.setup import SimSetup
 
 
 def _stamp() -> str:
@@ -23,11 +31,6 @@ def _stamp() -> str:
 
 def build_sim(cfg: DictConfig):
     """The simulator's loop for `cfg` (returns the loop and the world)."""
-    from hmt_core.sim.setup import SimSetup
-    from hmt_core.drive.parts import CommandMap, LapRecorderPart
-    from hmt_core.drive.pilots import load_pilot
-    from hmt_core.drive.simulator import SimActuator, SimCamera
-    from hmt_core.drive.vehicle import build_vehicle
 
     s = cfg.sim
     setup = SimSetup.create(str(s.track), str(s.vehicle), str(s.camera), seed=int(s.seed), randomize=bool(s.randomize))
@@ -39,7 +42,6 @@ def build_sim(cfg: DictConfig):
     def stop(w):
         return (laps > 0 and w.lap >= laps) or (max_s > 0 and w.time >= max_s)
 
-    from hmt_core.sim.expert import ExpertPilot
 
     user = ExpertPilot(run.expert)
     pilot = None
@@ -63,11 +65,6 @@ def build_sim(cfg: DictConfig):
 
 def build_car(cfg: DictConfig):
     """The car's loop: ZED camera, Arduino receiver and actuator (returns the loop)."""
-    from hmt_core.data.calibration import PwmCalibration
-    from hmt_core.drive.hardware import ArduinoSerial, ZedCamera
-    from hmt_core.drive.parts import CommandMap, LapRecorderPart
-    from hmt_core.drive.pilots import load_pilot
-    from hmt_core.drive.vehicle import build_vehicle
 
     d = cfg.deploy
     try:

@@ -4,8 +4,10 @@ The hierarchical model (MCN + SRNs) against PilotNet as the number of base laps 
 `base_laps` value (total, half each direction) the five SRNs and PilotNet are trained on that many laps
 (the MCN is trained once, on every training lap, as in the paper, or read from
 ``classifier_checkpoint``, e.g. the MCN of a demo run on the same laps), then both are scored on the same
-held-out laps: whole-lap steering MSE and, optionally, closed-loop driving on the simulator. Writes
-``efficiency.png``, ``efficiency.json`` and ``efficiency.md`` into the output folder and logs them to MLflow.
+held-out laps: whole-lap steering MSE over every held-out lap of both directions (one MSE over all their
+frames, `hmt_core.evaluate.pooled_mse`, as evaluate's ``both_directions``) and, optionally, closed-loop
+driving on the simulator. Writes ``efficiency.png``, ``efficiency.json`` and ``efficiency.md`` into the
+output folder (each point's evaluation figures into ``<out_dir>/laps<N>/report``) and logs them to MLflow.
 
 Each point's models land in ``<out_dir>/laps<N>/<model>``. With ``reuse_models=true`` a model whose
 checkpoint is already there is loaded instead of trained (and the MCN from ``<out_dir>/mcn``), so a
@@ -19,16 +21,29 @@ a point that more epochs would move is marked as such rather than read as a data
 """
 from __future__ import annotations
 
+import functools
 import json
 import time
 from pathlib import Path
 
-import numpy as np
 from omegaconf import DictConfig
 
-from hmt_core.config import compose, hydra_app
-from .demo import _say, forwarded
+from hmt_core.config import hydra_app
+from hmt_core.errors import ConfigError
+from hmt_core.evaluate import offline_metrics, pooled_mse, score_laps, set_handover, test_laps
+from hmt_core.evaluate.closed_loop import run_closed_loop
+from hmt_core.evaluate.report import write_figures
+from hmt_core.models.checkpoint import load_checkpoint
+from hmt_core.models.dispatcher import Dispatcher, SingleServant
 from hmt_core.tasks import get_tasks
+from hmt_core.train import checkpoint_path, train
+from hmt_core.train.compose import compose_with, study_paths, train_config
+from hmt_core.train.plots import pyplot, save_figure
+from hmt_core.train.tracking import Tracker
+
+from ._common import say
+
+_say = functools.partial(say, "efficiency")
 
 
 IMPROVING_EPOCHS, IMPROVING_DROP = 3, 0.1  # still_improving's defaults, also quoted in efficiency.md
@@ -46,65 +61,59 @@ def still_improving(history: list[dict], epochs: int = IMPROVING_EPOCHS, drop: f
 
 
 def _train(cfg: DictConfig, name: str, out: Path, base_laps: int | None) -> Path:
-    from hmt_core.train.core import checkpoint_path, train
-
     ck = checkpoint_path(out, name)
     if cfg.get("reuse_models") and ck.is_file():
         _say(f"    {name}: reusing {ck}")
         return ck
-    over = [f"model={name}", f"paths.run_dir={out}", f"seed={cfg.seed}", f"paths.data_dir={cfg.paths.data_dir}",
-            f"paths.output_dir={cfg.paths.output_dir}", f"tracking.enabled={cfg.tracking.enabled}",
-            f"tracking.run_name={name}@{base_laps or 'all'}", *forwarded(cfg)]
+    return Path(train(train_config(cfg, name, out, **_study_point(name, base_laps)))["checkpoint"])
+
+
+def _study_point(name: str, base_laps: int | None) -> dict:
+    """What sets a model's training config of one point of the study apart: its run name and base laps."""
+    extra: dict = {"tracking": {"run_name": f"{name}@{base_laps or 'all'}"}}
     if base_laps is not None:
-        over.append(f"data.base_laps={base_laps}")
-    return Path(train(compose("train", over))["checkpoint"])
+        extra["data"] = {"base_laps": base_laps}
+    return extra
 
 
 def run(cfg: DictConfig) -> dict:
-    from hmt_core.models.checkpoint import load_checkpoint
-    from hmt_core.models.dispatcher import Dispatcher, SingleServant
-    from hmt_core.evaluate.core import offline_metrics, set_handover, test_laps
-
     out = Path(str(cfg.out_dir))
     out.mkdir(parents=True, exist_ok=True)
     tasks = get_tasks()
     if cfg.get("classifier_checkpoint"):
         ck = Path(str(cfg.classifier_checkpoint))
         if not ck.is_file():
-            from hmt_core.errors import ConfigError
-
             raise ConfigError("classifier_checkpoint: no such checkpoint file", path=ck)
         _say(f"MCN from {ck}")
         mcn, _ = load_checkpoint(ck)
     else:
         _say(f"MCN on every training lap -> {out}")
         mcn, _ = load_checkpoint(_train(cfg, cfg.classifier, out / "mcn", None))
-    ecfg = compose("evaluate", [f"paths.data_dir={cfg.paths.data_dir}", f"paths.output_dir={cfg.paths.output_dir}",
-                                *[o for o in forwarded(cfg) if o.startswith("++data.")]])
+    ecfg = compose_with("evaluate", paths=study_paths(cfg), data=cfg.data)
     laps = test_laps(ecfg)
     rows = []
     for n in cfg.base_laps:
         _say(f"{n} base laps: training the SRNs and PilotNet")
         d = out / f"laps{n}"
         models, improving = {cfg.classifier: mcn}, []
-        for name in [*[t.servant for t in tasks], cfg.baseline]:
+        for name in [*tasks.servants(), cfg.baseline]:
             models[name], meta = load_checkpoint(_train(cfg, name, d / name, int(n)))
             if still_improving(meta.get("history") or []):
                 improving.append(name)
         disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
         fit = set_handover(disp, cfg.get("handover"), ecfg)
         base = SingleServant(models[cfg.baseline], throttle=0.5)
+        scores = score_laps(disp, base, laps)
+        res = offline_metrics(scores, tasks)
         (d / "report").mkdir(parents=True, exist_ok=True)
-        res = offline_metrics(disp, base, laps, d / "report")
-        row = {"base_laps": int(n),
-               "hierarchical_mse": float(np.mean([r["hierarchical_mse"] for r in res["directions"].values()])),
-               "pilotnet_mse": float(np.mean([r["pilotnet_mse"] for r in res["directions"].values()])),
+        write_figures(d / "report", scores, res, tasks)
+        row = {"base_laps": int(n),  # whole-lap MSEs over every held-out lap of both directions, frame-weighted
+               "hierarchical_mse": pooled_mse(res["directions"], "hierarchical_mse"),
+               "pilotnet_mse": pooled_mse(res["directions"], "pilotnet_mse"),
                "still_improving": improving, "handover": disp.handover}
         if fit:
             row["handover_fit"] = fit["mse"]
         if cfg.closed_loop.enabled:
-            from hmt_core.evaluate.closed_loop import run_closed_loop
-
             for name, pilot in (("hierarchical", disp), ("pilotnet", base)):
                 r = run_closed_loop(pilot, track=str(cfg.data.track), laps=int(cfg.closed_loop.laps),
                                     out_dir=d / f"closed_loop_{name}", seed=int(cfg.closed_loop.seed), video=False)
@@ -118,8 +127,6 @@ def run(cfg: DictConfig) -> dict:
     table = markdown_table(rows)
     (out / "efficiency.md").write_text(table + "\n" + STILL_IMPROVING_NOTE + "\n![efficiency](efficiency.png)\n")
     if cfg.tracking.enabled:
-        from hmt_core.train.tracking import Tracker
-
         tr = Tracker.start(cfg.tracking, run_name="data-efficiency", tags={"hmt.kind": "efficiency"})
         for r in rows:
             tr.log_metrics({"hierarchical_mse": r["hierarchical_mse"], "pilotnet_mse": r["pilotnet_mse"]},
@@ -154,9 +161,7 @@ def _n(k: int, word: str) -> str:
 
 
 def plot(rows: list[dict], path: Path) -> Path:
-    from hmt_core.train.plots import _plt, save_figure
-
-    plt = _plt()
+    plt = pyplot()
     n = [r["base_laps"] for r in rows]
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(n, [r["hierarchical_mse"] for r in rows], "o-", color="tab:red", label="hierarchical (MCN + SRNs)")

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from hmt_core.config import hydra_app
 from hmt_core.errors import ConfigError
+from hmt_core.train.tracking import get_client, sqlite_path
 
 
 def _fmt_metric(name: str | None, value: float | None) -> str:
@@ -28,7 +29,6 @@ def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None
 
     from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 
-    from hmt_core.train.tracking import get_client, sqlite_path
 
     db = sqlite_path(str(tcfg.uri))
     if db is not None and not db.exists():

@@ -4,15 +4,15 @@ from __future__ import annotations
 from omegaconf import DictConfig
 
 from hmt_core.config import hydra_app
+from hmt_core.drive.record import record_laps
 from hmt_core.errors import ConfigError
+from hmt_core.tasks import DIRECTIONS
 
 
 @hydra_app("sim")
 def main(cfg: DictConfig) -> None:
-    from hmt_core.drive.record import record_laps
-
     dirs = tuple(str(d) for d in cfg.directions)
-    bad = [d for d in dirs if d not in ("cw", "ccw")]
+    bad = [d for d in dirs if d not in DIRECTIONS]
     if bad or not dirs:
         raise ConfigError(f"directions must be a list of cw / ccw, got {list(cfg.directions)}")
     if int(cfg.laps) < 1:

@@ -31,7 +31,7 @@ from torch.utils.data import Dataset
 
 from hmt_core.errors import ConfigError, HmtError
 from .frames import FramesFile
-from hmt_core.tasks import TaskRegistry
+from hmt_core.tasks import DIRECTIONS, TaskRegistry
 
 
 # --- splits ----------------------------------------------------------------------------------------
@@ -79,7 +79,7 @@ def split_laps3(frames_paths, n_train_per_direction: int, n_val_per_direction: i
         seen[ident] = p
     rng = np.random.default_rng(seed)
     train, val, test = {}, {}, {}
-    for d in ("cw", "ccw"):
+    for d in DIRECTIONS:
         laps = sorted((p for p, direction, _ in info if direction == d), key=lambda p: (p.name, str(p)))
         a, b = n_train_per_direction, n_train_per_direction + n_test_per_direction
         need = b + n_val_per_direction
@@ -102,7 +102,7 @@ def base_laps(train_paths, n: int | None) -> list[Path]:
     if n < 2 or n % 2:
         raise ConfigError(f"base laps: need an even number >= 2 (half cw, half ccw), got {n}")
     info = _lap_info(paths)
-    by = {d: [p for p, direction, _ in info if direction == d] for d in ("cw", "ccw")}
+    by = {d: [p for p, direction, _ in info if direction == d] for d in DIRECTIONS}
     for d, laps in by.items():
         if len(laps) < n // 2:
             raise ConfigError(f"base laps: {n} wanted ({n // 2} {d}), the training laps hold {len(laps)} {d}")

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from .calibration import PwmCalibration
+from hmt_core.config import to_plain
 from hmt_core.errors import ConfigError, HmtError, LapLogError
 from .frames import COMPRESSION, FramesFile, FramesWriter
 from .laplog import LapReader
@@ -157,27 +158,16 @@ def _as_zone_spec(zone_spec) -> ZoneSpec | None:
     if isinstance(zone_spec, (str, Path)):
         return ZoneSpec.load(zone_spec)
     if isinstance(zone_spec, Mapping):
-        return ZoneSpec.from_mapping(_plain(zone_spec))
+        return ZoneSpec.from_mapping(to_plain(zone_spec))
     raise ConfigError(f"zone_spec: expected a path or a mapping, got {type(zone_spec).__name__}")
 
 
 # --- calibration -----------------------------------------------------------------------------------
-def _plain(obj):
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(obj, (DictConfig, ListConfig)):
-            return OmegaConf.to_container(obj, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return obj
-
-
 def resolve_calibration(calibration, lap: LapReader) -> PwmCalibration:
     """The calibration for one lap: `calibration` may be None (the lap's own), a `PwmCalibration`, a
     mapping {left_us, center_us, right_us} for every lap, or a mapping vehicle name -> such a mapping
     (laps of vehicles not listed use their own)."""
-    calibration = _plain(calibration)
+    calibration = to_plain(calibration)
     if calibration is None:
         return lap.calibration
     if isinstance(calibration, PwmCalibration):
@@ -315,7 +305,7 @@ def process_lap(src, dst, calibration=None, zone_spec=None, allow_unlabelled: bo
 def find_laps(src) -> list[Path]:
     """Lap logs named by `src`: a file, a folder (its ``*.h5``/``*.hdf5`` files, not hidden ones, not
     ``*.partial.h5`` recordings in progress, not ``*.frames.h5`` outputs) or a list of those."""
-    items = [src] if isinstance(src, (str, Path)) else list(_plain(src))
+    items = [src] if isinstance(src, (str, Path)) else list(to_plain(src))
     laps: list[Path] = []
     for item in items:
         p = Path(str(item))

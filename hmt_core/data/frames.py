@@ -21,8 +21,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from hmt_core.errors import LapLogError
-from .laplog import CLEAN, DIRECTIONS, _check_attrs, _H5Reader, check_dataset, open_hdf5, os_fsync
+from hmt_core.errors import LapLogBusy, LapLogError
+from hmt_core.tasks import DIRECTIONS
+from .laplog import CLEAN, _check_attrs, _H5Reader, check_dataset, open_hdf5, os_fsync
 from .preprocess import NET_HW
 
 FORMAT = "hmt-frames"
@@ -175,8 +176,8 @@ class FramesFile(_H5Reader):
         self._f, state = open_hdf5(self.path)
         try:
             if state != CLEAN:
-                raise LapLogError("marked open for writing (an hmt-frames file is only ever published "
-                                  "complete; this one is not)", self.path)
+                raise LapLogBusy("marked open for writing (an hmt-frames file is only ever published "
+                                 "complete; this one is not)", self.path)
             self._validate()
         except BaseException:
             self._f.close()

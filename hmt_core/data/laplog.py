@@ -52,7 +52,8 @@ import h5py
 import numpy as np
 
 from .calibration import PwmCalibration
-from hmt_core.errors import HmtError, LapLogError
+from hmt_core.errors import HmtError, LapLogBusy, LapLogError
+from hmt_core.tasks import DIRECTIONS
 
 try:  # Linux open-file-description locks; without them live and crashed files cannot be told apart
     import fcntl
@@ -63,7 +64,6 @@ except (ImportError, AttributeError):  # pragma: no cover - not Linux
 
 FORMAT = "hmt-lap"
 VERSION = 1
-DIRECTIONS = ("cw", "ccw")
 FRAME_DATASETS = ("left", "right")
 SCALAR_DATASETS: dict[str, np.dtype] = {
     "steering_pwm": np.dtype(np.uint16),
@@ -231,8 +231,8 @@ def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
         return h5py.File(fid), LIVE if live else CRASHED
     except OSError as e:
         if "already open for write" in str(e):
-            raise LapLogError("marked open for writing by a non-SWMR writer (not written by LapRecorder; "
-                              "clear it with h5clear -s)", path) from None
+            raise LapLogBusy("marked open for writing by a non-SWMR writer (not written by LapRecorder; "
+                             "clear it with h5clear -s)", path) from None
         raise LapLogError(f"writer died and the file is damaged ({_short(e)})", path) from None
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from hmt_core.data.calibration import PwmCalibration
+from hmt_core.data.laplog import LapRecorder
 from hmt_core.errors import HmtError
 
 
@@ -133,8 +134,6 @@ class LapRecorderPart:
         return path.with_name(path.stem + ".partial" + path.suffix)
 
     def _open(self, lap: int) -> None:
-        from hmt_core.data.laplog import LapRecorder
-
         path = self.path_for(lap)
         self._lap = lap
         if path is None:

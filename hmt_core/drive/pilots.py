@@ -3,8 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hmt_core.models.checkpoint import load_models
 from hmt_core.errors import ConfigError
+from hmt_core.models.checkpoint import load_checkpoint, load_handover_fit, load_models
+from hmt_core.models.dispatcher import Dispatcher, SingleServant, handover_value, set_smoothing
+from hmt_core.sim.expert import ExpertPilot
+from hmt_core.tasks import get_tasks
 
 __all__ = ["load_models", "load_pilot"]
 
@@ -17,12 +20,10 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
     `smoothing`: overrides every servant's steering low-pass (None: each checkpoint's own; 0: off);
     `handover`: the dispatcher's handover frames at a task switch (0: a hard switch; ``auto``: the
     value evaluate fitted for these checkpoints, from the folder's ``handover.json``)."""
-    from hmt_core.models.dispatcher import Dispatcher, SingleServant, handover_value, set_smoothing
 
     if str(spec) == "expert":
         if track is None or vehicle is None:
             raise ConfigError("pilot=expert drives the simulator only (it reads the simulator's privileged state)")
-        from hmt_core.sim.expert import ExpertPilot
 
         return ExpertPilot(track=track, vehicle=vehicle, seed=seed)
     p = Path(str(spec))
@@ -31,10 +32,8 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         set_smoothing(models, smoothing)
         if classifier in models:
             if handover_value(handover, allow_auto=True) == "auto":
-                from hmt_core.models.checkpoint import load_handover_fit
-                from hmt_core.tasks import get_tasks
 
-                handover = load_handover_fit(p, [classifier, *[t.servant for t in get_tasks()]])["chosen"]
+                handover = load_handover_fit(p, [classifier, *get_tasks().servants()])["chosen"]
             return Dispatcher.from_registry(models, classifier=classifier, eager=eager, handover=handover)
         servants = [m for m in models.values() if m.role == "servant"]
         if len(servants) == 1:
@@ -42,7 +41,6 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         raise ConfigError(f"folder has no classifier {classifier!r} and {len(servants)} servants "
                           f"({sorted(models)}); cannot tell which model drives", path=p)
     if p.is_file():
-        from hmt_core.models.checkpoint import load_checkpoint
 
         model, _ = load_checkpoint(p)
         if model.role != "servant":

@@ -12,7 +12,13 @@ import time
 from pathlib import Path
 
 from hmt_core.errors import HmtError
+from hmt_core.sim.expert import ExpertPilot
 from hmt_core.sim.setup import SimSetup
+from hmt_core.tasks import DIRECTIONS
+
+from .parts import CommandMap, LapRecorderPart
+from .simulator import SimActuator, SimCamera
+from .vehicle import build_vehicle
 
 
 def lap_file_name(track: str, direction: str, seed: int, randomize: bool, lap: int) -> str:
@@ -45,7 +51,7 @@ SIM_DATA_VERSION = 4
 
 
 def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: int = 0, frame_rate: float | None = None,
-                randomize: bool = False, directions=("cw", "ccw"), vehicle="xmaxx", camera="zed",
+                randomize: bool = False, directions=DIRECTIONS, vehicle="xmaxx", camera="zed",
                 progress: bool = True, tasks=None, report: dict | None = None) -> list[Path]:
     """Record `laps_per_direction` laps each way; returns every lap file (cw laps, then ccw), existing or new.
 
@@ -53,10 +59,6 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
     second, cones moved and off-track events while recording, the drive loop's per-part timing."""
     from tqdm import tqdm
 
-    from .parts import CommandMap, LapRecorderPart
-    from .simulator import SimActuator, SimCamera
-    from .vehicle import build_vehicle
-    from hmt_core.sim.expert import ExpertPilot
 
     out = Path(out_dir)
     setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)

@@ -29,6 +29,9 @@ from __future__ import annotations
 import time
 
 from hmt_core.errors import ConfigError
+from hmt_core.interfaces import Pilot
+
+from .parts import ModeSwitch, PilotPart
 from .profiler import Profiler
 
 MODES = ("manual", "recording", "autonomous")
@@ -113,8 +116,6 @@ def build_vehicle(source, actuator, mode: str = "manual", pilot=None, user=None,
     `user` is a part producing ``user/*`` (the Arduino's receiver on the car) or a `Pilot` standing in
     for the human (the simulator's expert, wrapped to run in manual and recording modes). `commands`
     (a `CommandMap`) turns commands into the receiver's pulse widths for the recorder and the actuator."""
-    from hmt_core.interfaces import Pilot
-    from .parts import ModeSwitch, PilotPart
 
     if mode == "autonomous" and pilot is None:
         raise ConfigError("autonomous mode needs a pilot")

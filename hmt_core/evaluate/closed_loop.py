@@ -34,8 +34,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from hmt_core.drive.parts import CommandMap
+from hmt_core.drive.simulator import SimActuator, SimCamera
+from hmt_core.drive.vehicle import build_vehicle
 from hmt_core.errors import HmtError
+from hmt_core.sim.expert import Expert
 from hmt_core.sim.setup import SimSetup
+from hmt_core.tasks import DIRECTIONS
+from hmt_core.train.plots import pyplot, save_figure
 
 CRITERION_LAPS = 3
 LOST_OFFSET = 2.0  # x lane width: the car is lost beyond this lateral offset ...
@@ -219,9 +225,7 @@ def _max_run(flags: list[bool]) -> int:
 
 def plot_steering(curves: dict, spans: dict, path: Path, title: str) -> Path:
     """Steering over normalized lap distance, pilot vs expert, one panel per direction."""
-    from hmt_core.train.plots import _plt, save_figure
-
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(len(curves), 1, figsize=(10, 3.2 * len(curves)), squeeze=False, sharex=True)
     for ax, (direction, c) in zip(axes[:, 0], curves.items()):
         for a, b, color, label in spans[direction]:
@@ -242,11 +246,13 @@ def plot_steering(curves: dict, spans: dict, path: Path, title: str) -> Path:
     return save_figure(fig, path)
 
 
-def _plain(o):
+def _json_ready(o):
+    """`o` as JSON can hold it: string keys, numpy scalars as Python numbers, NaN and infinities as
+    null, paths as strings."""
     if isinstance(o, dict):
-        return {str(k): _plain(v) for k, v in o.items()}
+        return {str(k): _json_ready(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
-        return [_plain(v) for v in o]
+        return [_json_ready(v) for v in o]
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, float) and not math.isfinite(o):
@@ -256,16 +262,11 @@ def _plain(o):
     return o
 
 
-def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=("cw", "ccw"), out_dir="runs/closed_loop",
+def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIONS, out_dir="runs/closed_loop",
                     seed: int = 0, video: bool = True, vehicle="xmaxx", camera="zed", frame_rate: float | None = None,
                     randomize: bool = False, video_lap: int = 0, tasks=None, name: str | None = None,
                     progress: bool = False) -> dict:
     """Drive `pilot` (a `hmt_core.interfaces.Pilot`) `laps` laps each way; report, plot, video, JSON."""
-    from hmt_core.drive.parts import CommandMap
-    from hmt_core.drive.simulator import SimActuator, SimCamera
-    from hmt_core.drive.vehicle import build_vehicle
-    from hmt_core.sim.expert import Expert
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)
@@ -352,6 +353,6 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=("cw", "
         result["video_frames"] = check_video(video_path) if ok else 0
         result["videos"] = {directions[0]: str(video_path)} if ok and result["video_frames"] else {}
     result["json"] = str(out / "closed_loop.json")
-    Path(result["json"]).write_text(json.dumps(_plain(result), indent=2))
+    Path(result["json"]).write_text(json.dumps(_json_ready(result), indent=2))
     result["profile_report"] = {d: p.report(f"drive loop, autonomous {d} (ms)") for d, p in profiles.items()}
     return result

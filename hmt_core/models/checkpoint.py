@@ -9,7 +9,7 @@ document with:
 - ``model``: name, role, input shape, history, output scale, parameter count, MACs;
 - ``tasks``: the registered driving tasks at training time (the classifier's class order), ``task``:
   the servant's task id (null for a classifier or PilotNet);
-- ``laps``: train and test lap file names and ``laps_hash``, a SHA-256 over the training laps' names,
+- ``laps``: train and test lap file names; ``laps_hash``: a SHA-256 over the training laps' names,
   steering and zone labels;
 - ``metrics``: the final held-out metrics; ``config``: the resolved training config; versions, time.
 
@@ -31,7 +31,12 @@ from typing import Any
 
 import torch
 
-from hmt_core.errors import CheckpointError
+from hmt_core import __version__
+from hmt_core.config import to_plain
+from hmt_core.errors import CheckpointError, ConfigError
+from hmt_core.tasks import get_tasks
+
+from .builder import build_model
 
 FORMAT = "hmt-checkpoint"
 STATE_FORMAT = "hmt-train-state"
@@ -107,19 +112,9 @@ def _load_tensors(path: Path, device: str | torch.device = "cpu") -> dict[str, t
 # --- model checkpoints -----------------------------------------------------------------------------
 
 
-def _to_plain(obj):
-    from omegaconf import DictConfig, ListConfig, OmegaConf
-
-    if isinstance(obj, (DictConfig, ListConfig)):
-        return OmegaConf.to_container(obj, resolve=True)
-    return obj
-
-
 def task_dicts(tasks=None) -> list[dict]:
     """The registered tasks as plain dicts (registry order = classifier class order)."""
     from dataclasses import asdict
-
-    from hmt_core.tasks import get_tasks
 
     return [asdict(t) for t in (tasks if tasks is not None else get_tasks())]
 
@@ -133,7 +128,7 @@ def save_checkpoint(model, path: str | Path, cfg=None, meta: dict | None = None)
     """
     path = Path(path)
     info = {
-        "model_config": _to_plain(model.cfg),
+        "model_config": to_plain(model.cfg),
         "model": {
             "name": model.name, "role": model.role, "input_shape": list(model.input_shape),
             "history": int(model.history), "output_scale": float(model.output_scale),
@@ -144,15 +139,10 @@ def save_checkpoint(model, path: str | Path, cfg=None, meta: dict | None = None)
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "torch": torch.__version__,
     }
-    try:
-        from hmt_core import __version__
-
-        info["hmt"] = __version__
-    except ImportError:  # pragma: no cover
-        pass
+    info["hmt"] = __version__
     if cfg is not None:
-        info["config"] = _to_plain(cfg)
-    info.update(_to_plain(meta or {}))
+        info["config"] = to_plain(cfg)
+    info.update(to_plain(meta or {}))
     md = {"format": FORMAT, "version": str(VERSION), "hmt": json.dumps(info, default=str)}
     _atomic_save(model.state_dict(), path, md)
     return path
@@ -167,8 +157,6 @@ def read_checkpoint_meta(path: str | Path) -> dict:
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
     """(model, meta) from an hmt checkpoint: the GraphModel is rebuilt from the stored model config
     and its weights loaded (strict). Refuses pickles and non-safetensors files (CheckpointError)."""
-    from .builder import build_model
-    from hmt_core.errors import ConfigError
 
     path = Path(path)
     meta = _meta_json(path, _sniff(path), FORMAT)
@@ -280,7 +268,6 @@ def load_models(folder: str | Path, names: list[str] | None = None) -> dict:
     """{model name: model} from a folder of checkpoints. With `names`, exactly those models from
     ``<folder>/<name>.safetensors`` (a missing one is a one-line error naming the file); without, every
     checkpoint found below the folder (``*.safetensors``, not the trainer's ``*.state.safetensors``)."""
-    from hmt_core.errors import ConfigError
 
     root = Path(folder)
     if names is not None:
@@ -331,7 +318,6 @@ def save_handover_fit(folder: str | Path, names: list[str], fit: dict) -> Path:
 def load_handover_fit(folder: str | Path, names: list[str]) -> dict:
     """The fit `save_handover_fit` wrote for exactly these checkpoints; a missing, unreadable or stale
     file (a checkpoint retrained since) is a one-line `ConfigError` naming it."""
-    from hmt_core.errors import ConfigError
 
     path = Path(folder) / HANDOVER_FILE
     if not path.is_file():

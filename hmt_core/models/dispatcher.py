@@ -41,10 +41,11 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from .builder import GraphModel, smoothing_value
 from hmt_core.errors import ConfigError
 from hmt_core.interfaces import Decision, Pilot
-from hmt_core.tasks import TaskRegistry
+from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
+
+from .builder import GraphModel, smoothing_value
 
 
 def low_pass(pred, smoothing, starts=None) -> np.ndarray:
@@ -190,7 +191,6 @@ class Dispatcher(Pilot):
     def from_registry(cls, models: dict[str, GraphModel], classifier: str = "mcn", tasks: TaskRegistry | None = None,
                       **kw) -> Dispatcher:
         """Compose from models by config name: the classifier, and each task's `servant` model."""
-        from hmt_core.tasks import get_tasks
 
         tasks = tasks or get_tasks()
         if classifier not in models:
@@ -341,8 +341,6 @@ class SingleServant(Pilot):
     """A servant used alone (PilotNet, the baseline) behind the same Pilot interface."""
 
     def __init__(self, servant: GraphModel, throttle: float = 0.5, device: str = "cpu"):
-        from hmt_core.tasks import DrivingTask, TaskRegistry
-
         task = DrivingTask(id=1, name=servant.name, throttle=throttle, color="black", servant=servant.name)
         self.inner = _SingleDispatch(servant, TaskRegistry([task]), device)
 

@@ -7,6 +7,8 @@ MACs of one live step (past frames' features cached) and of one window computed 
 """
 from __future__ import annotations
 
+from hmt_core.errors import HmtError
+
 from .builder import GraphModel, build_model, list_models
 
 
@@ -52,7 +54,6 @@ def update_readme(path: str, table: str) -> None:
     """Replace the text between the zoo-table markers of a README with `table`."""
     from pathlib import Path
 
-    from hmt_core.errors import HmtError
 
     p = Path(path)
     text = p.read_text()

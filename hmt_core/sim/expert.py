@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from hmt_core.interfaces import Decision, Pilot
+from hmt_core.tasks import get_tasks
+
 from .track import Track
 from .vehicle import VehicleModel
 
@@ -56,7 +58,6 @@ class Expert:
     def __init__(self, track: Track, vehicle: VehicleModel, tasks=None, seed: int = 0, noise: bool = True,
                  drift: bool = True, params: ExpertParams | None = None, hand_tau: float | None = None):
         if tasks is None:
-            from hmt_core.tasks import get_tasks
 
             tasks = get_tasks()
         self.track = track
@@ -163,7 +164,6 @@ class ExpertPilot(Pilot):
         if expert is not None:
             tasks = expert.tasks
         elif tasks is None:
-            from hmt_core.tasks import get_tasks
 
             tasks = get_tasks()
         self.tasks = tasks

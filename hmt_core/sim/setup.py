@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from hmt_core.tasks import get_tasks
+
 from .camera import CameraModel, StereoRenderer
 from .expert import Expert, ExpertParams
 from .track import Track
@@ -43,7 +45,6 @@ class SimSetup:
     def create(cls, track="five_zone", vehicle="xmaxx", camera="zed", seed: int = 0, randomize: bool = False,
                tasks=None, expert_params: ExpertParams | None = None) -> SimSetup:
         if tasks is None:
-            from hmt_core.tasks import get_tasks
 
             tasks = get_tasks()
         t = track if isinstance(track, Track) else Track.load(track, tasks=tasks)

@@ -33,12 +33,13 @@ from pathlib import Path
 import numpy as np
 
 from hmt_core.errors import ConfigError
+from hmt_core.tasks import DIRECTIONS, get_tasks
+
 from . import configs
 
 TRACK_KEYS = {"name", "description", "lane_width", "cone_spacing", "cone_radius", "cone_height", "cone_colors",
               "cone_pattern", "start", "segments", "closure_tolerance"}
 REQUIRED_KEYS = ("lane_width", "cone_spacing", "segments")
-DIRECTIONS = ("cw", "ccw")
 SAMPLE_DS = 0.02  # m between centreline samples
 
 
@@ -139,7 +140,6 @@ class Track:
             if k not in data:
                 raise err(f"missing key {k!r}")
         if tasks is None:
-            from hmt_core.tasks import get_tasks
 
             tasks = get_tasks()
         lane = _num(data, "lane_width", err)

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hmt_core.errors import ConfigError
+
 from .track import Track
 from .vehicle import CarState, VehicleModel
 
@@ -190,7 +192,6 @@ class World:
 def check_drivable(track: Track, vehicle: VehicleModel) -> None:
     """Refuse (one ConfigError line naming the track file) a track this car cannot drive cleanly: a lane
     too narrow for the car between the cone rows, or an arc tighter than the car can turn."""
-    from hmt_core.errors import ConfigError
 
     free = track.lane_width / 2 - track.cone_radius - vehicle.width / 2
     if free < 0.08:

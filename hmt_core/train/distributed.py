@@ -18,11 +18,15 @@ import json
 import os
 import socket
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.distributed as dist
+import torch.multiprocessing as mp
+from omegaconf import OmegaConf
 
 
 @dataclass
@@ -121,25 +125,20 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _worker(rank: int, world: int, port: int, cfg_json: str, result_path: str) -> None:
+def _worker(rank: int, fn: Callable, world: int, port: int, cfg_json: str, result_path: str) -> None:
     os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port), "RANK": str(rank),
                        "WORLD_SIZE": str(world), "LOCAL_RANK": str(rank), "LOCAL_WORLD_SIZE": str(world)})
-    from omegaconf import OmegaConf
-
-    from .core import run_training
-
-    result = run_training(OmegaConf.create(json.loads(cfg_json)))
+    result = fn(OmegaConf.create(json.loads(cfg_json)))
     if rank == 0:
         Path(result_path).write_text(json.dumps(result, default=str))
 
 
-def spawn_local(cfg, nproc: int) -> dict:
-    """Run `hmt_core.train.run_training(cfg)` in `nproc` local processes; returns rank 0's result."""
-    import torch.multiprocessing as mp
-    from omegaconf import OmegaConf
-
+def spawn_local(fn: Callable[[Any], dict], cfg, nproc: int) -> dict:
+    """Run `fn(cfg)` in `nproc` local processes with the process-group variables set; returns rank 0's
+    result. `fn` (`hmt_core.train.run_training`) must be a module-level function: the processes are
+    spawned, so they unpickle it by name."""
     cfg_json = json.dumps(OmegaConf.to_container(cfg, resolve=True))
     with tempfile.TemporaryDirectory(prefix="hmt-ddp-") as tmp:
         result_path = str(Path(tmp) / "result.json")
-        mp.spawn(_worker, args=(nproc, _free_port(), cfg_json, result_path), nprocs=nproc, join=True)
+        mp.spawn(_worker, args=(fn, nproc, _free_port(), cfg_json, result_path), nprocs=nproc, join=True)
         return json.loads(Path(result_path).read_text())

@@ -2,7 +2,7 @@
 
 By default (``data.source=sim``) the laps are the simulator's: on first use `ensure_sim_data` records
 ``train + test`` laps per direction into ``<data_dir>/sim/<track>-seed<seed>[-<sim options hash>]/laps``
-(`hmt_core.sim.record_laps`) and turns them into hmt-frames files in ``.../frames``
+(`hmt_core.drive.record_laps`) and turns them into hmt-frames files in ``.../frames``
 (`hmt_core.data.editor.process_folder`); later runs reuse them (both steps skip what exists). A file lock
 around the two steps serializes parallel jobs of a multirun, so they never record the same lap twice.
 ``data.seed`` may also be a list of seeds (`sim_seeds`): each seed is its own dataset, recorded with
@@ -19,14 +19,17 @@ model config's ``base_laps``, else every training lap. Held-out metrics always u
 from __future__ import annotations
 
 import hashlib
-import inspect
 import json
 import math
 from pathlib import Path
 
-import numpy as np
-from hmt_core.config.schema import sim_seeds
+from filelock import FileLock
 
+from hmt_core.config.schema import sim_seeds
+from hmt_core.data.datasets import base_laps
+from hmt_core.data.splits import laps_per_direction, split_data
+from hmt_core.data.editor import output_name, process_folder
+from hmt_core.drive.record import SIM_DATA_VERSION, record_laps
 from hmt_core.errors import ConfigError
 
 FRAME_SUFFIXES = (".h5", ".hdf5")
@@ -48,8 +51,6 @@ def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None) -> Path
     """The folder of one simulated dataset (track, seed and record_laps options name it); `seed`: one of
     `sim_seeds` (None: the only one)."""
     track = Path(str(dcfg.track)).stem if str(dcfg.track).endswith((".yaml", ".yml")) else str(dcfg.track)
-    from hmt_core.drive.record import SIM_DATA_VERSION
-
     name = f"{track}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{SIM_DATA_VERSION}"
     extra = dict(dcfg.get("sim") or {})
     if str(dcfg.track).endswith((".yaml", ".yml")):
@@ -63,11 +64,6 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
     """Record and edit the simulated laps the config asks for if they are not there yet; returns the
     hmt-frames files of those laps (train + validation + test laps per direction) of one seed (`seed`,
     as `sim_dataset_dir`)."""
-    from filelock import FileLock
-
-    from hmt_core.data.editor import output_name, process_folder
-    from hmt_core.drive.record import record_laps
-
     seed = _one_seed(dcfg) if seed is None else int(seed)
     root = sim_dataset_dir(dcfg, data_dir, seed)
     laps_dir, frames_dir = root / "laps", root / "frames"
@@ -77,8 +73,7 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
         return list(_PREPARED[key])
     root.mkdir(parents=True, exist_ok=True)
     kwargs = dict(dcfg.get("sim") or {})
-    if "progress" in inspect.signature(record_laps).parameters:
-        kwargs.setdefault("progress", progress)
+    kwargs.setdefault("progress", progress)
     with FileLock(str(root / ".prepare.lock")):  # parallel jobs: one records, the others wait and reuse
         laps = [Path(p) for p in record_laps(laps_dir, n, track=str(dcfg.track), seed=seed, **kwargs)]
         process_folder(laps, frames_dir, progress=progress)
@@ -91,12 +86,12 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
     return frames
 
 
-def frames_files(cfg) -> list[Path]:
-    """Every hmt-frames file the data config names (recording the simulated laps if needed; seed by seed)."""
-    d = cfg.data
+def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path]:
+    """Every hmt-frames file of a data config (``cfg.data``): the simulated laps of every seed under
+    `data_dir` (recorded and edited first if needed), or ``frames_dir``'s files."""
+    d = dcfg
     if d.source == "sim":
-        return [p for seed in sim_seeds(d)
-                for p in ensure_sim_data(d, cfg.paths.data_dir, progress=bool(cfg.trainer.progress), seed=seed)]
+        return [p for seed in sim_seeds(d) for p in ensure_sim_data(d, data_dir, progress=progress, seed=seed)]
     folder = Path(str(d.frames_dir))
     if not folder.is_dir():
         raise ConfigError("data.frames_dir: no such folder", path=folder)
@@ -104,29 +99,6 @@ def frames_files(cfg) -> list[Path]:
     if not files:
         raise ConfigError("data.frames_dir: the folder holds no hmt-frames (.h5) files", path=folder)
     return files
-
-
-def lap_direction(path: str | Path) -> str:
-    """'cw' or 'ccw' from a hmt-frames file's attributes."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        d = f.attrs.get("direction", "")
-    return d.decode() if isinstance(d, bytes) else str(d)
-
-
-def laps_hash(paths: list[Path]) -> str:
-    """SHA-256 over the laps' file names, steering and zone labels (cheap: no frames are read)."""
-    import h5py
-
-    h = hashlib.sha256()
-    for p in sorted(Path(q) for q in paths):
-        h.update(p.name.encode())
-        with h5py.File(p, "r") as f:
-            for key in ("steering", "zone"):
-                if key in f:
-                    h.update(np.ascontiguousarray(f[key][:]).tobytes())
-    return h.hexdigest()
 
 
 def model_task(model_cfg: dict, role: str, tasks) -> int | None:
@@ -175,31 +147,9 @@ def choose_epochs(cfg, model_cfg: dict, default: int = 10) -> int:
     return int(model_cfg.get("epochs") or default)
 
 
-def laps_per_direction(dcfg) -> tuple[int, int, int]:
-    """(training, validation, test) laps per direction of a data config (validation: 0 if not given)."""
-    return (int(dcfg.train_laps_per_direction), int(dcfg.get("val_laps_per_direction") or 0),
-            int(dcfg.test_laps_per_direction))
-
-
-def split_data(cfg, files: list[Path]) -> tuple[list[Path], list[Path], list[Path]]:
-    """(training, validation, test) laps of the data config; validation laps are empty unless asked for.
-    Each folder of `files` (one per simulator seed; a frames folder is one) is split on its own with the
-    config's lap counts, and each split is the union, in the folders' order: the test laps of
-    ``data.seed=[1,2]`` are those of ``data.seed=1`` followed by those of ``data.seed=2``."""
-    from hmt_core.data.datasets import split_laps3
-
-    groups: dict[Path, list[Path]] = {}
-    for p in files:
-        groups.setdefault(Path(p).parent, []).append(Path(p))
-    parts = [split_laps3(g, *laps_per_direction(cfg.data), seed=int(cfg.data.split_seed)) for g in groups.values()]
-    return tuple([p for part in parts for p in part[i]] for i in range(3)) if parts else ([], [], [])
-
-
 def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:
     """(training base laps, validation laps, held-out test laps) for a model."""
-    from hmt_core.data.datasets import base_laps
-
-    train, val, test = split_data(cfg, files)
+    train, val, test = split_data(cfg.data, files)
     n = choose_base_laps(cfg, model_cfg)
     if n is not None:
         if n > len(train):

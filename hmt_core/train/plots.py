@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (imported on first use: matplotlib is slow to import)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -19,7 +20,7 @@ def _plt():
 
 def save_figure(fig, path: str | Path, title: str = "") -> Path:
     """Title, tight layout, PNG at 110 dpi, close: the end of every plot of the project."""
-    plt = _plt()
+    plt = pyplot()
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -37,7 +38,7 @@ def confusion_matrix(labels: np.ndarray, preds: np.ndarray, n: int) -> np.ndarra
 
 def plot_confusion(cms: dict[str, np.ndarray], names: list[str], path: str | Path, title: str = "") -> Path:
     """One panel per entry of `cms` (e.g. 'cw', 'ccw'): row-normalized colours, counts written in."""
-    plt = _plt()
+    plt = pyplot()
     k = max(1, len(cms))
     fig, axes = plt.subplots(1, k, figsize=(4.6 * k, 4.4), squeeze=False)
     for ax, (label, cm) in zip(axes[0], cms.items()):
@@ -61,7 +62,7 @@ def plot_confusion(cms: dict[str, np.ndarray], names: list[str], path: str | Pat
 def plot_predictions(series: dict[str, tuple[np.ndarray, np.ndarray]], path: str | Path, title: str = "",
                      max_frames: int = 2000) -> Path:
     """One panel per entry ('cw', 'ccw'): ground truth and prediction over sequential held-out frames."""
-    plt = _plt()
+    plt = pyplot()
     k = max(1, len(series))
     fig, axes = plt.subplots(k, 1, figsize=(10, 2.8 * k), squeeze=False)
     for ax, (label, (y, yhat)) in zip(axes[:, 0], series.items()):

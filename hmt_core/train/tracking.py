@@ -19,7 +19,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import yaml
+from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
+from hydra.types import RunMode
+from omegaconf import OmegaConf
 
 PARENT_FILE = "mlflow_parent.json"
 _log = logging.getLogger(__name__)
@@ -175,8 +179,6 @@ class Tracker:
 
 
 def _select(cfg, key, default=None):
-    from omegaconf import OmegaConf
-
     v = OmegaConf.select(cfg, key, default=default)
     return default if v is None else v
 
@@ -184,9 +186,6 @@ def _select(cfg, key, default=None):
 def multirun_parent_id() -> str | None:
     """Inside a Hydra multirun job: the parent run id written by `MultirunParentCallback`."""
     try:
-        from hydra.core.hydra_config import HydraConfig
-        from hydra.types import RunMode
-
         if not HydraConfig.initialized():
             return None
         hc = HydraConfig.get()
@@ -204,8 +203,6 @@ class MultirunParentCallback(Callback):
     """Hydra callback: one MLflow parent run per multirun, created before the first job starts."""
 
     def on_multirun_start(self, config, **kwargs) -> None:
-        from omegaconf import OmegaConf
-
         if not _select(config, "tracking.enabled", True):
             return
         tcfg = OmegaConf.create({
@@ -237,8 +234,6 @@ class MultirunParentCallback(Callback):
         results = Path(str(config.hydra.sweep.dir)) / "optimization_results.yaml"
         if results.is_file():  # written by the Optuna sweeper: best parameters and objective value
             tracker.log_artifact(results)
-            import yaml
-
             try:
                 best = yaml.safe_load(results.read_text()) or {}
             except yaml.YAMLError as e:

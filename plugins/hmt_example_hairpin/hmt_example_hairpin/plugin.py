@@ -1,8 +1,7 @@
 """A sixth driving task and its servant. This file is the whole integration: two hooks."""
 from importlib.resources import files
 
-from hmt_core import hookimpl
-from hmt_core.tasks import DrivingTask
+from hmt_core import DrivingTask, hookimpl
 
 
 @hookimpl

@@ -5,8 +5,7 @@ the tight turns (the paper's test-drive video).
 """
 from importlib.resources import files
 
-from hmt_core import hookimpl
-from hmt_core.tasks import DrivingTask
+from hmt_core import DrivingTask, hookimpl
 
 
 @hookimpl

@@ -1,0 +1,69 @@
+"""The laps an evaluation reads (the training split's test and validation laps) and the dispatcher's
+handover at a task switch, fitted on the validation laps for ``handover=auto``."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+from omegaconf import DictConfig
+
+from hmt_core.data.frames import FramesFile
+from hmt_core.errors import ConfigError
+from hmt_core.models.checkpoint import load_handover_fit, save_handover_fit
+from hmt_core.models.dispatcher import Dispatcher, handover_value
+from hmt_core.data.splits import Splits, split_data
+from hmt_core.train.laps import frames_files
+
+log = logging.getLogger("hmt_core.evaluate")
+
+
+def _splits(cfg: DictConfig) -> Splits:
+    progress = bool((cfg.get("trainer") or {}).get("progress", True))
+    return split_data(cfg.data, frames_files(cfg.data, cfg.paths.data_dir, progress=progress))
+
+
+def test_laps(cfg: DictConfig) -> list[Path]:
+    """The held-out test laps of the data config: the same split training made (base laps play no part)."""
+    return _splits(cfg).test
+
+
+def val_laps(cfg: DictConfig) -> list[Path]:
+    """The validation laps of the same split (each model's kept epoch and low-pass; ``handover=auto``)."""
+    return _splits(cfg).val
+
+
+def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Path | None = None,
+                 names: list[str] = ()) -> dict | None:
+    """Apply a config's ``handover`` to `dispatcher`: a number of frames, or ``auto``: the value of
+    `HANDOVER_GRID` with the lowest whole-lap MSE on the data config's validation laps (the laps that
+    chose each model's kept epoch and low-pass; never the test laps). With `checkpoints` (the folder of
+    the hierarchy's models `names`) the fit is saved there (``handover.json``), and laps with no
+    validation split (another simulator seed, all held out) use the saved fit. Returns the fit, or None."""
+    w = handover_value(value, allow_auto=True)
+    if w != "auto":
+        dispatcher.handover = w
+        return None
+    laps = val_laps(cfg)
+    if not laps:
+        if checkpoints is None:
+            raise ConfigError("handover=auto fits the handover on the validation laps, and the data config has none "
+                              "(data.val_laps_per_direction=0): give a number of frames")
+        fit = load_handover_fit(checkpoints, list(names))
+        dispatcher.handover = fit["chosen"]
+        log.info("handover=auto: %d frames, as fitted on %d validation laps (%s)", dispatcher.handover,
+                 len(fit.get("laps") or []), Path(checkpoints) / "handover.json")
+        return fit
+
+    def read():
+        for lap in laps:
+            with FramesFile(lap) as f:
+                yield f.x[:], np.asarray(f.steering[:], dtype=np.float32)
+
+    dispatcher.handover, mse = dispatcher.fit_handover(read())
+    log.info("handover=auto: %d frames (whole-lap MSE on %d validation laps: %s)", dispatcher.handover, len(laps),
+             ", ".join(f"{k} {v:.3f}" for k, v in mse.items()))
+    fit = {"chosen": dispatcher.handover, "mse": mse, "laps": [p.name for p in laps]}
+    if checkpoints is not None:
+        save_handover_fit(checkpoints, list(names), fit)
+    return fit
