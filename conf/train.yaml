@@ -16,7 +16,7 @@ defaults:
 seed: 0           # seeds torch, numpy, random and the data order: the same seed repeats a run exactly
 plugins: null     # restrict the hmt plugins loaded (see hmt_core/plugins.py)
 schedule: null    # a training schedule (experiment=paper_schedule): base laps and epochs per model
-objective: null   # what the app returns to a sweeper: null | a final metric (test_mse) | shallow
+objective: null   # what the app returns to a sweeper: null | a validation metric (val_mse) | shallow
 search: null      # the architecture search's objective settings (hparams_search=...)
 handover: 0       # the dispatcher's handover at a task switch: training does not read it; it is here so that an
                   # experiment bundle can set it for evaluate, the demo and the data-efficiency study

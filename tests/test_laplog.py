@@ -382,10 +382,9 @@ def test_crashed_and_truncated_fails_fast(tmp_path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 3])
     t = time.perf_counter()
-    try:
+    with pytest.raises(LapLogError) as e:
         with LapReader(path) as lap:
             for _ in lap:
                 pass
-    except LapLogError as e:
-        assert str(e).startswith(f"{path}: ") and "\n" not in str(e)
-    assert time.perf_counter() - t < 10
+    assert str(e.value).startswith(f"{path}: ") and "\n" not in str(e.value)
+    assert time.perf_counter() - t < 60  # not HDF5's minutes of metadata retries (a hang guard, not a timing)

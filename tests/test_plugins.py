@@ -78,7 +78,7 @@ def test_plugins_config_key_filters(tmp_path):
     r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=mcn", "plugins=-zoo"],
                        capture_output=True, text=True, cwd=tmp_path)
     # `plugins=-zoo` acts before Hydra builds its search path: the zoo's model YAML is not found
-    assert r.returncode != 0 and "Could not find 'model/mcn'" in r.stderr
+    assert r.returncode == 2 and r.stderr.startswith("error: model=mcn: no such option of config group 'model'")
     r = subprocess.run([sys.executable, "-m", "hmt_core.summary", "model=mcn", "plugins=zoo"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0 and "total parameters: 51,665" in r.stdout

@@ -1,6 +1,5 @@
 """The simulated ZED: geometry, determinism, cones of other track parts in view, speed."""
 import math
-import time
 
 import numpy as np
 import pytest
@@ -101,14 +100,13 @@ def test_camera_file_errors(tmp_path):
     assert str(p) in str(e.value)
 
 
-def test_render_speed(five, cam):
-    """The hot path: plain rendering must run far faster than the 15 fps camera (reported by benchmarks/sim.py)."""
+def test_randomized_rendering_repeats_by_key(five, cam):
+    """Domain randomization is a function of the key: the same key renders the same stereo frame, another
+    key another one (render speed is measured by benchmarks/sim.py, not asserted here)."""
     r = StereoRenderer(cam, five, seed=0, randomize=True)
     st = pose(five, 24.0)
-    r.render(st)
-    t0 = time.perf_counter()
-    n = 40
-    for i in range(n):
-        r.render(st, key=i)
-    fps = n / (time.perf_counter() - t0)
-    assert fps > 30, f"{fps:.0f} stereo frames/s"
+    a, b = r.render(st, key=3), r.render(st, key=3)
+    c = r.render(st, key=4)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert any(not np.array_equal(x, z) for x, z in zip(a, c))

@@ -327,16 +327,36 @@ def test_paper_schedule_and_scale():
     assert choose_epochs(plain, {"name": "mcn"}) == 10 and choose_base_laps(plain, {"name": "mcn"}) is None
 
 
+def test_a_sweep_never_scores_on_the_test_laps():
+    """The objective reads validation figures only: a trial whose test laps changed scores the same, and
+    an objective or search metric on test laps is refused with one line."""
+    cfg = compose("train", ["objective=shallow"])  # search's defaults: metric val_mse, bound 20
+    a = {"metrics": {"val_mse": 12.0, "test_mse": 3.0, "test_mse_cw": 2.0}, "n_params": 5000, "step_macs": 9}
+    b = {"metrics": {"val_mse": 12.0, "test_mse": 30.0, "test_mse_cw": 50.0}, "n_params": 5000, "step_macs": 9}
+    assert objective_value(cfg, a) == objective_value(cfg, b)
+    for overrides, key in ((["objective=test_mse"], "objective"),
+                           (["objective=shallow", "+search={metric: test_mse}"], "search.metric")):
+        with pytest.raises(ConfigError) as e:
+            objective_value(compose("train", overrides), a)
+        assert str(e.value).startswith(f"{key}: 'test_mse' is a test-lap figure")
+    with pytest.raises(ConfigError, match="no validation laps"):
+        objective_value(cfg, {"metrics": {"test_mse": 3.0}, "n_params": 5000})
+
+
 def test_objective_and_lr_schedule():
-    cfg = compose("train", ["objective=shallow", "+search={metric: test_mse, bound: 20.0, penalty: 10.0}"])
-    small_ok = objective_value(cfg, {"metrics": {"test_mse": 15.0}, "n_params": 1000})
-    big_ok = objective_value(cfg, {"metrics": {"test_mse": 5.0}, "n_params": 10**6})
-    small_bad = objective_value(cfg, {"metrics": {"test_mse": 21.0}, "n_params": 100})
-    worse_bad = objective_value(cfg, {"metrics": {"test_mse": 40.0}, "n_params": 100})
+    cfg = compose("train", ["objective=shallow", "+search={metric: val_mse, bound: 20.0, penalty: 10.0}"])
+    small_ok = objective_value(cfg, {"metrics": {"val_mse": 15.0}, "n_params": 1000})
+    big_ok = objective_value(cfg, {"metrics": {"val_mse": 5.0}, "n_params": 10**6})
+    small_bad = objective_value(cfg, {"metrics": {"val_mse": 21.0}, "n_params": 100})
+    worse_bad = objective_value(cfg, {"metrics": {"val_mse": 40.0}, "n_params": 100})
     assert small_ok == pytest.approx(3.0) and big_ok == pytest.approx(6.0)
     assert small_ok < big_ok < small_bad < worse_bad
-    cfg2 = compose("train", ["objective=test_mse"])
-    assert objective_value(cfg2, {"metrics": {"test_mse": 4.5}, "n_params": 1}) == 4.5
+    cfg2 = compose("train", ["objective=val_mse"])
+    assert objective_value(cfg2, {"metrics": {"val_mse": 4.5, "test_mse": 9.0}, "n_params": 1}) == 4.5
+    mcn = compose("train", ["objective=shallow", "+search={metric: val_accuracy, bound: 0.98, cost: macs}"])
+    ok = objective_value(mcn, {"metrics": {"val_accuracy": 0.99}, "n_params": 10, "step_macs": 10**5})
+    miss = objective_value(mcn, {"metrics": {"val_accuracy": 0.97}, "n_params": 10, "step_macs": 10})
+    assert ok == pytest.approx(5.0) and miss > ok  # MACs are the cost; an accuracy must reach its bound
     t = validate(compose("train", ["trainer.scheduler.name=step", "trainer.scheduler.step_size=2",
                                    "trainer.scheduler.warmup_epochs=1"])).trainer
     s = LrSchedule(t.scheduler, 1.0, 10)

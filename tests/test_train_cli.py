@@ -20,8 +20,8 @@ def frames_dir(tmp_path_factory):
     return make_frames_folder(tmp_path_factory.mktemp("frames"), laps_per_direction=3, n_frames=112)
 
 
-def small(frames_dir, out, *extra) -> list[str]:
-    return ["data=frames", f"data.frames_dir={frames_dir}", "data.train_laps_per_direction=2",
+def small(frames_dir, out, *extra, train_laps: int = 2) -> list[str]:
+    return ["data=frames", f"data.frames_dir={frames_dir}", f"data.train_laps_per_direction={train_laps}",
             "data.test_laps_per_direction=1", f"paths.output_dir={out}", "model.input=[6,47,84]",
             "trainer.progress=false", "trainer.num_threads=1", *extra]
 
@@ -72,7 +72,8 @@ def test_multirun_is_one_parent_with_a_child_per_job(frames_dir, tmp_path):
 def test_optuna_search_runs_and_is_listed(frames_dir, tmp_path):
     p = run("hmt_core.train", "hparams_search=srn_shallow", "hydra.sweeper.n_trials=3",
             "hydra.sweeper.sampler.n_startup_trials=3", *small(frames_dir, tmp_path, "trainer.epochs=1",
-                                                                "trainer.segment_len=8", "trainer.batch_size=16"))
+                                                                "trainer.segment_len=8", "trainer.batch_size=16",
+                                                                train_laps=1))
     assert p.returncode == 0, p.stderr[-3000:]
     results = list((tmp_path / "multirun").rglob("optimization_results.yaml"))
     assert len(results) == 1 and "best_params" in results[0].read_text()
@@ -83,6 +84,8 @@ def test_optuna_search_runs_and_is_listed(frames_dir, tmp_path):
     assert len(parent) == 1 and len(trials) == 3
     assert "best_objective" in parent[0].data.metrics
     assert all("objective" in r.data.metrics for r in trials)
+    # each trial is scored on its validation laps (the bundle adds one per direction), never the test laps
+    assert all(r.data.metrics["val_frames"] > 0 and "val_mse" in r.data.metrics for r in trials)
     # the search space includes the rnn cell: Optuna reports it among the best parameters, and every
     # trial records the one it ran with
     best = yaml.safe_load(results[0].read_text())["best_params"]

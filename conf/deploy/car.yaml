@@ -8,9 +8,11 @@ camera:
   width: 1344
   height: 376
   frame_rate: 15
+  max_failed_reads: 5     # this many failed camera reads in a row end the run (one is skipped: neutral throttle)
 arduino:
   port: /dev/ttyACM0
   baudrate: 115200
+  max_age_ms: 100         # a receiver reading older than this is not used (neutral); must exceed 1000 / rate_hz
 rate_hz: 15               # loop rate
 calibration: {left_us: 1100, center_us: 1520, right_us: 1940}   # steering PWM (the editor reads it back)
 throttle_pwm: {neutral_us: 1500, full_us: 2000}

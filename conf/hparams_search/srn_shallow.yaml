@@ -1,11 +1,13 @@
 # @package _global_
-# Architecture search (Optuna, TPE): the shallowest Zone 2 servant whose held-out MSE stays under the
+# Architecture search (Optuna, TPE): the shallowest Zone 2 servant whose validation MSE stays under the
 # paper's bound of 20 ("an MSE greater than 20 ... would indicate further refinement is required").
+# Trials are scored on the validation laps only; the test laps stay unseen until the chosen model's
+# final figure.
 #   hmt train hparams_search=srn_shallow            (multirun is implied)
 #   hmt train hparams_search=srn_shallow hydra.sweeper.n_trials=30 trainer.epochs=20
 # Each trial trains srn_zone2 with the sampled layer sizes; the app returns objective=shallow:
-#   log10(parameters)                                   if test_mse < 20
-#   log10(parameters) + 10 * (1 + (test_mse - 20) / 20) otherwise
+#   log10(parameters)                                  if val_mse < 20
+#   log10(parameters) + 10 * (1 + (val_mse - 20) / 20) otherwise
 # so every network under the bound beats every network over it, and among those under it the one with
 # the fewest parameters wins. The best trial is in <sweep dir>/optimization_results.yaml and on the
 # MLflow parent run (tags best.*); hmt runs lists every trial.
@@ -18,9 +20,12 @@ defaults:
 
 objective: shallow
 search:
-  metric: test_mse
-  bound: 20.0
-  penalty: 10.0
+  metric: val_mse    # the kept model's MSE on the validation laps
+  bound: 20.0        # the paper's MSE bound
+  penalty: 10.0      # added outside the bound: above any log10 cost
+  cost: params       # params | macs: what "shallow" minimizes
+data:
+  val_laps_per_direction: 1   # the laps trials are scored on
 
 hydra:
   mode: MULTIRUN

@@ -16,13 +16,16 @@ from omegaconf import DictConfig
 from hmt_core.config import hydra_app
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.drive.hardware import ArduinoSerial, ZedCamera
-from hmt_core.drive.parts import CommandMap, LapRecorderPart
+from hmt_core.drive.parts import CommandMap, DriveFault, LapRecorderPart
 from hmt_core.drive.pilots import load_pilot
 from hmt_core.drive.simulator import SimActuator, SimCamera
 from hmt_core.drive.vehicle import build_vehicle
 from hmt_core.errors import ConfigError
+from hmt_core.sim.camera import check_frame_rate
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.sim.setup import SimSetup
+
+from ._common import output_folder
 
 
 def _stamp() -> str:
@@ -36,7 +39,7 @@ def build_sim(cfg: DictConfig):
     setup = SimSetup.create(str(s.track), str(s.vehicle), str(s.camera), seed=int(s.seed), randomize=bool(s.randomize))
     direction = str(s.direction)
     run = setup.run(direction)
-    rate = float(s.frame_rate or setup.camera.frame_rate)
+    rate = float(setup.camera.frame_rate) if s.frame_rate is None else check_frame_rate(s.frame_rate, key="sim.frame_rate")
     laps, max_s = int(s.laps), float(cfg.max_seconds)
 
     def stop(w):
@@ -72,10 +75,32 @@ def build_car(cfg: DictConfig):
     except (KeyError, TypeError, ValueError):
         raise ConfigError("deploy.calibration must be {left_us, center_us, right_us}") from None
     commands = CommandMap(cal, float(d.throttle_pwm.neutral_us), float(d.throttle_pwm.full_us))
+    rate_hz = float(d.rate_hz)
+    max_age = float(d.arduino.get("max_age_ms", 100)) / 1e3
+    if not rate_hz > 0:
+        raise ConfigError(f"deploy.rate_hz must be positive, got {d.rate_hz}")
+    if not max_age > 1.0 / rate_hz:  # a reading is up to one loop period old by the time it is read
+        raise ConfigError(f"deploy.arduino.max_age_ms ({max_age * 1e3:g}) must exceed the loop period "
+                          f"(1000 / deploy.rate_hz = {1e3 / rate_hz:.0f} ms)")
     dev = d.camera.device
     cam = ZedCamera(int(dev) if str(dev).isdigit() else str(dev), int(d.camera.width), int(d.camera.height),
-                    float(d.camera.frame_rate))
-    link = ArduinoSerial(str(d.arduino.port), commands, baudrate=int(d.arduino.baudrate))
+                    float(d.camera.frame_rate), max_failed_reads=int(d.camera.get("max_failed_reads", 5)))
+    try:
+        link = ArduinoSerial(str(d.arduino.port), commands, baudrate=int(d.arduino.baudrate), max_age=max_age)
+    except BaseException:
+        cam.shutdown()
+        raise
+    try:
+        return _car_loop(cfg, cam, link, cal, commands, rate_hz)
+    except BaseException:  # a bad pilot or output folder: nothing ran, leave the board in manual
+        link.shutdown()
+        cam.shutdown()
+        raise
+
+
+def _car_loop(cfg: DictConfig, cam: ZedCamera, link: ArduinoSerial, cal: PwmCalibration, commands: CommandMap,
+              rate_hz: float):
+    d = cfg.deploy
     pilot = None
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
@@ -90,8 +115,38 @@ def build_car(cfg: DictConfig):
     if float(cfg.max_seconds) > 0:
         extra.append(_StopAfter(float(cfg.max_seconds)))
     loop = build_vehicle(cam, link, mode=str(cfg.mode), pilot=pilot, user=link.receiver(), recorder=recorder,
-                         extra=extra, rate_hz=float(d.rate_hz), commands=commands)
+                         extra=extra, rate_hz=rate_hz, commands=commands)
     return loop, None, recorder
+
+
+def run_loop(cfg: DictConfig, loop, world=None, recorder=None) -> None:
+    """Run the loop and report: loops, why it stopped, the faults it rode through, the files written, the
+    timing. A `DriveFault` (a lost camera, a dead serial port) is raised again after the report (the loop
+    has shut down, neutral sent where the port took it), so it ends in one error line and exit 2."""
+    t0 = time.perf_counter()
+    fault = None
+    try:
+        loop.run()
+    except KeyboardInterrupt:
+        print("stopped (Ctrl-C)")
+    except DriveFault as e:
+        fault = e
+    wall = time.perf_counter() - t0
+    n = loop.profiler.stats().get("loop", {}).get("calls", 0)
+    print(f"{cfg.platform} {cfg.mode}: {n} loops in {wall:.1f} s ({n / max(wall, 1e-9):.0f} loops/s)")
+    if loop.stop_reason:
+        print(f"stopped: {loop.stop_reason}")
+    if loop.faults:
+        print("faults: " + ", ".join(f"{k} {v}" for k, v in sorted(loop.faults.items())))
+    if world is not None:
+        print(f"laps {max(world.lap, 0)}, cones moved {world.cones_moved}, off-track events {world.off_track_events}")
+    if recorder is not None:
+        for p in recorder.written:
+            print(f"wrote {p}")
+    if cfg.profile:
+        print(loop.profiler.report())
+    if fault is not None:
+        raise fault
 
 
 class _StopAfter:
@@ -111,24 +166,14 @@ class _StopAfter:
 def main(cfg: DictConfig) -> None:
     if cfg.platform not in ("sim", "car"):
         raise ConfigError(f"platform must be sim or car, got {cfg.platform!r}")
+    if cfg.mode not in ("manual", "recording", "autonomous"):
+        raise ConfigError(f"mode: must be manual, recording or autonomous, got {cfg.mode!r}")
+    if cfg.mode == "recording":
+        output_folder("out_dir", cfg.out_dir)
     if cfg.platform == "sim" and int(cfg.sim.laps) <= 0 and float(cfg.max_seconds) <= 0:
         print("running until Ctrl-C (sim.laps=0, max_seconds=0)")
     loop, world, recorder = (build_sim if cfg.platform == "sim" else build_car)(cfg)
-    t0 = time.perf_counter()
-    try:
-        loop.run()
-    except KeyboardInterrupt:
-        print("stopped")
-    wall = time.perf_counter() - t0
-    n = loop.profiler.stats().get("loop", {}).get("calls", 0)
-    print(f"{cfg.platform} {cfg.mode}: {n} loops in {wall:.1f} s ({n / max(wall, 1e-9):.0f} loops/s)")
-    if world is not None:
-        print(f"laps {max(world.lap, 0)}, cones moved {world.cones_moved}, off-track events {world.off_track_events}")
-    if recorder is not None:
-        for p in recorder.written:
-            print(f"wrote {p}")
-    if cfg.profile:
-        print(loop.profiler.report())
+    run_loop(cfg, loop, world, recorder)
 
 
 if __name__ == "__main__":

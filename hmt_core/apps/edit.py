@@ -7,6 +7,8 @@ from hmt_core.config import hydra_app, to_plain
 from hmt_core.data.editor import process_folder, zone_table
 from hmt_core.errors import ConfigError
 
+from ._common import output_folder
+
 
 def _lap_line(s: dict) -> str:
     if s["reused"]:
@@ -21,6 +23,7 @@ def main(cfg) -> None:
     for key in ("input", "output"):
         if OmegaConf.is_missing(cfg, key) or cfg[key] in (None, ""):
             raise ConfigError(f"edit: set {key}=... (hmt edit input=LAPS_DIR output=FRAMES_DIR)")
+    output_folder("output", cfg.output)
     summaries = process_folder(
         to_plain(cfg.input), str(cfg.output), calibration=to_plain(cfg.calibration), zone_spec=cfg.zone_spec,
         allow_unlabelled=bool(cfg.allow_unlabelled), overwrite=bool(cfg.overwrite), progress=bool(cfg.progress),

@@ -27,12 +27,11 @@ def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None
     """Runs of the tracking config's experiment, newest first, parents followed by their children."""
     import time
 
-    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
-
-
     db = sqlite_path(str(tcfg.uri))
     if db is not None and not db.exists():
         raise ConfigError("no MLflow database yet (train something first)", path=db)
+    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID  # slow: only once there is a store
+
     client = get_client(str(tcfg.uri))
     exp = client.get_experiment_by_name(str(tcfg.experiment))
     if exp is None:

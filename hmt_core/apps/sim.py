@@ -8,6 +8,8 @@ from hmt_core.drive.record import record_laps
 from hmt_core.errors import ConfigError
 from hmt_core.tasks import DIRECTIONS
 
+from ._common import output_folder
+
 
 @hydra_app("sim")
 def main(cfg: DictConfig) -> None:
@@ -17,6 +19,7 @@ def main(cfg: DictConfig) -> None:
         raise ConfigError(f"directions must be a list of cw / ccw, got {list(cfg.directions)}")
     if int(cfg.laps) < 1:
         raise ConfigError(f"laps must be >= 1, got {cfg.laps}")
+    output_folder("out_dir", cfg.out_dir)
     rep: dict = {}
     paths = record_laps(str(cfg.out_dir), int(cfg.laps), track=str(cfg.track), seed=int(cfg.seed),
                         frame_rate=cfg.frame_rate, randomize=bool(cfg.randomize), directions=dirs,

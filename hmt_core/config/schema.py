@@ -162,9 +162,10 @@ class ScheduleConf:
 class SearchConf:
     """Architecture search objective (hparams_search=...): see `hmt_core.train.objective_value`."""
 
-    metric: str = "test_mse"
+    metric: str = "val_mse"  # a validation figure (val_mse, val_accuracy): never a test one
     bound: float = 20.0  # the paper: MSE above 20 (10% of the steering range) needs more work
     penalty: float = 10.0
+    cost: str = "params"  # params | macs (multiply-accumulates per live step)
 
 
 SCHEMAS: dict[str, type] = {
@@ -174,6 +175,202 @@ SCHEMAS: dict[str, type] = {
     "paths": PathsConf,
     "schedule": ScheduleConf,
     "search": SearchConf,
+}
+
+
+# --- the apps' own keys ----------------------------------------------------------------------------
+# Each command's top-level keys (conf/<verb>.yaml) with their types. `check_app` checks a composed app
+# config against its schema before the app runs: ``hmt sim laps=abc`` ends with
+# ``error: laps: Value 'abc' of type 'str' could not be converted to int``. Only the keys named here are
+# checked (an experiment bundle may add others); Hydra itself refuses a key the config does not have.
+
+
+@dataclass
+class SimAppConf:
+    track: str = "five_zone"
+    vehicle: str = "xmaxx"
+    camera: str = "zed"
+    laps: int = 2
+    directions: list[str] = field(default_factory=lambda: ["cw", "ccw"])
+    seed: int = 0
+    frame_rate: float | None = None
+    randomize: bool = False
+    out_dir: str = "data/laps"
+    progress: bool = True
+    profile: bool = True
+
+
+@dataclass
+class DriveSimConf:
+    track: str = "five_zone"
+    direction: str = "ccw"
+    laps: int = 1
+    seed: int = 0
+    randomize: bool = False
+    vehicle: str = "xmaxx"
+    camera: str = "zed"
+    frame_rate: float | None = None
+
+
+@dataclass
+class DeployCameraConf:
+    device: Any = 0  # an OpenCV device index or a path
+    width: int = 1344
+    height: int = 376
+    frame_rate: float = 15.0
+    max_failed_reads: int = 5
+
+
+@dataclass
+class DeployArduinoConf:
+    port: str = "/dev/ttyACM0"
+    baudrate: int = 115200
+    max_age_ms: float = 100.0
+
+
+@dataclass
+class ThrottlePwmConf:
+    neutral_us: float = 1500.0
+    full_us: float = 2000.0
+
+
+@dataclass
+class DeployConf:
+    name: str = "xmaxx"
+    track: str = "five_zone"
+    direction: str = "ccw"
+    camera: DeployCameraConf = field(default_factory=DeployCameraConf)
+    arduino: DeployArduinoConf = field(default_factory=DeployArduinoConf)
+    rate_hz: float = 15.0
+    calibration: Any = None
+    throttle_pwm: ThrottlePwmConf = field(default_factory=ThrottlePwmConf)
+
+
+@dataclass
+class DriveAppConf:
+    platform: str = "sim"
+    mode: str = "autonomous"
+    pilot: str = "expert"
+    classifier: str = "mcn"
+    pilot_throttle: float = 0.5
+    smoothing: Any = None
+    handover: Any = 0
+    eager: bool = True
+    out_dir: str = "data/drive"
+    max_seconds: float = 0.0
+    profile: bool = True
+    sim: DriveSimConf = field(default_factory=DriveSimConf)
+    deploy: DeployConf = field(default_factory=DeployConf)
+
+
+@dataclass
+class EditAppConf:
+    input: Any = None  # a folder, a file or a list of files
+    output: str | None = None
+    calibration: Any = None
+    zone_spec: str | None = None
+    allow_unlabelled: bool = False
+    overwrite: bool = False
+    compression: str | None = "lzf"
+    progress: bool = True
+
+
+@dataclass
+class LaplogAppConf:
+    files: Any = None
+    repair: bool = True
+    keep_original: bool = False
+
+
+@dataclass
+class RunsAppConf:
+    limit: int = 50
+    model: str | None = None
+    parent: str | None = None
+    format: str = "table"
+    tracking: TrackingConf = field(default_factory=TrackingConf)
+    paths: PathsConf = field(default_factory=PathsConf)
+
+
+@dataclass
+class SummaryAppConf:
+    all: bool = False
+    readme: str | None = None
+
+
+@dataclass
+class TrainAppConf:
+    seed: int = 0
+    objective: str | None = None
+
+
+@dataclass
+class EvalClosedLoopConf:
+    enabled: bool = True
+    track: str = "five_zone"
+    laps: int = 3
+    directions: list[str] = field(default_factory=lambda: ["cw", "ccw"])
+    seed: int = 1
+    video: bool = True
+    baseline: bool = True
+
+
+@dataclass
+class EvaluateAppConf:
+    checkpoints: str = ""
+    classifier: str = "mcn"
+    baseline: str | None = "pilotnet"
+    baseline_throttle: float = 0.5
+    handover: Any = 0
+    smoothing: Any = None
+    out_dir: str | None = None
+    closed_loop: EvalClosedLoopConf = field(default_factory=EvalClosedLoopConf)
+    tracking: TrackingConf = field(default_factory=TrackingConf)
+    paths: PathsConf = field(default_factory=PathsConf)
+
+
+@dataclass
+class StudyClosedLoopConf:
+    enabled: bool = True
+    laps: int = 1
+    seed: int = 1
+    video: bool = True
+    baseline: bool = True
+
+
+@dataclass
+class DemoAppConf:
+    out_dir: str = "runs/demo"
+    seed: int = 0
+    classifier: str = "mcn"
+    baseline: str = "pilotnet"
+    handover: Any = 0
+    reuse_models: bool = False
+    closed_loop: StudyClosedLoopConf = field(default_factory=StudyClosedLoopConf)
+    tracking: TrackingConf = field(default_factory=TrackingConf)
+    paths: PathsConf = field(default_factory=PathsConf)
+
+
+@dataclass
+class EfficiencyAppConf:
+    out_dir: str = "runs/efficiency"
+    seed: int = 0
+    classifier: str = "mcn"
+    classifier_checkpoint: str | None = None
+    baseline: str = "pilotnet"
+    base_laps: list[int] = field(default_factory=lambda: [2, 4, 8])
+    handover: Any = 0
+    reuse_models: bool = False
+    closed_loop: StudyClosedLoopConf = field(default_factory=StudyClosedLoopConf)
+    tracking: TrackingConf = field(default_factory=TrackingConf)
+    paths: PathsConf = field(default_factory=PathsConf)
+
+
+# config name (conf/<name>.yaml) -> the schema of its own keys
+APP_SCHEMAS: dict[str, type] = {
+    "sim": SimAppConf, "drive": DriveAppConf, "edit": EditAppConf, "laplog": LaplogAppConf,
+    "runs": RunsAppConf, "summary": SummaryAppConf, "train": TrainAppConf, "evaluate": EvaluateAppConf,
+    "demo": DemoAppConf, "efficiency": EfficiencyAppConf,
 }
 
 
@@ -264,6 +461,10 @@ def _plain_error(e: OmegaConfBaseException, prefix: str, cls) -> ConfigError:
     where = f"{prefix}{key}: " if key else prefix.rstrip(".") + ": "
     if isinstance(e, ValidationError):
         msg = msg.replace("Integer", "int").replace("Float", "float").replace("Boolean", "bool")
+        if "is not a ListConfig, list or tuple" in msg:
+            msg = f"must be a list ([a,b,...]), got {e.value!r}" if getattr(e, "value", None) is not None else "must be a list"
+        elif "is not a subclass of" in msg or "is not a DictConfig" in msg or "Invalid type assigned" in msg:
+            msg = f"must be a mapping ({{key: value}}), got {e.value!r}" if getattr(e, "value", None) is not None else msg
     return ConfigError(where + msg)
 
 
@@ -299,6 +500,48 @@ def validate(cfg: DictConfig) -> DictConfig:
     _apply_schedule_trainer(out, str((plain.get("model") or {}).get("name")))
     _check_values(out)
     return out
+
+
+def _pick(node: DictConfig, cls, prefix: str = "") -> dict:
+    """The keys of `node` that `cls` names (interpolations resolved), nested dataclasses followed; a
+    ``???`` value is left out (the app says what is missing)."""
+    out: dict = {}
+    types = {f.name: f.type for f in fields(cls)}
+    for name, t in types.items():
+        if name not in node or OmegaConf.is_missing(node, name):
+            continue
+        value = node[name]
+        sub = _resolve_type(cls, t)
+        if is_dataclass(sub):
+            if not isinstance(value, DictConfig):
+                raise ConfigError(f"{prefix}{name}: must be a mapping ({{key: value}}), got {value!r}")
+            out[name] = _pick(value, sub, f"{prefix}{name}.")
+        elif isinstance(value, (DictConfig, ListConfig)):
+            out[name] = OmegaConf.to_container(value, resolve=True)
+        else:
+            out[name] = value
+    return out
+
+
+def check_app(name: str, cfg: DictConfig, sections: tuple[str, ...] = ()) -> None:
+    """Check an app's composed config (conf/<name>.yaml) against its schema (`APP_SCHEMAS`) and the
+    training sections it forwards (`sections`, e.g. ``data``, ``trainer``): ConfigError naming the key
+    and the type it needs. The config is not changed."""
+    cls = APP_SCHEMAS.get(name)
+    try:
+        if cls is not None:
+            try:
+                OmegaConf.merge(OmegaConf.structured(cls), _pick(cfg, cls))
+            except OmegaConfBaseException as e:
+                raise _plain_error(e, "", cls) from None
+        for section in sections:
+            if section in SCHEMAS and cfg.get(section) is not None:
+                validate_section(section, OmegaConf.to_container(cfg[section], resolve=True))
+    except ConfigError:
+        raise
+    except OmegaConfBaseException as e:  # an interpolation that does not resolve
+        key = getattr(e, "full_key", "") or ""
+        raise ConfigError(f"{key}: {str(e).splitlines()[0]}" if key else str(e).splitlines()[0]) from None
 
 
 def _apply_schedule_trainer(cfg: DictConfig, model: str) -> None:

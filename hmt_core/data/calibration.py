@@ -3,16 +3,23 @@
 The RC receiver reports a pulse width in microseconds. A vehicle's calibration names the pulse at
 full left, centre and full right. Each side of centre is linear; values beyond the end points clamp.
 Full left is -100, full right +100 (the paper's convention). The editor and the simulator use this
-same class, so simulated PWM round-trips exactly through the editor.
+same class, so simulated PWM round-trips exactly through the editor. Every pulse is a finite number
+of microseconds in 500..2500 (`SERVO_RANGE_US`); the centre lies strictly between the end points, at
+least 10 us from each (`MIN_SIDE_US`); left above right is allowed (a reversed servo).
 """
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from hmt_core.errors import ConfigError
+
+
+SERVO_RANGE_US = (500.0, 2500.0)  # pulse widths an RC receiver or servo can mean (nominal 1000..2000)
+MIN_SIDE_US = 10.0  # at least this many microseconds between centre and each end point
 
 
 @dataclass(frozen=True)
@@ -22,9 +29,23 @@ class PwmCalibration:
     right_us: float = 2000.0
 
     def __post_init__(self):
+        """Refuse (one ConfigError line naming the key and value) a pulse that is not a finite number
+        within `SERVO_RANGE_US`, and end points not on either side of the centre by `MIN_SIDE_US` or
+        more. Full left may lie above full right (a reversed servo): only the centre's place is fixed."""
+        lo_us, hi_us = SERVO_RANGE_US
+        for key in ("left_us", "center_us", "right_us"):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ConfigError(f"pwm calibration: {key!r} must be a number of microseconds, got {v!r}")
+            if not (math.isfinite(v) and lo_us <= v <= hi_us):
+                raise ConfigError(f"pwm calibration: {key!r} must be a finite pulse width between {lo_us:g} and "
+                                  f"{hi_us:g} us, got {v!r}")
         lo, c, hi = self.left_us, self.center_us, self.right_us
         if not (min(lo, hi) < c < max(lo, hi)):
             raise ConfigError(f"pwm calibration: centre {c} must lie strictly between left {lo} and right {hi}")
+        if min(abs(c - lo), abs(hi - c)) < MIN_SIDE_US:
+            raise ConfigError(f"pwm calibration: left {lo}, centre {c}, right {hi}: each end point must be at least "
+                              f"{MIN_SIDE_US:g} us from the centre")
 
     # --- conversions -----------------------------------------------------------------------------
     def to_steering(self, pwm):

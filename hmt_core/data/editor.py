@@ -31,11 +31,12 @@ from .calibration import PwmCalibration
 from hmt_core.config import to_plain
 from hmt_core.errors import ConfigError, HmtError, LapLogError
 from .frames import COMPRESSION, FramesFile, FramesWriter
-from .laplog import LapReader
+from .laplog import CRASHED, LIVE, LapReader, write_error
 from .preprocess import NET_HW, stereo_to_input
 
 LAP_SUFFIXES = (".h5", ".hdf5")
 OUT_SUFFIX = ".frames.h5"
+PARTIAL = ".partial"  # a car session's file before it is published (kept by a crash)
 BATCH = 32
 ZONES_FORMAT = "hmt-zones"
 ZONES_VERSION = 1
@@ -302,17 +303,23 @@ def process_lap(src, dst, calibration=None, zone_spec=None, allow_unlabelled: bo
 
 
 # --- many laps -------------------------------------------------------------------------------------
+def is_partial(path) -> bool:
+    """``car_X.partial.h5``: a recording that was never published (its recorder was killed, or is live)."""
+    return _lap_key(Path(path).name).endswith(PARTIAL)
+
+
 def find_laps(src) -> list[Path]:
     """Lap logs named by `src`: a file, a folder (its ``*.h5``/``*.hdf5`` files, not hidden ones, not
-    ``*.partial.h5`` recordings in progress, not ``*.frames.h5`` outputs) or a list of those."""
+    ``*.frames.h5`` outputs; ``*.partial.h5`` files, recordings that were never published, are
+    included: `process_folder` edits the committed frames of a dead one and skips a live one) or a
+    list of those."""
     items = [src] if isinstance(src, (str, Path)) else list(to_plain(src))
     laps: list[Path] = []
     for item in items:
         p = Path(str(item))
         if p.is_dir():
             laps += sorted(q for q in p.iterdir() if q.is_file() and q.suffix in LAP_SUFFIXES
-                           and not q.name.startswith(".") and not q.name.endswith(OUT_SUFFIX)
-                           and ".partial." not in q.name)
+                           and not q.name.startswith(".") and not q.name.endswith(OUT_SUFFIX))
         elif p.exists():
             laps.append(p)
         else:
@@ -332,7 +339,9 @@ def process_folder(src_dir, dst_dir, calibration=None, zone_spec=None, allow_unl
     A lap whose output exists, is valid and was made from the same lap with the same settings is
     reused (its summary has ``reused=True``); an output that exists but differs is an error unless
     ``overwrite``. Every lap is validated before any is edited, so a bad input fails fast.
-    `report(summary)` is called after each lap (the CLI prints a line)."""
+    A ``*.partial.h5`` lap (a recording never published: its recorder was killed) is edited from its
+    committed frames, and a line says so; one that a recorder is writing now is skipped, and a line
+    says so. `report(summary)` is called after each lap (the CLI prints a line)."""
     from tqdm import tqdm
 
     laps = find_laps(src_dir)
@@ -342,15 +351,34 @@ def process_folder(src_dir, dst_dir, calibration=None, zone_spec=None, allow_unl
     if any(p.parent.resolve() == dst_dir.resolve() for p in laps) and dst_dir.exists():
         raise HmtError("the output folder must not be the input folder", dst_dir)
     spec = _as_zone_spec(zone_spec)
+    skipped = set()
     for p in laps:  # fail before writing anything: every lap readable, labelled, its calibration valid
         with LapReader(p) as lap:
+            if is_partial(p):
+                if lap.writer_state == LIVE:
+                    print(f"note: {p}: a recording in progress (a recorder is writing it now): skipped",
+                          flush=True)
+                    skipped.add(p)
+                    continue
+                how = ("its recorder died; " if lap.writer_state == CRASHED else "") + "never published"
+                print(f"note: {p}: an unfinished recording ({how}): editing its {len(lap)} committed frames "
+                      "(hmt laplog check repair=true makes it a clean file)", flush=True)
             resolve_calibration(calibration, lap)
             lap_labels(lap, spec, allow_unlabelled)
+    laps = [p for p in laps if p not in skipped]
+    if not laps:
+        raise HmtError("no lap logs to edit: every one found is being recorded now",
+                       src_dir if isinstance(src_dir, (str, Path)) else None)
     if spec is not None:
         known = {_lap_key(p.name) for p in laps}
         for key in sorted(set(spec.laps) - known):
             print(f"warning: {spec.source}: laps.{key} names no input lap", flush=True)
-    dst_dir.mkdir(parents=True, exist_ok=True)
+    if dst_dir.exists() and not dst_dir.is_dir():
+        raise HmtError("the output exists and is not a folder", dst_dir)
+    try:
+        dst_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise write_error(e, dst_dir, "creating the output folder; nothing was written") from None
     out = []
     for p in tqdm(laps, unit="lap", desc="edit", disable=not progress or len(laps) < 2):
         s = process_lap(p, dst_dir / output_name(p), calibration, spec, allow_unlabelled, overwrite=overwrite,

@@ -7,12 +7,17 @@ attributes the source lap's attributes plus what the editor did.
 
 `FramesWriter` is atomic: it writes a hidden temporary file in the destination folder and renames it
 into place only when complete, so a crash never leaves a half-written file under the real name. It
-refuses to replace an existing file unless ``overwrite=True``. `FramesFile` validates on open (one
-`LapLogError` line per problem, naming the file) and keeps ``x`` lazy.
+refuses to replace an existing file unless ``overwrite=True``. A full disk or a file-size limit while
+writing (`LapLogFull`) or any other failed write (`LapLogError`, e.g. a read-only folder) removes the
+temporary file and raises one error naming the output: nothing is half-written, nothing is left over,
+and the process never crashes (a failed HDF5 file is abandoned, never closed twice; see
+`hmt_core.data.laplog.abandon`). `FramesFile` validates on open (one `LapLogError` line per problem,
+naming the file) and keeps ``x`` lazy.
 """
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import secrets
 from collections.abc import Mapping
@@ -23,7 +28,9 @@ import numpy as np
 
 from hmt_core.errors import LapLogBusy, LapLogError
 from hmt_core.tasks import DIRECTIONS
-from .laplog import CLEAN, _check_attrs, _H5Reader, check_dataset, open_hdf5, os_fsync
+from .laplog import (CLEAN, RESERVE_BYTES, NoSpace, SpaceGuard, _check_attrs, _close_healthy, _H5Reader, abandon,
+                     check_dataset, check_size_limit, flush_and_close, open_hdf5, os_fsync, remove_orphans,
+                     write_error)
 from .preprocess import NET_HW
 
 FORMAT = "hmt-frames"
@@ -61,8 +68,22 @@ class FramesWriter:
         attrs.update(format=FORMAT, version=np.int64(VERSION))
         self.frame_hw = (int(frame_hw[0]), int(frame_hw[1]))
         self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp")
-        self._f = h5py.File(self.tmp, "w", libver="latest")
+        remove_orphans(self.path.parent, kinds=("tmp",))  # left by an editor that was killed
+        check_size_limit(self.path, 2 * RESERVE_BYTES, "an hmt-frames file")
+        self._f = None
+        self._guard = None
+        self._broken = False  # a write failed: the file can only be abandoned
         self._n = 0
+        try:
+            self._f = h5py.File(self.tmp, "w", libver="latest")
+            self._guard = SpaceGuard(self.tmp, RESERVE_BYTES)
+            self._guard.ensure(0)
+        except NoSpace as e:
+            self.abort()
+            raise write_error(e, self.path, "while creating it; nothing was written") from None
+        except OSError as e:
+            self.abort()
+            raise write_error(e, self.path, "while creating it; nothing was written") from None
         try:
             for k, v in attrs.items():
                 self._f.attrs[k] = v
@@ -71,6 +92,10 @@ class FramesWriter:
                                              dtype=np.uint8, chunks=(1, CHANNELS, h, w), compression=compression)
             self._s = {name: self._f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dt,
                                                     chunks=(SCALAR_CHUNK,)) for name, dt in SCALARS.items()}
+        except (OSError, RuntimeError) as e:
+            self._broken = True
+            self.abort()
+            raise write_error(e, self.path, "while creating it; nothing was written") from None
         except BaseException:
             self.abort()
             raise
@@ -101,11 +126,21 @@ class FramesWriter:
         if not np.all(np.isfinite(s)) or np.any(np.abs(s) > 100):
             raise LapLogError("steering must be finite and within [-100, 100]", self.path)
         n = self._n
-        self._x.resize(n + b, axis=0)
-        self._x[n:n + b] = x
-        for name, a in arrays.items():
-            self._s[name].resize(n + b, axis=0)
-            self._s[name][n:n + b] = a
+        try:
+            self._guard.ensure(x.nbytes + x.nbytes // 8 + 65536)
+        except NoSpace as e:
+            self.abort()
+            raise write_error(e, self.path, f"after {n} frames; nothing was written") from None
+        try:
+            self._x.resize(n + b, axis=0)
+            self._x[n:n + b] = x
+            for name, a in arrays.items():
+                self._s[name].resize(n + b, axis=0)
+                self._s[name][n:n + b] = a
+        except (OSError, RuntimeError) as e:
+            self._broken = True
+            self.abort()
+            raise write_error(e, self.path, f"after {n} frames; nothing was written") from None
         self._n = n + b
 
     def commit(self) -> Path:
@@ -113,32 +148,52 @@ class FramesWriter:
         if self._f is None:
             raise LapLogError("commit() after commit() or abort()", self.path)
         try:
-            self._f.close()
-            self._f = None
-            os_fsync(self.tmp)
+            try:
+                try:
+                    flush_and_close(self._f)
+                except BaseException:
+                    self._broken = True
+                    raise
+                self._f = None
+                os_fsync(self.tmp)
+            except (OSError, RuntimeError) as e:
+                raise write_error(e, self.path, f"after {self._n} frames; nothing was written") from None
             FramesFile(self.tmp).close()  # what we publish must pass our own validation
             if self.overwrite:
-                os.replace(self.tmp, self.path)
+                self._publish(os.replace)
             else:
                 try:
                     os.link(self.tmp, self.path)  # fails if the path exists: no check-then-write race
                 except FileExistsError:
                     raise LapLogError("appeared while writing; refusing to overwrite it", self.path) from None
-                except OSError:  # no hard links here
-                    if self.path.exists():
+                except OSError as e:
+                    if e.errno not in (errno.EPERM, errno.EXDEV, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK):
+                        raise write_error(e, self.path, "while publishing it; nothing was written") from None
+                    if self.path.exists():  # no hard links here
                         raise LapLogError("appeared while writing; refusing to overwrite it", self.path) from None
-                    os.replace(self.tmp, self.path)
+                    self._publish(os.replace)
         finally:
             self.abort()
         return self.path
 
+    def _publish(self, move) -> None:
+        try:
+            move(self.tmp, self.path)
+        except OSError as e:
+            raise write_error(e, self.path, "while publishing it; nothing was written") from None
+
     def abort(self) -> None:
-        """Discard the temporary file (nothing is published)."""
-        if self._f is not None:
-            with contextlib.suppress(Exception):
-                self._f.close()
-            self._f = None
-        with contextlib.suppress(FileNotFoundError):
+        """Discard the temporary file (nothing is published). Never raises for a failed write."""
+        f, self._f = self._f, None
+        if f is not None:
+            if self._broken:
+                abandon(f)  # a write failed: never a plain close (see hmt_core.data.laplog.abandon)
+            else:
+                _close_healthy(f)  # (the space guard kept headroom for it)
+        if self._guard is not None:
+            self._guard.release()
+            self._guard = None
+        with contextlib.suppress(OSError):
             self.tmp.unlink()
 
     def __enter__(self):

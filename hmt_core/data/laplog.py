@@ -34,16 +34,35 @@ Further details that make "at any moment" true:
 `check_and_repair` turns a crashed file into a clean one (committed frames only, chunks copied
 byte-for-byte) that any HDF5 tool reads; it writes the copy beside the file and renames it over it.
 Command line: ``python -m hmt_core.laplog check PATH...``.
+
+A full disk or a file-size limit (``ENOSPC``, ``EFBIG``, ``EDQUOT``)
+-------------------------------------------------------------------
+Writers keep clear of it first: a `SpaceGuard` checks the file-size limit and reserves disk space
+ahead of the file before every write, so the recorder can stop in time and close cleanly (every
+frame kept), and the frames writer and repair can give up before HDF5 sees a failure. The rest is
+the fallback. HDF5 cannot survive a failed write: once a flush failed, closing the file fails too, and the failed
+close leaves the file's id registered over freed memory, so the next close (a retry, h5py's cleanup,
+the library's own at exit) crashes the process with SIGSEGV. So a write that fails is never followed
+by a plain close: `abandon` points HDF5's file descriptor at ``/dev/null`` (``dup2``) and then closes,
+so HDF5's last writes succeed into nothing and the file on disk stays exactly as it was when the write
+failed, the state a SIGKILL at that moment leaves (the SIGKILL guarantee applies). The recorder then
+raises `LapLogFull` (the committed frames are kept; the file reads as "crashed"), the frames writer and
+repair remove their temporary file and raise it. Every close of a written file is preceded by an
+explicit flush, so the close itself only rewrites the superblock in place.
+The recorder also refuses to start with less than `min_free_bytes` free (see `LapRecorder`), and
+removes orphan hidden ``.init`` files of recorders killed while creating a file (`remove_orphans`).
 """
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import errno
 import functools
 import os
 import re
 import secrets
 import struct
+import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -52,8 +71,13 @@ import h5py
 import numpy as np
 
 from .calibration import PwmCalibration
-from hmt_core.errors import HmtError, LapLogBusy, LapLogError
+from hmt_core.errors import HmtError, LapLogBusy, LapLogError, LapLogFull
 from hmt_core.tasks import DIRECTIONS
+
+try:
+    import resource
+except ImportError:  # pragma: no cover - not Unix
+    resource = None
 
 try:  # Linux open-file-description locks; without them live and crashed files cannot be told apart
     import fcntl
@@ -80,6 +104,14 @@ SCALAR_CHUNK = 1024
 
 # writer states, as LapReader.writer_state
 CLEAN, LIVE, CRASHED = "clean", "live", "crashed"
+
+# The recorder refuses to start with less free space than this many uncompressed stereo frames
+# (2 x H x W x 3 bytes each: 303 MB at 672x376, about 13 s of the ZED at 15 fps uncompressed, a lap of
+# the car with lzf; several laps of the simulator, whose frames compress ~25x).
+MIN_FREE_FRAMES = 200
+FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
+ORPHAN_AGE_S = 30.0  # a hidden temporary file of a dead process older than this is an orphan
+_TEMP_NAME = re.compile(r"^\..+\.(\d+)-[0-9a-f]{8}\.(init|repair|tmp)$")
 
 
 # --- low-level HDF5 helpers (shared with hmt_core.data.frames) ------------------------------------------
@@ -192,6 +224,219 @@ def _swmr_writing(path: Path) -> bool:
     return len(head) == 12 and head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] >= 3 and (head[11] & 0x05) == 0x05
 
 
+# --- failed writes ------------------------------------------------------------------------------------
+def error_errno(e: BaseException) -> int | None:
+    """The errno of an OSError from h5py (an attribute, or only inside HDF5's message), else None."""
+    n = getattr(e, "errno", None)
+    if isinstance(n, int) and n > 0:
+        return n
+    m = re.search(r"errno = (\d+)", str(e))
+    return int(m.group(1)) if m and int(m.group(1)) > 0 else None
+
+
+def write_error(e: BaseException, path, what: str) -> LapLogError:
+    """A failed write as one error: `LapLogFull` for a full disk or a file-size limit, else a
+    `LapLogError` with the system's reason. `what` completes the sentence (what happened to the data)."""
+    n = error_errno(e)
+    if n in FULL_ERRNOS:
+        return LapLogFull(f"disk full or file-size limit reached ({os.strerror(n).lower()}) {what}", path)
+    reason = os.strerror(n).lower() if n else _short(e)
+    return LapLogError(f"write failed ({reason}) {what}", path)
+
+
+_ABANDONED: list = []  # files whose close failed: kept referenced (a second close would crash)
+
+
+def _quiet_h5_dealloc(unraisable, _previous=sys.unraisablehook) -> None:
+    """After an abandoned file, h5py's object deallocation at exit reports HDF5's errors as "Exception
+    ignored" tracebacks; they say nothing the one error line has not said."""
+    if "h5py" in repr(getattr(unraisable, "object", "")) or "ref count" in str(unraisable.exc_value):
+        return
+    _previous(unraisable)
+
+
+def abandon(f: h5py.File | None) -> None:
+    """Close an HDF5 file after a failed write without crashing (see the module docstring): HDF5's file
+    descriptor is pointed at /dev/null first, so nothing more reaches the file, then the file is
+    closed once. If even that close fails (HDF5 cannot always recover from a failed flush), the file
+    is never closed again (that is what crashes) but kept referenced until the process exits. The file
+    on disk stays as the failed write left it. Never raises; calling it twice is harmless.
+
+    Writers keep a reference to every dataset they create until the file is flushed: closing a dataset
+    writes its cached chunks, and a dataset closed by garbage collection reports a failed write only
+    as an ignored exception, after which the file can no longer be closed safely."""
+    if f is None or any(f is g for g in _ABANDONED):
+        return
+    try:
+        valid = bool(f.id.valid)
+        fd = f.id.get_vfd_handle() if valid else None
+    except Exception:
+        valid, fd = False, None
+    if not valid:
+        return
+    if isinstance(fd, int) and fd >= 0:
+        nul = os.open(os.devnull, os.O_RDWR)
+        try:
+            os.dup2(nul, fd)
+        except OSError:
+            pass
+        finally:
+            os.close(nul)
+    try:
+        f.close()
+    except Exception:
+        _ABANDONED.append(f)
+        sys.unraisablehook = _quiet_h5_dealloc
+
+
+def flush_and_close(f: h5py.File) -> None:
+    """Flush, then close (everything is on disk: the close only rewrites the superblock in place). A
+    failed flush raises; the caller abandons the file."""
+    f.flush()
+    f.close()
+
+
+# --- keeping clear of a full disk --------------------------------------------------------------------
+RESERVE_BYTES = 2 << 20  # headroom a writer keeps for its final flush and close
+
+
+def check_size_limit(path: Path, needed: int, what: str) -> None:
+    """`LapLogFull` if the process's file-size limit (``ulimit -f``) is below `needed` bytes."""
+    if resource is None:  # pragma: no cover
+        return
+    soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if soft != resource.RLIM_INFINITY and soft < needed:
+        raise LapLogFull(f"the file-size limit (ulimit -f) is {soft / 1e6:.1f} MB, {what} needs at least "
+                         f"{needed / 1e6:.1f} MB", path)
+
+
+_FALLOC_FL_KEEP_SIZE, _FALLOC_FL_PUNCH_HOLE = 1, 2
+
+
+@functools.lru_cache(maxsize=1)
+def _fallocate_fn():
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).fallocate
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        return None
+    fn.argtypes, fn.restype = [ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int64], ctypes.c_int
+    return fn
+
+
+class NoSpace(Exception):
+    """The space a writer needs next is not there (raised before HDF5 writes anything)."""
+
+    def __init__(self, errno_: int):
+        self.errno = errno_
+        super().__init__(os.strerror(errno_))
+
+
+class SpaceGuard:
+    """Keeps a writer from ever reaching a full disk or a file-size limit inside HDF5 (whose failed
+    writes cannot be undone). Before each write the writer calls ``ensure(bytes_next)``: the file's size
+    plus that headroom must stay under the file-size limit (RLIMIT_FSIZE), and the space is reserved
+    on disk beyond the end of the file (``fallocate(FALLOC_FL_KEEP_SIZE)``; where that is unsupported,
+    the free space is checked). If not, `NoSpace` is raised and the writer can still flush and close
+    cleanly into the reserved headroom. ``release()`` returns the unused reservation."""
+
+    STEP = 8 << 20  # reserve in steps of 8 MiB beyond what is needed now
+
+    def __init__(self, path: Path, reserve: int):
+        self.path = Path(path)
+        self.fd = os.open(self.path, os.O_RDWR)
+        self.reserve = int(reserve)  # headroom kept for the final flush and close
+        self.reserved_to = 0
+        self.fallocate = _fallocate_fn()
+
+    def ensure(self, nbytes: int) -> None:
+        size = os.fstat(self.fd).st_size
+        need = size + int(nbytes) + self.reserve
+        soft = resource.getrlimit(resource.RLIMIT_FSIZE)[0] if resource else -1
+        if soft not in (-1, getattr(resource, "RLIM_INFINITY", -1)) and need > soft:
+            raise NoSpace(errno.EFBIG)
+        if need <= self.reserved_to:
+            return
+        want = need + self.STEP
+        if soft not in (-1, getattr(resource, "RLIM_INFINITY", -1)):
+            want = min(want, soft)
+        if self.fallocate is not None:
+            if self.fallocate(self.fd, _FALLOC_FL_KEEP_SIZE, size, want - size) == 0:
+                self.reserved_to = want
+                return
+            err = ctypes.get_errno()
+            if err in FULL_ERRNOS:
+                if self.fallocate(self.fd, _FALLOC_FL_KEEP_SIZE, size, need - size) == 0:
+                    self.reserved_to = need
+                    return
+                raise NoSpace(ctypes.get_errno() if ctypes.get_errno() in FULL_ERRNOS else errno.ENOSPC)
+        st = os.fstatvfs(self.fd)  # no fallocate here (FAT, some network mounts): check the free space
+        if st.f_bavail * st.f_frsize < need - size:
+            raise NoSpace(errno.ENOSPC)
+
+    def release(self) -> None:
+        """Give back the reservation beyond the end of the file and close the descriptor."""
+        if self.fd is None:
+            return
+        try:
+            if self.fallocate is not None and self.reserved_to:
+                size = os.fstat(self.fd).st_size
+                if self.reserved_to > size:
+                    self.fallocate(self.fd, _FALLOC_FL_KEEP_SIZE | _FALLOC_FL_PUNCH_HOLE, size,
+                                   self.reserved_to - size)
+        except OSError:
+            pass
+        finally:
+            os.close(self.fd)
+            self.fd = None
+
+
+def check_free_space(folder: Path, needed: int, what: str, name=None) -> None:
+    """`LapLogFull` naming `name` (default: `folder`) if `folder` has fewer than `needed` bytes free
+    (for unprivileged users)."""
+    try:
+        st = os.statvfs(folder)
+    except (OSError, AttributeError):  # pragma: no cover - no statvfs
+        return
+    free = st.f_bavail * st.f_frsize
+    if free < needed:
+        raise LapLogFull(f"only {free / 1e6:.1f} MB free, {what} needs at least {needed / 1e6:.1f} MB; "
+                         "free some space", folder if name is None else name)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # EPERM: it exists
+        return True
+    return True
+
+
+def remove_orphans(folder, kinds=("init", "repair", "tmp"), min_age_s: float = ORPHAN_AGE_S) -> list[Path]:
+    """Remove hidden temporary files (``.NAME.PID-RANDOM.init|repair|tmp``) that their process left
+    when it was killed: the process is gone and the file is older than `min_age_s`. Returns the removed
+    files; a file that cannot be removed (read-only disk) is left alone."""
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    now = time.time()
+    for q in entries:
+        m = _TEMP_NAME.match(q.name)
+        if not m or m.group(2) not in kinds or int(m.group(1)) == os.getpid() or _pid_alive(int(m.group(1))):
+            continue
+        try:
+            if now - q.lstat().st_mtime < min_age_s:
+                continue
+            q.unlink()
+        except OSError:
+            continue
+        removed.append(q)
+    return removed
+
+
 def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
     """Open an HDF5 file read-only -> (file, writer state). Every way it can fail is a one-line
     `LapLogError` naming the file: missing, a folder, empty, not HDF5, truncated, unreadable."""
@@ -249,10 +494,18 @@ class LapRecorder:
     rec.append(left, right, steering_pwm, throttle_pwm, frame_rate, timestamp, zone)``.
     Refuses (`LapLogError`) if `path` exists: nothing recorded is ever overwritten. Data is flushed
     and committed whenever ``flush_seconds`` of frame timestamps (or of wall-clock time) have passed
-    since the oldest unflushed frame, and at `close()`."""
+    since the oldest unflushed frame, and at `close()`.
+
+    Refuses to start (`LapLogFull`) with less than `min_free_bytes` free in the folder (default:
+    `MIN_FREE_FRAMES` uncompressed stereo frames of `frame_shape`). When a write fails because the disk
+    is full or a file-size limit is reached, the recorder stops: the file is abandoned as a crashed lap
+    log holding every committed frame (`LapReader` reads it, `check_and_repair` cleans it), the recorder
+    is closed, and `LapLogFull` is raised (another write error: `LapLogError`); ``failed`` is then True.
+    Creating the recorder also removes orphan ``.init`` files of recorders killed in that folder."""
 
     def __init__(self, path, *, direction: str, track: str, vehicle: str, camera: str,
-                 calibration: PwmCalibration, frame_shape=(376, 672, 3), flush_seconds: float = 0.5):
+                 calibration: PwmCalibration, frame_shape=(376, 672, 3), flush_seconds: float = 0.5,
+                 min_free_bytes: int | None = None):
         self.path = Path(path)
         if direction not in DIRECTIONS:
             raise LapLogError(f"direction must be one of {DIRECTIONS}, got {direction!r}", self.path)
@@ -267,6 +520,14 @@ class LapRecorder:
             raise LapLogError("exists already; refusing to overwrite a recorded file", self.path)
         if not self.path.parent.is_dir():
             raise LapLogError("the folder does not exist", self.path.parent)
+        remove_orphans(self.path.parent, kinds=("init",))
+        if min_free_bytes is None:
+            min_free_bytes = MIN_FREE_FRAMES * 2 * int(np.prod(frame_shape))
+        check_free_space(self.path.parent, int(min_free_bytes), "recording")
+        self._pair_bytes = 2 * int(np.prod(frame_shape))
+        self._headroom = RESERVE_BYTES + 2 * self._pair_bytes  # for the final flush and close
+        check_size_limit(self.path, self._headroom + 4 * self._pair_bytes, "a lap log")
+        self.failed = False
         self.frame_shape = frame_shape
         self.flush_seconds = float(flush_seconds)
         self.calibration = calibration
@@ -277,6 +538,7 @@ class LapRecorder:
         self._last_flush_wall = time.monotonic()
         self._f = None
         self._lock_fd = None
+        self._guard: SpaceGuard | None = None
         attrs = {"format": FORMAT, "version": np.int64(VERSION), "direction": direction, "track": str(track),
                  "vehicle": str(vehicle), "camera": str(camera),
                  "created_utc": datetime.now(timezone.utc).isoformat(timespec="microseconds"),
@@ -293,13 +555,23 @@ class LapRecorder:
         """Lay the file out under a temporary name, close it, then link it into place (no overwrite)."""
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}-{secrets.token_hex(4)}.init")
         try:
-            with h5py.File(tmp, "w", libver="latest") as f:
+            try:
+                f = h5py.File(tmp, "w", libver="latest")
+            except OSError as e:
+                raise write_error(e, self.path.parent, "creating a lap log; nothing was recorded") from None
+            keep = []  # no dataset is closed before the flush: a close that writes and fails is not reported
+            try:
                 f.attrs.update(attrs)
                 for name in FRAME_DATASETS:
-                    _frame_ds(f, name, self.frame_shape, COMPRESSION)
+                    keep.append(_frame_ds(f, name, self.frame_shape, COMPRESSION))
                 for name, dt in SCALAR_DATASETS.items():
-                    f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dt, chunks=(SCALAR_CHUNK,))
-                f.create_dataset(COMMITTED, data=np.int64(0))
+                    keep.append(f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dt,
+                                                 chunks=(SCALAR_CHUNK,)))
+                keep.append(f.create_dataset(COMMITTED, data=np.int64(0)))
+                flush_and_close(f)
+            except (OSError, RuntimeError) as e:
+                abandon(f)
+                raise write_error(e, self.path, "while creating it; nothing was recorded") from None
             try:
                 os.link(tmp, self.path)
             except FileExistsError:
@@ -307,13 +579,17 @@ class LapRecorder:
             except OSError:  # no hard links on this filesystem (FAT, some network mounts)
                 if self.path.exists():
                     raise LapLogError("exists already; refusing to overwrite a recorded file", self.path) from None
-                os.rename(tmp, self.path)
+                try:
+                    os.rename(tmp, self.path)
+                except OSError as e:
+                    raise write_error(e, self.path, "while creating it; nothing was recorded") from None
         finally:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
 
     def _start(self) -> None:
         self._lock_fd = hold_writer_lock(self.path)  # taken before SWMR writing begins
+        self._guard = SpaceGuard(self.path, self._headroom)
         fid = h5py.h5f.open(str(self.path).encode(), h5py.h5f.ACC_RDWR | h5py.h5f.ACC_SWMR_WRITE,
                             fapl=_fapl(latest=True))
         self._f = h5py.File(fid)
@@ -321,6 +597,9 @@ class LapRecorder:
         self._commit_ds = self._f[COMMITTED]
 
     def _release(self) -> None:
+        if self._guard is not None:
+            self._guard.release()
+            self._guard = None
         if self._lock_fd is not None:
             with contextlib.suppress(OSError):
                 os.fsync(self._lock_fd)
@@ -364,10 +643,17 @@ class LapRecorder:
         if not (np.isfinite(frame_rate) and np.isfinite(timestamp)):
             raise LapLogError(f"frame {self._n}: frame_rate and timestamp must be finite", self.path)
         n = self._n
-        for name, frame in (("left", left), ("right", right)):
-            ds = self._ds[name]
-            ds.resize(n + 1, axis=0)
-            ds[n] = frame
+        try:
+            self._guard.ensure(self._pair_bytes + 65536)
+        except NoSpace as e:
+            self._stop_full(e)
+        try:
+            for name, frame in (("left", left), ("right", right)):
+                ds = self._ds[name]
+                ds.resize(n + 1, axis=0)
+                ds[n] = frame
+        except (OSError, RuntimeError) as e:
+            self._fail(e)
         for name, v in values.items():
             self._buf[name].append(v)
         self._n = n + 1
@@ -384,14 +670,18 @@ class LapRecorder:
             return
         n0, n = self._committed, self._n
         if n > n0:
-            for name, dt in SCALAR_DATASETS.items():
-                ds = self._ds[name]
-                ds.resize(n, axis=0)
-                ds[n0:n] = np.asarray(self._buf[name], dtype=dt)
-                self._buf[name].clear()
-            self._f.flush()  # 1. every frame's data and metadata reach the file ...
-            self._commit_ds[()] = n
-            self._f.flush()  # 2. ... and only then the count that makes them visible
+            try:
+                for name, dt in SCALAR_DATASETS.items():
+                    ds = self._ds[name]
+                    ds.resize(n, axis=0)
+                    ds[n0:n] = np.asarray(self._buf[name], dtype=dt)
+                self._f.flush()  # 1. every frame's data and metadata reach the file ...
+                self._commit_ds[()] = n
+                self._f.flush()  # 2. ... and only then the count that makes them visible
+            except (OSError, RuntimeError) as e:
+                self._fail(e)
+            for buf in self._buf.values():
+                buf.clear()
             self._committed = n
         self._oldest_ts = None
         self._last_flush_wall = time.monotonic()
@@ -401,11 +691,35 @@ class LapRecorder:
         if self._f is None:
             return
         try:
-            self.flush()
+            try:
+                self.flush()  # a failed write abandons the file (self._f is None then) and raises
+            except BaseException:
+                if self._f is not None:  # not a write error (the file is healthy): never leave it open
+                    abandon(self._f)
+                raise
+            f, self._f = self._f, None
+            f.close()  # flushed: the close only clears the superblock's "open" flags, in place
         finally:
-            self._f.close()
             self._f = None
             self._release()
+
+    def _stop_full(self, e: NoSpace):
+        """The next frame would not fit: close cleanly (into the headroom kept for it), then raise."""
+        self.close()
+        self.failed = True
+        raise write_error(e, self.path, f"before frame {self._n}: recording stopped, all {self._n} frames are "
+                          "kept in this file (closed cleanly)") from None
+
+    def _fail(self, e: BaseException):
+        """A write failed: abandon the file as it is on disk (a crashed lap log holding the committed
+        frames), release it, and raise one error naming it."""
+        f, self._f = self._f, None
+        self.failed = True
+        abandon(f)
+        self._release()
+        raise write_error(e, self.path, f"after {self._n} frames; the {self._committed} committed frames are "
+                          "kept in this file (a crashed lap log: it reads, and hmt laplog check repair=true "
+                          "makes it clean)") from None
 
     def __enter__(self):
         return self
@@ -416,6 +730,36 @@ class LapRecorder:
     def __del__(self):  # a forgotten recorder still commits what it has
         with contextlib.suppress(Exception):
             self.close()
+
+
+def unique_name(path) -> Path:
+    """``car_20250101-120000.h5`` -> ``car_20250101-120000-3fa2c1.h5``: a random suffix, so that two
+    sessions started within the same second (or on two cars sharing a card) never pick the same name."""
+    path = Path(path)
+    return path.with_name(f"{path.stem}-{secrets.token_hex(3)}{path.suffix}")
+
+
+def publish(tmp, path) -> Path:
+    """Move a finished recording `tmp` to its name `path`, never over an existing file (a hard link
+    that fails if `path` exists, then the old name is removed; a plain rename where there are no hard
+    links). Returns `path`."""
+    tmp, path = Path(tmp), Path(path)
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise LapLogError(f"appeared while recording; refusing to overwrite it (the recording is kept as "
+                          f"{tmp.name})", path) from None
+    except OSError as e:
+        if e.errno not in (errno.EPERM, errno.EXDEV, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK):
+            raise write_error(e, path, f"while publishing it (the recording is kept as {tmp.name})") from None
+        if path.exists():
+            raise LapLogError(f"appeared while recording; refusing to overwrite it (the recording is kept as "
+                              f"{tmp.name})", path) from None
+        os.rename(tmp, path)
+        return path
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    return path
 
 
 # --- reader ----------------------------------------------------------------------------------------
@@ -600,13 +944,22 @@ def _no_writer(path: Path):
 
 def _write_clean_copy(lap: LapReader, dst: Path) -> None:
     n = len(lap)
-    with h5py.File(dst, "w", libver="latest") as out:
+    needed = lap.path.stat().st_size + RESERVE_BYTES  # the copy is never bigger than the original
+    check_size_limit(lap.path, needed, "the repaired copy (the original is unchanged)")
+    check_free_space(dst.parent, needed, "the repaired copy (the original is unchanged)", lap.path)
+    out = h5py.File(dst, "w", libver="latest")
+    keep = []  # no dataset is closed before the flush (see abandon)
+    guard = None
+    try:
+        guard = SpaceGuard(dst, 0)
+        guard.ensure(needed)  # reserve it all now: HDF5 then never meets a full disk
         out.attrs.update({k: v for k, v in lap._f.attrs.items()})
         for name in FRAME_DATASETS:
             src = lap._ds[name]
             ds = out.create_dataset(name, shape=(n, *src.shape[1:]), maxshape=(None, *src.shape[1:]),
                                     dtype=np.uint8, chunks=src.chunks, compression=src.compression,
                                     compression_opts=src.compression_opts)
+            keep.append(ds)
             chunk_rows = src.chunks[0]
             zeros = (0,) * (src.ndim - 1)
             for start in range(0, n, chunk_rows):
@@ -616,10 +969,28 @@ def _write_clean_copy(lap: LapReader, dst: Path) -> None:
                 else:
                     ds[start:min(n, start + chunk_rows)] = src[start:min(n, start + chunk_rows)]
         for name, dt in SCALAR_DATASETS.items():
-            out.create_dataset(name, data=lap._scalars[name], maxshape=(None,), dtype=dt,
-                               chunks=(SCALAR_CHUNK,))
-        out.create_dataset(COMMITTED, data=np.int64(n))
+            keep.append(out.create_dataset(name, data=lap._scalars[name], maxshape=(None,), dtype=dt,
+                                           chunks=(SCALAR_CHUNK,)))
+        keep.append(out.create_dataset(COMMITTED, data=np.int64(n)))
+        flush_and_close(out)
+    except NoSpace as e:
+        _close_healthy(out)
+        raise write_error(e, lap.path, "for the repaired copy; the original is unchanged") from None
+    except BaseException:
+        abandon(out)
+        raise
+    finally:
+        if guard is not None:
+            guard.release()
     os_fsync(dst)
+
+
+def _close_healthy(f: h5py.File) -> None:
+    """Close a file no write of which failed (the writer stopped in time); abandon it if even that fails."""
+    try:
+        flush_and_close(f)
+    except Exception:
+        abandon(f)
 
 
 def os_fsync(path: Path) -> None:
@@ -636,10 +1007,14 @@ def check_and_repair(path, *, keep_original: bool = False) -> tuple[int, bool]:
     Returns (frames, repaired). A clean file is left alone. A crashed one is copied (committed frames
     only, compressed chunks copied as they are) to a hidden file beside it, the copy is verified, then
     renamed over the original (``keep_original``: the original is kept as ``PATH.crashed``). Refuses a
-    file a recorder is still writing. Any other problem is a `LapLogError`."""
+    file a recorder is still writing. Any other problem is a `LapLogError`; a full or read-only disk is
+    one too (`LapLogFull` for a full one), and then the original is untouched and no temporary file is
+    left. Orphan temporary files of killed recorders and repairs in the file's folder are removed."""
     path = Path(path)
     if not path.exists():
         raise LapLogError("no such file", path)
+    for q in remove_orphans(path.parent, kinds=("init", "repair")):
+        print(f"note: {q}: removed an orphan temporary file (its process was killed while writing it)")
     with _no_writer(path) if path.is_file() else contextlib.nullcontext():
         with LapReader(path, _writer_check=False) as lap:
             n = len(lap)
@@ -647,7 +1022,12 @@ def check_and_repair(path, *, keep_original: bool = False) -> tuple[int, bool]:
                 return n, False
             tmp = path.with_name(f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.repair")
             try:
-                _write_clean_copy(lap, tmp)
+                try:
+                    _write_clean_copy(lap, tmp)
+                except (OSError, RuntimeError) as e:
+                    raise write_error(e, path, "while writing the repaired copy; the original is unchanged "
+                                      "(free some space, or copy the file to a writable disk and repair it "
+                                      "there)") from None
                 with LapReader(tmp, _writer_check=False) as check:
                     if check.writer_state != CLEAN or len(check) != n:
                         raise LapLogError("repair: the repaired copy does not verify", path)
@@ -658,11 +1038,16 @@ def check_and_repair(path, *, keep_original: bool = False) -> tuple[int, bool]:
                 with contextlib.suppress(FileNotFoundError):
                     tmp.unlink()
                 raise
-        if keep_original:
-            backup = path.with_name(path.name + ".crashed")
-            if backup.exists():
+        try:
+            if keep_original:
+                backup = path.with_name(path.name + ".crashed")
+                if backup.exists():
+                    raise LapLogError(f"{backup.name} exists already; refusing to overwrite it", path)
+                os.link(path, backup)
+            os.replace(tmp, path)
+        except OSError as e:
+            raise write_error(e, path, "while replacing the file; the original is unchanged") from None
+        finally:
+            with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
-                raise LapLogError(f"{backup.name} exists already; refusing to overwrite it", path)
-            os.link(path, backup)
-        os.replace(tmp, path)
     return n, True

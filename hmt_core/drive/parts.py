@@ -1,11 +1,15 @@
-"""Platform-neutral drive-loop parts: the pilot, the mode switch, the lap recorder.
+"""Platform-neutral drive-loop parts: the pilot, the mode switch, the lap recorder, and the loop's faults.
 
 Nothing here knows whether the frames come from the simulator or the ZED, or whether the command goes
 to the simulated car or the Arduino.
+
+Faults (docs/deploy.md#faults): a part that meets a fault the loop rides through (a failed camera read,
+a stale receiver reading) counts it with `count_fault` in ``record["faults"]`` and says so once per
+episode with `warn`; a fault that ends the run (a lost camera, a dead serial port) raises `DriveFault`,
+and the loop shuts every part down (the actuator sends neutral) before the one line is printed.
 """
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,8 +17,25 @@ from pathlib import Path
 import numpy as np
 
 from hmt_core.data.calibration import PwmCalibration
-from hmt_core.data.laplog import LapRecorder
+from hmt_core.data.laplog import LapRecorder, publish, unique_name, writer_alive
 from hmt_core.errors import HmtError
+
+
+class DriveFault(HmtError):
+    """A fault of the car that ends the drive loop (a lost camera, a dead serial port): one line naming the
+    device, exit 2. Raised by a part; `Vehicle.run` shuts every part down (neutral) before it propagates."""
+
+
+def count_fault(record: dict, kind: str, n: int = 1) -> int:
+    """Count one fault of `kind` in ``record["faults"]``; returns the new count."""
+    faults = record.setdefault("faults", {})
+    faults[kind] = faults.get(kind, 0) + n
+    return faults[kind]
+
+
+def warn(message: str) -> None:
+    """One line on stdout while the loop runs (stderr is kept for the one error line)."""
+    print(f"warning: {message}", flush=True)
 
 
 @dataclass(frozen=True)
@@ -47,7 +68,9 @@ class CommandMap:
 
 class PilotPart:
     """Runs a `Pilot` on ``cam/frame`` (+ ``telemetry`` as keyword arguments) in the given modes and
-    writes ``<prefix>/steering``, ``<prefix>/throttle``, ``<prefix>/task_id`` and ``<prefix>/decision``."""
+    writes ``<prefix>/steering``, ``<prefix>/throttle``, ``<prefix>/task_id`` and ``<prefix>/decision``.
+    A tick whose source failed (``cam/ok`` False: a failed camera read) is skipped without calling the
+    pilot: the steering is held, the throttle is neutral, ``<prefix>/skipped`` is True."""
 
     def __init__(self, pilot, prefix: str = "pilot", modes=("autonomous",), name: str | None = None):
         self.pilot = pilot
@@ -59,11 +82,17 @@ class PilotPart:
     def run(self, record: dict) -> None:
         if record.get("mode") not in self.modes:
             return
+        p = self.prefix
+        if record.get("cam/ok") is False:  # the source failed this tick: no frame, no decision
+            record[f"{p}/steering"] = float(record.get(f"{p}/steering", 0.0))  # held, like the board's fail-safe
+            record[f"{p}/throttle"] = 0.0  # neutral for this tick
+            record[f"{p}/skipped"] = True
+            return
         if not self._reset:
             self.pilot.reset()
             self._reset = True
         d = self.pilot.step(record.get("cam/frame"), **(record.get("telemetry") or {}))
-        p = self.prefix
+        record[f"{p}/skipped"] = False
         record[f"{p}/steering"] = float(np.clip(d.steering, -100.0, 100.0))
         record[f"{p}/throttle"] = float(np.clip(d.throttle, 0.0, 1.0))
         record[f"{p}/task_id"] = int(d.task_id)
@@ -105,20 +134,32 @@ class LapRecorderPart:
 
     `path_for(lap)` names the file of lap ``record["lap"]`` (None: do not record that lap, e.g. it exists
     already or the frame is from a run-up before the start line). A file is written under a
-    ``.partial`` name and renamed when its lap is complete, so a crash never leaves a file that looks
-    finished; an existing file is never overwritten. At shutdown the open lap is kept when
+    ``.partial`` name and published under its name when its lap is complete (never over an existing
+    file), so a crash never leaves a file that looks finished. At shutdown the open lap is kept when
     `keep_partial_lap` (the car: a session is one file) and deleted otherwise (the simulator: reruns
-    re-record it). `frames` counts the frames in kept files."""
+    re-record it). `frames` counts the frames in kept files.
+
+    Names: with `unique_names` (default: `keep_partial_lap`, the car) each file gets a random suffix
+    (``car_<stamp>-3fa2c1.h5``) and is created exclusively, so two sessions started within the same
+    second never share a file. Without it (the simulator, whose names are deterministic) a leftover
+    ``.partial`` file of a dead run is replaced, and a live one (another recorder writing it now) is an
+    error. A write that fails (a full disk, a file-size limit: `LapLogFull`) stops recording: on the car
+    the committed frames are published (a crashed lap log: it reads, and ``hmt laplog check
+    repair=true`` cleans it), on the simulator the incomplete lap is removed; then the error is raised
+    (the loop shuts down, the actuator goes to neutral)."""
 
     name = "recorder"
 
     def __init__(self, path_for: Callable[[int], Path | None], *, direction: str, track: str, vehicle: str,
                  camera: str, calibration: PwmCalibration, modes=("recording",), keep_partial_lap: bool = False,
-                 frame_shape=(376, 672, 3), on_lap: Callable[[int, Path], None] | None = None):
+                 frame_shape=(376, 672, 3), on_lap: Callable[[int, Path], None] | None = None,
+                 unique_names: bool | None = None, min_free_bytes: int | None = None):
         self.path_for = path_for
         self.meta = {"direction": direction, "track": track, "vehicle": vehicle, "camera": camera, "calibration": calibration}
         self.modes = tuple(modes)
         self.keep_partial = keep_partial_lap
+        self.unique = keep_partial_lap if unique_names is None else bool(unique_names)
+        self.min_free_bytes = min_free_bytes
         self.frame_shape = tuple(frame_shape)
         self.on_lap = on_lap
         self.written: list[Path] = []
@@ -139,33 +180,70 @@ class LapRecorderPart:
         if path is None:
             return
         path = Path(path)
-        if path.exists():
-            raise HmtError("lap log exists already; refusing to overwrite it", path=path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.partial_name(path)
-        if tmp.exists():  # our own leftover from an interrupted run
-            tmp.unlink()
-        self._rec = LapRecorder(tmp, frame_shape=self.frame_shape, **self.meta)
+        for attempt in range(8):
+            final = unique_name(path) if self.unique else path
+            tmp = self.partial_name(final)
+            if final.exists() or final.is_symlink():
+                if self.unique:
+                    continue
+                raise HmtError("lap log exists already; refusing to overwrite it", path=final)
+            if tmp.exists() or tmp.is_symlink():
+                if self.unique:
+                    continue
+                if writer_alive(tmp):
+                    raise HmtError("another recorder is writing this lap now; refusing to touch its file",
+                                   path=tmp)
+                tmp.unlink()  # a dead run's leftover of this deterministic lap: it is recorded again now
+            try:
+                self._rec = LapRecorder(tmp, frame_shape=self.frame_shape, min_free_bytes=self.min_free_bytes,
+                                        **self.meta)
+            except HmtError as e:
+                if self.unique and attempt < 7 and tmp.exists():  # another session took the name first
+                    continue
+                if e.path == str(tmp) and not tmp.exists():  # name the lap, not a file that is not there
+                    raise type(e)(e.message, final) from None
+                raise
+            break
         self._rec.__enter__()
-        self._tmp, self._path = tmp, path
+        self._tmp, self._path = tmp, final
         self._lap_frames = 0
 
     def _close(self, complete: bool) -> None:
         if self._rec is None:
             return
-        self._rec.close()
-        tmp, path = self._tmp, self._path
+        rec, tmp, path = self._rec, self._tmp, self._path
         self._rec = self._tmp = self._path = None
+        try:
+            rec.close()
+        except HmtError as e:
+            if not getattr(rec, "failed", False):
+                raise
+            e.committed = rec.n_committed
+            self._failed(e, tmp, path)
         if complete:
-            if path.exists():
-                raise HmtError("lap log appeared while recording; refusing to overwrite it", path=path)
-            os.replace(tmp, path)
+            publish(tmp, path)
             self.written.append(path)
             if self.on_lap:
                 self.on_lap(self._lap, path)
         else:
             tmp.unlink(missing_ok=True)
             self.frames -= self._lap_frames
+
+    def _failed(self, e: HmtError, tmp: Path, path: Path):
+        """A write failed (the recorder has already abandoned the file): keep or remove the lap, raise."""
+        if self.keep_partial:
+            self.frames -= max(self._lap_frames - e.committed, 0)
+            try:
+                publish(tmp, path)
+            except HmtError:
+                raise type(e)(e.message, tmp) from None
+            self.written.append(path)
+            raise type(e)(e.message, path) from None
+        tmp.unlink(missing_ok=True)
+        self.frames -= self._lap_frames
+        raise type(e)(e.message.split(";")[0] + "; the incomplete lap was removed (a rerun records it again)",
+                      path) from None
 
     def run(self, record: dict) -> None:
         if record.get("mode") not in self.modes:
@@ -176,9 +254,17 @@ class LapRecorderPart:
             self._open(lap)
         if self._rec is None or record.get("cam/left") is None:
             return
-        self._rec.append(record["cam/left"], record["cam/right"], int(record["act/steering_pwm"]),
-                         int(record["act/throttle_pwm"]), float(record.get("cam/frame_rate", 0.0)),
-                         float(record.get("time", 0.0)), int(record.get("zone", -1)))
+        try:
+            self._rec.append(record["cam/left"], record["cam/right"], int(record["act/steering_pwm"]),
+                             int(record["act/throttle_pwm"]), float(record.get("cam/frame_rate", 0.0)),
+                             float(record.get("time", 0.0)), int(record.get("zone", -1)))
+        except HmtError as e:
+            if not getattr(self._rec, "failed", False):
+                raise
+            rec, tmp, path = self._rec, self._tmp, self._path
+            self._rec = self._tmp = self._path = None
+            e.committed = rec.n_committed
+            self._failed(e, tmp, path)
         self.frames += 1
         self._lap_frames += 1
 

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from hmt_core.errors import HmtError
+from hmt_core.sim.camera import check_frame_rate
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DIRECTIONS
@@ -62,7 +63,7 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
 
     out = Path(out_dir)
     setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)
-    rate = float(frame_rate or setup.camera.frame_rate)
+    rate = float(setup.camera.frame_rate) if frame_rate is None else check_frame_rate(frame_rate)
     n = int(laps_per_direction)
     name = setup.track.name
     all_paths: list[Path] = []

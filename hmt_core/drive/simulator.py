@@ -37,6 +37,7 @@ class SimCamera:
         record["lap"] = tel["lap"]
         record["cam/frame_rate"] = self.frame_rate
         record["cam/dt"] = 1.0 / self.frame_rate
+        record["cam/ok"] = True  # a skipped render is on purpose, not a failed read: the pilot still runs
         if self.skip_render is not None and self.skip_render(tel):
             record["cam/left"] = record["cam/right"] = record["cam/frame"] = None
             return

@@ -4,7 +4,10 @@ A part is any object with ``run(record: dict) -> None`` (and optionally ``shutdo
 the modes it runs in, like Donkey's run conditions): it reads the keys it needs from the record and
 writes its own. The loop knows nothing of what a part is (a
 simulated camera or a ZED, the simulator's actuator or the Arduino); it only runs them, in order, and
-times each one. Any part may set ``record["stop"] = True`` to end the run after the current loop.
+times each one. Any part may set ``record["stop"] = True`` to end the run after the current loop (and
+``record["stop_reason"]``, one line saying why, e.g. the camera's end of stream). A part that raises
+(a `DriveFault`: a lost camera, a dead serial port; or Ctrl-C) ends the run at once; either way every
+part is shut down, the actuator first sending neutral (docs/deploy.md#faults).
 
 Modes (``record["mode"]``): ``manual`` (the user drives, nothing is recorded), ``recording`` (the user
 drives and the lap is logged) and ``autonomous`` (the pilot drives). `build_vehicle` assembles the
@@ -22,6 +25,9 @@ Record keys used by the standard parts:
 ``user/*``             the user's command: ``steering`` [-100, 100], ``throttle`` [0, 1] (+ ``*_pwm``)
 ``pilot/*``            the pilot's command and ``pilot/decision`` (a `Decision`)
 ``act/*``              the command the actuator applies: ``steering``, ``throttle``, ``steering_pwm``, ...
+``cam/ok``             False when the source failed this tick (no frame: the pilot is skipped, neutral)
+``user/rc_age``        the age in seconds of the receiver reading (car; an upper bound), None if none
+``faults``             kind -> count of the faults the loop rode through (``camera_read``, ``receiver_stale``)
 =====================  ==========================================================================
 """
 from __future__ import annotations
@@ -52,7 +58,15 @@ class Vehicle:
         self.names = [n if names.count(n) == 1 else f"{n}#{i}" for i, n in enumerate(names)]
         self.rate_hz = rate_hz
         self.profiler = profiler or Profiler()
-        self.record: dict = {"mode": mode, "loop": -1, "stop": False}
+        self.record: dict = {"mode": mode, "loop": -1, "stop": False, "faults": {}}
+
+    @property
+    def stop_reason(self) -> str | None:
+        return self.record.get("stop_reason")
+
+    @property
+    def faults(self) -> dict[str, int]:
+        return dict(self.record.get("faults") or {})
 
     @property
     def mode(self) -> str:
@@ -82,7 +96,8 @@ class Vehicle:
         return rec
 
     def run(self, max_loops: int | None = None) -> Profiler:
-        """Loop until a part sets ``stop`` or `max_loops` loops ran; always shuts the parts down."""
+        """Loop until a part sets ``stop`` or `max_loops` loops ran; always shuts the parts down, also when
+        a part raises (a `DriveFault`, Ctrl-C), which then propagates after the shutdown."""
         period = 1.0 / self.rate_hz if self.rate_hz else 0.0
         try:
             n = 0
@@ -97,15 +112,27 @@ class Vehicle:
                         time.sleep(delay)
                     else:
                         next_t = time.perf_counter()
-        finally:
-            self.shutdown()
+        except BaseException:
+            self.shutdown(quiet=True)  # the fault propagates, not a shutdown error after it
+            raise
+        self.shutdown()
         return self.profiler
 
-    def shutdown(self) -> None:
-        for part in self.parts:
+    def shutdown(self, quiet: bool = False) -> None:
+        """Shut every part down in reverse order (the actuator first: neutral before anything else), even
+        when one of them fails (the recorder must close its file when the serial port is gone); the first
+        failure is raised afterwards, unless `quiet`."""
+        first = None
+        for part in reversed(self.parts):
             fn = getattr(part, "shutdown", None)
-            if fn is not None:
+            if fn is None:
+                continue
+            try:
                 fn()
+            except Exception as e:  # every part gets its shutdown; the first error is kept
+                first = first or e
+        if first is not None and not quiet:
+            raise first
 
 
 def build_vehicle(source, actuator, mode: str = "manual", pilot=None, user=None, recorder=None,

@@ -38,6 +38,7 @@ from hmt_core.drive.parts import CommandMap
 from hmt_core.drive.simulator import SimActuator, SimCamera
 from hmt_core.drive.vehicle import build_vehicle
 from hmt_core.errors import HmtError
+from hmt_core.sim.camera import check_frame_rate
 from hmt_core.sim.expert import Expert
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DIRECTIONS
@@ -270,7 +271,7 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)
-    rate = float(frame_rate or setup.camera.frame_rate)
+    rate = float(setup.camera.frame_rate) if frame_rate is None else check_frame_rate(frame_rate)
     pname = name or type(pilot).__name__
     lap_limit = 3.0 * setup.expected_lap_seconds() + 10.0
     color = {t.id: t.color for t in setup.tasks}

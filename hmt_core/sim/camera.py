@@ -33,6 +33,14 @@ from .vehicle import CarState
 CAMERA_KEYS = {"name", "description", "width", "height", "hfov_deg", "baseline", "mount_x", "mount_height",
                "pitch_deg", "frame_rate", "max_distance", "near", "floor_rgb", "floor_far_rgb", "sky_rgb",
                "sky_top_rgb", "antialias", "randomize"}
+# Limits of a camera file (one ConfigError line naming the file, the key and the value): every number
+# finite; (low, high) with low 0 meaning "> 0".
+FRAME_RATE_RANGE = (1.0, 120.0)  # Hz: the ZED runs 15..100 fps; below 1 Hz a frame is a metre of driving
+MAX_PIXELS = 4096  # width, height
+CAMERA_RANGES = {"baseline": (0, 1.0), "mount_height": (0, 5.0), "max_distance": (0, 1000.0), "near": (0, 10.0),
+                 "hfov_deg": (0, 180.0), "mount_x": (-5.0, 5.0), "pitch_deg": (-80.0, 80.0)}
+RANDOMIZE_RANGES = {"brightness": (0.0, 0.9), "cone_jitter": (0.0, 255.0), "noise_sigma": (0.0, 64.0),
+                    "floor_texture": (0.0, 255.0), "horizon_jitter_deg": (0.0, 10.0)}
 _SHIFT = 4  # fixed-point bits for sub-pixel polygon vertices
 _ONE = 1 << _SHIFT
 
@@ -67,19 +75,37 @@ class CameraModel:
         if unknown:
             raise ConfigError(f"unknown camera key(s) {sorted(unknown)} (allowed: {sorted(CAMERA_KEYS)})", path=src)
         kw = {k: d[k] for k in d if k in CAMERA_KEYS and k not in ("description",)}
-        for k in ("hfov_deg", "baseline", "mount_height", "frame_rate", "max_distance", "near"):
+        for k, (lo, hi) in CAMERA_RANGES.items():
             if k in d:
-                kw[k] = configs.number(d, k, src)
-        for k in ("mount_x", "pitch_deg"):
-            if k in d:
-                kw[k] = configs.number(d, k, src, positive=False)
+                kw[k] = configs.number(d, k, src, positive=lo == 0, low=lo or None, high=hi)
+        if "frame_rate" in d:
+            kw["frame_rate"] = check_frame_rate(d["frame_rate"], src)
         for k in ("width", "height"):
-            if k in d and not (isinstance(d[k], int) and d[k] > 0):
-                raise ConfigError(f"{k!r} must be a positive integer, got {d[k]!r}", path=src)
+            if k in d and not (isinstance(d[k], int) and not isinstance(d[k], bool) and 16 <= d[k] <= MAX_PIXELS):
+                raise ConfigError(f"{k!r} must be an integer between 16 and {MAX_PIXELS}, got {d[k]!r}", path=src)
         if not 10 < kw.get("hfov_deg", 90.0) < 170:
             raise ConfigError(f"'hfov_deg' must be between 10 and 170, got {kw['hfov_deg']}", path=src)
+        if kw.get("near", cls.near) >= kw.get("max_distance", cls.max_distance):
+            raise ConfigError(f"'near' {kw.get('near', cls.near):g} m must be less than 'max_distance' "
+                              f"{kw.get('max_distance', cls.max_distance):g} m", path=src)
+        for k in ("floor_rgb", "floor_far_rgb", "sky_rgb", "sky_top_rgb"):
+            if k in d:
+                v = d[k]
+                if not (isinstance(v, (list, tuple)) and len(v) == 3 and all(
+                        not isinstance(c, bool) and isinstance(c, (int, float)) and 0 <= c <= 255 for c in v)):
+                    raise ConfigError(f"{k!r} must be an RGB triple in 0..255, got {v!r}", path=src)
+                kw[k] = tuple(v)
+        rnd_in = d.get("randomize") or {}
+        if not isinstance(rnd_in, dict):
+            raise ConfigError(f"'randomize' must be a mapping of {sorted(RANDOMIZE_RANGES)}, got {rnd_in!r}", path=src)
+        unknown = set(rnd_in) - set(RANDOMIZE_RANGES)
+        if unknown:
+            raise ConfigError(f"unknown randomize key(s) {sorted(unknown)} (allowed: {sorted(RANDOMIZE_RANGES)})",
+                              path=src)
         rnd = dict(cls().randomize)
-        rnd.update(d.get("randomize") or {})
+        for k, v in rnd_in.items():
+            lo, hi = RANDOMIZE_RANGES[k]
+            rnd[k] = configs.check_number(v, k, src, positive=False, low=lo, high=hi, where="randomize: ")
         kw["randomize"] = rnd
         return cls(**kw, source=src)
 
@@ -90,6 +116,13 @@ class CameraModel:
     @property
     def shape(self) -> tuple[int, int, int]:
         return (self.height, self.width, 3)
+
+
+def check_frame_rate(value, source: str | None = None, key: str = "frame_rate") -> float:
+    """A frame rate (Hz) as a float, or one ConfigError line naming `source` and `key`: a finite number
+    within `FRAME_RATE_RANGE`. The simulator's own guard (`World.step`) refuses the matching frame period."""
+    lo, hi = FRAME_RATE_RANGE
+    return configs.check_number(value, key, source, low=lo, high=hi, unit="Hz")
 
 
 def _gradient(rows: int, width: int, top, bottom) -> np.ndarray:

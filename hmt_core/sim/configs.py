@@ -1,6 +1,7 @@
 """Simulator config files by name or path: ``conf/sim/<kind>/<name>.yaml`` (hmt's own or a plugin's)."""
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -67,15 +68,37 @@ def load(kind: str, spec) -> tuple[dict, str]:
     return data, str(path)
 
 
-def number(d: Mapping, key: str, source: str, default=None, positive: bool = True) -> float:
-    """d[key] as a float (one ConfigError line naming the file and key when missing or not a number)."""
+def number(d: Mapping, key: str, source: str, default=None, positive: bool = True, *, low: float | None = None,
+           high: float | None = None, where: str = "") -> float:
+    """d[key] as a float: one ConfigError line naming the file and key when it is missing, not a number,
+    not finite (inf, nan), not > 0 (`positive`), or outside [`low`, `high`] (either bound optional)."""
     if key not in d:
         if default is not None:
             return float(default)
-        raise ConfigError(f"missing key {key!r}", path=source)
-    v = d[key]
+        raise ConfigError(f"{where}missing key {key!r}", path=source)
+    return check_number(d[key], key, source, positive=positive, low=low, high=high, where=where)
+
+
+def check_number(v, key: str, source: str | None = None, positive: bool = True, *, low: float | None = None,
+                 high: float | None = None, where: str = "", unit: str = "") -> float:
+    """`v` as a finite float within range, or one ConfigError line naming `source` (file) and `key`."""
     if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"{key!r} must be a number, got {v!r}", path=source)
+        hint = ""
+        if isinstance(v, str):
+            try:
+                float(v)
+                hint = " (YAML reads 1e9 as text: write 1.0e+9)"
+            except ValueError:
+                pass
+        raise ConfigError(f"{where}{key!r} must be a number, got {v!r}{hint}", path=source)
+    v = float(v)
+    u = f" {unit}" if unit else ""
+    if not math.isfinite(v):
+        raise ConfigError(f"{where}{key!r} must be a finite number, got {v!r}", path=source)
     if positive and not v > 0:
-        raise ConfigError(f"{key!r} must be > 0, got {v!r}", path=source)
-    return float(v)
+        raise ConfigError(f"{where}{key!r} must be > 0, got {v!r}", path=source)
+    if (low is not None and v < low) or (high is not None and v > high):
+        rng = (f"between {low:g} and {high:g}{u}" if low is not None and high is not None
+               else f">= {low:g}{u}" if low is not None else f"<= {high:g}{u}")
+        raise ConfigError(f"{where}{key!r} must be {rng}, got {v:g}", path=source)
+    return v

@@ -16,7 +16,9 @@ A track file (``conf/sim/track/<name>.yaml``, from hmt or a plugin's config fold
 
 A zone is a registered driving task's id or name (`hmt_core.tasks.get_tasks()`). A track that does not
 close (end pose = start pose), crosses itself or brings two parts of its lane closer than a lane
-width, names an unknown zone, or lacks a key is refused with one `ConfigError` line naming the file.
+width, names an unknown zone, or lacks a key is refused with one `ConfigError` line naming the file; so
+is a number that is not finite or out of range (the limits below, docs/deploy.md), and a track longer
+than `MAX_TRACK_LENGTH` (checked before anything is sampled).
 
 Driving direction: the file's segment order is one way round; `Track.oriented("cw" | "ccw")` gives
 the same physical track (same cones) traversed clockwise or counter-clockwise (seen from above, x
@@ -41,6 +43,19 @@ TRACK_KEYS = {"name", "description", "lane_width", "cone_spacing", "cone_radius"
               "cone_pattern", "start", "segments", "closure_tolerance"}
 REQUIRED_KEYS = ("lane_width", "cone_spacing", "segments")
 SAMPLE_DS = 0.02  # m between centreline samples
+# Limits (one ConfigError line naming the file, the key and the value when one is exceeded). A lap of
+# MAX_TRACK_LENGTH is 15-20k frames at 15 fps (7-10 a metre), ~1.5 min of recording per lap and direction
+# at the simulator's ~210 frames/s (docs/performance.md); its samples and cones stay small.
+MAX_TRACK_LENGTH = 2000.0  # m of centreline in one lap
+MAX_SEGMENTS = 1000
+MAX_LANE_WIDTH = 10.0  # m
+CONE_SPACING_RANGE = (0.05, 10.0)  # m: closer than 5 cm would be millions of cones on a long track
+MAX_CONE_RADIUS = 0.5  # m
+MAX_CONE_HEIGHT = 2.0  # m
+MAX_CLOSURE_TOLERANCE = 1.0  # m
+MAX_START_COORD = 1e5  # m, |x| and |y| of the start line
+MAX_ARC_ANGLE = 360.0  # deg, |angle_deg| of one arc
+MAX_ARC_RADIUS = 1e5  # m (a larger one is a straight to float precision)
 
 
 @dataclass(frozen=True)
@@ -68,15 +83,14 @@ def find_track_file(name_or_path: str | Path) -> Path:
     return configs.find_file("track", name_or_path)
 
 
-def _num(d: dict, key: str, err, where: str = "", positive: bool = True) -> float:
+def _num(d: dict, key: str, err, where: str = "", positive: bool = True, low: float | None = None,
+         high: float | None = None) -> float:
     if key not in d:
         raise err(f"{where}missing key {key!r}")
-    v = d[key]
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise err(f"{where}{key!r} must be a number, got {v!r}")
-    if positive and not v > 0:
-        raise err(f"{where}{key!r} must be > 0, got {v!r}")
-    return float(v)
+    try:
+        return configs.check_number(d[key], key, positive=positive, low=low, high=high, where=where)
+    except ConfigError as e:
+        raise err(e.message) from None
 
 
 def _resolve_zone(z, tasks, err, where: str) -> int:
@@ -87,6 +101,48 @@ def _resolve_zone(z, tasks, err, where: str) -> int:
             return t.id
     raise err(f"{where}unknown zone {z!r} (registered driving tasks: "
               f"{', '.join(f'{t.id}={t.name}' for t in tasks) or 'none'})")
+
+
+_PAIR_BUDGET = 1 << 18  # sample pairs compared at once by the self-clearance check (~10 MB)
+
+
+def _grid_pairs(x: np.ndarray, y: np.ndarray, cell: float, budget: int = _PAIR_BUDGET):
+    """Every pair (i, j) of points whose grid cells (squares of side `cell`) touch: a superset of the
+    pairs closer than `cell`. Yields index arrays of at most ~`budget` pairs each (bounded memory)."""
+    gx = np.floor((x - x.min()) / cell).astype(np.int64)
+    gy = np.floor((y - y.min()) / cell).astype(np.int64)
+    h = int(gy.max()) + 2  # column height with one empty row, so gy - 1 and gy + 1 never alias
+    key = gx * h + gy
+    order = np.argsort(key, kind="stable")
+    keys, start, count = np.unique(key[order], return_index=True, return_counts=True)
+    for off in (0, 1, h - 1, h, h + 1):  # the cell itself, then half its neighbours (each pair once)
+        if off == 0:
+            a = b = np.arange(len(keys))
+        else:
+            pos = np.minimum(np.searchsorted(keys, keys + off), len(keys) - 1)
+            a = np.flatnonzero(keys[pos] == keys + off)
+            b = pos[a]
+        na = count[a]
+        row_cell = np.repeat(np.arange(len(a)), na)  # one row per point of an `a` cell
+        row_pos = start[a][row_cell] + np.arange(len(row_cell)) - np.repeat(np.cumsum(na) - na, na)
+        if off == 0:  # pairs inside a cell: the points after this one
+            col0 = row_pos + 1
+            ncol = start[a][row_cell] + na[row_cell] - col0
+        else:
+            col0 = start[b][row_cell]
+            ncol = count[b][row_cell]
+        cum = np.cumsum(ncol)
+        r0 = 0
+        while r0 < len(ncol):
+            base = cum[r0 - 1] if r0 else 0
+            r1 = max(r0 + 1, int(np.searchsorted(cum, base + budget, side="right")))
+            n = ncol[r0:r1]
+            tot = int(n.sum())
+            if tot:
+                rows = np.repeat(np.arange(r0, r1), n)
+                cols = col0[rows] + np.arange(tot) - np.repeat(np.cumsum(n) - n, n)
+                yield order[row_pos[rows]], order[cols]
+            r0 = r1
 
 
 @dataclass
@@ -142,11 +198,12 @@ class Track:
         if tasks is None:
 
             tasks = get_tasks()
-        lane = _num(data, "lane_width", err)
-        spacing = _num(data, "cone_spacing", err)
-        cone_r = _num(data, "cone_radius", err) if "cone_radius" in data else 0.06
-        cone_h = _num(data, "cone_height", err) if "cone_height" in data else 0.18
-        tol = _num(data, "closure_tolerance", err) if "closure_tolerance" in data else 0.05
+        lane = _num(data, "lane_width", err, high=MAX_LANE_WIDTH)
+        spacing = _num(data, "cone_spacing", err, low=CONE_SPACING_RANGE[0], high=CONE_SPACING_RANGE[1])
+        cone_r = _num(data, "cone_radius", err, high=MAX_CONE_RADIUS) if "cone_radius" in data else 0.06
+        cone_h = _num(data, "cone_height", err, high=MAX_CONE_HEIGHT) if "cone_height" in data else 0.18
+        tol = (_num(data, "closure_tolerance", err, high=MAX_CLOSURE_TOLERANCE)
+               if "closure_tolerance" in data else 0.05)
         colors = data.get("cone_colors", [[255, 120, 0], [225, 75, 10]])
         try:
             colors = np.asarray(colors, dtype=np.float64)
@@ -159,13 +216,17 @@ class Track:
         start = data.get("start", {}) or {}
         if not isinstance(start, dict):
             raise err("'start' must be a mapping {x, y, heading_deg}")
-        x0 = _num(start, "x", err, "start: ", False) if "x" in start else 0.0
-        y0 = _num(start, "y", err, "start: ", False) if "y" in start else 0.0
-        h0 = math.radians(_num(start, "heading_deg", err, "start: ", False)) if "heading_deg" in start else 0.0
+        lim = {"positive": False, "low": -MAX_START_COORD, "high": MAX_START_COORD}
+        x0 = _num(start, "x", err, "start: ", **lim) if "x" in start else 0.0
+        y0 = _num(start, "y", err, "start: ", **lim) if "y" in start else 0.0
+        h0 = (math.radians(_num(start, "heading_deg", err, "start: ", False, -360.0, 360.0))
+              if "heading_deg" in start else 0.0)
 
         segs_in = data["segments"]
         if not isinstance(segs_in, list) or len(segs_in) < 2:
             raise err("'segments' must be a list of at least two segments")
+        if len(segs_in) > MAX_SEGMENTS:
+            raise err(f"'segments': {len(segs_in)} segments, more than the simulator takes ({MAX_SEGMENTS})")
         segments = []
         for i, sd in enumerate(segs_in):
             where = f"segment {i + 1}: "
@@ -185,14 +246,18 @@ class Track:
                 a = sd["arc"]
                 if not isinstance(a, dict):
                     raise err(f"{where}'arc' must be a mapping {{radius, angle_deg}}, got {a!r}")
-                r = _num(a, "radius", err, where + "arc: ")
-                ang = math.radians(_num(a, "angle_deg", err, where + "arc: ", False))
+                r = _num(a, "radius", err, where + "arc: ", high=MAX_ARC_RADIUS)
+                ang = math.radians(_num(a, "angle_deg", err, where + "arc: ", False, -MAX_ARC_ANGLE, MAX_ARC_ANGLE))
                 if ang == 0:
                     raise err(f"{where}arc: 'angle_deg' must not be 0")
                 if r < lane / 2 + cone_r:
                     raise err(f"{where}arc radius {r} m is too tight for a {lane} m lane "
                               f"(the inner cone row would fold; need > {lane / 2 + cone_r:.2f} m)")
                 segments.append(Segment(i, zone, r * abs(ang), r, ang))
+        length = sum(sg.length for sg in segments)
+        if length > MAX_TRACK_LENGTH:
+            raise err(f"track is {length:.0f} m long; the simulator takes tracks up to {MAX_TRACK_LENGTH:.0f} m "
+                      "of centreline (MAX_TRACK_LENGTH)")
 
         t = cls._build(data.get("name", Path(source).stem), source, lane, spacing, cone_r, cone_h,
                        colors.astype(np.uint8), pattern, segments, (x0, y0, h0), err, tol)
@@ -237,8 +302,9 @@ class Track:
         hd = np.empty(n)
         kap = np.empty(n)
         zone = np.empty(n, dtype=np.int64)
+        cuts = np.searchsorted(idx, np.arange(len(segments) + 1), side="left")  # idx ascends with s
         for j, seg in enumerate(segments):
-            m = idx == j
+            m = slice(cuts[j], cuts[j + 1])
             u = s[m] - bounds[j]
             sx, sy, sh = starts[j]
             if seg.radius is None:
@@ -261,21 +327,27 @@ class Track:
         return t
 
     def _check_self_clearance(self, err) -> None:
-        """Refuse a centreline that crosses itself or whose lane runs into another part of the lane."""
+        """Refuse a centreline that crosses itself or whose lane runs into another part of the lane.
+
+        The closest pair of samples (every ~5 cm) more than half a lane's circumference apart along
+        the track, found with a uniform grid of cells one clearance wide: only samples in the same or
+        adjacent cells can be closer than the clearance, so the work is linear in the track's length
+        (for a track that does not fold onto itself) and memory is bounded by `_PAIR_BUDGET` pairs."""
         step = max(1, round(0.05 / (self.length / len(self.s))))
         px, py, ps = self.x[::step], self.y[::step], self.s[::step]
         need = self.lane_width + 2 * self.cone_radius
         min_sep = math.pi * self.lane_width  # arc length below which two samples are neighbours
         ds = self.length / len(ps)
         best = (np.inf, 0, 0)
-        for a in range(0, len(px), 512):
-            d = np.hypot(px[a:a + 512, None] - px[None], py[a:a + 512, None] - py[None])
-            sep = np.abs(ps[a:a + 512, None] - ps[None])
-            sep = np.minimum(sep, self.length - sep)
-            d[sep < min_sep] = np.inf
-            i, j = np.unravel_index(np.argmin(d), d.shape)
-            if d[i, j] < best[0]:
-                best = (d[i, j], a + i, j)
+        for i, j in _grid_pairs(px, py, need):
+            d = np.hypot(px[i] - px[j], py[i] - py[j])
+            sep = np.abs(ps[i] - ps[j])
+            d[np.minimum(sep, self.length - sep) < min_sep] = np.inf
+            k = int(np.argmin(d))
+            if d[k] < best[0]:
+                best = (float(d[k]), int(i[k]), int(j[k]))
+                if best[0] < 2 * ds:  # a crossing: no need to look for a closer pair
+                    break
         dmin, i, j = best
         if dmin >= need:
             return

@@ -16,12 +16,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hmt_core.data.calibration import PwmCalibration
+from hmt_core.data.calibration import MIN_SIDE_US, SERVO_RANGE_US, PwmCalibration
 from hmt_core.errors import ConfigError
 from . import configs
 
 VEHICLE_KEYS = {"name", "description", "wheelbase", "length", "width", "rear_overhang", "max_steering_deg",
                 "steering_rate_deg_s", "max_speed", "speed_time_constant", "calibration", "throttle_pwm"}
+
+# Limits of a vehicle file (one ConfigError line naming the file, the key and the value): every number
+# finite and > 0, sizes up to MAX_SIZE m, a steering angle below MAX_STEERING_DEG (tan() blows up at 90).
+MAX_SIZE = 5.0  # m: wheelbase, length, width
+MAX_STEERING_DEG = 60.0
+MAX_STEERING_RATE = 10000.0  # deg/s
+MAX_SPEED = 50.0  # m/s
+MIN_TIME_CONSTANT, MAX_TIME_CONSTANT = 1e-3, 60.0  # s, speed lag
 
 
 @dataclass
@@ -61,23 +69,37 @@ class VehicleModel:
         if unknown:
             raise ConfigError(f"unknown vehicle key(s) {sorted(unknown)} (allowed: {sorted(VEHICLE_KEYS)})", path=src)
 
-        def num(k, default=None):
-            return configs.number(d, k, src, default)
+        def num(k, default=None, high=None, positive=True, low=None):
+            return configs.number(d, k, src, default, positive, low=low, high=high)
 
         cal = d.get("calibration")
         try:
             cal = PwmCalibration.from_mapping(cal) if cal is not None else PwmCalibration(1100.0, 1520.0, 1940.0)
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, AttributeError):
             raise ConfigError("'calibration' must be {left_us, center_us, right_us}", path=src) from None
+        except ConfigError as e:
+            raise ConfigError(f"'calibration': {e.message.removeprefix('pwm calibration: ')}", path=src) from None
         thr = d.get("throttle_pwm", {}) or {}
         if not isinstance(thr, dict):
             raise ConfigError("'throttle_pwm' must be {neutral_us, full_us}", path=src)
-        return cls(name=str(d.get("name", "vehicle")), wheelbase=num("wheelbase"), length=num("length"),
-                   width=num("width"), rear_overhang=num("rear_overhang", 0.1 * num("length")),
-                   max_steering_deg=num("max_steering_deg"), steering_rate_deg_s=num("steering_rate_deg_s", 400),
-                   max_speed=num("max_speed"), speed_time_constant=num("speed_time_constant", 0.35),
-                   calibration=cal, throttle_neutral_us=configs.number(thr, "neutral_us", src, 1500),
-                   throttle_full_us=configs.number(thr, "full_us", src, 2000), source=src)
+        lo_us, hi_us = SERVO_RANGE_US
+        neutral = configs.number(thr, "neutral_us", src, 1500, low=lo_us, high=hi_us, where="throttle_pwm: ")
+        full = configs.number(thr, "full_us", src, 2000, low=lo_us, high=hi_us, where="throttle_pwm: ")
+        if abs(full - neutral) < MIN_SIDE_US:
+            raise ConfigError(f"throttle_pwm: full_us {full:g} must be at least {MIN_SIDE_US:g} us from "
+                              f"neutral_us {neutral:g}", path=src)
+        length = num("length", high=MAX_SIZE)
+        overhang = num("rear_overhang", 0.1 * length, positive=False, low=0.0)
+        if overhang >= length:
+            raise ConfigError(f"'rear_overhang' {overhang:g} m must be shorter than the car ('length' {length:g} m)",
+                              path=src)
+        return cls(name=str(d.get("name", "vehicle")), wheelbase=num("wheelbase", high=MAX_SIZE), length=length,
+                   width=num("width", high=MAX_SIZE), rear_overhang=overhang,
+                   max_steering_deg=num("max_steering_deg", high=MAX_STEERING_DEG),
+                   steering_rate_deg_s=num("steering_rate_deg_s", 400, high=MAX_STEERING_RATE),
+                   max_speed=num("max_speed", high=MAX_SPEED),
+                   speed_time_constant=num("speed_time_constant", 0.35, low=MIN_TIME_CONSTANT, high=MAX_TIME_CONSTANT),
+                   calibration=cal, throttle_neutral_us=neutral, throttle_full_us=full, source=src)
 
     # --- command mappings ----------------------------------------------------------------------
     @property

@@ -24,6 +24,7 @@ import numpy as np
 
 from hmt_core.errors import ConfigError
 
+from .camera import FRAME_RATE_RANGE
 from .track import Track
 from .vehicle import CarState, VehicleModel
 
@@ -129,6 +130,15 @@ class World:
 
     # --- simulation ----------------------------------------------------------------------------
     def step(self, steering: float, throttle: float, dt: float) -> None:
+        """Advance by `dt` seconds: one frame period, 1 / frame_rate with the frame rate finite and within
+        `FRAME_RATE_RANGE` (anything else is one ConfigError line naming the frame rate, before the car
+        moves: a negative period would run the clock backwards, a huge one hang in sub-steps)."""
+        lo, hi = FRAME_RATE_RANGE
+        if not (isinstance(dt, (int, float)) and math.isfinite(dt) and dt > 0
+                and lo * (1 - 1e-9) <= 1.0 / dt <= hi * (1 + 1e-9)):
+            rate = 1.0 / dt if isinstance(dt, (int, float)) and dt else math.inf
+            raise ConfigError(f"frame_rate {rate:g} Hz (a frame period of {dt!r} s): the simulator runs at a "
+                              f"finite frame rate between {lo:g} and {hi:g} Hz")
         n = max(1, math.ceil(dt / self.max_substep - 1e-9))
         h = dt / n
         for _ in range(n):

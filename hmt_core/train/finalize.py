@@ -41,6 +41,7 @@ def finalize(job: Job, state: TrainState, tracker, stop_reason: str) -> dict:
     if job.info.is_main:
         smoothing = choose_smoothing(job)
         metrics, extra = final_metrics(job)
+        metrics.update(validation_metrics(job))
         metrics["best_epoch"] = state.early_stopping["best_epoch"] + 1
         metrics["epochs_run"] = len(state.history)
         metrics["train_minutes"] = (time.time() - job.started) / 60.0
@@ -142,6 +143,18 @@ def choose_smoothing(job: Job) -> dict[str, Any] | None:
     job.model.smoothing = value
     job.model.cfg["smoothing"] = value
     return {"smoothing": value, **({"val_mse_by_smoothing": table} if table else {})}
+
+
+def validation_metrics(job: Job) -> dict[str, Any]:
+    """The kept model's figures on the validation laps (``val_loss``, ``val_frames`` and ``val_accuracy``
+    or ``val_mse``, the network's own output without the low-pass), what a sweep may choose on; empty
+    without validation laps (``data.val_laps_per_direction=0``)."""
+    if not job.val_laps:
+        return {}
+    res = job.evaluate(shard=False, sets=job.val_sets)
+    out = {"val_loss": res["loss"], "val_frames": res["frames"]}
+    out.update({"val_accuracy": res["accuracy"]} if job.role == "classifier" else {"val_mse": res["mse"]})
+    return out
 
 
 def final_metrics(job: Job) -> tuple[dict[str, Any], dict]:

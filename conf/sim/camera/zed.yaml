@@ -1,4 +1,5 @@
 # Stereolabs ZED at 672x376 per eye (its VGA mode), mounted on the car.
+# Every number is checked on load (finite, in range): the limits are in docs/deploy.md.
 name: zed
 width: 672
 height: 376

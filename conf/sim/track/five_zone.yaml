@@ -1,4 +1,5 @@
 # The paper's five-zone cone track ("Data Labeling and the Five Zone Track"), at the scale of a 1/6 RC car.
+# Every number is checked on load (finite, in range): the limits are in docs/deploy.md.
 #
 # Shape: an L-shaped horseshoe, driven here counter-clockwise (the simulator also drives it reversed, cw).
 #   - bottom arm (heading east): straightaway (zone 1), a swerve (zone 2) connecting it to a second

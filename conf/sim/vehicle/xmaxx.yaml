@@ -1,4 +1,5 @@
 # The paper's scaled vehicle: a 1/6-scale Traxxas X-Maxx (approximate dimensions), as a kinematic bicycle.
+# Every number is checked on load (finite, in range): the limits are in docs/deploy.md.
 name: xmaxx
 wheelbase: 0.52          # m, rear axle to front axle
 length: 0.78             # m, bumper to bumper (the footprint that moves cones)
