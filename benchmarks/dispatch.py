@@ -1,12 +1,15 @@
-"""Dispatcher benchmark: live step latency of the hierarchical model, against recomputing every window.
+"""Dispatcher benchmark: live step latency of the hierarchical model against PilotNet alone.
 
     python benchmarks/dispatch.py [--frames 200] [--threads 1]
 
-The baseline (1.0x) runs the chosen servant's full forward on its whole window of past frames at every
-step (what a naive implementation of the recurrent SRNs does). `Dispatcher.step` caches each frame's
-per-frame features (lazy: the chosen servant only; eager: every servant, no catch-up at task switches).
-`run_lap` is the batched path over the same frames. The MCN's choice is forced through a fixed
-schedule of task switches so all five servants take turns. Untrained zoo models (same cost).
+The baseline (1.0x) is PilotNet alone (`SingleServant.step`), measured in the same run on the same
+frames. `Dispatcher.step` caches each frame's per-frame features (lazy: the chosen servant only,
+catching up on its window at a task switch; eager: every servant encodes every frame, the car's
+default, no catch-up). "recompute" runs the chosen servant's full forward on its whole window at
+every step (what a naive implementation of the recurrent SRNs does). `run_lap` is the batched path
+over the same frames (throughput only). The MCN's choice is forced through a fixed schedule that
+switches task every 25 frames into every servant in turn. Untrained zoo models (same cost), one torch
+thread by default. Ratios are each path's p50 and p99 over PilotNet's p50.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def schedule(n: int, k: int) -> list[int]:
+    """Task indices for n frames: 25 frames of each of the k tasks in turn."""
     seq, i = [], 0
     while len(seq) < n:
         seq += [i % k] * 25
@@ -47,14 +51,14 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     from benchmarks.common import machine
     from hmt_core.models.builder import build_model
-    from hmt_core.models.dispatcher import Dispatcher
+    from hmt_core.models.dispatcher import Dispatcher, SingleServant
     from hmt_core.tasks import get_tasks
 
     tasks = get_tasks()
-    models = {n: build_model(n).eval() for n in ["mcn", *[t.servant for t in tasks]]}
+    models = {n: build_model(n).eval() for n in ["mcn", "pilotnet", *[t.servant for t in tasks]]}
     frames = np.random.default_rng(0).integers(0, 256, (a.frames, 6, 94, 168), dtype=np.uint8)
     seq = schedule(a.frames, len(tasks))
-    rows = []
+    rows = []  # (name, frames/s, p50 ms, p99 ms)
 
     def timed(name, fn):
         lat = []
@@ -66,38 +70,40 @@ def main(argv=None) -> int:
         total = time.perf_counter() - t0
         rows.append((name, a.frames / total, 1e3 * np.percentile(lat, 50), 1e3 * np.percentile(lat, 99)))
 
-    # baseline: full window forward of the chosen servant each step
+    timed("PilotNet alone, `SingleServant.step` (baseline)", SingleServant(models["pilotnet"]).step)
+    eager = Dispatcher.from_registry(models, decide=Forced(seq), eager=True)
+    timed("`Dispatcher.step`, eager (the car's default)", eager.step)
+    lazy = Dispatcher.from_registry(models, decide=Forced(seq))
+    timed("`Dispatcher.step`, lazy", lazy.step)
+
     d = Dispatcher.from_registry(models, decide=Forced(seq))
     hist: list = []
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def naive(f):
         x = torch.as_tensor(f)
         hist.append(x)
         del hist[:-d.max_history]
         probs = torch.softmax(d.classifier(x[None, None]), 1)[0].numpy()
-        task = tasks[d.decide(probs)]
-        s = d.servants[task.id]
+        s = d.servants[tasks[d.decide(probs)].id]
         win = hist[-s.history:]
         win = [win[0]] * (s.history - len(win)) + win
         return s(torch.stack(win)[None])
 
-    timed("recompute the whole window every step (baseline)", naive)
-    lazy = Dispatcher.from_registry(models, decide=Forced(seq))
-    timed("Dispatcher.step, lazy cache", lazy.step)
-    eager = Dispatcher.from_registry(models, decide=Forced(seq), eager=True)
-    timed("Dispatcher.step, eager cache", eager.step)
+    timed("recompute the chosen servant's whole window every step", naive)
     batched = Dispatcher.from_registry(models, decide=Forced(seq))
     t0 = time.perf_counter()
     batched.run_lap(frames)
-    rows.append(("Dispatcher.run_lap (batched, whole lap)", a.frames / (time.perf_counter() - t0), float("nan"),
-                 float("nan")))
-    base = rows[0][1]
-    print(f"dispatcher, {a.frames} frames, task switch every 25 frames, {a.threads} torch thread(s); "
-          f"{machine()}, {time.strftime('%Y-%m-%d')}\n")
-    print("| path | frames/s | ratio | p50 ms | p99 ms |\n|---|---:|---:|---:|---:|")
+    rows.append(("`Dispatcher.run_lap` (batched, whole lap; throughput only)", a.frames / (time.perf_counter() - t0),
+                 float("nan"), float("nan")))
+    base = rows[0][2]
+    print(f"dispatcher, {a.frames} frames, forced task switch every 25 frames into every servant, "
+          f"{a.threads} torch thread(s), untrained zoo models; {machine()}, {time.strftime('%Y-%m-%d')}\n")
+    print("| path | frames/s | p50 ms | p99 ms | p50 / PilotNet p50 | p99 / PilotNet p50 | p99 / own p50 |\n"
+          "|---|---:|---:|---:|---:|---:|---:|")
     for name, fps, p50, p99 in rows:
-        print(f"| {name} | {fps:.1f} | {fps / base:.1f}x | {p50:.1f} | {p99:.1f} |".replace("nan", "-"))
+        print(f"| {name} | {fps:.1f} | {p50:.2f} | {p99:.2f} | {p50 / base:.2f}x | {p99 / base:.2f}x | "
+              f"{p99 / p50:.2f}x |".replace("nanx", "-").replace("nan", "-"))
     return 0
 
 

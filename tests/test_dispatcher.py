@@ -234,3 +234,82 @@ def test_handover_value_refuses_what_is_not_a_number_of_frames():
     for bad in (-1, "x", 2.5, [3]):
         with pytest.raises(ConfigError, match="handover must be a number of frames >= 0"):
             handover_value(bad, allow_auto=True)
+
+
+def _reference_steps(models, frames, seq, eager, handover):
+    """What `Dispatcher.step` computed before its live path was trimmed (issue 26), written out with the
+    plain module calls (the MCN's forward, each servant's default `encode` on the same batches of
+    frames, its `decode` on the stacked window): [(task id, probs, steering, raw)] per frame."""
+    tasks = get_tasks()
+    cls, servants = models["mcn"], {t.id: models[t.servant] for t in tasks}
+    xs = [torch.as_tensor(np.ascontiguousarray(f)) for f in frames]
+    caches = {tid: {} for tid in servants}
+    out, steering, current, outgoing, switched = [], None, None, None, 0
+
+    def window(tid, t):
+        s = servants[tid]
+        idx = [max(i, 0) for i in range(t - s.history + 1, t + 1)]
+        feats = {k: torch.stack([caches[tid][i][k] for i in idx])[None] for k in s.handoff}
+        return float(s.decode(feats)[0].clamp(-100.0, 100.0))
+
+    with torch.no_grad():
+        for t, x in enumerate(xs):
+            probs = torch.softmax(cls(x[None, None]), dim=1)[0].numpy()
+            task = tasks[seq[t]]
+            if current is not None and task.id != current:
+                outgoing, switched = current, t
+            current = task.id
+            sharing = outgoing is not None and t - switched < handover
+            for tid in (servants if eager else (task.id, outgoing) if sharing else (task.id,)):
+                s = servants[tid]
+                todo = sorted({max(i, 0) for i in range(t - s.history + 1, t + 1)} - set(caches[tid]))
+                if todo:
+                    feats = s.encode(torch.stack([xs[i] for i in todo]))
+                    for j, i in enumerate(todo):
+                        caches[tid][i] = {k: v[j] for k, v in feats.items()}
+            raw, sm = window(task.id, t), servants[task.id].smoothing
+            if sharing:
+                raw = 0.5 * (raw + window(outgoing, t))
+                sm = 0.5 * (sm + servants[outgoing].smoothing)
+            steering = raw if steering is None else (1.0 - sm) * raw + sm * steering
+            out.append((task.id, probs, steering, raw))
+    return out
+
+
+@pytest.mark.parametrize("eager,handover", [(False, 4), (True, 0)])
+def test_step_is_bit_for_bit_the_plain_module_calls(models, eager, handover):
+    """The live path's trimmings (inference mode, direct layer calls, in-place ReLU, one normalization
+    per frame shared by the MCN and the servants) change no number: task, probabilities, steering and
+    raw output are exactly those of the plain module calls, across task switches into every servant,
+    with smoothing and handover; the tasks are exactly `run_lap`'s."""
+    rng = np.random.default_rng(11)
+    frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    values = {t.servant: s for t, s in zip(get_tasks(), (0.5, 0.0, 0.3, 0.7, 0.2))}
+    try:
+        for name, s in values.items():
+            models[name].smoothing = s
+        ref = _reference_steps(models, frames, SEQ, eager, handover)
+        d = Dispatcher.from_registry(models, decide=Schedule(SEQ), eager=eager, handover=handover)
+        live = [d.step(f) for f in frames]
+        assert [x.task_id for x in live] == [r[0] for r in ref]
+        assert np.array_equal(np.stack([x.probs for x in live]), np.stack([r[1] for r in ref]))
+        assert [x.steering for x in live] == [r[2] for r in ref]
+        assert [x.extra["raw"] for x in live] == [r[3] for r in ref]
+        d.decide = Schedule(SEQ)
+        assert np.array_equal([x.task_id for x in live], d.run_lap(frames, chunk=16)["task_id"])
+    finally:
+        for name in values:
+            models[name].smoothing = 0.0
+
+
+def test_live_encode_equals_plain_encode_and_shares_the_normalization(models):
+    x = torch.as_tensor(np.random.default_rng(12).integers(0, 256, (3, *SHAPE), dtype=np.uint8))
+    shared: dict = {}
+    with torch.inference_mode():
+        for m in models.values():
+            plain, live = m.encode(x), m.encode(x, shared=shared, live=True)
+            assert sorted(live) == sorted(plain) and all(torch.equal(live[k], plain[k]) for k in plain)
+            idx = torch.arange(m.history) % len(x)  # a window of the batch's frames over and over
+            window = {k: v[idx][None] for k, v in plain.items()}
+            assert torch.equal(m.decode(window, live=True), m.decode(window))
+    assert list(shared) == [("normalize", -1.0, 1.0 / 127.5)]  # computed once for all six models

@@ -117,7 +117,7 @@ def test_no_hmt_core_module_is_imported_inside_a_function():
     assert _function_level_internal_imports() == []
 
 
-@pytest.mark.parametrize("verb", ["sim", "drive", "train", "evaluate"])
+@pytest.mark.parametrize("verb", ["sim", "drive", "train", "evaluate", "export"])
 def test_package_entry_points_are_shims_onto_their_app(verb):
     text = (ROOT / "hmt_core" / verb / "__main__.py").read_text()
     assert f"from hmt_core.apps.{verb} import main" in text

@@ -18,6 +18,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "runs": ("runs", "list the MLflow runs of the local tracking store"),
     "efficiency": ("efficiency", "the data-efficiency study: hierarchy vs PilotNet over training-set sizes"),
     "laplog": ("laplog", "laplog check files=[...]: validate lap logs, repair those whose writer died"),
+    "export": ("export", "checkpoints -> a deploy bundle: ONNX models, bundle.json, parity against torch"),
 }
 
 

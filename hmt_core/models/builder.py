@@ -39,7 +39,7 @@ from hmt_core.errors import ConfigError
 from hmt_core.interfaces import Classifier, Servant
 from hmt_core.plugins import HmtPluginManager, get_manager
 from hmt_core.tasks import get_tasks
-from .ops import Op, OpError, TensorInfo, WindowRNN
+from .ops import Normalize, Op, OpError, TensorInfo, WindowRNN
 
 MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs",
               "smoothing"}
@@ -229,7 +229,9 @@ class GraphModel(nn.Module):
         self.sample_layers = per_sample
 
     # --- compute -------------------------------------------------------------------------------
-    def _run(self, layers, values):
+    def _run(self, layers, values, live: bool = False, shared: dict | None = None):
+        if live:
+            return self._run_live(layers, values, shared)
         for lay in layers:
             if lay.name in self.projected:  # an rnn of the window stage: it reads its projected frames
                 values[lay.name] = self.mods[lay.name].recur(values[self.projected[lay.name][0]])
@@ -237,19 +239,43 @@ class GraphModel(nn.Module):
                 values[lay.name] = self.mods[lay.name](*[values[s] for s in lay.inputs])
         return values
 
-    def encode(self, frames: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Per-frame part: (N, C, H, W) -> {handoff name: (N, ...)}. Run once per frame."""
-        values = self._run(self.frame_layers, {"input": frames})
+    def _run_live(self, layers, values, shared):
+        """`_run` for the live step (eval mode, no autograd): the same torch ops on the same tensors in
+        the same order, so the same numbers bit for bit, minus the per-layer module-call overhead (each
+        layer's forward is called directly, the ReLU after a conv or linear is applied in place on its
+        fresh output), and with a layer that reads the model's input and depends on nothing learned
+        (`normalize`) taken from `shared` when another model already computed it on the same frames."""
+        for lay in layers:
+            mod = self.mods[lay.name]
+            if lay.name in self.projected:
+                values[lay.name] = mod.recur(values[self.projected[lay.name][0]])
+            elif shared is not None and isinstance(mod, Normalize) and lay.inputs == ["input"]:
+                key = ("normalize", mod.offset, mod.scale)
+                out = shared.get(key)
+                if out is None:
+                    out = shared[key] = mod.forward(values["input"])
+                values[lay.name] = out
+            else:
+                values[lay.name] = _live_forward(mod, *[values[s] for s in lay.inputs])
+        return values
+
+    def encode(self, frames: torch.Tensor, shared: dict | None = None, live: bool = False) -> dict[str, torch.Tensor]:
+        """Per-frame part: (N, C, H, W) -> {handoff name: (N, ...)}. Run once per frame.
+
+        ``live=True`` (the dispatcher's live step, eval mode under torch.inference_mode): the same
+        numbers through `_run_live`; `shared`, a dict the caller keeps for one batch of frames, lets
+        the models that read that batch compute its input normalization once between them."""
+        values = self._run(self.frame_layers, {"input": frames}, live or shared is not None, shared)
         for name, (key, src) in self.projected.items():
             values[key] = self.mods[name].project(values[src])
         return {k: values[k] for k in self.handoff}
 
-    def decode(self, feats: dict[str, torch.Tensor]) -> torch.Tensor:
+    def decode(self, feats: dict[str, torch.Tensor], live: bool = False) -> torch.Tensor:
         """Window part: {handoff name: (B, T, ...)} -> output (B, n_tasks) or steering (B,)."""
         if not self.sample_layers:  # no rnn: the output is per frame; use the newest frame
             y = feats[self.output][:, -1]
         else:
-            y = self._run(self.sample_layers, dict(feats))[self.output]
+            y = self._run(self.sample_layers, dict(feats), live)[self.output]
         if self.role == "servant":
             return y[:, 0] * self.output_scale
         return y
@@ -284,6 +310,16 @@ class GraphModel(nn.Module):
     def window_macs(self) -> int:
         """MACs of one sample computed from scratch: the frame stage on every frame of the window."""
         return sum(lay.op.macs_from_scratch(lay.macs, self.history, lay.info.seq) for lay in self.layers)
+
+
+def _live_forward(module: nn.Module, *xs):
+    """`module`'s eval-mode forward with the same torch ops, for `GraphModel._run_live`: its forward
+    called directly (no module-call machinery), and a conv or linear followed by a ReLU (the ops'
+    ``act: relu``) applying the ReLU in place on the conv's fresh output."""
+    if (isinstance(module, nn.Sequential) and len(module) == 2 and isinstance(module[1], nn.ReLU)
+            and isinstance(module[0], (nn.Conv2d, nn.Linear))):
+        return torch.relu_(module[0].forward(*xs))
+    return module.forward(*xs)
 
 
 class ClassifierNet(GraphModel, Classifier):

@@ -216,8 +216,12 @@ class Dispatcher(Pilot):
     def _frame(self, i: int) -> torch.Tensor:
         return self.first if i <= 0 else self.raw[i]
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def step(self, frame: np.ndarray, **telemetry) -> Decision:
+        """One live frame -> one `Decision`. The same numbers as the plain module calls, bit for bit
+        (tests/test_dispatcher.py), without their overhead: no autograd (inference mode), each layer's
+        forward called directly (`GraphModel.encode(live=True)`), and the frame's input normalization
+        computed once per batch of frames for the MCN and every servant that encodes that batch."""
         x = torch.as_tensor(np.ascontiguousarray(frame), device=self.device)
         self.t += 1
         t = self.t
@@ -226,7 +230,10 @@ class Dispatcher(Pilot):
         self.raw[t] = x
         while next(iter(self.raw)) <= t - self.max_history:  # keep the longest window's frames only
             self.raw.popitem(last=False)
-        probs = torch.softmax(self.classifier(x[None, None]), dim=1)[0].cpu().numpy()
+        shared: dict[tuple, dict] = {}  # frame indices -> what the models share on that batch
+        feats = self.classifier.encode(x[None], shared=shared.setdefault((t,), {}), live=True)
+        logits = self.classifier.decode({k: v[:, None] for k, v in feats.items()}, live=True)
+        probs = torch.softmax(logits, dim=1)[0].cpu().numpy()
         task = self.tasks[self.decide(probs)]
         if self.current is not None and task.id != self.current:
             self.outgoing, self.switched = self.current, t
@@ -234,7 +241,7 @@ class Dispatcher(Pilot):
         sharing = self.outgoing is not None and t - self.switched < self.handover
         encoded = 0
         for tid in (self.servants if self.eager else (task.id, self.outgoing) if sharing else (task.id,)):
-            encoded += self._update_cache(tid, t)
+            encoded += self._update_cache(tid, t, shared)
         raw, sm = self._decode(task.id, t), self.servants[task.id].smoothing
         if sharing:  # the handover: the outgoing servant's output and low-pass averaged in
             raw = 0.5 * (raw + self._decode(self.outgoing, t))
@@ -248,16 +255,18 @@ class Dispatcher(Pilot):
         servant, st = self.servants[tid], self.states[tid]
         idx = [max(i, 0) for i in range(t - servant.history + 1, t + 1)]
         window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
-        return float(servant.decode(window)[0].clamp(-100.0, 100.0))
+        return float(servant.decode(window, live=True)[0].clamp(-100.0, 100.0))
 
-    def _update_cache(self, tid: int, t: int) -> int:
+    def _update_cache(self, tid: int, t: int, shared: dict[tuple, dict] | None = None) -> int:
         """Encode the frames of servant `tid`'s window at step t that it has not encoded yet; forget
-        the ones that left the window. Returns how many frames were encoded."""
+        the ones that left the window. Returns how many frames were encoded. `shared`: frame indices
+        -> the dict the models encoding that same batch share (`GraphModel.encode`)."""
         servant, st = self.servants[tid], self.states[tid]
         h = servant.history
         todo = sorted({max(i, 0) for i in range(t - h + 1, t + 1)} - set(st.cache))
         if todo:
-            feats = servant.encode(torch.stack([self._frame(i) for i in todo]))
+            memo = None if shared is None else shared.setdefault(tuple(todo), {})
+            feats = servant.encode(torch.stack([self._frame(i) for i in todo]), shared=memo, live=True)
             for j, i in enumerate(todo):
                 st.cache[i] = {k: v[j] for k, v in feats.items()}
         for i in [i for i in st.cache if i < t - h + 1 and i != 0]:
@@ -357,10 +366,10 @@ class SingleServant(Pilot):
 class _ConstantClassifier(torch.nn.Module):
     role, n_tasks, history, handoff = "classifier", 1, 1, ["input"]
 
-    def encode(self, x):
+    def encode(self, x, shared=None, live=False):
         return {"input": x.new_zeros((x.shape[0], 1), dtype=torch.float32)}
 
-    def decode(self, feats):
+    def decode(self, feats, live=False):
         return feats["input"][:, -1]
 
     def forward(self, x):

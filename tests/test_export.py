@@ -1,0 +1,232 @@
+"""The deploy bundle (issue 27): `hmt export` writes ONNX models split as the live step runs them and a
+bundle.json; the numpy + onnxruntime step (`BundlePilot`) steers within 1e-3 of `Dispatcher.step` (and
+`run_lap`) with the same task at every frame, for the paper zoo and PilotNet alone; a parity failure
+writes nothing; a tampered bundle is refused in one line; the runtime runs with torch blocked."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from hmt_core.errors import ConfigError
+from hmt_core.export import writer
+from hmt_core.export.runtime import BUNDLE_FILE, BundlePilot, load_bundle
+from hmt_core.models.builder import build_model, load_model_config
+from hmt_core.models.checkpoint import save_checkpoint
+from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
+
+HMT = str(Path(sys.executable).with_name("hmt"))
+N = 48  # parity frames in the tests (runs of 12: task switches between runs)
+
+
+def make_checkpoints(folder: Path, names, smoothing=(0.0, 0.3, 0.5)) -> Path:
+    """Seeded untrained checkpoints with non-trivial heads: the zero-initialised output layer redrawn and
+    scaled so that a servant steers about +-30 (not saturated at +-100) and the MCN's task changes
+    between the runs of `writer.parity_frames`."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for i, n in enumerate(names):
+        torch.manual_seed(i)
+        cfg, _ = load_model_config(n)
+        if cfg["role"] == "servant":
+            cfg = {**cfg, "smoothing": smoothing[i % len(smoothing)]}
+        m = build_model(cfg).eval()
+        head = [x for x in m.modules() if isinstance(x, nn.Linear)][-1]
+        nn.init.normal_(head.weight)
+        x = torch.as_tensor(writer.parity_frames(24, m.input_shape, seed=100 + i, segment=4))
+        with torch.no_grad():
+            if m.role == "classifier":  # logits centred over the frames, spread 3: the argmax moves
+                y = m(x[:, None])
+                scale = 3.0 / (y.std(0) + 1e-6)
+                head.weight.mul_(scale[:, None])
+                head.bias.copy_(-y.mean(0) * scale)
+            else:  # no centring (it would cancel large terms in float32): |W f| about 0.3, i.e. 30 steering
+                y = m.decode_windows(m.encode(x)) / m.output_scale
+                head.weight.mul_(0.3 / (y.abs().mean() + 1e-6))
+                head.bias.fill_(0.05)
+        save_checkpoint(m, folder / f"{n}.safetensors")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def zoo(tmp_path_factory):
+    root = tmp_path_factory.mktemp("zoo")
+    ck = make_checkpoints(root / "checkpoints", ["mcn", *get_tasks().servants()])
+    report = writer.export_bundle(ck, root / "bundle", handover=3, calibration={"left_us": 1100}, parity_n=N)
+    return ck, root / "bundle", report
+
+
+@pytest.fixture(scope="module")
+def pilotnet(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pilotnet")
+    ck = make_checkpoints(root / "checkpoints", ["pilotnet"])
+    return ck, root / "bundle", writer.export_bundle(ck, root / "bundle", parity_n=N)
+
+
+def test_zoo_bundle_steers_as_the_torch_step(zoo):
+    ck, bundle, report = zoo
+    par = report["parity"]
+    h = par["hierarchy"]
+    assert h["max_abs_steering_diff_step"] <= 1e-3 and h["max_abs_steering_diff_run_lap"] <= 1e-3
+    assert h["task_agreement_step"] == 1.0 and h["task_agreement_run_lap"] == 1.0
+    assert h["task_switches"] >= 2 and h["handover"] == 3
+    assert par["mcn"]["task_agreement"] == 1.0
+    for s in get_tasks().servants():
+        assert par[s]["max_abs_steering_diff"] <= 1e-3
+    doc = load_bundle(bundle, tasks=get_tasks())
+    assert doc["schema_version"] == 1 and doc["opset"] == writer.OPSET and doc["kind"] == "hierarchy"
+    assert [t["id"] for t in doc["tasks"]] == get_tasks().ids
+    assert doc["calibration"] == {"left_us": 1100} and doc["handover"]["frames"] == 3
+    assert doc["input"]["shape"] == [6, 94, 168] and doc["input"]["dtype"] == "uint8"
+    # a recurrent servant is split in two (the per-frame encode, the window decode), the others one graph
+    s2 = doc["servants"]["srn_zone2"]
+    assert s2["history"] == 20 and s2["encode"] and s2["decode"] and s2["handoff"][0]["key"].endswith(":in")
+    assert "model" in doc["servants"]["srn_zone1"] and doc["servants"]["srn_zone1"]["history"] == 1
+    assert {s["smoothing"] for s in doc["servants"].values()} > {0.0}
+    assert set(doc["files"]) == {p.name for p in bundle.iterdir()} - {BUNDLE_FILE}
+    assert json.loads((bundle / writer.REPORT_FILE).read_text()) == report
+
+
+def test_pilotnet_bundle_steers_as_the_torch_step(pilotnet):
+    _, bundle, report = pilotnet
+    s = report["parity"]["single"]
+    assert s["max_abs_steering_diff_step"] <= 1e-3 and s["task_agreement_step"] == 1.0
+    doc = load_bundle(bundle)
+    assert doc["kind"] == "single" and doc["classifier"] is None and list(doc["servants"]) == ["pilotnet"]
+
+
+def test_bundle_pilot_mirrors_eager_and_lazy(zoo):
+    _, bundle, _ = zoo
+    frames = writer.parity_frames(30, (6, 94, 168), seed=5)
+    eager = [BundlePilot(bundle, eager=True).step(f) for f in frames[:1]]
+    p_eager, p_lazy = BundlePilot(bundle, eager=True), BundlePilot(bundle, eager=False)
+    a = [p_eager.step(f) for f in frames]
+    b = [p_lazy.step(f) for f in frames]
+    assert [d.task_id for d in a] == [d.task_id for d in b]
+    assert np.allclose([d.steering for d in a], [d.steering for d in b], atol=1e-6)
+    assert eager[0].steering == a[0].steering
+
+
+def test_a_parity_failure_exports_nothing(tmp_path, monkeypatch, pilotnet):
+    ck, _, _ = pilotnet
+    monkeypatch.setattr(writer, "PARITY_TOL", -1.0)
+    with pytest.raises(ConfigError) as e:
+        writer.export_bundle(ck, tmp_path / "b", parity_n=12)
+    msg = str(e.value)
+    assert "parity failed for model 'pilotnet': worst frame" in msg and len(msg.splitlines()) == 1
+    assert not (tmp_path / "b").exists() and list(tmp_path.iterdir()) == []
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(src, dst))
+
+
+def test_tampering_is_refused_naming_the_file(tmp_path, pilotnet):
+    _, bundle, _ = pilotnet
+    b = _copy(bundle, tmp_path / "b")
+    data = bytearray((b / "pilotnet.onnx").read_bytes())
+    data[-10] ^= 0xFF
+    (b / "pilotnet.onnx").write_bytes(bytes(data))
+    with pytest.raises(ConfigError, match="SHA-256 differs") as e:
+        load_bundle(b)
+    assert "pilotnet.onnx" in str(e.value)
+
+    b = _copy(bundle, tmp_path / "v")
+    doc = json.loads((b / BUNDLE_FILE).read_text())
+    (b / BUNDLE_FILE).write_text(json.dumps({**doc, "schema_version": 99}))
+    with pytest.raises(ConfigError, match="unknown bundle schema version 99") as e:
+        load_bundle(b)
+    assert BUNDLE_FILE in str(e.value)
+
+    (b / BUNDLE_FILE).write_text(json.dumps({**doc, "files": {}}))
+    with pytest.raises(ConfigError, match="not listed with its SHA-256"):
+        load_bundle(b)
+
+
+def test_a_task_registry_other_than_the_plugins_is_refused(zoo):
+    _, bundle, _ = zoo
+    other = TaskRegistry([*list(get_tasks())[:-1], DrivingTask(id=9, name="sixth", throttle=0.3, color="red",
+                                                               servant="srn_zone5")])
+    with pytest.raises(ConfigError, match="task registry differs") as e:
+        load_bundle(bundle, tasks=other)
+    assert BUNDLE_FILE in str(e.value)
+
+
+def test_the_runtime_steps_a_bundle_with_torch_blocked(zoo):
+    _, bundle, _ = zoo
+    frames = writer.parity_frames(16, (6, 94, 168), seed=7)
+    want = [d.steering for d in map(BundlePilot(bundle).step, frames)]
+    code = (
+        "import sys, json\n"
+        "sys.modules['torch'] = None\n"  # `import torch` raises ImportError from here on
+        "import numpy as np\n"
+        "from hmt_core.export.runtime import BundlePilot\n"
+        f"frames = np.load({str(bundle.parent / 'frames.npy')!r})\n"
+        f"p = BundlePilot({str(bundle)!r})\n"
+        "print(json.dumps([p.step(f).steering for f in frames]))\n"
+        "assert not [m for m in sys.modules if m.startswith(('torch', 'hmt_core.models')) and sys.modules[m]]\n"
+    )
+    np.save(bundle.parent / "frames.npy", frames)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert np.allclose(json.loads(r.stdout), want, atol=1e-6)
+
+
+def test_hmt_export_writes_the_bundle_and_its_report(tmp_path, pilotnet):
+    ck, _, _ = pilotnet
+    r = subprocess.run([HMT, "export", f"checkpoints={ck}", f"out={tmp_path / 'b'}", "parity_frames=12"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "parity pilotnet" in r.stdout and "opset 17" in r.stdout
+    doc = load_bundle(tmp_path / "b")
+    assert doc["calibration"] == {"left_us": 1100, "center_us": 1520, "right_us": 1940}
+    r = subprocess.run([HMT, "export", f"checkpoints={ck}", f"out={tmp_path / 'b'}"], capture_output=True, text=True,
+                       cwd=tmp_path)
+    assert r.returncode == 2 and "not empty" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
+CLOSED_LOOP = """
+import sys, json
+sys.modules['torch'] = None  # `import torch` raises ImportError from here on
+from hmt_core.drive.parts import CommandMap
+from hmt_core.drive.simulator import SimActuator, SimCamera
+from hmt_core.drive.vehicle import build_vehicle
+from hmt_core.export.runtime import BundlePilot, bundle_tasks
+from hmt_core.sim.setup import SimSetup
+
+pilot = BundlePilot(sys.argv[1])
+conf = sys.argv[3]  # files by path: naming them would ask the plugins' config folders (which loads torch)
+setup = SimSetup.create(f"{conf}/track/five_zone.yaml", f"{conf}/vehicle/xmaxx.yaml", f"{conf}/camera/zed.yaml",
+                        seed=0, randomize=False, tasks=bundle_tasks(pilot.doc))
+run = setup.run("ccw")
+steps = []
+step = pilot.step
+pilot.step = lambda frame, **kw: steps.append(step(frame, **kw)) or steps[-1]
+loop = build_vehicle(SimCamera(run.world, run.renderer, frame_rate=15), SimActuator(run.world), mode="autonomous",
+                     pilot=pilot, commands=CommandMap.of(setup.vehicle))
+loop.run(max_loops=int(sys.argv[2]))
+print(json.dumps({"frames": len(steps), "tasks": sorted({d.task_id for d in steps}),
+                  "torch": [m for m in sys.modules if m.startswith(("torch", "hmt_core.models")) and sys.modules[m]]}))
+"""
+
+
+def test_a_simulator_closed_loop_drives_the_bundle_with_torch_blocked(zoo):
+    _, bundle, _ = zoo
+    r = subprocess.run([sys.executable, "-c", CLOSED_LOOP, str(bundle), "20",
+                        str(Path(__file__).resolve().parents[1] / "conf" / "sim")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["frames"] == 20 and out["tasks"] and out["torch"] == []
+
+
+def test_the_runtime_imports_nothing_of_the_torch_side():
+    import grimp
+
+    g = grimp.build_graph("hmt_core")
+    for side in ("hmt_core.models", "hmt_core.export.writer", "hmt_core.train", "hmt_core.evaluate"):
+        assert not g.chain_exists("hmt_core.export.runtime", side, as_packages=True), side
