@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
 
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.data.laplog import LapRecorder
@@ -207,11 +208,14 @@ def _fill(text: str, paths: dict[str, Path]) -> str:
     return text.format(**{k: str(v) for k, v in paths.items()})
 
 
+_ENV_BEFORE = os.environ.get("HYDRA_FULL_ERROR", "")
+
+
 def run_in_process(app: str, args: list[str], cwd: Path) -> tuple[int, str, str]:
     """The app's main() as `hmt <app> args` would run it: (exit code, stdout, stderr)."""
     module = importlib.import_module(f"hmt_core.apps.{app}")
     out, err = io.StringIO(), io.StringIO()
-    old_argv, old_cwd = sys.argv, os.getcwd()
+    old_argv, old_cwd, old_env = sys.argv, os.getcwd(), dict(os.environ)
     GlobalHydra.instance().clear()
     sys.argv = [f"hmt {app}", *args]
     code = 0
@@ -225,7 +229,10 @@ def run_in_process(app: str, args: list[str], cwd: Path) -> tuple[int, str, str]
     finally:
         sys.argv = old_argv
         os.chdir(old_cwd)
+        os.environ.clear()
+        os.environ.update(old_env)
         GlobalHydra.instance().clear()
+        HydraConfig.instance().cfg = None  # later tests in this worker must not see this run's Hydra config
         for logger in (logging.getLogger(), *[logging.getLogger(n) for n in logging.root.manager.loggerDict]):
             for h in list(getattr(logger, "handlers", [])):  # Hydra's handlers hold our closed streams
                 logger.removeHandler(h)
@@ -319,3 +326,11 @@ def test_hydra_modes_still_work(sandbox):
     assert code == 0 and "model/mcn" in out, err
     code, out, err = run_in_process("sim", ["-m", "lapz=1,2"], paths["cwd"])
     assert code == 2 and err.strip().startswith("error: lapz: unknown key"), err
+
+
+def test_an_in_process_run_leaves_no_hydra_state_behind(sandbox):
+    """The suite's in-process runs share a worker with other tests: nothing of Hydra's must stay."""
+    paths, _ = sandbox
+    run_in_process("sim", ["--cfg", "job"], paths["cwd"])
+    assert not HydraConfig.initialized() and not GlobalHydra.instance().is_initialized()
+    assert os.environ.get("HYDRA_FULL_ERROR", "") == _ENV_BEFORE
