@@ -8,12 +8,15 @@ defaults:
   - _self_
 platform: sim             # sim | car
 mode: autonomous          # manual | recording | autonomous
-pilot: expert             # expert (simulator only) | folder of checkpoints (mcn + servants) | one servant's .safetensors
+pilot: expert             # expert (simulator only) | deploy bundle (hmt export; onnxruntime, no torch) |
+                          # folder of checkpoints (mcn + servants) | one servant's .safetensors
 classifier: mcn           # the classifier's model name in a checkpoint folder
 pilot_throttle: 0.5       # throttle of a servant driving alone (PilotNet)
 smoothing: null           # steering low-pass of every servant: null keeps each checkpoint's (trainer.smoothing); 0 turns it off
-handover: 0               # frames from a task switch on in which the outgoing and the incoming servant share the steering
-                          # (Dispatcher); auto: the value evaluate fitted for these checkpoints (their handover.json)
+handover: null            # frames from a task switch on in which the outgoing and the incoming servant share the steering
+                          # (Dispatcher); auto: the value evaluate fitted (a checkpoint folder's handover.json, a
+                          # bundle's own); null: a bundle's own, a hard switch (0) for checkpoints
+threads: 1                # a bundle pilot: onnxruntime intra-op threads per network (docs/deploy.md: a 4-core ARM board)
 eager: true               # car: every servant encodes every frame (constant latency, no catch-up at a task switch)
 out_dir: data/drive       # recording mode: lap logs go here
 max_seconds: 0            # stop after this long (simulated time on sim, wall time on the car); 0: no limit

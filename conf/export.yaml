@@ -8,7 +8,9 @@ out: ???                   # the bundle folder to write
 classifier: mcn            # the classifier's model name in the checkpoint folder
 pilot_throttle: 0.5        # throttle of a servant exported alone (PilotNet)
 handover: null             # null: the folder's fitted handover.json if fresh, else 0; a number of frames; auto: the file must be there
-parity_frames: 96          # frames of the seeded parity sequence (torch vs onnxruntime, checked before anything is kept)
+parity_frames: 96          # frames of the seeded switching sequence (torch vs onnxruntime, checked before anything is kept)
+parity_sim: 600            # frames of a simulator lap (the expert on parity_track, ccw) checked the same way; 0: none
+parity_track: five_zone
 seed: 0
 overwrite: false           # replace an existing bundle folder
 plugins: null

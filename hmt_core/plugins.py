@@ -19,6 +19,10 @@ from .hookspecs import hookimpl  # noqa: F401  (kept importable from here)
 
 # The core's own features, loaded by module name as datasette does (no import of them here).
 DEFAULT_PLUGINS = {"core": "hmt_core.models.ops"}
+# Third-party packages a default plugin may need that a car install (hmt-core[car]: a deploy bundle on
+# onnxruntime) does not have: without them the plugin is not registered (`unavailable` says why), and
+# what needs its hooks fails at its own import of the package.
+OPTIONAL_FOR_DEFAULTS = ("torch",)
 ENV_VAR = "HMT_PLUGINS"
 GROUP = "hmt"
 
@@ -37,8 +41,14 @@ class HmtPluginManager:
     def __init__(self, select: str | list[str] | None = None):
         self.pm = pluggy.PluginManager("hmt")
         self.pm.add_hookspecs(hookspecs)
+        self.unavailable: dict[str, str] = {}
         for name, module in DEFAULT_PLUGINS.items():
-            self.pm.register(importlib.import_module(module), name=name)
+            try:
+                self.pm.register(importlib.import_module(module), name=name)
+            except ModuleNotFoundError as e:
+                if (e.name or "").split(".")[0] not in OPTIONAL_FOR_DEFAULTS:
+                    raise
+                self.unavailable[name] = f"{module} needs {e.name}, which is not installed"
         allow, deny = _selection(select if select is not None else os.environ.get(ENV_VAR))
         self.skipped: list[str] = []
         for ep in sorted(entry_points(group=GROUP), key=lambda e: e.name):

@@ -16,7 +16,7 @@ from hmt_core.apps.demo import evaluate_config, run_demo
 from hmt_core.config import compose, forward_overrides
 from hmt_core.config.schema import validate
 from hmt_core.errors import ConfigError
-from hmt_core.models.dispatcher import handover_value
+from hmt_core.config.schema import handover_value
 from hmt_core.tasks import get_tasks
 from hmt_core.train.compose import compose_with, study_paths, train_config
 from hmt_core.train.laps import schedule_entry

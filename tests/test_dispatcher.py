@@ -225,7 +225,7 @@ def test_fit_handover_scores_each_value_as_run_lap_steers_it(models):
 
 
 def test_handover_value_refuses_what_is_not_a_number_of_frames():
-    from hmt_core.models.dispatcher import handover_value
+    from hmt_core.config.schema import handover_value
 
     assert handover_value(None) == 0 and handover_value(6) == 6 and handover_value("4") == 4
     assert handover_value("auto", allow_auto=True) == "auto" and handover_value(" AUTO ", allow_auto=True) == "auto"

@@ -3,6 +3,7 @@ bundle.json; the numpy + onnxruntime step (`BundlePilot`) steers within 1e-3 of 
 `run_lap`) with the same task at every frame, for the paper zoo and PilotNet alone; a parity failure
 writes nothing; a tampered bundle is refused in one line; the runtime runs with torch blocked."""
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -20,7 +21,8 @@ from hmt_core.models.checkpoint import save_checkpoint
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
 HMT = str(Path(sys.executable).with_name("hmt"))
-N = 48  # parity frames in the tests (runs of 12: task switches between runs)
+N = 48  # switching parity frames in the tests (runs of 12: task switches between runs)
+SIM = 60  # parity frames of a simulator lap in the tests (the export's default is a whole lap, 600)
 
 
 def make_checkpoints(folder: Path, names, smoothing=(0.0, 0.3, 0.5)) -> Path:
@@ -55,7 +57,8 @@ def make_checkpoints(folder: Path, names, smoothing=(0.0, 0.3, 0.5)) -> Path:
 def zoo(tmp_path_factory):
     root = tmp_path_factory.mktemp("zoo")
     ck = make_checkpoints(root / "checkpoints", ["mcn", *get_tasks().servants()])
-    report = writer.export_bundle(ck, root / "bundle", handover=3, calibration={"left_us": 1100}, parity_n=N)
+    report = writer.export_bundle(ck, root / "bundle", handover=3, calibration={"left_us": 1100}, parity_n=N,
+                                  parity_sim=SIM)
     return ck, root / "bundle", report
 
 
@@ -63,19 +66,22 @@ def zoo(tmp_path_factory):
 def pilotnet(tmp_path_factory):
     root = tmp_path_factory.mktemp("pilotnet")
     ck = make_checkpoints(root / "checkpoints", ["pilotnet"])
-    return ck, root / "bundle", writer.export_bundle(ck, root / "bundle", parity_n=N)
+    return ck, root / "bundle", writer.export_bundle(ck, root / "bundle", parity_n=N, parity_sim=SIM)
 
 
 def test_zoo_bundle_steers_as_the_torch_step(zoo):
     ck, bundle, report = zoo
-    par = report["parity"]
-    h = par["hierarchy"]
-    assert h["max_abs_steering_diff_step"] <= 1e-3 and h["max_abs_steering_diff_run_lap"] <= 1e-3
-    assert h["task_agreement_step"] == 1.0 and h["task_agreement_run_lap"] == 1.0
-    assert h["task_switches"] >= 2 and h["handover"] == 3
-    assert par["mcn"]["task_agreement"] == 1.0
-    for s in get_tasks().servants():
-        assert par[s]["max_abs_steering_diff"] <= 1e-3
+    assert set(report["parity"]) == {"sim_lap", "switching"}
+    assert "expert driving five_zone" in report["parity_input"]["sim_lap"]
+    for src, par in report["parity"].items():
+        h = par["hierarchy"]
+        assert h["max_abs_steering_diff_step"] <= 1e-3 and h["max_abs_steering_diff_run_lap"] <= 1e-3, src
+        assert h["task_agreement_step"] == 1.0 and h["task_agreement_run_lap"] == 1.0, src
+        assert h["frames"] == {"sim_lap": SIM, "switching": N}[src] and h["handover"] == 3
+        assert par["mcn"]["task_agreement"] == 1.0
+        for s in get_tasks().servants():
+            assert par[s]["max_abs_steering_diff"] <= 1e-3
+    assert report["parity"]["switching"]["hierarchy"]["task_switches"] >= 2
     doc = load_bundle(bundle, tasks=get_tasks())
     assert doc["schema_version"] == 1 and doc["opset"] == writer.OPSET and doc["kind"] == "hierarchy"
     assert [t["id"] for t in doc["tasks"]] == get_tasks().ids
@@ -92,8 +98,9 @@ def test_zoo_bundle_steers_as_the_torch_step(zoo):
 
 def test_pilotnet_bundle_steers_as_the_torch_step(pilotnet):
     _, bundle, report = pilotnet
-    s = report["parity"]["single"]
-    assert s["max_abs_steering_diff_step"] <= 1e-3 and s["task_agreement_step"] == 1.0
+    for par in report["parity"].values():
+        s = par["single"]
+        assert s["max_abs_steering_diff_step"] <= 1e-3 and s["task_agreement_step"] == 1.0
     doc = load_bundle(bundle)
     assert doc["kind"] == "single" and doc["classifier"] is None and list(doc["servants"]) == ["pilotnet"]
 
@@ -114,9 +121,9 @@ def test_a_parity_failure_exports_nothing(tmp_path, monkeypatch, pilotnet):
     ck, _, _ = pilotnet
     monkeypatch.setattr(writer, "PARITY_TOL", -1.0)
     with pytest.raises(ConfigError) as e:
-        writer.export_bundle(ck, tmp_path / "b", parity_n=12)
+        writer.export_bundle(ck, tmp_path / "b", parity_n=12, parity_sim=12)
     msg = str(e.value)
-    assert "parity failed for model 'pilotnet': worst frame" in msg and len(msg.splitlines()) == 1
+    assert "parity failed for model 'pilotnet' on the simulator lap: worst frame" in msg and len(msg.splitlines()) == 1
     assert not (tmp_path / "b").exists() and list(tmp_path.iterdir()) == []
 
 
@@ -146,6 +153,61 @@ def test_tampering_is_refused_naming_the_file(tmp_path, pilotnet):
     (b / BUNDLE_FILE).write_text(json.dumps({**doc, "files": {}}))
     with pytest.raises(ConfigError, match="not listed with its SHA-256"):
         load_bundle(b)
+
+
+def test_a_bundle_for_another_input_or_a_broken_graph_is_refused_before_the_car_moves(tmp_path, pilotnet):
+    """`hmt drive pilot=<bundle>`: a bundle whose networks take other frames than the camera's
+    preprocessing gives, or whose ONNX file onnxruntime cannot load (its hash re-recorded, so only the
+    load can tell), is one line naming the file and exit 2; nothing was driven."""
+    _, bundle, _ = pilotnet
+    b = _copy(bundle, tmp_path / "shape")
+    doc = json.loads((b / BUNDLE_FILE).read_text())
+    (b / BUNDLE_FILE).write_text(json.dumps({**doc, "input": {**doc["input"], "shape": [6, 66, 200]}}))
+    r = subprocess.run([HMT, "drive", f"pilot={b}", "sim.laps=1"], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert str(b / BUNDLE_FILE) in r.stderr and "[6, 66, 200]" in r.stderr and "[6, 94, 168]" in r.stderr
+    assert "loops" not in r.stdout
+
+    b = _copy(bundle, tmp_path / "graph")
+    (b / "pilotnet.onnx").write_bytes(b"not an onnx graph")
+    doc = json.loads((b / BUNDLE_FILE).read_text())
+    doc["files"]["pilotnet.onnx"] = writer.sha256(b / "pilotnet.onnx")
+    (b / BUNDLE_FILE).write_text(json.dumps(doc))
+    r = subprocess.run([HMT, "drive", f"pilot={b}", "sim.laps=1"], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert str(b / "pilotnet.onnx") in r.stderr and "onnxruntime cannot load it" in r.stderr
+
+
+HAIRPIN = """
+import json, sys
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])  # tests/: make_checkpoints
+from test_export import make_checkpoints
+from hmt_core.export import writer
+from hmt_core.tasks import get_tasks
+
+servants = get_tasks().servants()
+ck = make_checkpoints(Path(sys.argv[2]) / "ck", ["mcn", *servants])
+rep = writer.export_bundle(ck, Path(sys.argv[2]) / "bundle", parity_n=36, parity_sim=24)
+print(json.dumps({"servants": servants, "parity": rep["parity"]}))
+"""
+
+
+def test_the_sixth_task_plugins_servant_exports_with_parity(tmp_path):
+    """The example plugin's hairpin task (its entry point found on the path): its servant is exported
+    beside the zoo's, the MCN has six classes, and parity holds on both inputs."""
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root / "plugins" / "hmt_example_hairpin")}
+    r = subprocess.run([sys.executable, "-c", HAIRPIN, str(root / "tests"), str(tmp_path)], capture_output=True,
+                       text=True, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["servants"][-1] == "srn_hairpin" and len(out["servants"]) == 6
+    for par in out["parity"].values():
+        assert par["srn_hairpin"]["max_abs_steering_diff"] <= 1e-3
+        assert par["hierarchy"]["task_agreement_step"] == 1.0 and par["hierarchy"]["max_abs_steering_diff_step"] <= 1e-3
+    doc = load_bundle(tmp_path / "bundle")
+    assert [t["name"] for t in doc["tasks"]][-1] == "hairpin" and "srn_hairpin" in doc["servants"]
 
 
 def test_a_task_registry_other_than_the_plugins_is_refused(zoo):
@@ -179,10 +241,12 @@ def test_the_runtime_steps_a_bundle_with_torch_blocked(zoo):
 
 def test_hmt_export_writes_the_bundle_and_its_report(tmp_path, pilotnet):
     ck, _, _ = pilotnet
-    r = subprocess.run([HMT, "export", f"checkpoints={ck}", f"out={tmp_path / 'b'}", "parity_frames=12"],
+    r = subprocess.run([HMT, "export", f"checkpoints={ck}", f"out={tmp_path / 'b'}", "parity_frames=12",
+                        "parity_sim=12"],
                        capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "parity pilotnet" in r.stdout and "opset 17" in r.stdout
+    assert "parity on 12 frames of the expert driving five_zone" in r.stdout and "opset 17" in r.stdout
+    assert "pilotnet" in r.stdout.split("parity on 12 frames")[1]
     doc = load_bundle(tmp_path / "b")
     assert doc["calibration"] == {"left_us": 1100, "center_us": 1520, "right_us": 1940}
     r = subprocess.run([HMT, "export", f"checkpoints={ck}", f"out={tmp_path / 'b'}"], capture_output=True, text=True,
@@ -190,38 +254,49 @@ def test_hmt_export_writes_the_bundle_and_its_report(tmp_path, pilotnet):
     assert r.returncode == 2 and "not empty" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
-CLOSED_LOOP = """
-import sys, json
-sys.modules['torch'] = None  # `import torch` raises ImportError from here on
-from hmt_core.drive.parts import CommandMap
-from hmt_core.drive.simulator import SimActuator, SimCamera
-from hmt_core.drive.vehicle import build_vehicle
-from hmt_core.export.runtime import BundlePilot, bundle_tasks
-from hmt_core.sim.setup import SimSetup
-
-pilot = BundlePilot(sys.argv[1])
-conf = sys.argv[3]  # files by path: naming them would ask the plugins' config folders (which loads torch)
-setup = SimSetup.create(f"{conf}/track/five_zone.yaml", f"{conf}/vehicle/xmaxx.yaml", f"{conf}/camera/zed.yaml",
-                        seed=0, randomize=False, tasks=bundle_tasks(pilot.doc))
-run = setup.run("ccw")
-steps = []
-step = pilot.step
-pilot.step = lambda frame, **kw: steps.append(step(frame, **kw)) or steps[-1]
-loop = build_vehicle(SimCamera(run.world, run.renderer, frame_rate=15), SimActuator(run.world), mode="autonomous",
-                     pilot=pilot, commands=CommandMap.of(setup.vehicle))
-loop.run(max_loops=int(sys.argv[2]))
-print(json.dumps({"frames": len(steps), "tasks": sorted({d.task_id for d in steps}),
-                  "torch": [m for m in sys.modules if m.startswith(("torch", "hmt_core.models")) and sys.modules[m]]}))
+# `hmt drive` as the car runs it, in a process where `import torch` (and mlflow) raises ModuleNotFoundError
+# as it does on a car install (hmt-core[car]); at exit it prints which torch/train/evaluate modules loaded
+DRIVE_NO_TORCH = """
+import atexit, json, sys
+for m in ("torch", "mlflow"):
+    sys.modules[m] = None
+atexit.register(lambda: print("LOADED " + json.dumps(sorted(m for m in sys.modules if sys.modules[m] is not None
+    and m.startswith(("torch", "mlflow", "hmt_core.models.", "hmt_core.train", "hmt_core.evaluate"))))))
+from hmt_core.apps.cli import main
+sys.argv = ["hmt", *sys.argv[1:]]
+main()
 """
 
 
-def test_a_simulator_closed_loop_drives_the_bundle_with_torch_blocked(zoo):
+def test_hmt_drive_runs_the_bundle_closed_loop_with_torch_blocked(zoo, tmp_path):
     _, bundle, _ = zoo
-    r = subprocess.run([sys.executable, "-c", CLOSED_LOOP, str(bundle), "20",
-                        str(Path(__file__).resolve().parents[1] / "conf" / "sim")], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-c", DRIVE_NO_TORCH, "drive", f"pilot={bundle}", "sim.laps=0",
+                        "max_seconds=2", "sim.direction=cw", "profile=false"],
+                       capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
-    out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["frames"] == 20 and out["tasks"] and out["torch"] == []
+    loops = int(r.stdout.split("sim autonomous: ")[1].split()[0])
+    assert 30 <= loops <= 33, r.stdout  # 2 s of simulated time at 15 frames/s (and the run-up)
+    loaded = json.loads(r.stdout.split("LOADED ")[-1])
+    assert loaded == []
+    # the same command with a checkpoint folder names the way out in one line, before anything moves
+    ck = bundle.parent / "checkpoints"
+    r = subprocess.run([sys.executable, "-c", DRIVE_NO_TORCH, "drive", f"pilot={ck}", "sim.laps=1"],
+                       capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 2 and "hmt export" in r.stderr and "needs" not in r.stdout
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+
+
+def test_hmt_drive_with_a_bundle_steers_as_with_its_checkpoints(zoo, tmp_path):
+    """The same simulated drive, once with the checkpoints (torch) and once with their bundle: the same
+    laps and cones, and the lap logs' steering within the parity limit at every frame."""
+    ck, bundle, _ = zoo
+    out = {}
+    for name, pilot in (("torch", ck), ("bundle", bundle)):
+        r = subprocess.run([HMT, "drive", f"pilot={pilot}", "sim.laps=0", "max_seconds=3", "handover=3",
+                            "profile=false"], capture_output=True, text=True, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr[-2000:]
+        out[name] = [ln for ln in r.stdout.splitlines() if ln.startswith("laps ")]
+    assert out["torch"] == out["bundle"] and out["torch"]
 
 
 def test_the_runtime_imports_nothing_of_the_torch_side():

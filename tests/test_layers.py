@@ -22,19 +22,33 @@ def _lint(cwd: Path, env=None) -> subprocess.CompletedProcess:
 def test_layer_contracts_hold():
     r = _lint(ROOT)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr
-    assert "Contracts: 2 kept, 0 broken." in r.stdout
+    assert "Contracts: 3 kept, 0 broken." in r.stdout
+
+
+def _planted(tmp_path: Path, rel: str, code: str) -> subprocess.CompletedProcess:
+    """lint-imports on a copy of the package with `code` appended to the module file `rel`."""
+    shutil.copytree(ROOT / "hmt_core", tmp_path / "hmt_core", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    f = tmp_path / "hmt_core" / rel
+    f.write_text(f.read_text() + code)
+    return _lint(tmp_path, {**os.environ, "PYTHONPATH": str(tmp_path)})
+
+
+def test_torch_on_the_car_path_is_caught(tmp_path):
+    """The car contract: the bundle runtime reaching torch (even in a function, even indirectly through
+    the model builder) breaks it; nothing else does."""
+    r = _planted(tmp_path, "sim/track.py", "\n\ndef _late():\n    import torch\n\n    return torch\n")
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr
+    assert "hmt_core.sim.track -> torch" in r.stdout
+    assert "Contracts: 2 kept, 1 broken." in r.stdout
+    assert " ".join(r.stdout.split()).count("model-building code BROKEN") == 1
 
 
 def test_an_upward_import_inside_a_function_is_caught(tmp_path):
-    shutil.copytree(ROOT / "hmt_core", tmp_path / "hmt_core", ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
-    builder = tmp_path / "hmt_core" / "models" / "builder.py"
-    builder.write_text(builder.read_text() + "\n\ndef _upward():\n    from hmt_core.train import laps\n\n    return laps\n")
-    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
-    r = _lint(tmp_path, env)
+    r = _planted(tmp_path, "models/builder.py", "\n\ndef _upward():\n    from hmt_core.train import laps\n\n    return laps\n")
     assert r.returncode == 1, r.stdout[-3000:] + r.stderr
     assert "hmt_core.models.builder -> hmt_core.train.laps" in r.stdout
-    assert "Contracts: 0 kept, 2 broken." in r.stdout  # the layers, and (models <-> train) the package cycle
+    assert "Contracts: 1 kept, 2 broken." in r.stdout  # the layers, and (models <-> train) the package cycle
 
 
 def _sccs(graph: grimp.ImportGraph) -> list[set[str]]:

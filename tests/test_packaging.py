@@ -67,3 +67,51 @@ def test_hmt_summary_runs_from_the_wheel(fresh_env):
     assert r.returncode == 0, r.stderr
     assert "total parameters" in r.stdout and "MACs per live step" in r.stdout
     assert not list(cwd.glob("*.log"))  # the summary app logs to stdout, not to a file in the current folder
+
+
+# import name -> distribution name, for the third-party modules the car's path imports
+DISTS = {"cv2": "opencv-python-headless", "serial": "pyserial", "yaml": "pyyaml", "hydra": "hydra-core"}
+CAR_PATH = ["hmt_core.apps.cli", "hmt_core.apps.drive", "hmt_core.drive", "hmt_core.export.runtime", "hmt_core.sim",
+            "hmt_core.data.preprocess", "hmt_core.data.laplog", "hmt_core.config", "hmt_core.tasks"]
+
+
+def test_a_car_install_has_what_the_car_path_imports_and_no_torch(fresh_env):
+    """`pip install hmt-core[car]` (the wheel's own metadata: the base requirements and the car extra)
+    holds every third-party package that the modules `hmt drive pilot=<bundle>` runs import, and none of
+    torch, MLflow or the plotting stack. The torch side is reached from `drive.pilots` only, behind a
+    guarded import (a checkpoint pilot), and is left out of the walk."""
+    import grimp
+    from email.parser import Parser
+    from zipfile import ZipFile
+
+    from packaging.requirements import Requirement
+
+    env_dir, _ = fresh_env
+    (wheel,) = (env_dir.parent / "wheels").glob("hmt_core-*.whl")
+    with ZipFile(wheel) as z:
+        meta = Parser().parsestr(z.read(next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))).decode())
+    car = set()
+    for line in meta.get_all("Requires-Dist"):
+        req = Requirement(line)
+        if req.marker is None or req.marker.evaluate({"extra": "car"}):
+            car.add(req.name.lower())
+    assert not car & {"torch", "mlflow", "safetensors", "matplotlib", "onnx"}, car
+    assert "onnxruntime" in car and "cobs" in car
+
+    g = grimp.build_graph("hmt_core", include_external_packages=True)
+    todo = [m for m in g.modules if any(m == s or m.startswith(s + ".") for s in CAR_PATH)]
+    seen, external = set(), set()
+    while todo:
+        m = todo.pop()
+        if m in seen:
+            continue
+        seen.add(m)
+        for d in g.find_modules_directly_imported_by(m):
+            if d.startswith("hmt_core"):
+                if not (m == "hmt_core.drive.pilots" and d.startswith("hmt_core.models")):
+                    todo.append(d)
+            elif d.split(".")[0] not in sys.stdlib_module_names:
+                external.add(d.split(".")[0])
+    assert "hmt_core.models.builder" not in seen and not any(m.startswith("hmt_core.train") for m in seen)
+    needed = {DISTS.get(x, x).lower() for x in external}
+    assert needed <= car, f"the car path imports {sorted(needed - car)}, which hmt-core[car] does not install"

@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 
 from hmt_core.config import hydra_app
 from hmt_core.evaluate import evaluate, format_summary
-from hmt_core.models.dispatcher import handover_value
+from hmt_core.config.schema import handover_value
 from hmt_core.tasks import get_tasks
 from hmt_core.train import headline_metric, train
 from hmt_core.train.compose import compose_with, study_paths, train_config

@@ -18,7 +18,8 @@ def main(cfg) -> None:
     report = export_bundle(str(cfg.checkpoints), out, classifier=str(cfg.classifier),
                            throttle=float(cfg.pilot_throttle), handover=cfg.get("handover"),
                            calibration=OmegaConf.to_container(cal, resolve=True) if cal is not None else None,
-                           parity_n=int(cfg.parity_frames), seed=int(cfg.seed), overwrite=bool(cfg.overwrite))
+                           parity_n=int(cfg.parity_frames), parity_sim=int(cfg.parity_sim),
+                           parity_track=str(cfg.parity_track), seed=int(cfg.seed), overwrite=bool(cfg.overwrite))
     print(report_table(report))
     print(f"bundle: {out}")
 

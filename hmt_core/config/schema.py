@@ -254,7 +254,8 @@ class DriveAppConf:
     classifier: str = "mcn"
     pilot_throttle: float = 0.5
     smoothing: Any = None
-    handover: Any = 0
+    handover: Any = None
+    threads: int = 1
     eager: bool = True
     out_dir: str = "data/drive"
     max_seconds: float = 0.0
@@ -381,6 +382,38 @@ def register_schemas() -> None:
     cs = ConfigStore.instance()
     for name, cls in SCHEMAS.items():
         cs.store(group="schema", name=name, node=cls, provider="hmt")
+
+
+def smoothing_value(value, what: str, path=None) -> float:
+    """A steering low-pass coefficient (a model's `smoothing`, `trainer.smoothing`, drive/evaluate
+    `smoothing=`) as a float in [0, 1); anything else is a one-line ConfigError naming `what`."""
+    try:
+        v = -1.0 if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError):
+        v = -1.0
+    if not 0.0 <= v < 1.0:
+        raise ConfigError(f"{what} must be a number in [0, 1), got {value!r}", path=path)
+    return v
+
+
+def handover_value(value, allow_auto: bool = False) -> int | str:
+    """A config's ``handover``: a number of frames >= 0 (null: 0), or ``auto`` where `allow_auto`
+    (evaluate, the demo and the study fit it on the validation laps: `Dispatcher.fit_handover`)."""
+    if value is None:
+        return 0
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        if allow_auto:
+            return "auto"
+        raise ConfigError("handover=auto is fitted on validation laps by evaluate (its report names the value); "
+                          "give that number of frames here")
+    try:
+        w = int(value)
+    except (TypeError, ValueError):
+        w = -1
+    if w < 0 or (isinstance(value, float) and value != w):
+        raise ConfigError("handover must be a number of frames >= 0" + (" or auto" if allow_auto else "") +
+                          f", got {value!r}")
+    return w
 
 
 def sim_seeds(dcfg) -> list[int]:

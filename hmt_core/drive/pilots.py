@@ -1,25 +1,55 @@
-"""Pilots for the drive loop by name: the simulator's expert, or trained models from checkpoints."""
+"""Pilots for the drive loop by name: the simulator's expert, a deploy bundle, or trained checkpoints.
+
+A deploy bundle (a folder with ``bundle.json``, written by ``hmt export``) runs on numpy and onnxruntime
+(`hmt_core.export.runtime.BundlePilot`): the car's path, which needs no torch. Checkpoints run on torch
+(`Dispatcher`, `SingleServant`); on a car install without torch (``pip install hmt-core[car]``) that
+side is absent and a checkpoint pilot is one line saying to export a bundle.
+"""
 from __future__ import annotations
 
 from pathlib import Path
 
+from hmt_core.config.schema import handover_value, smoothing_value
 from hmt_core.errors import ConfigError
-from hmt_core.models.checkpoint import load_checkpoint, load_handover_fit, load_models
-from hmt_core.models.dispatcher import Dispatcher, SingleServant, handover_value, set_smoothing
+from hmt_core.export.runtime import BUNDLE_FILE, BundlePilot
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.tasks import get_tasks
 
-__all__ = ["load_models", "load_pilot"]
+try:  # the torch side (training installs); a car install has only the bundle runtime
+    from hmt_core.models.checkpoint import load_checkpoint, load_handover_fit, load_models
+    from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
+except ModuleNotFoundError as e:
+    if e.name != "torch":
+        raise
+    load_checkpoint = load_handover_fit = load_models = Dispatcher = SingleServant = set_smoothing = None
+
+__all__ = ["is_bundle", "load_models", "load_pilot"]
+
+
+def is_bundle(spec: str | Path) -> bool:
+    """Whether `spec` names a deploy bundle folder (it holds ``bundle.json``)."""
+    return str(spec) != "expert" and (Path(str(spec)) / BUNDLE_FILE).is_file()
+
+
+def _needs_torch(p: Path) -> None:
+    if Dispatcher is None:
+        raise ConfigError("a checkpoint pilot runs on torch, which this install lacks (a car install: "
+                          "hmt-core[car]); export the checkpoints with `hmt export checkpoints=<folder> "
+                          "out=<bundle>` and drive pilot=<bundle>", path=p)
 
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
-               seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int | str = 0):
-    """``expert`` (needs the simulator's track and vehicle), a folder of checkpoints (the hierarchical
-    model if it holds the classifier, else its single servant), or one servant checkpoint file.
-    `eager`: the dispatcher encodes each frame for every servant (constant latency, see Dispatcher);
-    `smoothing`: overrides every servant's steering low-pass (None: each checkpoint's own; 0: off);
-    `handover`: the dispatcher's handover frames at a task switch (0: a hard switch; ``auto``: the
-    value evaluate fitted for these checkpoints, from the folder's ``handover.json``)."""
+               seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int | str | None = 0,
+               threads: int = 1):
+    """``expert`` (needs the simulator's track and vehicle), a deploy bundle folder, a folder of
+    checkpoints (the hierarchy if it holds the classifier, else its single servant), or one servant
+    checkpoint file.
+    `eager`: the pilot encodes each frame for every servant (constant latency, see Dispatcher);
+    `smoothing`: overrides every servant's steering low-pass (None: each model's own; 0: off);
+    `handover`: frames from a task switch on in which the outgoing and the incoming servant share the
+    steering (a number; ``auto``: the fitted value, a checkpoint folder's ``handover.json`` or the
+    bundle's own; None: the bundle's own, a hard switch for checkpoints);
+    `threads`: onnxruntime's intra-op threads per network of a bundle."""
 
     if str(spec) == "expert":
         if track is None or vehicle is None:
@@ -27,7 +57,15 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
 
         return ExpertPilot(track=track, vehicle=vehicle, seed=seed)
     p = Path(str(spec))
+    if is_bundle(p):
+        h = None if handover is None else handover_value(handover, allow_auto=True)
+        sm = None if smoothing is None else smoothing_value(smoothing, "smoothing (null keeps the bundle's)")
+        if int(threads) < 0:
+            raise ConfigError(f"threads must be >= 0 (0: onnxruntime's default), got {threads}")
+        return BundlePilot(p, eager=eager, handover=None if h == "auto" else h, smoothing=sm, threads=int(threads),
+                           tasks=get_tasks())
     if p.is_dir():
+        _needs_torch(p)
         models = load_models(p)
         set_smoothing(models, smoothing)
         if classifier in models:
@@ -41,10 +79,11 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         raise ConfigError(f"folder has no classifier {classifier!r} and {len(servants)} servants "
                           f"({sorted(models)}); cannot tell which model drives", path=p)
     if p.is_file():
-
+        _needs_torch(p)
         model, _ = load_checkpoint(p)
         if model.role != "servant":
             raise ConfigError(f"model {model.name!r} is a {model.role}; a single checkpoint must be a servant", path=p)
         set_smoothing({model.name: model}, smoothing)
         return SingleServant(model, throttle=throttle)
-    raise ConfigError(f"pilot must be 'expert', a folder of checkpoints or a checkpoint file; {str(spec)!r} is none")
+    raise ConfigError(f"pilot must be 'expert', a deploy bundle, a folder of checkpoints or a checkpoint file; "
+                      f"{str(spec)!r} is none")

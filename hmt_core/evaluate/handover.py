@@ -11,7 +11,8 @@ from omegaconf import DictConfig
 from hmt_core.data.frames import FramesFile
 from hmt_core.errors import ConfigError
 from hmt_core.models.checkpoint import load_handover_fit, save_handover_fit
-from hmt_core.models.dispatcher import Dispatcher, handover_value
+from hmt_core.config.schema import handover_value
+from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.data.splits import Splits, split_data
 from hmt_core.train.laps import frames_files
 

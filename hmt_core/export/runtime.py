@@ -18,11 +18,13 @@ from pathlib import Path
 
 import numpy as np
 
+from hmt_core.data.preprocess import NET_HW
 from hmt_core.errors import ConfigError
 from hmt_core.interfaces import Decision, Pilot
 from hmt_core.tasks import DrivingTask, TaskRegistry
 
 BUNDLE_FILE = "bundle.json"
+CAMERA_INPUT = (6, *NET_HW)  # what the car's preprocessing (stereo_to_input) gives: one stereo frame, uint8
 FORMAT = "hmt-bundle"
 SCHEMA_VERSION = 1
 
@@ -54,9 +56,10 @@ def bundle_tasks(doc: dict) -> TaskRegistry:
     return TaskRegistry([DrivingTask(**t) for t in doc["tasks"]])
 
 
-def load_bundle(folder: str | Path, tasks=None) -> dict:
+def load_bundle(folder: str | Path, tasks=None, input_shape: tuple | None = None) -> dict:
     """``bundle.json`` of a bundle folder, checked (see the module's docstring); `tasks`: a task
-    registry the bundle's must equal (the loaded plugins'), None to skip that check."""
+    registry the bundle's must equal (the loaded plugins'), None to skip that check; `input_shape`: the
+    frames the camera's preprocessing gives, which the bundle's networks must take (None: no check)."""
     root = Path(folder)
     path = root / BUNDLE_FILE
     if not path.is_file():
@@ -86,6 +89,12 @@ def load_bundle(folder: str | Path, tasks=None) -> dict:
         if sha256(f) != digest:
             raise ConfigError(f"SHA-256 differs from the one in {BUNDLE_FILE} (changed since the export); "
                               "refusing to drive with it", path=f)
+    if input_shape is not None:
+        have = doc.get("input", {}).get("shape")
+        if have != list(input_shape) or doc.get("input", {}).get("dtype") != "uint8":
+            raise ConfigError(f"the bundle's networks take {have} {doc.get('input', {}).get('dtype')} frames, the "
+                              f"camera's preprocessing gives {list(input_shape)} uint8: export models trained on "
+                              "this camera's input", path=path)
     if tasks is not None and doc.get("kind") == "hierarchy" and task_rows(tasks) != doc["tasks"]:
         have = [(t["id"], t["name"]) for t in doc["tasks"]]
         raise ConfigError(f"task registry differs from the loaded plugins' ({have} in the bundle, "
@@ -93,27 +102,38 @@ def load_bundle(folder: str | Path, tasks=None) -> dict:
     return doc
 
 
-def session(path: Path, threads: int = 1):
-    """An onnxruntime session on the CPU execution provider (`threads` intra-op threads, 0: ORT's default)."""
+def session(path: Path, threads: int = 1, frames: list | None = None):
+    """An onnxruntime session on the CPU execution provider (`threads` intra-op threads, 0: ORT's default).
+    `frames`: the frame shape (C, H, W) the graph's ``frames`` input must take (the bundle's input), checked."""
     import onnxruntime as ort  # slow third-party import, only where a bundle is run
 
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads)
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
-    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    try:
+        sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+    except Exception as e:  # onnxruntime's own exception types (InvalidProtobuf, Fail, ...)
+        raise ConfigError(f"onnxruntime cannot load it ({str(e).splitlines()[0][:200]})", path=path) from None
+    if frames is not None:
+        inp = {i.name: i for i in sess.get_inputs()}
+        shape = inp["frames"].shape[1:] if "frames" in inp else None
+        if shape != list(frames) or inp["frames"].type != "tensor(uint8)":
+            got = f"{inp['frames'].type} {shape}" if shape is not None else f"inputs {sorted(inp)}"
+            raise ConfigError(f"its frames input is {got}, not the bundle's uint8 {list(frames)}", path=path)
+    return sess
 
 
 class _Servant:
     """One servant of a bundle: its graphs, history, smoothing and live feature cache."""
 
-    def __init__(self, root: Path, name: str, spec: dict, threads: int):
+    def __init__(self, root: Path, name: str, spec: dict, threads: int, frames: list):
         self.name, self.history, self.smoothing = name, int(spec["history"]), float(spec["smoothing"])
         self.handoff = [h["name"] for h in spec.get("handoff", [])]
         if "model" in spec:  # a single-frame servant: one graph, frames -> steering
-            self.encoder, self.decoder = session(root / spec["model"], threads), None
+            self.encoder, self.decoder = session(root / spec["model"], threads, frames), None
         else:
-            self.encoder = session(root / spec["encode"], threads)
+            self.encoder = session(root / spec["encode"], threads, frames)
             self.decoder = session(root / spec["decode"], threads)
         self.cache: OrderedDict[int, object] = OrderedDict()
 
@@ -136,25 +156,29 @@ class BundlePilot(Pilot):
     """The hierarchy (or a servant alone) of a bundle, stepped live as `Dispatcher.step` does.
     `eager`: every servant encodes every frame (the car's constant latency); `handover`: None keeps
     the bundle's; `smoothing`: None keeps each servant's, a number sets every servant's; `threads`:
-    onnxruntime's intra-op threads per session."""
+    onnxruntime's intra-op threads per session; `input_shape`: the camera's frames, which the bundle's
+    networks must take (None: no check)."""
 
     def __init__(self, bundle: str | Path | dict, root: str | Path | None = None, eager: bool = True,
-                 handover: int | None = None, smoothing: float | None = None, threads: int = 1, tasks=None):
+                 handover: int | None = None, smoothing: float | None = None, threads: int = 1, tasks=None,
+                 input_shape: tuple | None = CAMERA_INPUT):
         if isinstance(bundle, dict):
             doc, self.root = bundle, Path(root)
         else:
             self.root = Path(bundle)
-            doc = load_bundle(self.root, tasks=tasks)
+            doc = load_bundle(self.root, tasks=tasks, input_shape=input_shape)
         self.doc = doc
         self.tasks = [dict(t) for t in doc["tasks"]]
-        self.classifier = session(self.root / doc["classifier"]["model"], threads) if doc.get("classifier") else None
+        frames = list(doc["input"]["shape"])
+        self.classifier = session(self.root / doc["classifier"]["model"], threads, frames) \
+            if doc.get("classifier") else None
         self.servants = {}
         for t in self.tasks:
             name = t["servant"]
             if name not in doc["servants"]:
                 raise ConfigError(f"driving task {t['name']!r} is served by {name!r}, which the bundle lacks",
                                   path=self.root / BUNDLE_FILE)
-            self.servants[t["id"]] = _Servant(self.root, name, doc["servants"][name], threads)
+            self.servants[t["id"]] = _Servant(self.root, name, doc["servants"][name], threads, frames)
         if smoothing is not None:
             for s in self.servants.values():
                 s.smoothing = float(smoothing)

@@ -11,10 +11,14 @@ Exporter: torch's legacy TorchScript exporter (``dynamo=False``) at opset `OPSET
 2.13 the default dynamo exporter needs onnxscript, which is not installed here; the rnn's loop over a
 fixed window traces to a fixed unrolled graph, which is what the live step runs.
 
-Parity (`PARITY_TOL`): on a seeded uint8 frame sequence with task switches, each network's ONNX
-outputs against torch's (the MCN's task at every frame, each servant's steering at every frame from
-its own window), and the whole hierarchy through `BundlePilot.step` against `Dispatcher.step` and
-`Dispatcher.run_lap`. A failure writes nothing and is one line naming the model and its worst frame.
+Parity (`PARITY_TOL`), on two inputs: a simulator lap (the expert driving the bundled five-zone track,
+rendered as the car's camera would see it: what the networks are trained on) and a seeded uint8 frame
+sequence in runs around random images (it forces task switches whatever the weights, so the handover
+and the cache bookkeeping of a switch are exercised even for untrained models). On each: every
+network's ONNX outputs against torch's (the MCN's task at every frame, each servant's steering at every
+frame from its own window), and the whole hierarchy through `BundlePilot.step` against
+`Dispatcher.step` and `Dispatcher.run_lap`. A failure writes nothing and is one line naming the model,
+the input and its worst frame.
 """
 from __future__ import annotations
 
@@ -33,10 +37,12 @@ import torch
 from torch import nn
 
 from hmt_core import __version__
+from hmt_core.data.preprocess import NET_HW
 from hmt_core.errors import ConfigError
 from hmt_core.models.builder import GraphModel
 from hmt_core.models.checkpoint import HANDOVER_FILE, load_handover_fit, load_models
 from hmt_core.models.dispatcher import Dispatcher, SingleServant
+from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
 from .runtime import BUNDLE_FILE, FORMAT, SCHEMA_VERSION, BundlePilot, sha256, task_rows
@@ -103,6 +109,12 @@ def parity_frames(n: int, shape, seed: int = 0, segment: int = 12) -> np.ndarray
     return np.clip(bases[np.arange(n) // segment] + noise, 0, 255).astype(np.uint8)
 
 
+def sim_lap_frames(n: int, track: str = "five_zone", direction: str = "ccw", seed: int = 0,
+                   tasks=None) -> np.ndarray:
+    """`n` frames of the expert driving `track` on the simulator (network inputs, uint8)."""
+    return SimSetup.create(track, seed=seed, tasks=tasks).run(direction).expert_frames(n)[0]
+
+
 def _git_commit() -> str | None:
     try:
         r = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True,
@@ -145,16 +157,16 @@ def _servant_parity(m: GraphModel, pilot_servant, frames: np.ndarray) -> np.ndar
     return np.abs(np.clip(got, -100.0, 100.0) - ref)
 
 
-def _fail(what: str, diff: np.ndarray, path: Path, unit: str = "steering"):
-    i = int(np.argmax(diff))
-    raise ConfigError(f"parity failed for {what}: worst frame {i}, |onnx - torch| {unit} {float(diff[i]):.3g} "
-                      f"(limit {PARITY_TOL:g}); nothing exported", path=path)
-
-
 def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, tasks: TaskRegistry,
-                 frames: np.ndarray, throttle: float = 0.5) -> dict:
-    """The parity figures of a bundle (written, not yet hashed) against its torch models; a failure
-    is a one-line ConfigError naming the model and the worst frame."""
+                 frames: np.ndarray, throttle: float = 0.5, source: str = "frames") -> dict:
+    """The parity figures of a bundle (written, not yet hashed) against its torch models on `frames`
+    (the input called `source`); a failure is a one-line ConfigError naming the model and the worst frame."""
+
+    def _fail(what: str, diff: np.ndarray, path: Path, unit: str = "steering"):
+        i = int(np.argmax(diff))
+        raise ConfigError(f"parity failed for {what} on the {source}: worst frame {i}, |onnx - torch| {unit} "
+                          f"{float(diff[i]):.3g} (limit {PARITY_TOL:g}); nothing exported", path=path)
+
     pilot = BundlePilot(doc, root=root, eager=True)
     figures: dict = {}
     if classifier is not None:
@@ -208,11 +220,13 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
 
 def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "mcn", throttle: float = 0.5,
                   handover: int | str | None = None, calibration: dict | None = None, parity_n: int = 96,
-                  seed: int = 0, overwrite: bool = False) -> dict:
+                  parity_sim: int = 600, parity_track: str = "five_zone", seed: int = 0,
+                  overwrite: bool = False) -> dict:
     """Write the bundle of a checkpoint folder (the hierarchy if it holds `classifier`, else its one
     servant, driven at `throttle`) to `out`; returns the report. `handover`: frames, ``auto`` (the
     folder's fitted handover.json, which must be there), or None (the fitted one if the folder has a
-    fresh one, else 0)."""
+    fresh one, else 0). Parity runs on `parity_sim` frames of a simulator lap of `parity_track` (0:
+    none; about 600 are one lap of the five-zone track) and `parity_n` switching frames."""
     src, out = Path(checkpoints), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise ConfigError("the bundle folder exists and is not empty (overwrite=true replaces it)", path=out)
@@ -275,11 +289,24 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
                 doc["servants"][t.servant] = _export_servant(models[t.servant], tmp, example)
         for s in doc["servants"].values():
             s["tasks"] = [t.id for t in registry if doc["servants"].get(t.servant) is s]
-        figures = check_parity(models, classifier if kind == "hierarchy" else None, doc, tmp, registry,
-                               parity_frames(parity_n, shape, seed), throttle)
+        inputs = {}
+        if parity_sim > 0:
+            if shape != (6, *NET_HW):
+                raise ConfigError(f"the models take {list(shape)}, not the camera's {[6, *NET_HW]}: no simulator "
+                                  "parity lap (parity_sim=0 skips it)", path=src)
+            inputs["sim_lap"] = (f"{parity_sim} frames of the expert driving {parity_track} ccw on the simulator "
+                                 f"(seed {seed})", sim_lap_frames(parity_sim, parity_track, seed=seed, tasks=tasks))
+        if parity_n > 0:
+            inputs["switching"] = (f"{parity_n} seeded uint8 frames (seed {seed}) in runs of 12 around one random "
+                                   "image each", parity_frames(parity_n, shape, seed))
+        if not inputs:
+            raise ConfigError("parity needs frames: parity_sim or parity_frames must be positive", path=src)
+        figures = {k: check_parity(models, classifier if kind == "hierarchy" else None, doc, tmp, registry, frames,
+                                   throttle, source={"sim_lap": "simulator lap", "switching": "switching frames"}[k])
+                   for k, (what, frames) in inputs.items()}
         files = sorted(p.name for p in tmp.iterdir())
-        report = {"parity_tolerance": PARITY_TOL, "parity_input": f"{parity_n} seeded uint8 frames (seed {seed}) "
-                  "in runs of 12 around one random image each", "exporter": EXPORTER, "opset": OPSET,
+        report = {"parity_tolerance": PARITY_TOL, "parity_input": {k: what for k, (what, _) in inputs.items()},
+                  "exporter": EXPORTER, "opset": OPSET,
                   "models": {f: {"bytes": (tmp / f).stat().st_size, "opset": OPSET} for f in files},
                   "parity": figures}
         (tmp / REPORT_FILE).write_text(json.dumps(report, indent=1))
@@ -296,10 +323,12 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
 def report_table(report: dict) -> str:
     """The export report as text: each file's size and opset, each model's parity figures."""
     lines = [f"exporter: {report['exporter']}, opset {report['opset']}; parity limit {report['parity_tolerance']:g} "
-             f"steering on [-100, 100], on {report['parity_input']}"]
+             "steering on [-100, 100]"]
     for f, r in report["models"].items():
         lines.append(f"  {f:<28} {r['bytes'] / 1e6:8.2f} MB  opset {r['opset']}")
-    for name, r in report["parity"].items():
-        lines.append(f"  parity {name:<14} " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
-                                                         for k, v in r.items()))
+    for src, figures in report["parity"].items():
+        lines.append(f"  parity on {report['parity_input'][src]}:")
+        for name, r in figures.items():
+            lines.append(f"    {name:<14} " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                                                      for k, v in r.items()))
     return "\n".join(lines)

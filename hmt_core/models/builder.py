@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from hmt_core.config import search_dirs, to_plain
+from hmt_core.config.schema import smoothing_value
 from hmt_core.errors import ConfigError
 from hmt_core.interfaces import Classifier, Servant
 from hmt_core.plugins import HmtPluginManager, get_manager
@@ -44,18 +45,6 @@ from .ops import Normalize, Op, OpError, TensorInfo, WindowRNN
 MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs",
               "smoothing"}
 ROLES = ("classifier", "servant")
-
-
-def smoothing_value(value, what: str, path=None) -> float:
-    """A steering low-pass coefficient (a model's `smoothing`, `trainer.smoothing`, drive/evaluate
-    `smoothing=`) as a float in [0, 1); anything else is a one-line ConfigError naming `what`."""
-    try:
-        v = -1.0 if isinstance(value, bool) else float(value)
-    except (TypeError, ValueError):
-        v = -1.0
-    if not 0.0 <= v < 1.0:
-        raise ConfigError(f"{what} must be a number in [0, 1), got {value!r}", path=path)
-    return v
 
 
 @dataclass

@@ -41,11 +41,13 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
+from hmt_core.config.schema import handover_value, smoothing_value
 from hmt_core.errors import ConfigError
 from hmt_core.interfaces import Decision, Pilot
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
-from .builder import GraphModel, smoothing_value
+from .builder import GraphModel
+
 
 
 def low_pass(pred, smoothing, starts=None) -> np.ndarray:
@@ -117,26 +119,6 @@ def servant_outputs(servant, frames, rows, device="cpu", chunk: int = 256) -> np
 
 
 HANDOVER_GRID = (0, 2, 4, 6, 8, 10, 12, 15, 20)  # the frames ``handover=auto`` chooses from
-
-
-def handover_value(value, allow_auto: bool = False) -> int | str:
-    """A config's ``handover``: a number of frames >= 0 (null: 0), or ``auto`` where `allow_auto`
-    (evaluate, the demo and the study fit it on the validation laps: `Dispatcher.fit_handover`)."""
-    if value is None:
-        return 0
-    if isinstance(value, str) and value.strip().lower() == "auto":
-        if allow_auto:
-            return "auto"
-        raise ConfigError("handover=auto is fitted on validation laps by evaluate (its report names the value); "
-                          "give that number of frames here")
-    try:
-        w = int(value)
-    except (TypeError, ValueError):
-        w = -1
-    if w < 0 or (isinstance(value, float) and value != w):
-        raise ConfigError("handover must be a number of frames >= 0" + (" or auto" if allow_auto else "") +
-                          f", got {value!r}")
-    return w
 
 
 def handover_servants(task_ids: np.ndarray, frames: int) -> np.ndarray:

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+from hmt_core.data.preprocess import stereo_to_input
 from hmt_core.tasks import get_tasks
 
 from .camera import CameraModel, StereoRenderer
@@ -29,6 +32,22 @@ class SimRun:
     @property
     def direction(self) -> str:
         return self.track.direction
+
+    def expert_frames(self, n: int, frame_rate: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+        """The expert drives this run for `n` frames: (network inputs (n, 6, h, w) uint8, the zone ahead at
+        each frame). Deterministic per setup seed; what parity checks and benchmarks feed a pilot."""
+        dt = 1.0 / float(frame_rate)
+        frames, zones = [], []
+        w = self.world
+        for i in range(int(n)):
+            tel = w.telemetry()
+            left, right = self.renderer.render(w.state, w.cones, key=i, episode=max(tel["lap"], 0))
+            frames.append(stereo_to_input(left, right))
+            zones.append(tel["zone_ahead"])
+            steering, throttle = self.expert.command(tel["x"], tel["y"], tel["heading"], tel["speed"], tel["s"],
+                                                     time=tel["time"])
+            w.step(steering, throttle, dt)
+        return np.stack(frames), np.asarray(zones, dtype=np.int64)
 
 
 @dataclass

@@ -25,7 +25,8 @@ from torch.utils.data import DataLoader, DistributedSampler, Subset
 
 from hmt_core.data import datasets as D
 from hmt_core.errors import ConfigError, LapLogBusy
-from hmt_core.models.builder import build_model, smoothing_value
+from hmt_core.config.schema import smoothing_value
+from hmt_core.models.builder import build_model
 from hmt_core.tasks import get_tasks
 from . import distributed as ddp
 from .augment import augment_batch
