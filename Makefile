@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.hmt-setup
 
-.PHONY: setup demo test test-slow bench lint zoo-table clean
+.PHONY: setup system demo test test-slow bench lint zoo-table clean
 
 $(STAMP): pyproject.toml setup.py plugins/hmt_zoo/pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -16,10 +16,13 @@ $(STAMP): pyproject.toml setup.py plugins/hmt_zoo/pyproject.toml
 
 setup: $(STAMP)
 
+system:                ## the firmware tests' toolchain: avr-gcc, avr-libc, simavr (apt-get as root; else one line)
+	@sh scripts/setup-system.sh
+
 demo: setup            ## record, train, evaluate and drive on the simulator (the main job)
 	$(BIN)/hmt demo
 
-test: setup            ## the default suite (fast; < 10 min on 2 cores)
+test: setup system     ## the default suite (< 15 min on 2 cores)
 	$(BIN)/python -m pytest -q -n 2
 
 test-slow: setup       ## the slow tests only

@@ -17,7 +17,11 @@ handover: null            # frames from a task switch on in which the outgoing a
                           # (Dispatcher); auto: the value evaluate fitted (a checkpoint folder's handover.json, a
                           # bundle's own); null: a bundle's own, a hard switch (0) for checkpoints
 threads: 1                # a bundle pilot: onnxruntime intra-op threads per network (docs/deploy.md: a 4-core ARM board)
+providers: null           # a bundle pilot: onnxruntime execution providers, preferred first (null: CPU; a Jetson:
+                          # [TensorrtExecutionProvider, CUDAExecutionProvider, CPUExecutionProvider])
 eager: true               # car: every servant encodes every frame (constant latency, no catch-up at a task switch)
+warm: null                # eager=false: also encode, every frame, the servants of the tasks the MCN gives at least this
+                          # probability (e.g. 0.05): most switches find their servant warm, implausible ones cost nothing
 out_dir: data/drive       # recording mode: lap logs go here
 max_seconds: 0            # stop after this long (simulated time on sim, wall time on the car); 0: no limit
 profile: true             # print per-part timing at the end

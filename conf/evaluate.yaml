@@ -5,6 +5,7 @@
 # A test set no training saw at all: laps of another simulator seed, every one held out:
 #   data.seed=1 data.train_laps_per_direction=0 data.val_laps_per_direction=0 data.test_laps_per_direction=24
 # (data.seed=[1,2,3]: the laps of three seeds, 24 per direction each, in one report)
+# Tracks no model saw: tracks=[tracks/gen/gen_s0_000.yaml,tracks/gen/gen_s0_001.yaml] (docs/tracks.md)
 defaults:
   - paths: default
   - data: sim
@@ -20,6 +21,10 @@ handover: 0                # frames from a task switch on in which the outgoing 
                            # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best
 smoothing: null             # steering low-pass of every servant: null keeps each checkpoint's; 0 compares without it
 out_dir: null               # null: <checkpoints>/../report
+tracks: null                # the held-out-track benchmark: [name or file, ...] (bundled or `hmt sim generate`'s);
+                           # drives the checkpoints closed loop on each (closed_loop.laps/directions/seed),
+                           # prints laps clean, cones, MCN accuracy, steering MSE vs the expert per track and
+                           # direction (<out_dir or checkpoints/../report/tracks>/tracks.md); no offline scoring
 plugins: null
 closed_loop:
   enabled: true

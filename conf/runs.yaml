@@ -1,4 +1,4 @@
-# hmt runs [limit=50] [model=srn_zone2] [parent=<run id>] [format=table|markdown|csv]
+# hmt runs [limit=50] [model=srn_zone2] [parent=<run id>] [pareto=<sweep's run id>] [format=table|markdown|csv]
 defaults:
   - paths: default
   - tracking: mlflow
@@ -8,6 +8,7 @@ defaults:
 limit: 50
 model: null
 parent: null
+pareto: null              # a sweep's parent run id: its trials' MACs per live step against their validation figure
 format: table
 plugins: null
 hydra:

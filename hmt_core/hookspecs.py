@@ -58,3 +58,30 @@ def hmt_layer_ops():
     shapes of its inputs, and reports its output shape, its ``torch.nn.Module``, and its
     multiply-accumulates. See ``hmt_core/models/ops.py`` for the built-in ops (conv2d, linear, rnn, ...).
     """
+
+
+@hookspec
+def hmt_segment_generators():
+    """Return a mapping ``task name (or id) -> generator``: how `hmt sim generate` draws one piece of
+    that driving task's road on a procedural track (``hmt_core.sim.generate``, docs/tracks.md).
+
+    A generator is called as ``generator(rng, limits)`` with ``rng`` a seeded ``numpy.random.Generator``
+    (draw every random number from it: the same seed gives byte-identical tracks) and ``limits`` a
+    mapping of what the car and the track allow:
+      - ``lane_width`` (m): this track's lane, between the two cone rows;
+      - ``cone_radius`` (m);
+      - ``min_radius``, ``max_radius`` (m): the arc radii it may use (``min_radius`` is at least what
+        the vehicle can turn, with margin, and leaves the inner cone row room);
+      - ``straight`` (m): ``(shortest, longest)`` straight;
+      - ``min_turn_radius`` (m): the vehicle's own minimum turning radius.
+    It returns the piece: a list of segments in the track schema without ``zone`` (the generator adds
+    it), ``{"straight": length}`` or ``{"arc": {"radius": r, "angle_deg": a}}``. Tracks are composed as
+    counter-clockwise loops: a positive angle turns with the loop (left), a negative one against it.
+    To close the loop the generator may scale the arc angles of pieces that turn (together, by at most
+    25 %), lengthen or shorten straight segments (within ``limits["straight"]``, up to 1.5 times its
+    longest), change the radius of an arc of 60 deg or more (by at most 25 %, within the radius limits)
+    and put a straight of the straight-only task between two curved pieces; every track is then checked
+    by the track validator and the vehicle's drivability check.
+    A task without a generator does not appear on generated tracks; two plugins generating the same
+    task end with an error naming both.
+    """

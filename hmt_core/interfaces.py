@@ -59,3 +59,17 @@ class Pilot:
 
     def reset(self) -> None:  # pragma: no cover - interface
         pass
+
+
+def live_servants(servants, task_ids: list[int], probs, task_id: int, outgoing: int | None, eager: bool,
+                  warm: float | None) -> list[int]:
+    """The task ids whose servant encodes this frame in a live step (`Dispatcher.step`, the bundle
+    runtime's `BundlePilot.step`): every one of `servants` when `eager`; else the steering task's, the
+    outgoing one's during a handover, and (`warm`) those of every task the MCN gives a probability of at
+    least `warm` (`task_ids` in the order of `probs`)."""
+    if eager:
+        return list(servants)
+    ids = [task_id] + ([outgoing] if outgoing is not None else [])
+    if warm is not None:
+        ids += [tid for tid, p in zip(task_ids, probs) if p >= warm]
+    return list(dict.fromkeys(ids))

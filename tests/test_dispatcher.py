@@ -64,6 +64,29 @@ def test_eager_mode_same_steering_constant_work(models):
     assert {x.extra["encoded"] for x in b} == {len(models) - 1}
 
 
+def test_warm_servants_encode_ahead_and_steer_as_lazy(models):
+    """``warm=p``: every servant whose task the MCN gives at least p has the frame in its cache after
+    the step (so a switch to it finds it warm), the servants of implausible tasks encode nothing, and
+    the steering is the lazy path's."""
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    lazy = Dispatcher.from_registry(models, decide=Schedule(SEQ))
+    warm = Dispatcher.from_registry(models, decide=Schedule(SEQ), warm=0.2)
+    a, b = [lazy.step(f) for f in frames[:1]], []
+    tasks = get_tasks()
+    for t, f in enumerate(frames):
+        if t:
+            a.append(lazy.step(f))
+        d = warm.step(f)
+        b.append(d)
+        plausible = {tasks[i].id for i, p in enumerate(d.probs) if p >= 0.2} | {d.task_id}
+        assert {tid for tid, st in warm.states.items() if t in st.cache} == plausible
+    np.testing.assert_allclose([x.steering for x in a], [x.steering for x in b], atol=1e-3)
+    assert sum(x.extra["encoded"] for x in b) < len(frames) * (len(models) - 1)  # less than eager
+    with pytest.raises(ConfigError, match="warm must be null or a probability"):
+        Dispatcher.from_registry(models, warm=1.5)
+
+
 def test_argmax_default_and_throttle_of_task(models):
     d = Dispatcher.from_registry(models)
     frame = np.zeros(SHAPE, dtype=np.uint8)

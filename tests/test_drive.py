@@ -1,7 +1,7 @@
 """The drive loop: parts over a shared record, modes, timing, the simulator pair, and the car's hardware
-parts over real channels (a pty for the Arduino, a side-by-side video file for the ZED)."""
+parts over real channels (a pty with a board emulator speaking docs/protocol.md for the Arduino, a
+side-by-side video file for the ZED)."""
 import os
-import select
 import subprocess
 import sys
 import time
@@ -10,8 +10,10 @@ import cv2
 import numpy as np
 import pytest
 
+from board_emulator import Board
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.drive import ArduinoSerial, CommandMap, LapRecorderPart, ModeSwitch, SimActuator, SimCamera, Vehicle, ZedCamera, build_vehicle
+from hmt_core.drive.hardware import FixedRequest
 from hmt_core.errors import ConfigError, HmtError
 from hmt_core.interfaces import Decision, Pilot
 from hmt_core.data.laplog import LapReader
@@ -143,25 +145,6 @@ def test_recorder_never_overwrites(tmp_path):
 # --- the car's hardware parts, over real channels ---------------------------------------------------------
 
 
-@pytest.fixture
-def pty_link():
-    master, slave = os.openpty()
-    link = ArduinoSerial(os.ttyname(slave), CM, baudrate=115200)
-    os.close(slave)
-    yield master, link
-    link.shutdown()
-    os.close(master)
-
-
-def read_lines(fd, n, timeout=2.0):
-    buf, end = b"", time.monotonic() + timeout
-    while buf.count(b"\n") < n and time.monotonic() < end:
-        r, _, _ = select.select([fd], [], [], 0.05)
-        if r:
-            buf += os.read(fd, 4096)
-    return buf.decode().splitlines()
-
-
 def wait_rc(link, timeout=2.0):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -172,40 +155,48 @@ def wait_rc(link, timeout=2.0):
     return None
 
 
-def test_arduino_receiver_lines_over_a_pty(pty_link):
-    master, link = pty_link
-    os.write(master, b"# hmt arduino v1\nRC 1733 1600\nGARBAGE\nRC 1\n")
-    assert wait_rc(link) == (1733, 1600)
-    assert link.log == ["hmt arduino v1"] and link.bad_lines == 2
-    rec = {"mode": "recording"}
-    part = link.receiver()
-    os.write(master, b"RC 1300 15")  # a line in two pieces
-    time.sleep(0.05)
-    part.run(rec)
-    assert rec["user/steering_pwm"] == 1733  # not complete yet: the last full reading
-    os.write(master, b"50\n")
-    end = time.monotonic() + 2
-    while rec["user/steering_pwm"] != 1300 and time.monotonic() < end:
-        time.sleep(0.01)
+def test_board_receiver_readings_over_a_pty():
+    b = Board(rc=(1733, 1600))
+    try:
+        link = ArduinoSerial(b.port, CM, request=FixedRequest("recording"))
+        assert wait_rc(link) == (1733, 1600) and link.firmware == "1.0.0"
+        rec = {"mode": "manual"}
+        part = link.receiver()
         part.run(rec)
-    assert (rec["user/steering_pwm"], rec["user/throttle_pwm"]) == (1300, 1550)
-    assert rec["user/steering"] == pytest.approx(float(CAL.to_steering(1300)))
-    link.rc_time -= 10  # stale: the transmitter went quiet
-    part.run(rec)
-    assert "user/steering_pwm" not in rec
+        assert rec["mode"] == "recording" and rec["user/steering_pwm"] == 1733
+        b.rc = (1300, 1550)
+        end = time.monotonic() + 2
+        while rec["user/steering_pwm"] != 1300 and time.monotonic() < end:
+            time.sleep(0.01)
+            part.run(rec)
+        assert (rec["user/steering_pwm"], rec["user/throttle_pwm"]) == (1300, 1550)
+        assert rec["user/steering"] == pytest.approx(float(CAL.to_steering(1300)))
+        b.rc = None  # the board reports the receiver lost: the last reading is not renewed, it ages out
+        time.sleep(0.15)
+        part.run(rec)
+        assert "user/steering_pwm" not in rec
+        link.shutdown()
+    finally:
+        b.close()
 
 
-def test_arduino_commands_over_a_pty(pty_link):
-    master, link = pty_link
-    rec = {"mode": "manual", "act/steering_pwm": 1600, "act/throttle_pwm": 1700}
-    link.run(rec)  # manual: only the mode
-    rec["mode"] = "autonomous"
-    link.run(rec)
-    rec.update({"act/steering_pwm": 1200, "act/throttle_pwm": 1750})
-    link.run(rec)
-    assert read_lines(master, 4) == ["MODE manual", "MODE autonomous", "CMD 1600 1700", "CMD 1200 1750"]
-    link.shutdown()  # neutral command, back to manual
-    assert read_lines(master, 2) == ["CMD 1520 1500", "MODE manual"]
+def test_board_commands_over_a_pty():
+    b = Board()
+    try:
+        link = ArduinoSerial(b.port, CM)
+        rec = {"mode": "manual", "act/steering_pwm": 1600, "act/throttle_pwm": 1700}
+        link.run(rec)  # manual: the heartbeat command, neutral
+        assert link.request_mode("autonomous")
+        rec["mode"] = "autonomous"
+        link.run(rec)
+        rec.update({"act/steering_pwm": 1200, "act/throttle_pwm": 1750})
+        link.run(rec)
+        link.shutdown()  # neutral command, back to manual
+        assert b.wait(lambda: b.lines()[-1:] == ["MODE manual"], 2)
+    finally:
+        b.close()
+    assert b.lines() == ["CMD manual 1520 1500", "MODE autonomous", "CMD autonomous 1600 1700",
+                         "CMD autonomous 1200 1750", "CMD autonomous 1520 1500", "MODE manual"]
 
 
 def test_arduino_open_error_is_one_line():
@@ -259,52 +250,32 @@ def test_drive_cli_errors_are_one_line(tmp_path):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "pilot must be" in r.stderr
 
 
-def test_drive_cli_on_the_car_records_from_the_zed_and_the_arduino(tmp_path):
-    """The car's loop end to end: a side-by-side video file as the ZED, a pty as the Arduino (a thread plays
-    the Arduino: it streams receiver readings and collects the host's lines), recording mode."""
-    import threading
-    import tty
-
+def test_drive_cli_on_the_car_records_from_the_zed_and_the_board(tmp_path):
     video = tmp_path / "zed.avi"
     w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 15, (1344, 376))
     rng = np.random.default_rng(0)
     for _ in range(20):
         w.write(rng.integers(0, 255, (376, 1344, 3), dtype=np.uint8))
     w.release()
-    master, slave = os.openpty()
-    tty.setraw(slave)  # no echo of the readings before pyserial configures the port
-    got, stop = [], threading.Event()
-
-    def arduino():
-        buf = b""
-        while not stop.is_set():
-            os.write(master, b"RC 1733 1650\n")
-            r, _, _ = select.select([master], [], [], 0.02)
-            if r:
-                buf += os.read(master, 4096)
-        got.extend(buf.decode().splitlines())
-
-    t = threading.Thread(target=arduino, daemon=True)
-    t.start()
+    b = Board(rc=(1733, 1650), aux=2000)  # the mode switch engaged: recording is requested
     try:
         r = subprocess.run([sys.executable, "-m", "hmt_core.drive", "platform=car", "mode=recording",
-                            f"deploy.camera.device={video}", f"deploy.arduino.port={os.ttyname(slave)}",
+                            f"deploy.camera.device={video}", f"deploy.arduino.port={b.port}",
                             f"out_dir={tmp_path / 'logs'}", "deploy.rate_hz=30", "deploy.direction=cw"],
                            check=False, capture_output=True, text=True, cwd=tmp_path, timeout=120)
     finally:
-        stop.set()
-        t.join(5)
-        os.close(slave)
-        os.close(master)
+        b.close()
     assert r.returncode == 0, r.stderr
-    assert got[0] == "MODE recording" and got[-1] == "MODE manual" and not any(g.startswith("CMD") for g in got)
+    got = b.lines()
+    assert got[0].startswith("CMD manual") or got[0] == "MODE recording"
+    assert "MODE recording" in got and got[-1] == "MODE manual" and not any(g.startswith("CMD autonomous") for g in got)
     (log,) = list((tmp_path / "logs").iterdir())
     with LapReader(log) as lap:
         assert len(lap) == 20 and lap.direction == "cw" and lap.calibration == CAL
         pwm = lap.array("steering_pwm")
-        assert (pwm == 1733).sum() >= 15  # the receiver's pulses, as the Arduino reported them
+        assert (pwm == 1733).sum() >= 15
         assert set(lap.array("throttle_pwm")[pwm == 1733]) == {1650}
-        assert set(lap.array("zone")) == {-1}  # the car does not know the zone: the editor labels it
+        assert set(lap.array("zone")) == {-1}
 
 
 def test_pilot_keeps_the_checkpoints_low_pass_unless_told(tmp_path):

@@ -1,16 +1,15 @@
 """The drive loop's faults with the real parts (docs/deploy.md#faults): the ZED read by OpenCV from a
-recorded side-by-side video (a corrupt frame, a truncated file, the end of the file), the Arduino over
-a real pty with pyserial (the test plays the board on the master end; closing it is the pulled USB
-cable), the simulator platform for the pilot path, and a real host stall (SIGSTOP) for the receiver's
-age. Every fault ends in neutral on the wire and one line, never a traceback."""
+recorded side-by-side video (a corrupt frame, a truncated file, the end of the file), the board over
+a real pty with pyserial (tests/board_emulator.py plays it on the master end with the real packets of
+hmt_core.drive.protocol; closing it is the pulled USB cable; the firmware itself is tested in simavr,
+tests/test_firmware.py), the simulator platform for the pilot path, and a real host stall (SIGSTOP)
+for the receiver's age. Every fault ends in neutral on the wire and one line, never a traceback."""
 import os
-import select
 import signal
 import subprocess
 import sys
 import threading
 import time
-import tty
 
 import cv2
 import numpy as np
@@ -19,13 +18,18 @@ import pytest
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.data.laplog import LapReader
 from hmt_core.drive import ArduinoSerial, CommandMap, ModeSwitch, SimActuator, SimCamera, ZedCamera, build_vehicle
+from hmt_core.drive import protocol as P
+from hmt_core.drive.hardware import FixedRequest, KeyRequest, SwitchRequest
 from hmt_core.drive.parts import DriveFault
+from hmt_core.errors import HmtError
 from hmt_core.interfaces import Decision, Pilot
 from hmt_core.sim.setup import SimSetup
 
+from board_emulator import Board
+
 CAL = PwmCalibration(1100.0, 1520.0, 1940.0)
 CM = CommandMap(CAL, 1500.0, 2000.0)
-NEUTRAL = "CMD 1520 1500"
+NEUTRAL = "CMD autonomous 1520 1500"
 
 
 # --- helpers: a video file as the ZED, a pty as the Arduino -----------------------------------------------
@@ -50,62 +54,9 @@ def write_video(path, n, corrupt=(), truncate_after=None):
     return path
 
 
-class Board:
-    """Plays the Arduino on the pty's master end in a thread: streams ``RC`` lines every 20 ms while
-    `streaming`, collects the host's lines, and `pull()` closes the master (the USB cable pulled)."""
-
-    def __init__(self, rc=b"RC 1733 1650\n", streaming=True):
-        self.master, self.slave = os.openpty()
-        tty.setraw(self.slave)  # no echo before pyserial configures the port
-        self.port = os.ttyname(self.slave)
-        self.rc, self.streaming = rc, threading.Event()
-        if streaming:
-            self.streaming.set()
-        self.buf, self.stop, self.pulled = b"", threading.Event(), threading.Event()
-        self.pull_after_cmds: int | None = None
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-
-    def _run(self):
-        while not self.stop.is_set() and not self.pulled.is_set():
-            if self.streaming.is_set():
-                os.write(self.master, self.rc)
-            r, _, _ = select.select([self.master], [], [], 0.02)
-            if r:
-                try:
-                    self.buf += os.read(self.master, 4096)
-                except OSError:
-                    pass
-            if self.pull_after_cmds is not None and self.buf.count(b"CMD") >= self.pull_after_cmds:
-                self.pull()
-        if not self.pulled.is_set():  # drain what the host wrote last
-            end = time.monotonic() + 0.3
-            while time.monotonic() < end:
-                r, _, _ = select.select([self.master], [], [], 0.02)
-                if r:
-                    self.buf += os.read(self.master, 4096)
-
-    def pull(self):
-        if not self.pulled.is_set():
-            self.pulled.set()
-            os.close(self.master)
-
-    def lines(self):
-        return self.buf.decode().splitlines()
-
-    def close(self):
-        if self.stop.is_set():
-            return
-        self.stop.set()
-        self.thread.join(5)
-        if not self.pulled.is_set():
-            os.close(self.master)
-        os.close(self.slave)
-
-
 @pytest.fixture
 def board():
-    b = Board(streaming=False)
+    b = Board(rc=None)  # no receiver: the autonomous tests need none
     yield b
     b.close()
 
@@ -125,14 +76,17 @@ class FramePilot(Pilot):
         return Decision(1, "straightaway", np.ones(1), 30.0, 0.6)
 
 
-DRIVE = f"CMD {CM.steering_pwm(30.0)} 1800"  # the pilot's command on the wire
-HELD = f"CMD {CM.steering_pwm(30.0)} 1500"  # a skipped tick: steering held, neutral throttle
+DRIVE = f"CMD autonomous {CM.steering_pwm(30.0)} 1800"  # the pilot's command on the wire
+HELD = f"CMD autonomous {CM.steering_pwm(30.0)} 1500"  # a skipped tick: steering held, neutral throttle
 
 
-def car_loop(video, link, mode="autonomous", **cam):
+def car_loop(video, link, mode="autonomous", pilot=None, extra=None, **cam):
+    """The car's loop as build_car makes it: it starts in manual, `mode` is requested (and acknowledged)."""
     cam = ZedCamera(str(video), **cam)
-    pilot = FramePilot() if mode == "autonomous" else None
-    return build_vehicle(cam, link, mode=mode, pilot=pilot, user=link.receiver(), commands=CM), cam, pilot
+    pilot = pilot or (FramePilot() if mode == "autonomous" else None)
+    link.request = FixedRequest(mode)
+    return build_vehicle(cam, link, mode="manual", pilot=pilot, user=link.receiver(), commands=CM,
+                         extra=extra), cam, pilot
 
 
 def drive(*args, cwd, timeout=120):
@@ -163,6 +117,7 @@ def test_a_failed_read_is_skipped_with_neutral_and_the_end_of_the_video_stops_cl
     assert loop.faults == {"camera_read": 1}
     assert loop.stop_reason == f"camera {video}: end of stream after 9 frames"
     assert board.lines() == ["MODE autonomous", *[DRIVE] * 4, HELD, *[DRIVE] * 5, HELD, NEUTRAL, "MODE manual"]
+    assert board.all_lines()[0] == "HELLO" and board.mode == "manual"
     out = capsys.readouterr().out.splitlines()
     assert [o for o in out if o.startswith("warning:")] == [
         f"warning: camera {video}: a read failed after 4 frames: tick skipped, neutral throttle"]
@@ -225,7 +180,7 @@ def test_the_pilot_path_on_the_simulator_skips_a_dropped_frame():
 
 def test_a_pulled_cable_ends_the_run_with_one_line_after_trying_neutral(tmp_path):
     video = write_video(tmp_path / "zed.avi", 200)
-    b = Board(streaming=True)
+    b = Board()
     b.pull_after_cmds = 5
     try:
         link = ArduinoSerial(b.port, CM)
@@ -238,18 +193,16 @@ def test_a_pulled_cable_ends_the_run_with_one_line_after_trying_neutral(tmp_path
     msg = str(e.value)
     assert msg.startswith(f"{b.port}: serial port lost (") and "fail-safe" in msg and "\n" not in msg
     assert 5 <= cam.frames < 20 and link.lost and link.ser is None  # stopped at once, the port closed
-    assert not link.neutral_sent  # it was tried (the port was gone): the board's fail-safe acts
+    assert not link.neutral_sent  # the port was gone: the board's fail-safe acts
     assert b.lines()[0] == "MODE autonomous" and set(b.lines()[1:]) == {DRIVE}
 
 
 def test_drive_cli_a_pulled_cable_while_recording_is_one_line_exit_2_and_the_frames_are_kept(tmp_path):
     video = write_video(tmp_path / "zed.avi", 300)
-    b = Board(streaming=True)
+    b = Board(aux=2000)  # the transmitter's mode switch is at "engaged": the host requests recording
 
     def pull_once_running():
-        end = time.monotonic() + 60
-        while b"MODE recording" not in b.buf and time.monotonic() < end:
-            time.sleep(0.02)
+        b.wait(lambda: b.mode == "recording", 60)
         time.sleep(0.5)
         b.pull()
 
@@ -272,11 +225,11 @@ def test_drive_cli_a_pulled_cable_while_recording_is_one_line_exit_2_and_the_fra
 
 
 def test_receiver_readings_carry_their_age_and_a_stall_makes_them_stale(capsys):
-    b = Board(streaming=True)
+    b = Board()
     try:
-        link = ArduinoSerial(b.port, CM, max_age=0.1)
+        link = ArduinoSerial(b.port, CM, max_age=0.1, request=FixedRequest("recording"))
         part, ms = link.receiver(), ModeSwitch(CM)
-        rec = {"mode": "recording"}
+        rec = {"mode": "manual"}
         end = time.monotonic() + 2
         while rec.get("user/steering_pwm") is None and time.monotonic() < end:
             time.sleep(0.02)
@@ -300,8 +253,9 @@ def test_receiver_readings_carry_their_age_and_a_stall_makes_them_stale(capsys):
         part.run(rec)
         part.run(rec)
         assert rec["user/stale"] is True and rec["user/rc_age"] >= 0.2 and rec["faults"] == {"receiver_stale": 3}
-        rec["mode"] = "autonomous"  # the pilot drives: the age is kept, not counted
+        link.request = FixedRequest("autonomous")  # the pilot drives: the age is kept, not counted
         part.run(rec)
+        assert rec["mode"] == "autonomous" and b.mode == "autonomous"
         assert rec["faults"] == {"receiver_stale": 3} and rec["user/rc_age"] >= 0.2
         link.shutdown()
     finally:
@@ -315,14 +269,12 @@ def test_drive_cli_a_host_stall_records_neutral_not_the_old_reading(tmp_path):
     in the buffer are not used (the frame after the stall records neutral throttle), the fault is one
     warning, and the run ends at the video's end with exit 0."""
     video = write_video(tmp_path / "zed.avi", 45)
-    b = Board(streaming=True)
+    b = Board(aux=2000)
     cmd = [sys.executable, "-m", "hmt_core.drive", "platform=car", "mode=recording", f"deploy.camera.device={video}",
            f"deploy.arduino.port={b.port}", f"out_dir={tmp_path / 'logs'}", "deploy.rate_hz=30"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
-        end = time.monotonic() + 60
-        while b"MODE recording" not in b.buf and time.monotonic() < end:
-            time.sleep(0.01)
+        b.wait(lambda: b.mode == "recording", 60)
         time.sleep(0.4)
         os.kill(p.pid, signal.SIGSTOP)
         time.sleep(0.5)
@@ -347,7 +299,7 @@ def test_drive_cli_a_host_stall_records_neutral_not_the_old_reading(tmp_path):
 
 
 def test_drive_cli_camera_faults(tmp_path):
-    b = Board(streaming=True)
+    b = Board(aux=2000)
     try:
         video = write_video(tmp_path / "zed.avi", 20, corrupt=[7])
         r = drive("mode=recording", f"deploy.camera.device={video}", f"deploy.arduino.port={b.port}",
@@ -365,5 +317,239 @@ def test_drive_cli_camera_faults(tmp_path):
         assert "camera_read 4" in r.stdout
         r = drive(f"deploy.arduino.port={b.port}", f"deploy.camera.device={short}", "deploy.rate_hz=5", cwd=tmp_path)
         one_error_line(r, "deploy.arduino.max_age_ms (100) must exceed the loop period")
+        r = drive(f"deploy.arduino.port={b.port}", f"deploy.camera.device={short}", "deploy.start_mode=autonomous",
+                  cwd=tmp_path)
+        one_error_line(r, "error: deploy.start_mode must be manual or recording (autonomous needs an explicit request")
     finally:
         b.close()
+
+
+# --- the pilot, the loop, the board (the framed protocol's host side) ----------------------------------------
+
+
+class ScriptedPilot(FramePilot):
+    """FramePilot, with some calls returning NaN / inf, sleeping, or raising."""
+
+    def __init__(self, nan=(), sleep=None, boom=None):
+        super().__init__()
+        self.nan, self.sleep, self.boom = set(nan), sleep or {}, boom
+
+    def step(self, frame, **telemetry):
+        d = super().step(frame, **telemetry)
+        if self.calls == self.boom:
+            raise RuntimeError("boom")
+        if self.calls in self.sleep:
+            time.sleep(self.sleep[self.calls])
+        if self.calls in self.nan:
+            return Decision(1, "straightaway", np.ones(1), float("nan") if self.calls % 2 else 30.0, float("inf"))
+        return d
+
+
+def test_a_pilot_returning_nan_or_inf_is_not_used(tmp_path, board, capsys):
+    video = write_video(tmp_path / "zed.avi", 8)
+    link = ArduinoSerial(board.port, CM)
+    loop, cam, pilot = car_loop(video, link, pilot=ScriptedPilot(nan=(3, 4, 6)))
+    loop.run()
+    board.close()
+    assert loop.faults == {"pilot_nonfinite": 3}
+    assert board.lines() == ["MODE autonomous", DRIVE, DRIVE, HELD, HELD, DRIVE, HELD, DRIVE, DRIVE, HELD, NEUTRAL,
+                             "MODE manual"]
+    warnings = [o for o in capsys.readouterr().out.splitlines() if o.startswith("warning:")]
+    assert len(warnings) == 2 and all("not used, neutral throttle, steering held" in w for w in warnings)
+
+
+def test_a_pilot_that_raises_ends_the_run_with_neutral_and_one_line(tmp_path, board):
+    video = write_video(tmp_path / "zed.avi", 10)
+    link = ArduinoSerial(board.port, CM)
+    loop, cam, pilot = car_loop(video, link, pilot=ScriptedPilot(boom=4))
+    with pytest.raises(DriveFault) as e:
+        loop.run()
+    board.close()
+    assert str(e.value) == "pilot:ScriptedPilot: the pilot raised RuntimeError: boom; stopped with neutral throttle"
+    assert board.lines() == ["MODE autonomous", DRIVE, DRIVE, DRIVE, NEUTRAL, "MODE manual"]
+
+
+def test_a_stalled_loop_gets_neutral_from_the_watchdog_and_an_old_frame_is_not_driven(tmp_path, board, capsys):
+    """The pilot hangs for 0.4 s on its 4th frame: while it hangs the host's watchdog sends neutral throttle
+    with the steering held (the loop is not there to do it), and the command from that (now old) frame goes
+    out with neutral throttle."""
+    video = write_video(tmp_path / "zed.avi", 8)
+    link = ArduinoSerial(board.port, CM)
+    loop, cam, pilot = car_loop(video, link, pilot=ScriptedPilot(sleep={4: 0.4}))
+    loop.run()
+    board.close()
+    lines = board.all_lines()
+    fs = [i for i, x in enumerate(lines) if x.startswith("FS ")]
+    assert fs and set(lines[i] for i in fs) == {f"FS autonomous {CM.steering_pwm(30.0)} 1500"}
+    # the watchdog's commands come between the third frame's and the (old) fourth frame's
+    assert board.lines() == ["MODE autonomous", *[DRIVE] * 3, HELD, *[DRIVE] * 4, HELD, NEUTRAL, "MODE manual"]
+    held = lines.index(HELD)
+    assert lines[held - 1].startswith("FS ") and lines[held - 2].startswith("FS ")
+    assert loop.faults["host_stall"] == 1 and loop.faults["frame_old"] == 1
+    out = capsys.readouterr().out
+    assert "the loop sent no command for" in out and "ms old (limit 150 ms): neutral throttle" in out
+
+
+def test_ctrl_c_sends_neutral_and_manual(tmp_path, board):
+    video = write_video(tmp_path / "zed.avi", 20)
+
+    class CtrlC:
+        name = "ctrl_c"
+
+        def run(self, record):
+            if record["loop"] == 4:
+                raise KeyboardInterrupt
+
+    link = ArduinoSerial(board.port, CM)
+    loop, cam, pilot = car_loop(video, link, extra=[CtrlC()])
+    with pytest.raises(KeyboardInterrupt):
+        loop.run()
+    board.close()
+    assert board.lines() == ["MODE autonomous", *[DRIVE] * 4, NEUTRAL, "MODE manual"] and board.mode == "manual"
+
+
+def test_a_board_reset_mid_run_is_handshaken_again_and_not_driven(tmp_path, capsys):
+    video = write_video(tmp_path / "zed.avi", 40)
+    b = Board(rc=(1500, 1500))
+
+    class Reset:
+        name = "reset"
+
+        def run(self, record):
+            if record["loop"] == 5:
+                b.reset()
+                time.sleep(0.05)
+
+    try:
+        link = ArduinoSerial(b.port, CM)
+        loop, cam, pilot = car_loop(video, link, extra=[Reset()])
+        loop.run()
+    finally:
+        b.close()
+    lines = b.all_lines()
+    assert lines.count("HELLO") >= 2 and loop.faults["board_reset"] == 1 and link.resets == 1
+    second = len(lines) - 1 - lines[::-1].index("HELLO")
+    after = lines[second + 1:]
+    # after the new handshake: manual commands only (the driver has the transmitter), never autonomous again
+    assert after[:-2] and all(x.startswith("CMD manual") for x in after[:-1]) and after[-1] == "MODE manual"
+    assert "MODE autonomous" not in after and loop.mode == "manual"
+    assert capsys.readouterr().out.count("the board reset mid-run") == 1
+
+
+def test_protocol_mismatch_and_another_board_are_one_line_before_any_command():
+    b = Board(version=P.PROTOCOL_VERSION + 1)
+    try:
+        with pytest.raises(HmtError) as e:
+            ArduinoSerial(b.port, CM)
+        assert str(e.value).startswith(f"{b.port}: protocol version mismatch: the board's firmware 1.0.0 speaks "
+                                       f"version {P.PROTOCOL_VERSION + 1}, this host version {P.PROTOCOL_VERSION}")
+        assert set(b.all_lines()) == {"HELLO"}
+    finally:
+        b.close()
+    b = Board(board_id=7)
+    try:
+        with pytest.raises(HmtError, match="board id mismatch: the board is 7, deploy.arduino.board_id is 3"):
+            ArduinoSerial(b.port, CM, board_id=3)
+        assert set(b.all_lines()) == {"HELLO"}
+    finally:
+        b.close()
+    master, slave = os.openpty()  # a port that nobody answers: the handshake times out
+    try:
+        with pytest.raises(HmtError, match="no handshake with the board in 0.3 s"):
+            ArduinoSerial(os.ttyname(slave), CM, handshake_timeout=0.3)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_the_mode_changes_only_on_a_request_the_board_acknowledges(capsys):
+    b = Board(aux=2000)  # the switch is already at "engaged" when the host starts
+    try:
+        link = ArduinoSerial(b.port, CM, request=SwitchRequest("autonomous"))
+        part, rec = link.receiver(), {"mode": "manual"}
+
+        def tick(aux=None):
+            if aux is not None:
+                b.aux = aux
+                time.sleep(0.06)
+            part.run(rec)
+            return rec["mode"], b.mode
+
+        assert tick() == ("manual", "manual")  # a switch left engaged does not start the pilot
+        assert tick(1500) == ("manual", "manual")  # between the thresholds: no request
+        assert tick(1000) == ("manual", "manual")  # released: armed
+        assert tick(2000) == ("autonomous", "autonomous")
+        assert tick(1000) == ("manual", "manual")
+        b.accept = False  # a board that refuses (e.g. the transmitter's throttle off neutral)
+        assert tick(2000) == ("manual", "manual") and tick() == ("manual", "manual")
+        link.shutdown()
+    finally:
+        b.close()
+    out = capsys.readouterr().out.splitlines()
+    assert [o for o in out if o.startswith("warning:") and "refused" in o] == [
+        f"warning: {b.port}: the board refused autonomous (the transmitter's throttle is off neutral); staying in manual"]
+    assert out.count("mode: autonomous (board acknowledged)") == 1
+
+
+def test_a_silent_board_ends_the_run(tmp_path):
+    video = write_video(tmp_path / "zed.avi", 200)
+    b = Board()
+
+    class Quiet:
+        name = "quiet"
+
+        def run(self, record):
+            if record["loop"] == 3:
+                b.streaming.clear()
+
+    try:
+        link = ArduinoSerial(b.port, CM)
+        loop, cam, pilot = car_loop(video, link, extra=[Quiet()])
+        loop.rate_hz = 50
+        with pytest.raises(DriveFault, match=r"the board stopped reporting \(1\.\d s without a packet\)"):
+            loop.run()
+    finally:
+        b.close()
+    assert b.lines()[-2:] == [NEUTRAL, "MODE manual"]
+
+
+def test_key_requests_from_a_stream():
+    r, w = os.pipe()
+    b = Board(rc=(1500, 1500))
+    try:
+        with os.fdopen(r) as keys:
+            link = ArduinoSerial(b.port, CM, request=KeyRequest("autonomous", stream=keys))
+            part, rec = link.receiver(), {"mode": "manual"}
+            part.run(rec)
+            assert rec["mode"] == "manual"  # no key: no request
+            os.write(w, b"e\n")
+            part.run(rec)
+            assert rec["mode"] == b.mode == "autonomous"
+            os.write(w, b"m\n")
+            part.run(rec)
+            assert rec["mode"] == b.mode == "manual"
+            link.shutdown()
+    finally:
+        os.close(w)
+        b.close()
+
+
+def test_drive_cli_ctrl_c_sends_neutral_and_manual(tmp_path):
+    video = write_video(tmp_path / "zed.avi", 600)
+    b = Board(aux=2000)
+    cmd = [sys.executable, "-m", "hmt_core.drive", "platform=car", "mode=recording", f"deploy.camera.device={video}",
+           f"deploy.arduino.port={b.port}", f"out_dir={tmp_path / 'logs'}", "deploy.rate_hz=30"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        assert b.wait(lambda: b.count("CMD recording") >= 5, 60)
+        os.kill(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        b.close()
+    assert p.returncode == 0 and "Traceback" not in err and "stopped (Ctrl-C)" in out, err
+    assert b.lines()[-2:] == ["CMD recording 1520 1500", "MODE manual"] and b.mode == "manual"
+    (log,) = list((tmp_path / "logs").iterdir())
+    with LapReader(log) as lap:
+        assert len(lap) >= 5

@@ -25,14 +25,14 @@ N = 48  # switching parity frames in the tests (runs of 12: task switches betwee
 SIM = 60  # parity frames of a simulator lap in the tests (the export's default is a whole lap, 600)
 
 
-def make_checkpoints(folder: Path, names, smoothing=(0.0, 0.3, 0.5)) -> Path:
+def make_checkpoints(folder: Path, names, smoothing=(0.0, 0.3, 0.5), configs=None) -> Path:
     """Seeded untrained checkpoints with non-trivial heads: the zero-initialised output layer redrawn and
     scaled so that a servant steers about +-30 (not saturated at +-100) and the MCN's task changes
     between the runs of `writer.parity_frames`."""
     folder.mkdir(parents=True, exist_ok=True)
     for i, n in enumerate(names):
         torch.manual_seed(i)
-        cfg, _ = load_model_config(n)
+        cfg = (configs or {}).get(n) or load_model_config(n)[0]
         if cfg["role"] == "servant":
             cfg = {**cfg, "smoothing": smoothing[i % len(smoothing)]}
         m = build_model(cfg).eval()
@@ -105,15 +105,36 @@ def test_pilotnet_bundle_steers_as_the_torch_step(pilotnet):
     assert doc["kind"] == "single" and doc["classifier"] is None and list(doc["servants"]) == ["pilotnet"]
 
 
+@pytest.mark.parametrize("cell", ["elman", "gru", "lstm"])
+def test_a_recurrent_servants_decode_is_one_native_rnn_node_with_parity(tmp_path, cell):
+    """The decode graph folds the window with one ONNX RNN / GRU / LSTM node (not an unrolled loop of
+    thousands of nodes), for every rnn cell, and steers within the parity limit."""
+    import onnx
+
+    cfg, _ = load_model_config("srn_zone2")
+    cfg = {**cfg, "layers": [{**la, "cell": cell} if la.get("op") == "rnn" else la for la in cfg["layers"]]}
+    make_checkpoints(tmp_path / "ck", ["srn_zone2"], configs={"srn_zone2": cfg})
+    report = writer.export_bundle(tmp_path / "ck", tmp_path / "b", parity_n=24, parity_sim=0)
+    assert report["parity"]["switching"]["srn_zone2"]["max_abs_steering_diff"] <= 1e-3
+    g = onnx.load(str(tmp_path / "b" / "srn_zone2.decode.onnx")).graph
+    ops = [n.op_type for n in g.node]
+    assert ops.count({"elman": "RNN", "gru": "GRU", "lstm": "LSTM"}[cell]) == 1 and len(ops) < 200, len(ops)
+
+
 def test_bundle_pilot_mirrors_eager_and_lazy(zoo):
     _, bundle, _ = zoo
     frames = writer.parity_frames(30, (6, 94, 168), seed=5)
     eager = [BundlePilot(bundle, eager=True).step(f) for f in frames[:1]]
     p_eager, p_lazy = BundlePilot(bundle, eager=True), BundlePilot(bundle, eager=False)
+    p_warm = BundlePilot(bundle, eager=False, warm=0.3)
     a = [p_eager.step(f) for f in frames]
     b = [p_lazy.step(f) for f in frames]
-    assert [d.task_id for d in a] == [d.task_id for d in b]
+    c = [p_warm.step(f) for f in frames]
+    assert [d.task_id for d in a] == [d.task_id for d in b] == [d.task_id for d in c]
     assert np.allclose([d.steering for d in a], [d.steering for d in b], atol=1e-6)
+    assert np.allclose([d.steering for d in a], [d.steering for d in c], atol=1e-6)
+    enc = [sum(d.extra["encoded"] for d in x) for x in (a, b, c)]
+    assert enc[1] <= enc[2] < enc[0]  # warm encodes ahead of the lazy path, less than eager
     assert eager[0].steering == a[0].steering
 
 
@@ -176,6 +197,10 @@ def test_a_bundle_for_another_input_or_a_broken_graph_is_refused_before_the_car_
     r = subprocess.run([HMT, "drive", f"pilot={b}", "sim.laps=1"], capture_output=True, text=True, cwd=tmp_path)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert str(b / "pilotnet.onnx") in r.stderr and "onnxruntime cannot load it" in r.stderr
+
+    # an execution provider this onnxruntime build lacks (a Jetson's TensorRT, here)
+    with pytest.raises(ConfigError, match=r"providers: onnxruntime .* has no \['TensorrtExecutionProvider'\]"):
+        BundlePilot(bundle, providers=["TensorrtExecutionProvider", "CPUExecutionProvider"])
 
 
 HAIRPIN = """

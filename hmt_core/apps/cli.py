@@ -9,7 +9,7 @@ import sys
 # verb -> (app module under hmt_core.apps, one line for `hmt --help`)
 VERBS: dict[str, tuple[str, str]] = {
     "demo": ("demo", "record, train, evaluate and drive the whole hierarchy on the simulator"),
-    "sim": ("sim", "record expert laps on the simulated track into hmt-lap files"),
+    "sim": ("sim", "record expert laps on the simulated track into hmt-lap files; `hmt sim generate`: procedural tracks"),
     "edit": ("edit", "lap logs -> hmt-frames files: steering in [-100, 100], 6x94x168 frames, zones"),
     "train": ("train", "train one network: hmt train model=srn_zone5 (-m for sweeps)"),
     "evaluate": ("evaluate", "score a hierarchy and PilotNet on held-out laps, closed loop, report"),

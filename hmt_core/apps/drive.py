@@ -15,7 +15,7 @@ from omegaconf import DictConfig
 
 from hmt_core.config import hydra_app
 from hmt_core.data.calibration import PwmCalibration
-from hmt_core.drive.hardware import ArduinoSerial, ZedCamera
+from hmt_core.drive.hardware import BoardLink, FixedRequest, KeyRequest, SwitchRequest, ZedCamera
 from hmt_core.drive.parts import CommandMap, DriveFault, LapRecorderPart
 from hmt_core.drive.pilots import load_pilot
 from hmt_core.drive.simulator import SimActuator, SimCamera
@@ -51,7 +51,8 @@ def build_sim(cfg: DictConfig):
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            track=setup.track, vehicle=setup.vehicle, seed=int(s.seed), smoothing=cfg.get("smoothing"),
-                           handover=cfg.get("handover"))
+                           handover=cfg.get("handover"), threads=int(cfg.get("threads", 1)),
+                           providers=cfg.get("providers"), warm=cfg.get("warm"))
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir))
@@ -66,8 +67,32 @@ def build_sim(cfg: DictConfig):
     return loop, run.world, recorder
 
 
+def _mode_request(d, mode: str):
+    """The car's mode-request source (deploy.mode_request) for the run's `mode` (what a request engages),
+    and its start (deploy.start_mode)."""
+    start = str(d.get("start_mode", "manual"))
+    if start not in ("manual", "recording"):
+        raise ConfigError(f"deploy.start_mode must be manual or recording (autonomous needs an explicit request: "
+                          f"deploy.mode_request), got {start!r}")
+    if start == "recording" and mode != "recording":
+        raise ConfigError(f"deploy.start_mode: recording needs mode=recording, got mode={mode}")
+    r = d.get("mode_request") or {}
+    source = str(r.get("source", "switch"))
+    if start == "recording":
+        return FixedRequest("recording")
+    if mode == "manual" or source == "none":
+        return None
+    if source == "switch":
+        return SwitchRequest(mode, int(r.get("engage_above_us", 1700)), int(r.get("release_below_us", 1300)))
+    if source == "key":
+        print(f"mode requests from the keyboard: e + Enter engages {mode}, m + Enter goes back to manual")
+        return KeyRequest(mode)
+    raise ConfigError(f"deploy.mode_request.source must be switch, key or none, got {source!r}")
+
+
 def build_car(cfg: DictConfig):
-    """The car's loop: ZED camera, Arduino receiver and actuator (returns the loop)."""
+    """The car's loop: ZED camera, the board's receiver and actuator (returns the loop). The car starts in
+    manual; the mode changes only on a request (deploy.mode_request) that the board acknowledges."""
 
     d = cfg.deploy
     try:
@@ -76,20 +101,31 @@ def build_car(cfg: DictConfig):
         raise ConfigError("deploy.calibration must be {left_us, center_us, right_us}") from None
     commands = CommandMap(cal, float(d.throttle_pwm.neutral_us), float(d.throttle_pwm.full_us))
     rate_hz = float(d.rate_hz)
-    max_age = float(d.arduino.get("max_age_ms", 100)) / 1e3
+    a = d.arduino
+    max_age = float(a.get("max_age_ms", 100)) / 1e3
     if not rate_hz > 0:
         raise ConfigError(f"deploy.rate_hz must be positive, got {d.rate_hz}")
     if not max_age > 1.0 / rate_hz:  # a reading is up to one loop period old by the time it is read
         raise ConfigError(f"deploy.arduino.max_age_ms ({max_age * 1e3:g}) must exceed the loop period "
                           f"(1000 / deploy.rate_hz = {1e3 / rate_hz:.0f} ms)")
+    max_frame_age = float(d.camera.get("max_frame_age_ms", 150)) / 1e3
+    if not max_frame_age > 0:
+        raise ConfigError(f"deploy.camera.max_frame_age_ms must be positive, got {max_frame_age * 1e3:g}")
+    request = _mode_request(d, str(cfg.mode))
+    board_id = a.get("board_id")
     dev = d.camera.device
     cam = ZedCamera(int(dev) if str(dev).isdigit() else str(dev), int(d.camera.width), int(d.camera.height),
                     float(d.camera.frame_rate), max_failed_reads=int(d.camera.get("max_failed_reads", 5)))
     try:
-        link = ArduinoSerial(str(d.arduino.port), commands, baudrate=int(d.arduino.baudrate), max_age=max_age)
+        link = BoardLink(str(a.port), commands, baudrate=int(a.baudrate), max_age=max_age, request=request,
+                         board_id=None if board_id is None else int(board_id),
+                         handshake_timeout=float(a.get("handshake_s", 3.0)), stall_ms=float(a.get("stall_ms", 100)),
+                         max_frame_age=max_frame_age)
     except BaseException:
         cam.shutdown()
         raise
+    print(f"board: firmware {link.firmware}, protocol {link.info.version}, board id {link.info.board_id}, "
+          f"mode {link.board_mode}")
     try:
         return _car_loop(cfg, cam, link, cal, commands, rate_hz)
     except BaseException:  # a bad pilot or output folder: nothing ran, leave the board in manual
@@ -98,14 +134,15 @@ def build_car(cfg: DictConfig):
         raise
 
 
-def _car_loop(cfg: DictConfig, cam: ZedCamera, link: ArduinoSerial, cal: PwmCalibration, commands: CommandMap,
+def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibration, commands: CommandMap,
               rate_hz: float):
     d = cfg.deploy
     pilot = None
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            eager=bool(cfg.get("eager", True)), smoothing=cfg.get("smoothing"),
-                           handover=cfg.get("handover"))
+                           handover=cfg.get("handover"), threads=int(cfg.get("threads", 1)),
+                           providers=cfg.get("providers"), warm=cfg.get("warm"))
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir)) / f"car_{_stamp()}.h5"
@@ -114,7 +151,8 @@ def _car_loop(cfg: DictConfig, cam: ZedCamera, link: ArduinoSerial, cal: PwmCali
     extra = []
     if float(cfg.max_seconds) > 0:
         extra.append(_StopAfter(float(cfg.max_seconds)))
-    loop = build_vehicle(cam, link, mode=str(cfg.mode), pilot=pilot, user=link.receiver(), recorder=recorder,
+    # the loop starts in the board's mode (manual after the handshake); `cfg.mode` is what a request engages
+    loop = build_vehicle(cam, link, mode=link.board_mode, pilot=pilot, user=link.receiver(), recorder=recorder,
                          extra=extra, rate_hz=rate_hz, commands=commands)
     return loop, None, recorder
 

@@ -7,6 +7,12 @@ and parent run id. A multirun's children are listed under their parent.
     python -m hmt_core.runs                      # newest 50 runs of experiment "hmt"
     python -m hmt_core.runs limit=200 model=srn_zone2 format=markdown
     python -m hmt_core.runs parent=<run id>      # the jobs of one sweep
+    python -m hmt_core.runs pareto=<run id>      # a search's trials: live cost against validation figure
+
+``pareto=<parent run id>`` lists the trials of one sweep (an ``hparams_search`` bundle) by their live
+cost (``step_macs``: MACs per live step; ``params``) and the validation figure they were chosen on
+(``val_mse`` for a servant, ``val_accuracy`` for the classifier; never a test figure), and marks the
+Pareto front: the trials no other trial beats on both cost and figure at once.
 """
 from __future__ import annotations
 
@@ -78,19 +84,63 @@ def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None
 
 
 COLUMNS = ["start", "name", "model", "params", "metric", "objective", "status", "run_id", "parent"]
+PARETO_COLUMNS = ["front", "name", "macs", "params", "val", "objective", "run_id"]
 
 
-def format_table(rows: list[dict], fmt: str = "table") -> str:
+def pareto_front(points: list[tuple[float, float]]) -> list[bool]:
+    """For (cost, error) pairs, lower both better: whether each is on the Pareto front (no other point
+    is at most as costly and at most as wrong, and strictly better in one)."""
+    return [not any(c2 <= c and e2 <= e and (c2 < c or e2 < e) for c2, e2 in points) for c, e in points]
+
+
+def pareto_rows(tcfg, parent: str) -> list[dict]:
+    """The finished trials of sweep `parent` with their live cost and validation figure, cheapest first,
+    ``front`` marking the Pareto front of (MACs per live step, validation error)."""
+    db = sqlite_path(str(tcfg.uri))
+    if db is not None and not db.exists():
+        raise ConfigError("no MLflow database yet (train something first)", path=db)
+    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID  # slow: only once there is a store
+
+    client = get_client(str(tcfg.uri))
+    exp = client.get_experiment_by_name(str(tcfg.experiment))
+    if exp is None:
+        raise ConfigError(f"no MLflow experiment named {tcfg.experiment!r} in {tcfg.uri}")
+    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{parent}'",
+                              max_results=10000)
+    trials = []
+    for r in runs:
+        m = r.data.metrics
+        key = "val_accuracy" if "val_accuracy" in m else "val_mse" if "val_mse" in m else None
+        if r.info.status != "FINISHED" or key is None or "step_macs" not in m:
+            continue
+        err = 1.0 - m[key] if key == "val_accuracy" else m[key]
+        trials.append((r, key, float(m["step_macs"]), float(err)))
+    if not trials:
+        raise ConfigError(f"pareto: run {parent!r} has no finished trial with step_macs and a validation "
+                          "figure (val_mse / val_accuracy; trials need data.val_laps_per_direction >= 1)")
+    front = pareto_front([(c, e) for _, _, c, e in trials])
+    rows = []
+    for (r, key, macs, _), on in sorted(zip(trials, front), key=lambda t: (t[0][2], t[0][3])):
+        m = r.data.metrics
+        rows.append({"front": "*" if on else "", "name": r.info.run_name or "", "macs": f"{int(macs):,}",
+                     "params": f"{int(m['n_params']):,}" if "n_params" in m else "",
+                     "val": _fmt_metric(key, m[key]),
+                     "objective": f"{m['objective']:.4g}" if "objective" in m else "", "run_id": r.info.run_id})
+    return rows
+
+
+def format_table(rows: list[dict], fmt: str = "table", columns: list[str] | None = None) -> str:
+    COLS = columns or COLUMNS
     if fmt == "csv":
         import csv
         import io
 
         buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=COLUMNS, extrasaction="ignore")
+        w = csv.DictWriter(buf, fieldnames=COLS, extrasaction="ignore")
         w.writeheader()
         w.writerows(rows)
         return buf.getvalue().rstrip("\n")
-    cols = [c for c in COLUMNS if c != "objective" or any(r["objective"] for r in rows)]
+    cols = [c for c in COLS if c != "objective" or any(r["objective"] for r in rows)]
     if fmt == "markdown":
         lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         lines += ["| " + " | ".join(str(r[c]).strip() for c in cols) + " |" for r in rows]
@@ -105,6 +155,12 @@ def format_table(rows: list[dict], fmt: str = "table") -> str:
 def main(cfg) -> None:
     if cfg.format not in ("table", "markdown", "csv"):
         raise ConfigError(f"format: must be table, markdown or csv, got {cfg.format!r}")
+    if cfg.get("pareto"):
+        rows = pareto_rows(cfg.tracking, str(cfg.pareto))
+        print(format_table(rows, cfg.format, PARETO_COLUMNS))
+        n = sum(r["front"] == "*" for r in rows)
+        print(f"{len(rows)} trials, {n} on the Pareto front (*) of MACs per live step against the validation figure")
+        return
     rows = run_rows(cfg.tracking, limit=cfg.limit, model=cfg.get("model"), parent=cfg.get("parent"))
     if not rows:
         print(f"no runs in experiment {cfg.tracking.experiment!r} ({cfg.tracking.uri})")

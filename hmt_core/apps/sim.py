@@ -1,18 +1,54 @@
-"""`python -m hmt_core.sim`: record expert laps both ways into hmt-lap files (conf/sim.yaml)."""
+"""`python -m hmt_core.sim`: record expert laps both ways into hmt-lap files (conf/sim.yaml);
+`hmt sim generate ...`: write procedural tracks (conf/sim_generate.yaml, docs/tracks.md)."""
 from __future__ import annotations
 
-from omegaconf import DictConfig
+import sys
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hmt_core.config import hydra_app
 from hmt_core.drive.record import record_laps
 from hmt_core.errors import ConfigError
+from hmt_core.sim.generate import GenParams, generate_tracks
 from hmt_core.tasks import DIRECTIONS
 
 from ._common import output_folder
 
+SUBCOMMANDS = ("generate",)
+
+
+def main() -> None:
+    """`hmt sim [key=value ...]` records laps; `hmt sim generate [key=value ...]` writes tracks."""
+    if len(sys.argv) > 1 and sys.argv[1] == "generate":
+        sys.argv = [f"{sys.argv[0]} generate", *sys.argv[2:]]
+        return generate()
+    return record()
+
+
+def _plain(v):
+    return OmegaConf.to_container(v, resolve=True) if isinstance(v, (DictConfig, ListConfig)) else v
+
+
+@hydra_app("sim_generate")
+def generate(cfg: DictConfig) -> None:
+    output_folder("out", cfg.out)
+    params = GenParams(lane_width=_plain(cfg.lane_width), min_radius=float(cfg.min_radius),
+                       max_radius=float(cfg.max_radius), straight=_plain(cfg.straight), pieces=_plain(cfg.pieces),
+                       cone_spacing=float(cfg.cone_spacing), cone_radius=float(cfg.cone_radius),
+                       max_tries=int(cfg.max_tries))
+    rep: list = []
+    paths = generate_tracks(int(cfg.n), int(cfg.seed), str(cfg.out), params, vehicle=str(cfg.vehicle),
+                            prefix=str(cfg.prefix), overwrite=bool(cfg.overwrite), tasks=_plain(cfg.tasks),
+                            report=rep)
+    if cfg.progress:
+        for path, r in zip(paths, rep):
+            print(f"  {path}: {r['pieces']} pieces, {r['length']:.1f} m, lane {r['lane_width']:g} m "
+                  f"({r['tries']} tries)")
+    print(f"{len(paths)} tracks in {cfg.out} (seed {int(cfg.seed)}), each checked by the track validator")
+
 
 @hydra_app("sim")
-def main(cfg: DictConfig) -> None:
+def record(cfg: DictConfig) -> None:
     dirs = tuple(str(d) for d in cfg.directions)
     bad = [d for d in dirs if d not in DIRECTIONS]
     if bad or not dirs:

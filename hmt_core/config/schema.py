@@ -201,6 +201,28 @@ class SimAppConf:
 
 
 @dataclass
+class SimGenerateAppConf:
+    """`hmt sim generate` (conf/sim_generate.yaml): procedural tracks (hmt_core.sim.generate)."""
+
+    n: int = 10
+    seed: int = 0
+    out: str = "tracks/generated"
+    overwrite: bool = False
+    prefix: str = "gen"
+    vehicle: str = "xmaxx"
+    tasks: Any = None  # a list of task names or ids
+    lane_width: Any = field(default_factory=lambda: [1.3, 1.6])  # a number or [low, high]
+    min_radius: float = 1.4
+    max_radius: float = 12.0
+    straight: Any = field(default_factory=lambda: [1.5, 6.0])
+    pieces: Any = field(default_factory=lambda: [7, 11])
+    cone_spacing: float = 0.7
+    cone_radius: float = 0.06
+    max_tries: int = 400
+    progress: bool = True
+
+
+@dataclass
 class DriveSimConf:
     track: str = "five_zone"
     direction: str = "ccw"
@@ -219,6 +241,7 @@ class DeployCameraConf:
     height: int = 376
     frame_rate: float = 15.0
     max_failed_reads: int = 5
+    max_frame_age_ms: float = 150.0
 
 
 @dataclass
@@ -226,6 +249,9 @@ class DeployArduinoConf:
     port: str = "/dev/ttyACM0"
     baudrate: int = 115200
     max_age_ms: float = 100.0
+    board_id: Any = None
+    handshake_s: float = 3.0
+    stall_ms: float = 100.0
 
 
 @dataclass
@@ -244,6 +270,8 @@ class DeployConf:
     rate_hz: float = 15.0
     calibration: Any = None
     throttle_pwm: ThrottlePwmConf = field(default_factory=ThrottlePwmConf)
+    start_mode: str = "manual"
+    mode_request: Any = None  # {source: switch|key|none, engage_above_us, release_below_us}: checked by the drive app
 
 
 @dataclass
@@ -256,7 +284,9 @@ class DriveAppConf:
     smoothing: Any = None
     handover: Any = None
     threads: int = 1
+    providers: Any = None
     eager: bool = True
+    warm: Any = None
     out_dir: str = "data/drive"
     max_seconds: float = 0.0
     profile: bool = True
@@ -288,6 +318,7 @@ class RunsAppConf:
     limit: int = 50
     model: str | None = None
     parent: str | None = None
+    pareto: str | None = None
     format: str = "table"
     tracking: TrackingConf = field(default_factory=TrackingConf)
     paths: PathsConf = field(default_factory=PathsConf)
@@ -325,6 +356,7 @@ class EvaluateAppConf:
     handover: Any = 0
     smoothing: Any = None
     out_dir: str | None = None
+    tracks: Any = None  # the held-out-track benchmark: a list of track names or files
     closed_loop: EvalClosedLoopConf = field(default_factory=EvalClosedLoopConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)
     paths: PathsConf = field(default_factory=PathsConf)
@@ -369,7 +401,7 @@ class EfficiencyAppConf:
 
 # config name (conf/<name>.yaml) -> the schema of its own keys
 APP_SCHEMAS: dict[str, type] = {
-    "sim": SimAppConf, "drive": DriveAppConf, "edit": EditAppConf, "laplog": LaplogAppConf,
+    "sim": SimAppConf, "sim_generate": SimGenerateAppConf, "drive": DriveAppConf, "edit": EditAppConf, "laplog": LaplogAppConf,
     "runs": RunsAppConf, "summary": SummaryAppConf, "train": TrainAppConf, "evaluate": EvaluateAppConf,
     "demo": DemoAppConf, "efficiency": EfficiencyAppConf,
 }
@@ -393,6 +425,20 @@ def smoothing_value(value, what: str, path=None) -> float:
         v = -1.0
     if not 0.0 <= v < 1.0:
         raise ConfigError(f"{what} must be a number in [0, 1), got {value!r}", path=path)
+    return v
+
+
+def warm_value(value) -> float | None:
+    """A live step's ``warm`` (the MCN probability from which a servant encodes every frame ahead of a
+    switch to it): None (off) or a number in (0, 1]; anything else is a one-line ConfigError."""
+    if value is None:
+        return None
+    try:
+        v = -1.0 if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError):
+        v = -1.0
+    if not 0.0 < v <= 1.0:
+        raise ConfigError(f"warm must be null or a probability in (0, 1], got {value!r}")
     return v
 
 

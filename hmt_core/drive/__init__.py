@@ -4,7 +4,8 @@
 - `profiler`: per-part timing (p50, p90, p99) reported like Donkey's profiler;
 - `parts`: platform-neutral parts (`PilotPart`, `ModeSwitch`, `LapRecorderPart`, `CommandMap`);
 - `simulator`: the simulator's source and actuator (`SimCamera`, `SimActuator`);
-- `hardware`: the car's (`ZedCamera`, `ArduinoSerial`; the serial line protocol is in docs/deploy.md);
+- `hardware`: the car's (`ZedCamera`, `BoardLink` alias `ArduinoSerial`, the mode-request sources);
+- `protocol`: the board protocol's codec (COBS, CRC-16, sequence numbers; docs/protocol.md);
 - `pilots`: `load_pilot` (the expert or trained checkpoints);
 - `record`: `record_laps`, the expert driving the simulator in recording mode (the training data).
 
@@ -16,6 +17,7 @@ _EXPORTS = {
     "Vehicle": "vehicle", "build_vehicle": "vehicle", "MODES": "vehicle", "Profiler": "profiler",
     "PilotPart": "parts", "ModeSwitch": "parts", "LapRecorderPart": "parts", "CommandMap": "parts",
     "SimCamera": "simulator", "SimActuator": "simulator", "ZedCamera": "hardware", "ArduinoSerial": "hardware",
+    "BoardLink": "hardware", "SwitchRequest": "hardware", "KeyRequest": "hardware", "FixedRequest": "hardware",
     "load_pilot": "pilots", "record_laps": "record", "SIM_DATA_VERSION": "record",
 }
 
@@ -23,13 +25,17 @@ __all__ = [
     "MODES",
     "SIM_DATA_VERSION",
     "ArduinoSerial",
+    "BoardLink",
     "CommandMap",
+    "FixedRequest",
+    "KeyRequest",
     "LapRecorderPart",
     "ModeSwitch",
     "PilotPart",
     "Profiler",
     "SimActuator",
     "SimCamera",
+    "SwitchRequest",
     "Vehicle",
     "ZedCamera",
     "build_vehicle",

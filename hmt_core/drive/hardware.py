@@ -1,36 +1,50 @@
-"""The car's hardware as drive-loop parts: the ZED over OpenCV, the Arduino over a serial line.
+"""The car's hardware as drive-loop parts: the ZED over OpenCV, the board (an Arduino Mega) over serial.
 
 `ZedCamera` opens the ZED as a UVC camera with OpenCV: one side-by-side frame of 1344x376 (left eye
 on the left half), split into left and right 672x376 RGB frames. Any OpenCV source works (a device
 index, a device path, or a recorded side-by-side video file, which is how it is tested).
 
-`ArduinoSerial` talks to the Arduino Mega with a line protocol (docs/deploy.md), ASCII, ``\\n``
-terminated, 115200 baud by default:
+`BoardLink` (also exported under its old name `ArduinoSerial`) speaks the framed protocol of
+docs/protocol.md (`hmt_core.drive.protocol`: COBS, CRC-16, sequence numbers) with the firmware in
+firmware/, 115200 baud:
 
-- Arduino -> host, about 50 times a second: ``RC <steering_us> <throttle_us>``, the pulse widths
-  the RC receiver reports (what the driver does with the transmitter); ``# ...`` lines are log text.
-- host -> Arduino: ``MODE manual|recording|autonomous`` on every mode change (in manual and recording
-  mode the Arduino passes the receiver's pulses through to the steering servo and the speed
-  controller; in autonomous mode it outputs the host's commands); ``CMD <steering_us> <throttle_us>``
-  once per loop in autonomous mode. The Arduino's watchdog returns the throttle to neutral when no
-  ``CMD`` arrived for 300 ms in autonomous mode.
+- at open, a handshake: ``HELLO`` until the board's ``HELLO_ACK`` (protocol version, firmware version,
+  board id); a protocol version other than this host's, or another board id than the configured one,
+  is one error line before anything is sent that could move the car;
+- the board streams ``STATUS`` every 20 ms (its heartbeat: mode, fault flags, the receiver's pulse
+  widths, what it outputs, its packet counters); the host sends a ``COMMAND`` every loop (its
+  heartbeat; the mode is in every command, and the board ignores one for another mode than its own);
+- the mode is the board's: the host asks with ``MODE_REQUEST`` and takes the mode the board
+  acknowledges (``MODE_ACK``); the car starts in manual (the board after every reset too), and the
+  mode changes only on an explicit request (`SwitchRequest`: the transmitter's aux channel;
+  `KeyRequest`: the keyboard; `FixedRequest`: a fixed mode, for tests and recording sessions);
+- a board that resets mid-run (its ``BOOT`` packet) is handshaken again and stays in manual (it is in
+  manual after a reset): the loop never drives a board it has not handshaken, and goes on only where
+  the driver has the transmitter (one warning line, counted as ``board_reset``).
 
-The receiver part (`ArduinoSerial.receiver()`) runs early in the loop and writes ``user/steering_pwm``,
-``user/throttle_pwm`` (and their normalized values); the `ArduinoSerial` object itself is the loop's
-actuator and sends the mode and ``act/*`` commands.
+The receiver part (`BoardLink.receiver()`) runs early in the loop: it reads the board's packets, makes
+the mode requests, sets ``record["mode"]`` to the board's mode and writes ``user/steering_pwm``,
+``user/throttle_pwm`` (and their normalized values); the `BoardLink` itself is the loop's actuator.
 
 Faults (docs/deploy.md#faults): a failed camera read is skipped (``cam/ok`` False: the pilot is not
 called, neutral throttle for that tick) and counted; `max_failed_reads` in a row end the run with a
 `DriveFault`, and the end of a video file ends it cleanly (``stop_reason``). Every receiver reading
 carries its time, and one older than `max_age` is not used (manual and recording mode: no user
-command, so neutral throttle is recorded and forwarded; counted as ``receiver_stale``). A serial port
-that fails a read or a write is a `DriveFault` naming the port; the loop's shutdown then tries to send
-neutral and the board's own fail-safe covers the rest.
+command, so neutral throttle is recorded and forwarded; counted as ``receiver_stale``). In autonomous
+mode a command computed from a frame older than `max_frame_age` goes out with neutral throttle
+(``frame_old``), and a watchdog thread sends neutral throttle when the loop has sent no command for
+`stall_ms` (a camera or a pilot that hangs: ``host_stall``). A serial port that fails a read or a
+write, or a board silent for `silent_s`, is a `DriveFault` naming the port; the loop's shutdown then
+tries to send neutral and manual, and the board's own fail-safe covers the rest (250 ms).
 """
 from __future__ import annotations
 
 import contextlib
 import os
+import random
+import select
+import sys
+import threading
 import time
 
 import cv2
@@ -39,6 +53,7 @@ import serial
 
 from hmt_core.errors import ConfigError, HmtError
 from hmt_core.data.preprocess import stereo_to_input
+from . import protocol as P
 from .parts import CommandMap, DriveFault, count_fault, warn
 
 
@@ -118,24 +133,97 @@ class ZedCamera:
         self.cap.release()
 
 
+# --- where mode requests come from ------------------------------------------------------------------------
+
+
+class FixedRequest:
+    """Requests one mode, always (a recording session's ``start_mode: recording``; tests)."""
+
+    def __init__(self, mode: str):
+        self.mode = mode
+
+    def desired(self, link: BoardLink) -> str | None:
+        return self.mode
+
+
+class SwitchRequest:
+    """The transmitter's aux channel (a two-position switch) requests `engaged` above `engage_above_us` and
+    manual below `release_below_us` (between: no change). Autonomous engages only on a move of the switch
+    into the engaged position (it must have been seen released first), so a switch left engaged never
+    starts the pilot by itself; recording engages on the position."""
+
+    def __init__(self, engaged: str, engage_above_us: int = 1700, release_below_us: int = 1300):
+        if not release_below_us < engage_above_us:
+            raise ConfigError(f"deploy.mode_request: release_below_us ({release_below_us}) must be below "
+                              f"engage_above_us ({engage_above_us})")
+        self.engaged, self.hi, self.lo = engaged, int(engage_above_us), int(release_below_us)
+        self.armed = engaged != "autonomous"
+
+    def desired(self, link: BoardLink) -> str | None:
+        st = link.status
+        aux = 0 if st is None else st.rc_aux_us
+        if not aux:
+            return None  # no aux channel: no request
+        if aux <= self.lo:
+            self.armed = True
+            return "manual"
+        if aux >= self.hi and self.armed:
+            return self.engaged
+        return None
+
+
+class KeyRequest:
+    """The keyboard (stdin): a line ``e`` requests `engaged`, ``m`` (or any other line) manual."""
+
+    def __init__(self, engaged: str, stream=None):
+        self.engaged = engaged
+        self.stream = stream or sys.stdin
+        self.want: str | None = None
+
+    def desired(self, link: BoardLink) -> str | None:
+        with contextlib.suppress(OSError, ValueError):
+            while select.select([self.stream], [], [], 0)[0]:
+                line = self.stream.readline()
+                if not line:
+                    break
+                self.want = self.engaged if line.strip().lower() == "e" else "manual"
+        return self.want
+
+
+# --- the receiver part ------------------------------------------------------------------------------------
+
+
 class _Receiver:
-    """The receiver side of the Arduino link as a part (user input).
+    """The board's side of the loop's input (the receiver's pulses, the mode).
 
-    Writes ``user/rc_age`` (seconds, an upper bound; None before the first reading). A reading older than
-    the link's `max_age` is not used: no ``user/*`` command this tick (the mode switch records and
-    forwards neutral throttle and centred steering), ``user/stale`` True, and in manual and recording
-    mode the tick is counted (``receiver_stale``, or ``receiver_none`` before any reading) and the
-    episode's start is one warning line."""
+    Reads the board's packets, handles a reset of the board, makes the mode requests and sets
+    ``record["mode"]`` to the mode the board acknowledged. Writes ``user/rc_age`` (seconds, an upper
+    bound; None before the first reading). A reading older than the link's `max_age` is not used: no
+    ``user/*`` command this tick (the mode switch records and forwards neutral throttle and centred
+    steering), ``user/stale`` True, and in manual and recording mode the tick is counted
+    (``receiver_stale``, or ``receiver_none`` before any reading) and the episode's start is one warning."""
 
-    name = "arduino_rc"
+    name = "board_rc"
 
-    def __init__(self, link: ArduinoSerial):
+    def __init__(self, link: BoardLink):
         self.link = link
         self.stale = False
 
     def run(self, record: dict) -> None:
         link = self.link
         link.poll()
+        if link.reset_seen:
+            link.reset_seen = False
+            count_fault(record, "board_reset")
+            warn(f"{link.port}: the board reset mid-run (it is in manual now): handshaking again; the mode "
+                 "changes only on a new request")
+            link.handshake()
+            link.hold_autonomous = True  # autonomous again only on a new request (the source back to manual first)
+        if link.stalls > link.stalls_counted:
+            count_fault(record, "host_stall", link.stalls - link.stalls_counted)
+            link.stalls_counted = link.stalls
+        link.update_mode()
+        record["mode"] = link.board_mode
         age = link.receiver_age()
         record["user/rc_age"] = age
         if age is None or age > link.max_age:  # no (recent) receiver reading: no user command
@@ -158,13 +246,18 @@ class _Receiver:
         record["user/throttle"] = link.commands.throttle(t)
 
 
-class ArduinoSerial:
-    """The Arduino line protocol over pyserial (see the module docstring and docs/deploy.md)."""
+# --- the link ---------------------------------------------------------------------------------------------
 
-    name = "arduino"
 
-    def __init__(self, port: str, commands: CommandMap, baudrate: int = 115200, max_age: float = 0.1,
-                 serial_kwargs: dict | None = None):
+class BoardLink:
+    """The board protocol over pyserial (see the module docstring and docs/protocol.md)."""
+
+    name = "board"
+
+    def __init__(self, port: str, commands: CommandMap, baudrate: int = 115200, max_age: float = 0.1, *,
+                 request=None, board_id: int | None = None, handshake_timeout: float = 3.0,
+                 stall_ms: float = 100.0, max_frame_age: float = 0.15, silent_s: float = 1.0,
+                 ack_timeout: float = 0.3, serial_kwargs: dict | None = None):
         if not max_age > 0:
             raise ConfigError(f"deploy.arduino.max_age_ms must be positive, got {max_age * 1e3:g}")
         try:
@@ -174,67 +267,179 @@ class ArduinoSerial:
         self.port = port
         self.commands = commands
         self.max_age = float(max_age)
-        self.buf = b""
+        self.request = request
+        self.board_id = board_id
+        self.handshake_timeout = float(handshake_timeout)
+        self.stall_s = float(stall_ms) / 1e3
+        self.max_frame_age = float(max_frame_age)
+        self.silent_s = float(silent_s)
+        self.ack_timeout = float(ack_timeout)
+        self.lock = threading.RLock()  # writes (the loop and the watchdog thread) and the sequence number
+        self.decoder = P.Decoder()
+        self.seq = random.randrange(1 << 16)
+        self.board_seq: int | None = None
+        self.info: P.Packet | None = None  # the board's HELLO_ACK
+        self.status: P.Packet | None = None  # its latest STATUS
+        self.board_mode = "manual"
+        self.acks: list[P.Packet] = []
         self.rc: tuple[int, int] | None = None
         self.rc_time = 0.0  # time.monotonic() of the reading: its age is now - rc_time (an upper bound)
-        self.polled = time.monotonic()
-        self.log: list[str] = []
-        self.bad_lines = 0
-        self.mode_sent: str | None = None
+        self.polled = self.heard = time.monotonic()
         self.sent = 0
         self.lost: str | None = None  # why the port failed, once it did
         self.neutral_sent = False  # whether the shutdown's neutral command went out
+        self.reset_seen = False
+        self.resets = 0
+        self.hold_autonomous = False  # after a reset of the board: no autonomous until a fresh request
+        self.dropped_stale = 0  # board packets dropped as replayed / out of order
+        self.refused: tuple[str, int] | None = None  # the last refusal warned about
+        self.last_request = 0.0
+        self.last_cmd = (commands.steering_pwm(0.0), commands.throttle_pwm(0.0))
+        self.last_cmd_time = time.monotonic()
+        self.stalls = self.stalls_counted = 0
+        self.frame_old = False
+        self._stop = threading.Event()
+        self._watchdog: threading.Thread | None = None
+        try:
+            self.handshake()
+        except BaseException:
+            self.close()
+            raise
+        if self.stall_s > 0:  # 0: no watchdog (a test that plays a host going silent)
+            self._watchdog = threading.Thread(target=self._watch, name="board-watchdog", daemon=True)
+            self._watchdog.start()
 
+    # --- wire ----------------------------------------------------------------------------------
     def _lost(self, e: Exception) -> DriveFault:
         self.lost = str(e)
         return DriveFault(f"serial port lost ({e}); the loop stopped and tried to send neutral; the board's "
-                          "fail-safe sets neutral throttle 300 ms after the last CMD", path=self.port)
+                          "fail-safe sets neutral throttle 250 ms after the last command", path=self.port)
 
-    # --- protocol ------------------------------------------------------------------------------
-    def poll(self) -> int:
-        """Read what has arrived, parse complete lines; returns the number of ``RC`` lines parsed.
+    def _send(self, ptype: int, **values) -> int:
+        with self.lock:
+            if self.ser is None:
+                raise DriveFault("serial port closed", path=self.port)
+            seq = self.seq
+            self.seq = (self.seq + 1) & 0xFFFF
+            try:
+                self.ser.write(P.encode(ptype, seq, **values))
+            except OSError as e:  # a write error or a write timeout (serial.SerialTimeoutException)
+                raise self._lost(e) from None
+            self.sent += 1
+            return seq
 
-        The host cannot see when a byte arrived, only that it came after the previous poll read everything
-        there was: the readings parsed now are stamped with the previous poll's time, so their age is an
-        upper bound. After a host stall (a poll seconds after the last one) the buffered readings are
-        seconds old by that bound, and not used; the next poll's are fresh again."""
-        now = time.monotonic()
-        since, self.polled = self.polled, now
+    def _read(self) -> list[P.Packet]:
+        data = b""
         try:
             while True:
                 chunk = self.ser.read(4096)
-                self.buf += chunk
+                data += chunk
                 if len(chunk) < 4096:
                     break
         except OSError as e:  # serial.SerialException is an OSError: the cable is out, the board gone
             raise self._lost(e) from None
-        parsed = 0
-        while b"\n" in self.buf:
-            line, self.buf = self.buf.split(b"\n", 1)
-            parsed += self._parse(line.decode("ascii", "replace").strip(), since)
-        if len(self.buf) > 4096:  # garbage without newlines
-            self.buf, self.bad_lines = b"", self.bad_lines + 1
-        return parsed
+        return self.decoder.feed(data)
 
-    def _parse(self, line: str, stamp: float) -> int:
-        if not line:
-            return 0
-        if line.startswith("#"):
-            self.log.append(line[1:].strip())
-            del self.log[:-100]
-            return 0
-        parts = line.split()
-        if parts[0] == "RC" and len(parts) == 3:
-            try:
-                s, t = int(parts[1]), int(parts[2])
-            except ValueError:
-                self.bad_lines += 1
-                return 0
-            if 500 <= s <= 2500 and 500 <= t <= 2500:
-                self.rc, self.rc_time = (s, t), stamp
-                return 1
-        self.bad_lines += 1
-        return 0
+    # --- the handshake -------------------------------------------------------------------------
+    def handshake(self) -> P.Packet:
+        """HELLO until the board answers; checks its protocol version and id; waits for its first STATUS.
+        The board is in manual after it (a HELLO starts a session in manual)."""
+        with contextlib.suppress(OSError):
+            self.ser.reset_input_buffer()  # what the board said before we listened (its boot) is old
+        self.decoder = P.Decoder()
+        self.board_seq, self.info, self.status, self.rc = None, None, None, None
+        self.board_mode = "manual"
+        end = time.monotonic() + self.handshake_timeout
+        next_hello = 0.0
+        hellos = 0
+        while time.monotonic() < end:
+            now = time.monotonic()
+            if now >= next_hello:  # the Mega resets when the port opens: its bootloader takes ~1 s
+                hellos += 1
+                self._send(P.HELLO, version=P.PROTOCOL_VERSION,
+                                       neutral_us=int(round(self.commands.throttle_neutral_us)),
+                                       center_us=self.commands.steering_pwm(0.0))
+                next_hello = now + 0.1
+            for pk in self._read():
+                if pk.type == P.HELLO_ACK:
+                    self.info = pk
+                elif pk.type == P.STATUS and self.info is not None and pk.mode == P.MODE_CODE["manual"]:
+                    self._take(pk, time.monotonic())
+            if self.info is not None:
+                self._check_info(self.info)
+                if self.status is not None:
+                    self.heard = self.polled = time.monotonic()
+                    self.board_seq = self.status.seq
+                    self.last_cmd_time = time.monotonic()
+                    return self.info
+            time.sleep(0.005)
+        what = "no STATUS after its HELLO_ACK" if self.info is not None else "no answer to HELLO"
+        raise HmtError(f"no handshake with the board in {self.handshake_timeout:g} s ({what}, {hellos} sent): is the "
+                       "hmt firmware flashed (docs/deploy.md#flashing) and the port right?", path=self.port)
+
+    def _check_info(self, info: P.Packet) -> None:
+        fw = f"{info.fw_major}.{info.fw_minor}.{info.fw_patch}"
+        if info.version != P.PROTOCOL_VERSION:
+            raise HmtError(f"protocol version mismatch: the board's firmware {fw} speaks version {info.version}, "
+                           f"this host version {P.PROTOCOL_VERSION}; nothing was sent that moves the car: flash "
+                           "the firmware of this checkout (docs/deploy.md#flashing)", path=self.port)
+        if self.board_id is not None and info.board_id != int(self.board_id):
+            raise HmtError(f"board id mismatch: the board is {info.board_id}, deploy.arduino.board_id is "
+                           f"{self.board_id}; nothing was sent that moves the car", path=self.port)
+
+    @property
+    def firmware(self) -> str:
+        i = self.info
+        return f"{i.fw_major}.{i.fw_minor}.{i.fw_patch}" if i is not None else "?"
+
+    # --- reading -------------------------------------------------------------------------------
+    def _take(self, pk: P.Packet, stamp: float) -> None:
+        self.status = pk
+        self.board_mode = P.mode_name(pk.mode)
+        if pk.flags & P.FLAG_RC_LOST or not (pk.rc_steering_us and pk.rc_throttle_us):
+            return
+        if 500 <= pk.rc_steering_us <= 2500 and 500 <= pk.rc_throttle_us <= 2500:
+            self.rc, self.rc_time = (pk.rc_steering_us, pk.rc_throttle_us), stamp
+
+    def poll(self) -> int:
+        """Read what has arrived and take the board's packets; returns the number of STATUS packets taken.
+
+        The host cannot see when a byte arrived, only that it came after the previous poll read everything
+        there was: the readings taken now are stamped with the previous poll's time, so their age is an
+        upper bound. After a host stall (a poll seconds after the last one) the buffered readings are
+        seconds old by that bound, and not used; the next poll's are fresh again."""
+        now = time.monotonic()
+        since, self.polled = self.polled, now
+        taken = 0
+        for pk in self._read():
+            if pk.type == P.HELLO_ACK and P.newer(pk.seq, self.board_seq):
+                # a late answer to one of the handshake's HELLOs (the board was slow to boot): that HELLO
+                # put the board in manual again, nothing else
+                self.board_seq, self.heard = pk.seq, now
+                self.board_mode = P.mode_name(pk.mode)
+                continue
+            if pk.type in (P.BOOT, P.HELLO_ACK):  # a reset: BOOT, or a HELLO_ACK whose seq started again
+                self.reset_seen = True
+                self.resets += 1
+                self.board_mode = "manual"
+                self.board_seq = pk.seq
+                continue
+            if not P.newer(pk.seq, self.board_seq):
+                self.dropped_stale += 1
+                continue
+            self.board_seq = pk.seq
+            self.heard = now
+            if pk.type == P.STATUS:
+                self._take(pk, since)
+                taken += 1
+            elif pk.type == P.MODE_ACK:
+                self.acks.append(pk)
+                del self.acks[:-16]
+        if now - self.heard > self.silent_s and not self.reset_seen:
+            raise DriveFault(f"the board stopped reporting ({now - self.heard:.1f} s without a packet); stopped, "
+                             "the board's fail-safe sets neutral throttle 250 ms after the last command",
+                             path=self.port)
+        return taken
 
     def receiver_age(self, now: float | None = None) -> float | None:
         """Seconds since the latest receiver reading (an upper bound, see `poll`), None if there is none."""
@@ -247,28 +452,87 @@ class ArduinoSerial:
         age = self.receiver_age()
         return None if age is None or age > self.max_age else self.rc
 
-    def _write(self, line: str) -> None:
-        try:
-            self.ser.write((line + "\n").encode("ascii"))
-        except OSError as e:  # a write error or a write timeout (serial.SerialTimeoutException)
-            raise self._lost(e) from None
-        self.sent += 1
+    # --- modes ---------------------------------------------------------------------------------
+    def request_mode(self, mode: str) -> bool:
+        """Ask the board for `mode` and wait for its MODE_ACK (at most `ack_timeout`); True if it took it.
+        Until the board acknowledges, the host keeps the board's mode."""
+        self.last_request = time.monotonic()
+        seq = self._send(P.MODE_REQUEST, mode=P.MODE_CODE[mode])
+        end = time.monotonic() + self.ack_timeout
+        while time.monotonic() < end:
+            self.poll()
+            for ack in self.acks:
+                if ack.request_seq == seq:
+                    self.acks.remove(ack)
+                    self.board_mode = P.mode_name(ack.mode)
+                    if ack.accepted:
+                        self.refused = None
+                        print(f"mode: {self.board_mode} (board acknowledged)", flush=True)
+                        return True
+                    if self.refused != (mode, ack.reason):
+                        self.refused = (mode, ack.reason)
+                        warn(f"{self.port}: the board refused {mode} ({P.REASONS.get(ack.reason, ack.reason)}); "
+                             f"staying in {self.board_mode}")
+                    return False
+            if self.reset_seen:
+                return False
+            time.sleep(0.002)
+        if self.refused != (mode, -1):
+            self.refused = (mode, -1)
+            warn(f"{self.port}: the board did not acknowledge {mode} within {self.ack_timeout * 1e3:.0f} ms; "
+                 f"staying in {self.board_mode}")
+        return False
 
-    def set_mode(self, mode: str) -> None:
-        self._write(f"MODE {mode}")
-        self.mode_sent = mode
+    def update_mode(self) -> None:
+        """Ask for the mode the request source wants, if the board is not in it (retries every 0.5 s)."""
+        want = self.request.desired(self) if self.request is not None else None
+        if want is not None and want != "autonomous":
+            self.hold_autonomous = False
+        if want is None or want == self.board_mode or (want == "autonomous" and self.hold_autonomous):
+            return
+        if self.refused is not None and time.monotonic() - self.last_request < 0.5:
+            return
+        self.request_mode(want)
 
-    def send(self, steering_pwm: int, throttle_pwm: int) -> None:
-        self._write(f"CMD {int(steering_pwm)} {int(throttle_pwm)}")
+    # --- writing -------------------------------------------------------------------------------
+    def send(self, steering_pwm: int, throttle_pwm: int, mode: str | None = None, flags: int = 0) -> None:
+        mode = self.board_mode if mode is None else mode
+        with self.lock:
+            self._send(P.COMMAND, mode=P.MODE_CODE[mode], flags=flags, steering_us=int(steering_pwm),
+                       throttle_us=int(throttle_pwm))
+            self.last_cmd = (int(steering_pwm), int(throttle_pwm))
+            self.last_cmd_time = time.monotonic()
+
+    def _watch(self) -> None:
+        """The host's stall watchdog: in autonomous mode, when the loop sent no command for `stall_s`
+        (a camera read or a pilot that hangs), send neutral throttle with the steering held, every 10 ms,
+        until the loop sends again."""
+        stalled = False
+        while not self._stop.wait(0.01):
+            with self.lock:
+                if self.ser is None or self.lost is not None:
+                    return
+                quiet = time.monotonic() - self.last_cmd_time
+                if self.board_mode != "autonomous" or quiet < self.stall_s:
+                    stalled = False
+                    continue
+                try:
+                    self._send(P.COMMAND, mode=P.MODE_CODE["autonomous"], flags=P.CMD_HOST_FAILSAFE,
+                               steering_us=self.last_cmd[0], throttle_us=self.commands.throttle_pwm(0.0))
+                except DriveFault:
+                    return
+                if not stalled:
+                    stalled = True
+                    self.stalls += 1
+                    warn(f"{self.port}: the loop sent no command for {quiet * 1e3:.0f} ms (a stalled camera or "
+                         "pilot): neutral throttle sent, steering held")
 
     # --- parts ---------------------------------------------------------------------------------
     def receiver(self) -> _Receiver:
         return _Receiver(self)
 
     def run(self, record: dict) -> None:
-        mode = record.get("mode", "manual")
-        if mode != self.mode_sent:
-            self.set_mode(mode)
+        mode = record.get("mode", self.board_mode)
         if mode == "autonomous":
             s = record.get("act/steering_pwm")
             t = record.get("act/throttle_pwm")
@@ -276,19 +540,47 @@ class ArduinoSerial:
                 s = self.commands.steering_pwm(record.get("act/steering", 0.0))
             if t is None:
                 t = self.commands.throttle_pwm(record.get("act/throttle", 0.0))
-            self.send(s, t)
+            stamp = record.get("time")
+            age = None if stamp is None else time.time() - float(stamp)
+            if age is not None and age > self.max_frame_age:  # a command from an old frame: neutral throttle
+                t = self.commands.throttle_pwm(0.0)
+                count_fault(record, "frame_old")
+                if not self.frame_old:
+                    warn(f"{self.port}: the frame is {age * 1e3:.0f} ms old (limit {self.max_frame_age * 1e3:.0f} "
+                         "ms): neutral throttle until a fresh one")
+                self.frame_old = True
+            else:
+                self.frame_old = False
+        else:  # manual, recording: the board passes the receiver through; neutral here is only the heartbeat
+            s, t = self.commands.steering_pwm(0.0), self.commands.throttle_pwm(0.0)
+        self.send(s, t, mode=mode)
 
     def shutdown(self) -> None:
-        """Neutral (in autonomous mode: the board outputs the host's pulses), then back to manual; every
-        exit path comes here, a dead port too (then the writes fail quietly: the board's fail-safe acts)."""
+        """Neutral (steering centred), then manual; every exit path comes here, a dead port too (then the
+        writes fail quietly: the board's fail-safe acts)."""
+        self._stop.set()
         if self.ser is None:
             return
         with contextlib.suppress(Exception):  # the port may be gone already
-            if self.mode_sent == "autonomous":
+            if self.lost is None:
                 self.send(self.commands.steering_pwm(0.0), self.commands.throttle_pwm(0.0))
                 self.neutral_sent = True
-            self.set_mode("manual")
-            self.ser.flush()
-        with contextlib.suppress(Exception):
-            self.ser.close()
-        self.ser = None
+                if self.board_mode != "manual":
+                    self.request_mode("manual")
+                else:
+                    self._send(P.MODE_REQUEST, mode=P.MODE_CODE["manual"])
+                self.ser.flush()
+        self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        with self.lock:
+            if self.ser is not None:
+                with contextlib.suppress(Exception):
+                    self.ser.close()
+            self.ser = None
+        if self._watchdog is not None and self._watchdog is not threading.current_thread():
+            self._watchdog.join(1.0)
+
+
+ArduinoSerial = BoardLink  # the old name

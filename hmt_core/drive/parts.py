@@ -78,6 +78,7 @@ class PilotPart:
         self.modes = tuple(modes)
         self.name = name or f"{prefix}:{type(pilot).__name__}"
         self._reset = False
+        self._bad = False
 
     def run(self, record: dict) -> None:
         if record.get("mode") not in self.modes:
@@ -91,7 +92,24 @@ class PilotPart:
         if not self._reset:
             self.pilot.reset()
             self._reset = True
-        d = self.pilot.step(record.get("cam/frame"), **(record.get("telemetry") or {}))
+        try:
+            d = self.pilot.step(record.get("cam/frame"), **(record.get("telemetry") or {}))
+        except (KeyboardInterrupt, HmtError):
+            raise
+        except Exception as e:  # a pilot that raises ends the run: the loop's shutdown sends neutral
+            raise DriveFault(f"the pilot raised {type(e).__name__}: {e}; stopped with neutral throttle",
+                             path=self.name) from e
+        if not (np.isfinite(d.steering) and np.isfinite(d.throttle)):  # NaN / inf: neutral, steering held
+            count_fault(record, f"{p}_nonfinite")
+            if not self._bad:
+                self._bad = True
+                warn(f"{self.name}: returned steering {d.steering}, throttle {d.throttle}: not used, neutral "
+                     "throttle, steering held")
+            record[f"{p}/steering"] = float(record.get(f"{p}/steering", 0.0))
+            record[f"{p}/throttle"] = 0.0
+            record[f"{p}/skipped"] = True
+            return
+        self._bad = False
         record[f"{p}/skipped"] = False
         record[f"{p}/steering"] = float(np.clip(d.steering, -100.0, 100.0))
         record[f"{p}/throttle"] = float(np.clip(d.throttle, 0.0, 1.0))

@@ -40,16 +40,18 @@ def _needs_torch(p: Path) -> None:
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
                seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int | str | None = 0,
-               threads: int = 1):
+               threads: int = 1, providers=None, warm: float | None = None):
     """``expert`` (needs the simulator's track and vehicle), a deploy bundle folder, a folder of
     checkpoints (the hierarchy if it holds the classifier, else its single servant), or one servant
     checkpoint file.
-    `eager`: the pilot encodes each frame for every servant (constant latency, see Dispatcher);
+    `eager`: the pilot encodes each frame for every servant (constant latency, see Dispatcher); `warm`:
+    else the servants of the tasks the MCN gives at least this probability encode ahead of a switch;
     `smoothing`: overrides every servant's steering low-pass (None: each model's own; 0: off);
     `handover`: frames from a task switch on in which the outgoing and the incoming servant share the
     steering (a number; ``auto``: the fitted value, a checkpoint folder's ``handover.json`` or the
     bundle's own; None: the bundle's own, a hard switch for checkpoints);
-    `threads`: onnxruntime's intra-op threads per network of a bundle."""
+    `threads`: onnxruntime's intra-op threads per network of a bundle; `providers`: its onnxruntime
+    execution providers in order of preference (None: the CPU's)."""
 
     if str(spec) == "expert":
         if track is None or vehicle is None:
@@ -63,7 +65,7 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         if int(threads) < 0:
             raise ConfigError(f"threads must be >= 0 (0: onnxruntime's default), got {threads}")
         return BundlePilot(p, eager=eager, handover=None if h == "auto" else h, smoothing=sm, threads=int(threads),
-                           tasks=get_tasks())
+                           tasks=get_tasks(), providers=list(providers) if providers else None, warm=warm)
     if p.is_dir():
         _needs_torch(p)
         models = load_models(p)
@@ -72,7 +74,7 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
             if handover_value(handover, allow_auto=True) == "auto":
 
                 handover = load_handover_fit(p, [classifier, *get_tasks().servants()])["chosen"]
-            return Dispatcher.from_registry(models, classifier=classifier, eager=eager, handover=handover)
+            return Dispatcher.from_registry(models, classifier=classifier, eager=eager, handover=handover, warm=warm)
         servants = [m for m in models.values() if m.role == "servant"]
         if len(servants) == 1:
             return SingleServant(servants[0], throttle=throttle)

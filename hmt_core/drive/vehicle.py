@@ -84,10 +84,10 @@ class Vehicle:
         rec["loop"] += 1
         prof = self.profiler
         t_loop = time.perf_counter()
-        mode = rec["mode"]
         for name, part in zip(self.names, self.parts):
             modes = getattr(part, "modes", None)
-            if modes is not None and mode not in modes:  # a part that only runs in some modes
+            if modes is not None and rec["mode"] not in modes:  # the mode as it is now (the car's board
+                # acknowledges a mode change in the receiver part, early in the loop)  # a part that only runs in some modes
                 continue
             t0 = time.perf_counter()
             part.run(rec)

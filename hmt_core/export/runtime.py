@@ -20,7 +20,8 @@ import numpy as np
 
 from hmt_core.data.preprocess import NET_HW
 from hmt_core.errors import ConfigError
-from hmt_core.interfaces import Decision, Pilot
+from hmt_core.config.schema import warm_value
+from hmt_core.interfaces import Decision, Pilot, live_servants
 from hmt_core.tasks import DrivingTask, TaskRegistry
 
 BUNDLE_FILE = "bundle.json"
@@ -102,9 +103,27 @@ def load_bundle(folder: str | Path, tasks=None, input_shape: tuple | None = None
     return doc
 
 
-def session(path: Path, threads: int = 1, frames: list | None = None):
-    """An onnxruntime session on the CPU execution provider (`threads` intra-op threads, 0: ORT's default).
-    `frames`: the frame shape (C, H, W) the graph's ``frames`` input must take (the bundle's input), checked."""
+CPU = ("CPUExecutionProvider",)
+
+
+def check_providers(providers) -> list[str]:
+    """onnxruntime execution providers by name, in order of preference; one that this onnxruntime
+    build lacks is a one-line ConfigError (a Jetson's TensorRT provider needs the onnxruntime-gpu build)."""
+    import onnxruntime as ort  # slow third-party import, only where a bundle is run
+
+    names = [str(p) for p in (providers or CPU)]
+    have = ort.get_available_providers()
+    missing = [p for p in names if p not in have]
+    if missing:
+        raise ConfigError(f"providers: onnxruntime {ort.__version__} here has no {missing} (it has {have}); "
+                          "docs/deploy.md says which build has which")
+    return names
+
+
+def session(path: Path, threads: int = 1, frames: list | None = None, providers=CPU):
+    """An onnxruntime session (`threads` intra-op threads, 0: ORT's default) on `providers`, the CPU
+    execution provider by default. `frames`: the frame shape (C, H, W) the graph's ``frames`` input must
+    take (the bundle's input), checked."""
     import onnxruntime as ort  # slow third-party import, only where a bundle is run
 
     opts = ort.SessionOptions()
@@ -112,7 +131,7 @@ def session(path: Path, threads: int = 1, frames: list | None = None):
     opts.inter_op_num_threads = 1
     opts.log_severity_level = 3
     try:
-        sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        sess = ort.InferenceSession(str(path), sess_options=opts, providers=list(providers))
     except Exception as e:  # onnxruntime's own exception types (InvalidProtobuf, Fail, ...)
         raise ConfigError(f"onnxruntime cannot load it ({str(e).splitlines()[0][:200]})", path=path) from None
     if frames is not None:
@@ -127,14 +146,14 @@ def session(path: Path, threads: int = 1, frames: list | None = None):
 class _Servant:
     """One servant of a bundle: its graphs, history, smoothing and live feature cache."""
 
-    def __init__(self, root: Path, name: str, spec: dict, threads: int, frames: list):
+    def __init__(self, root: Path, name: str, spec: dict, threads: int, frames: list, providers=CPU):
         self.name, self.history, self.smoothing = name, int(spec["history"]), float(spec["smoothing"])
         self.handoff = [h["name"] for h in spec.get("handoff", [])]
         if "model" in spec:  # a single-frame servant: one graph, frames -> steering
-            self.encoder, self.decoder = session(root / spec["model"], threads, frames), None
+            self.encoder, self.decoder = session(root / spec["model"], threads, frames, providers), None
         else:
-            self.encoder = session(root / spec["encode"], threads, frames)
-            self.decoder = session(root / spec["decode"], threads)
+            self.encoder = session(root / spec["encode"], threads, frames, providers)
+            self.decoder = session(root / spec["decode"], threads, providers=providers)
         self.cache: OrderedDict[int, object] = OrderedDict()
 
     def encode(self, frames: np.ndarray) -> list:
@@ -157,11 +176,14 @@ class BundlePilot(Pilot):
     `eager`: every servant encodes every frame (the car's constant latency); `handover`: None keeps
     the bundle's; `smoothing`: None keeps each servant's, a number sets every servant's; `threads`:
     onnxruntime's intra-op threads per session; `input_shape`: the camera's frames, which the bundle's
-    networks must take (None: no check)."""
+    networks must take (None: no check); `decide`: probabilities -> task index, `Dispatcher`'s hook
+    (None: argmax); `warm`: as `Dispatcher`'s (the servants of plausible tasks encode ahead of a
+    switch); `providers`: onnxruntime execution providers in order of preference (None: the
+    CPU's; docs/deploy.md for TensorRT)."""
 
     def __init__(self, bundle: str | Path | dict, root: str | Path | None = None, eager: bool = True,
                  handover: int | None = None, smoothing: float | None = None, threads: int = 1, tasks=None,
-                 input_shape: tuple | None = CAMERA_INPUT):
+                 input_shape: tuple | None = CAMERA_INPUT, decide=None, providers=None, warm: float | None = None):
         if isinstance(bundle, dict):
             doc, self.root = bundle, Path(root)
         else:
@@ -170,7 +192,8 @@ class BundlePilot(Pilot):
         self.doc = doc
         self.tasks = [dict(t) for t in doc["tasks"]]
         frames = list(doc["input"]["shape"])
-        self.classifier = session(self.root / doc["classifier"]["model"], threads, frames) \
+        self.providers = check_providers(providers)
+        self.classifier = session(self.root / doc["classifier"]["model"], threads, frames, self.providers) \
             if doc.get("classifier") else None
         self.servants = {}
         for t in self.tasks:
@@ -178,11 +201,13 @@ class BundlePilot(Pilot):
             if name not in doc["servants"]:
                 raise ConfigError(f"driving task {t['name']!r} is served by {name!r}, which the bundle lacks",
                                   path=self.root / BUNDLE_FILE)
-            self.servants[t["id"]] = _Servant(self.root, name, doc["servants"][name], threads, frames)
+            self.servants[t["id"]] = _Servant(self.root, name, doc["servants"][name], threads, frames, self.providers)
         if smoothing is not None:
             for s in self.servants.values():
                 s.smoothing = float(smoothing)
         self.eager = eager
+        self.warm = warm_value(warm)
+        self.decide = decide or (lambda p: int(np.argmax(p)))
         self.handover = int(doc["handover"]["frames"] if handover is None else handover)
         self.max_history = max(s.history for s in self.servants.values())
         self.reset()
@@ -214,14 +239,15 @@ class BundlePilot(Pilot):
             probs = np.ones(1, dtype=np.float32)
         else:
             probs = self.classifier.run(None, {"frames": x[None]})[0][0]
-        task = self.tasks[int(np.argmax(probs))]
+        task = self.tasks[self.decide(probs)]
         tid = task["id"]
         if self.current is not None and tid != self.current:
             self.outgoing, self.switched = self.current, t
         self.current = tid
         sharing = self.outgoing is not None and t - self.switched < self.handover
         encoded = 0
-        for k in (self.servants if self.eager else (tid, self.outgoing) if sharing else (tid,)):
+        for k in live_servants(self.servants, [x["id"] for x in self.tasks], probs, tid,
+                               self.outgoing if sharing else None, self.eager, self.warm):
             encoded += self._update_cache(k, t)
         raw, sm = self._decode(tid, t), self.servants[tid].smoothing
         if sharing:

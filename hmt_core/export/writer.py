@@ -29,7 +29,7 @@ import shutil
 import subprocess
 import time
 import warnings
-from contextlib import redirect_stderr
+from contextlib import contextmanager, redirect_stderr
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,7 @@ from hmt_core import __version__
 from hmt_core.data.preprocess import NET_HW
 from hmt_core.errors import ConfigError
 from hmt_core.models.builder import GraphModel
+from hmt_core.models.ops import RNN_GATES, WindowRNN
 from hmt_core.models.checkpoint import HANDOVER_FILE, load_handover_fit, load_models
 from hmt_core.models.dispatcher import Dispatcher, SingleServant
 from hmt_core.sim.setup import SimSetup
@@ -90,6 +91,47 @@ class _Decode(nn.Module):
         return self.m.decode(dict(zip(self.m.handoff, windows)))
 
 
+class _NativeRecur(nn.Module):
+    """A `WindowRNN`'s window fold as torch's own RNN module, which the exporter writes as one ONNX
+    RNN / GRU / LSTM node instead of the unrolled loop of `recur` (thousands of nodes for a 40-frame
+    GRU, each with its own call overhead in onnxruntime). The decode graph's input is already
+    projected (``<rnn>:in``), so the module's input weights are the identity and its input bias zero:
+    the same equations with the same hidden weights (x * 1 + 0 terms are exact in float); parity checks
+    the result against `recur` as for every graph."""
+
+    def __init__(self, w: WindowRNN):
+        super().__init__()
+        hidden, self.frames = w.rnn.hidden_size, w.frames
+        width = RNN_GATES[w.cell] * hidden
+        if w.cell == "elman":
+            self.rnn = nn.RNN(width, hidden, nonlinearity="relu", batch_first=True)
+        else:
+            self.rnn = {"gru": nn.GRU, "lstm": nn.LSTM}[w.cell](width, hidden, batch_first=True)
+        with torch.no_grad():
+            self.rnn.weight_ih_l0.copy_(torch.eye(width))
+            self.rnn.bias_ih_l0.zero_()
+            self.rnn.weight_hh_l0.copy_(w.rnn.weight_hh_l0)
+            self.rnn.bias_hh_l0.copy_(w.rnn.bias_hh_l0)
+        self.rnn.requires_grad_(False)  # traced as constants of the graph (the module is not registered)
+
+    def forward(self, p: torch.Tensor) -> torch.Tensor:
+        out, _ = self.rnn(p[:, p.shape[1] - self.frames:])
+        return out[:, -1]
+
+
+@contextmanager
+def _native_rnns(m: GraphModel):
+    """While exporting: every rnn of `m` folds its window with `_NativeRecur` (see there)."""
+    rnns = [x for x in m.modules() if isinstance(x, WindowRNN)]
+    for w in rnns:  # an instance attribute, not a submodule: it shadows the class's method
+        object.__setattr__(w, "recur", _NativeRecur(w).eval())
+    try:
+        yield
+    finally:
+        for w in rnns:
+            object.__delattr__(w, "recur")  # the class's own method again
+
+
 def _onnx_export(module: nn.Module, args: tuple, path: Path, inputs: list[str], outputs: list[str], batch: str):
     with warnings.catch_warnings(), redirect_stderr(io.StringIO()):
         warnings.simplefilter("ignore")
@@ -137,7 +179,8 @@ def _export_servant(m: GraphModel, tmp: Path, example: torch.Tensor) -> dict:
     spec["handoff"] = [{"key": k, "name": n, "shape": list(feats[k].shape[1:])} for k, n in zip(m.handoff, names)]
     _onnx_export(_Encode(m), (example,), tmp / spec["encode"], ["frames"], names, "n")
     windows = tuple(feats[k][:1, None].expand(1, m.history, *feats[k].shape[1:]).contiguous() for k in m.handoff)
-    _onnx_export(_Decode(m), windows, tmp / spec["decode"], names, ["steering"], "b")
+    with _native_rnns(m):
+        _onnx_export(_Decode(m), windows, tmp / spec["decode"], names, ["steering"], "b")
     return spec
 
 

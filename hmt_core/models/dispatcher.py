@@ -9,7 +9,12 @@ Two paths that give the same steering on the same lap (tests/test_dispatcher.py)
   frames are kept raw until then, so when the MCN switches task the new servant encodes only the
   frames of its window it has not seen yet, never the whole window again. With ``eager=True`` every
   servant encodes every new frame at once instead: more work per frame, but a constant latency with
-  no catch-up spike at a task switch (what the car wants; see conf/deploy/car.yaml).
+  no catch-up spike at a task switch (what the car wants; see conf/deploy/car.yaml). Between the two,
+  ``warm=p``: the steering servant and every servant whose task the MCN gives a probability of at
+  least p encode the new frame, so that a servant is usually warm before the MCN switches to it
+  (a switch rarely comes without its task's probability rising first) while the servants of
+  implausible tasks cost nothing; a switch to a cold servant catches up as in the lazy path. Every
+  path gives the same steering: the cache only decides when a frame is encoded, never what.
 - `run_lap(frames)`, batched: a whole lap (N, 6, 94, 168) at once: the MCN on every frame, each servant
   that is chosen somewhere encodes the lap once and decodes all windows in one call.
 At a lap's (or run's) start, a window reaching before the first frame repeats the first frame, as
@@ -41,9 +46,9 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from hmt_core.config.schema import handover_value, smoothing_value
+from hmt_core.config.schema import handover_value, smoothing_value, warm_value
 from hmt_core.errors import ConfigError
-from hmt_core.interfaces import Decision, Pilot
+from hmt_core.interfaces import Decision, Pilot, live_servants
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
 from .builder import GraphModel
@@ -147,7 +152,7 @@ class _ServantState:
 class Dispatcher(Pilot):
     def __init__(self, classifier: GraphModel, servants: dict[int, GraphModel], tasks: TaskRegistry,
                  device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None, eager: bool = False,
-                 handover: int = 0):
+                 handover: int = 0, warm: float | None = None):
         if classifier.role != "classifier":
             raise ConfigError(f"model {classifier.name!r} is a {classifier.role}, not a classifier")
         if classifier.n_tasks != len(tasks):
@@ -165,6 +170,7 @@ class Dispatcher(Pilot):
         self.tasks = tasks
         self.decide = decide or (lambda p: int(np.argmax(p)))
         self.eager = eager
+        self.warm = warm_value(warm)
         self.handover = handover_value(handover)
         self.max_history = max(s.history for s in self.servants.values())
         self.reset()
@@ -222,7 +228,8 @@ class Dispatcher(Pilot):
         self.current = task.id
         sharing = self.outgoing is not None and t - self.switched < self.handover
         encoded = 0
-        for tid in (self.servants if self.eager else (task.id, self.outgoing) if sharing else (task.id,)):
+        for tid in live_servants(self.servants, self.tasks.ids, probs, task.id, self.outgoing if sharing else None,
+                                 self.eager, self.warm):
             encoded += self._update_cache(tid, t, shared)
         raw, sm = self._decode(task.id, t), self.servants[task.id].smoothing
         if sharing:  # the handover: the outgoing servant's output and low-pass averaged in

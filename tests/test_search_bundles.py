@@ -1,0 +1,41 @@
+"""The lean hierarchy's search bundles (conf/hparams_search/lean_*.yaml, issue 26): one per driving task
+and one for the MCN, each composed by Hydra as `hmt train hparams_search=<name>` would; each scores
+trials on a validation metric with the live cost (MACs per live step) and the issue's quality bound,
+and every value of its search space addresses a layer key that exists: the smallest and the largest
+choice of every parameter build a model."""
+import re
+
+import pytest
+from omegaconf import OmegaConf
+
+from hmt_core.config import to_plain
+from hmt_core.config.app import compose
+from hmt_core.models.builder import build_model
+from hmt_core.tasks import get_tasks
+
+BUNDLES = {"lean_mcn": "mcn", **{f"lean_{s}": s for s in get_tasks().servants() if s.startswith("srn_zone")}}
+
+
+def _choices(spec: str) -> list:
+    m = re.fullmatch(r"choice\((.*)\)", spec.strip())
+    assert m, spec
+    return [int(v) if v.strip().lstrip("-").isdigit() else v.strip() for v in m.group(1).split(",")]
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLES))
+def test_a_lean_search_bundle_composes_and_its_whole_space_builds(name):
+    cfg = compose("train", [f"hparams_search={name}"], return_hydra_config=True)
+    assert cfg.model.name == BUNDLES[name]
+    assert cfg.objective == "shallow" and cfg.search.cost == "macs" and cfg.search.metric.startswith("val_")
+    assert cfg.search.bound == (0.98 if cfg.model.role == "classifier" else 8.0)
+    assert cfg.data.val_laps_per_direction >= 1
+    params = {k: _choices(v) for k, v in cfg.hydra.sweeper.params.items()}
+    assert len(params) >= 5 and cfg.hydra.sweeper.n_trials >= 16
+    base = build_model(to_plain(cfg.model))
+    for pick in (min, max):
+        m = OmegaConf.create(to_plain(cfg.model))
+        for key, values in params.items():
+            OmegaConf.update(m, key[len("model."):], pick(values, key=str) if isinstance(values[0], str) else pick(values))
+        model = build_model(to_plain(m))
+        assert model.history == base.history  # the paper's history lengths stay
+        assert model.step_macs() > 0
