@@ -210,7 +210,8 @@ class _Trained(Exception):
     pass
 
 
-@pytest.mark.parametrize("args", STUDIES, ids=["demo", "quality", "paper"])
+@pytest.mark.parametrize("args", [pytest.param(a, marks=[pytest.mark.slow] if i else []) for i, a in enumerate(STUDIES)],
+                         ids=["demo", "quality", "paper"])  # quality and paper: make test-slow
 def test_train_config_is_the_config_the_override_strings_made(args, tmp_path, monkeypatch):
     """Every model's training config of the demo (`demo.train_all`) and of the data-efficiency study
     (`efficiency._train`), and the evaluate configs of both, equal those the override strings composed

@@ -535,20 +535,22 @@ def test_key_requests_from_a_stream():
 
 
 def test_drive_cli_ctrl_c_sends_neutral_and_manual(tmp_path):
-    video = write_video(tmp_path / "zed.avi", 600)
+    video = write_video(tmp_path / "zed.avi", 1800)  # 60 s at 30 Hz: the Ctrl-C comes long before its end
     b = Board(aux=2000)
+    logs = tmp_path / "logs"
     cmd = [sys.executable, "-m", "hmt_core.drive", "platform=car", "mode=recording", f"deploy.camera.device={video}",
-           f"deploy.arduino.port={b.port}", f"out_dir={tmp_path / 'logs'}", "deploy.rate_hz=30"]
+           f"deploy.arduino.port={b.port}", f"out_dir={logs}", "deploy.rate_hz=30"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
     try:
-        assert b.wait(lambda: b.count("CMD recording") >= 5, 60)
+        # the loop is recording (its lap log exists and the board got the loop's commands), not still starting
+        assert b.wait(lambda: b.count("CMD recording") >= 5 and logs.is_dir() and any(logs.iterdir()), 60)
         os.kill(p.pid, signal.SIGINT)
         out, err = p.communicate(timeout=60)
     finally:
         if p.poll() is None:
             p.kill()
         b.close()
-    assert p.returncode == 0 and "Traceback" not in err and "stopped (Ctrl-C)" in out, err
+    assert p.returncode == 0 and "Traceback" not in err and "stopped (Ctrl-C)" in out, out + err
     assert b.lines()[-2:] == ["CMD recording 1520 1500", "MODE manual"] and b.mode == "manual"
     (log,) = list((tmp_path / "logs").iterdir())
     with LapReader(log) as lap:

@@ -22,6 +22,7 @@ def frames_dir(tmp_path_factory):
     return make_frames_folder(tmp_path_factory.mktemp("frames"), laps_per_direction=3, n_frames=112)
 
 
+@pytest.mark.slow  # make test-slow (keeps make test under 15 minutes on 2 cores)
 def test_efficiency_reuses_the_mcn_and_reports_each_base_lap_count(frames_dir, tmp_path, capsys):
     mcn = train(compose("train", ["model=mcn", "data=frames", f"data.frames_dir={frames_dir}", "data.train_laps_per_direction=1",
                                   "data.val_laps_per_direction=1", "data.test_laps_per_direction=1",

@@ -260,6 +260,7 @@ def test_evaluating_other_laps_than_training_tested_is_warned(evaluated, tmp_pat
     assert "Laps each model trained on: mcn 1" in (tmp_path / "report" / "report.md").read_text()
 
 
+@pytest.mark.slow  # make test-slow (keeps make test under 15 minutes on 2 cores)
 def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluated, tmp_path):
     """``handover=auto``: the value of the grid that steers the validation laps best (never the test
     laps), saved beside the checkpoints for evaluations without a validation split and for drive; a

@@ -311,6 +311,41 @@ def test_hmt_drive_runs_the_bundle_closed_loop_with_torch_blocked(zoo, tmp_path)
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
 
 
+def test_the_car_drives_the_bundle_with_torch_blocked(zoo, tmp_path):
+    """`hmt drive platform=car pilot=<bundle>` as on the car: a side-by-side video as the ZED, the board
+    emulator on a pty speaking the real packets (tests/board_emulator.py), torch and MLflow absent. The
+    car starts in manual; the transmitter's mode switch (released, then engaged) requests autonomous,
+    the board acknowledges, the bundle drives; the end of the video ends the run in neutral and manual."""
+    import cv2
+
+    from board_emulator import Board
+
+    _, bundle, _ = zoo
+    video = tmp_path / "zed.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 15, (1344, 376))
+    rng = np.random.default_rng(0)
+    for _ in range(45):
+        w.write(rng.integers(0, 255, (376, 1344, 3), dtype=np.uint8))
+    w.release()
+    b = Board(rc=(1520, 1500), aux=1000)  # the mode switch released
+    p = subprocess.Popen([sys.executable, "-c", DRIVE_NO_TORCH, "drive", "platform=car", f"pilot={bundle}",
+                          f"deploy.camera.device={video}", f"deploy.arduino.port={b.port}", "profile=false"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        assert b.wait(lambda: b.count("CMD manual") >= 3, 60)
+        b.aux = 2000  # engaged: request autonomous
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        b.close()
+    assert p.returncode == 0, err[-3000:]
+    lines = b.lines()
+    assert "MODE autonomous" in lines and b.count("CMD autonomous") >= 5, lines
+    assert lines[-1] == "MODE manual" and b.mode == "manual"
+    assert json.loads(out.split("LOADED ")[-1]) == []
+
+
 def test_hmt_drive_with_a_bundle_steers_as_with_its_checkpoints(zoo, tmp_path):
     """The same simulated drive, once with the checkpoints (torch) and once with their bundle: the same
     laps and cones, and the lap logs' steering within the parity limit at every frame."""

@@ -44,6 +44,7 @@ def test_cli_config_errors_end_with_one_line(tmp_path):
     assert p.stderr.strip().splitlines() == [want]
 
 
+@pytest.mark.slow  # make test-slow (keeps make test under 15 minutes on 2 cores)
 def test_multirun_is_one_parent_with_a_child_per_job(frames_dir, tmp_path):
     p = run("hmt_core.train", "-m", "model=srn_zone1", "model.layers.1.out=4,8",
             *small(frames_dir, tmp_path, "trainer.epochs=1"))

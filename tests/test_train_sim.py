@@ -41,6 +41,7 @@ def _files(cfg):
     return train_data.frames_files(cfg.data, cfg.paths.data_dir, progress=bool(cfg.trainer.progress))
 
 
+@pytest.mark.slow  # make test-slow (keeps make test under 15 minutes on 2 cores)
 def test_a_list_of_seeds_is_one_dataset_per_seed_each_split_on_its_own(tmp_path):
     data = tmp_path / "data"
     common = [f"paths.data_dir={data}", "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
