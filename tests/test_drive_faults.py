@@ -534,17 +534,22 @@ def test_key_requests_from_a_stream():
         b.close()
 
 
-def test_drive_cli_ctrl_c_sends_neutral_and_manual(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "kill"])
+def test_drive_cli_ctrl_c_sends_neutral_and_manual(tmp_path, sig):
+    """Ctrl-C or ``kill`` ends a car run through the shutdown: neutral, then manual. The child starts with
+    SIGINT ignored, as a process launched in the background by a non-interactive shell does (nohup,
+    ``&``, CI): the drive app installs its own handlers."""
     video = write_video(tmp_path / "zed.avi", 1800)  # 60 s at 30 Hz: the Ctrl-C comes long before its end
     b = Board(aux=2000)
     logs = tmp_path / "logs"
     cmd = [sys.executable, "-m", "hmt_core.drive", "platform=car", "mode=recording", f"deploy.camera.device={video}",
            f"deploy.arduino.port={b.port}", f"out_dir={logs}", "deploy.rate_hz=30"]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
         # the loop is recording (its lap log exists and the board got the loop's commands), not still starting
         assert b.wait(lambda: b.count("CMD recording") >= 5 and logs.is_dir() and any(logs.iterdir()), 60)
-        os.kill(p.pid, signal.SIGINT)
+        os.kill(p.pid, sig)
         out, err = p.communicate(timeout=60)
     finally:
         if p.poll() is None:

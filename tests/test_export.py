@@ -207,6 +207,10 @@ HAIRPIN = """
 import json, sys
 from pathlib import Path
 sys.path.insert(0, sys.argv[1])  # tests/: make_checkpoints
+import hmt_example_hairpin.plugin as hairpin
+from hmt_core.plugins import get_manager
+if "hairpin" not in get_manager().names:  # a checkout where the plugin's entry point is not installed
+    get_manager().register(hairpin, "hairpin")
 from test_export import make_checkpoints
 from hmt_core.export import writer
 from hmt_core.tasks import get_tasks
@@ -219,8 +223,8 @@ print(json.dumps({"servants": servants, "parity": rep["parity"]}))
 
 
 def test_the_sixth_task_plugins_servant_exports_with_parity(tmp_path):
-    """The example plugin's hairpin task (its entry point found on the path): its servant is exported
-    beside the zoo's, the MCN has six classes, and parity holds on both inputs."""
+    """The example plugin's hairpin task (on the path, registered like an installed entry point): its
+    servant is exported beside the zoo's, the MCN has six classes, and parity holds on both inputs."""
     root = Path(__file__).resolve().parents[1]
     env = {**os.environ, "PYTHONPATH": str(root / "plugins" / "hmt_example_hairpin")}
     r = subprocess.run([sys.executable, "-c", HAIRPIN, str(root / "tests"), str(tmp_path)], capture_output=True,

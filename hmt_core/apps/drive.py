@@ -8,6 +8,8 @@
 """
 from __future__ import annotations
 
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -200,8 +202,22 @@ class _StopAfter:
             record["stop"] = True
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+
+def stop_on_signals() -> None:
+    """Ctrl-C (SIGINT) and ``kill`` (SIGTERM) end the run through the loop's shutdown (neutral, then
+    manual), always: a process started in the background by a non-interactive shell (nohup, ``&``, a
+    service manager) inherits SIGINT ignored, and SIGTERM's default ends it without any shutdown."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, _interrupt)
+
+
 @hydra_app("drive")
 def main(cfg: DictConfig) -> None:
+    stop_on_signals()
     if cfg.platform not in ("sim", "car"):
         raise ConfigError(f"platform must be sim or car, got {cfg.platform!r}")
     if cfg.mode not in ("manual", "recording", "autonomous"):

@@ -29,10 +29,9 @@ def _fmt_metric(name: str | None, value: float | None) -> str:
     return f"{name}={value:.4g}"
 
 
-def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None = None) -> list[dict]:
-    """Runs of the tracking config's experiment, newest first, parents followed by their children."""
-    import time
-
+def _store(tcfg):
+    """(MLflow client, the tracking config's experiment, the parent-run tag's name); one line if either
+    the store or the experiment is not there."""
     db = sqlite_path(str(tcfg.uri))
     if db is not None and not db.exists():
         raise ConfigError("no MLflow database yet (train something first)", path=db)
@@ -42,11 +41,19 @@ def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None
     exp = client.get_experiment_by_name(str(tcfg.experiment))
     if exp is None:
         raise ConfigError(f"no MLflow experiment named {tcfg.experiment!r} in {tcfg.uri}")
+    return client, exp, MLFLOW_PARENT_RUN_ID
+
+
+def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None = None) -> list[dict]:
+    """Runs of the tracking config's experiment, newest first, parents followed by their children."""
+    import time
+
+    client, exp, parent_tag = _store(tcfg)
     filt = []
     if model:
         filt.append(f"tags.`hmt.model` = '{model}'")
     if parent:
-        filt.append(f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{parent}'")
+        filt.append(f"tags.`{parent_tag}` = '{parent}'")
     runs = client.search_runs([exp.experiment_id], filter_string=" and ".join(filt),
                               order_by=["attributes.start_time DESC"], max_results=int(limit))
     rows = []
@@ -63,7 +70,7 @@ def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None
             "params": f"{int(n_params):,}" if n_params is not None else "",
             "metric": _fmt_metric(key, m.get(key) if key else None),
             "objective": f"{m['objective']:.4g}" if "objective" in m else "",
-            "status": r.info.status, "run_id": r.info.run_id, "parent": tags.get(MLFLOW_PARENT_RUN_ID, ""),
+            "status": r.info.status, "run_id": r.info.run_id, "parent": tags.get(parent_tag, ""),
             "kind": tags.get("hmt.kind", ""),
         })
     # parents first, each followed by its children (newest first within each level)
@@ -96,16 +103,8 @@ def pareto_front(points: list[tuple[float, float]]) -> list[bool]:
 def pareto_rows(tcfg, parent: str) -> list[dict]:
     """The finished trials of sweep `parent` with their live cost and validation figure, cheapest first,
     ``front`` marking the Pareto front of (MACs per live step, validation error)."""
-    db = sqlite_path(str(tcfg.uri))
-    if db is not None and not db.exists():
-        raise ConfigError("no MLflow database yet (train something first)", path=db)
-    from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID  # slow: only once there is a store
-
-    client = get_client(str(tcfg.uri))
-    exp = client.get_experiment_by_name(str(tcfg.experiment))
-    if exp is None:
-        raise ConfigError(f"no MLflow experiment named {tcfg.experiment!r} in {tcfg.uri}")
-    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{parent}'",
+    client, exp, parent_tag = _store(tcfg)
+    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`{parent_tag}` = '{parent}'",
                               max_results=10000)
     trials = []
     for r in runs:
