@@ -191,6 +191,7 @@ class BundlePilot(Pilot):
             doc = load_bundle(self.root, tasks=tasks, input_shape=input_shape)
         self.doc = doc
         self.tasks = [dict(t) for t in doc["tasks"]]
+        self.task_ids = [int(t["id"]) for t in self.tasks]  # in the order of the MCN's probabilities
         frames = list(doc["input"]["shape"])
         self.providers = check_providers(providers)
         self.classifier = session(self.root / doc["classifier"]["model"], threads, frames, self.providers) \
@@ -246,7 +247,7 @@ class BundlePilot(Pilot):
         self.current = tid
         sharing = self.outgoing is not None and t - self.switched < self.handover
         encoded = 0
-        for k in live_servants(self.servants, [x["id"] for x in self.tasks], probs, tid,
+        for k in live_servants(self.servants, self.task_ids, probs, tid,
                                self.outgoing if sharing else None, self.eager, self.warm):
             encoded += self._update_cache(k, t)
         raw, sm = self._decode(tid, t), self.servants[tid].smoothing
