@@ -53,8 +53,9 @@ def test_a_list_of_seeds_is_one_dataset_per_seed_each_split_on_its_own(tmp_path)
     splits = split_data(both.data, files)
     singles = [split_data(c.data, _files(c)) for c in (
         validate(compose("train", ["model=srn_zone1", f"data.seed={s}", *common])) for s in (3, 5))]
-    for i in (0, 2):  # training and test laps: seed 3's split, then seed 5's
-        assert splits[i] == singles[0][i] + singles[1][i] and len(splits[i]) == 4
+    # test laps: seed 3's, then seed 5's; training laps: one from each seed in turn (base laps span both)
+    assert splits[2] == singles[0][2] + singles[1][2] and len(splits[2]) == 4
+    assert splits[0] == [singles[0][0][0], singles[1][0][0], singles[0][0][1], singles[1][0][1]]
     assert splits[1] == []
     with pytest.raises(ConfigError, match="say which seed"):
         train_data.sim_dataset_dir(both.data, data)

@@ -1,7 +1,15 @@
 # Simulated laps of the five-zone track, recorded into ${paths.data_dir}/sim/<track>-seed<seed> on first
-# use and reused after. Laps are split by lap: train and held-out test laps per direction.
+# use and reused after. Laps are split by lap: train and held-out test laps per direction, per track.
 source: sim
-track: five_zone
+track: five_zone             # a bundled name or a track file, or a list of them and of generated sets:
+                              # [five_zone, my_track.yaml, {generated: 12, seed: 100}] (docs/tracks.md); one
+                              # dataset per track, each split on its own
+test_tracks: null             # tracks whose laps are all test laps, never trained or validated on (same forms)
+randomize: auto               # domain randomization (lighting, floor, cone shades, camera pose, noise) of the
+                              # training tracks' laps; auto: on when they come from more than one track
+test_randomize: false         # the same for the test-only tracks' laps (true: the evaluation under randomization)
+keep_laps: true               # false: delete the raw lap logs once the editor has written the frames files (a
+                              # randomized lap's log is ~0.8 GB; its seed records it again, the same, if needed)
 seed: 0                       # or a list, [1, 2, 3]: one dataset per seed, each recorded with the counts below and
                               # split on its own; each split is the union of the seeds'
 sim: {}                       # extra keyword arguments of hmt_core.drive.record_laps

@@ -105,7 +105,12 @@ class DataConf:
     """Where the laps come from and how they are split. Laps are split by lap, never by frame."""
 
     source: str = "sim"  # sim: simulated laps recorded on first use | frames: a folder of hmt-frames files
-    track: str = "five_zone"  # sim: track name or YAML path
+    track: Any = "five_zone"  # sim: a track name or YAML path, or a list of names, paths and {generated: n, seed: s}
+    test_tracks: Any = None  # sim: tracks whose laps are all test laps (no training sees them); same forms as track
+    randomize: Any = "auto"  # sim: domain randomization of the training tracks' laps; auto: on for more than one track
+    test_randomize: bool = False  # sim: domain randomization of the test-only tracks' laps
+    keep_laps: bool = True  # sim: keep the raw lap logs after the editor (false: only the frames files; a randomized
+    # lap's log is ~0.8 GB, its noise does not compress; the same seed records it again, the same, if ever needed)
     seed: Any = 0  # sim: recording seed, or a list of seeds (one dataset each, split on its own, splits joined)
     sim: dict[str, Any] = field(default_factory=dict)  # sim: extra keyword arguments of record_laps
     frames_dir: str | None = None  # frames: folder of hmt-frames files

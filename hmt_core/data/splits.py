@@ -24,16 +24,32 @@ def laps_per_direction(dcfg) -> tuple[int, int, int]:
             int(dcfg.test_laps_per_direction))
 
 
-def split_data(dcfg, files: list[Path]) -> Splits:
+def _round_robin(parts: list[list[Path]]) -> list[Path]:
+    """One list from several, taking one from each in turn (so the first n laps span every folder)."""
+    out, k = [], 0
+    while any(k < len(p) for p in parts):
+        out += [p[k] for p in parts if k < len(p)]
+        k += 1
+    return out
+
+
+def split_data(dcfg, files: list[Path], held_out=()) -> Splits:
     """(training, validation, test) laps of a data config (``cfg.data``); validation laps are empty unless asked for.
-    Each folder of `files` (one per simulator seed; a frames folder is one) is split on its own with the
-    config's lap counts, and each split is the union, in the folders' order: the test laps of
-    ``data.seed=[1,2]`` are those of ``data.seed=1`` followed by those of ``data.seed=2``."""
+    Each folder of `files` (one per simulator track and seed; a frames folder is one) is split on its own
+    with the config's lap counts; the laps of a folder in `held_out` (a test-only track's) are all test laps.
+    The test split is the union in the folders' order (the test laps of ``data.seed=[1,2]`` are those of
+    ``data.seed=1`` followed by those of ``data.seed=2``); the training and validation splits take one lap
+    from each folder in turn, so that a model's base laps (the first n of them, `base_laps`) span every track."""
     groups: dict[Path, list[Path]] = {}
     for p in files:
         groups.setdefault(Path(p).parent, []).append(Path(p))
-    parts = [split_laps3(g, *laps_per_direction(dcfg), seed=int(dcfg.split_seed)) for g in groups.values()]
-    return Splits(*([p for part in parts for p in part[i]] for i in range(3))) if parts else Splits([], [], [])
+    held = {Path(h).resolve() for h in held_out}
+    parts = [([], [], list(g)) if folder.resolve() in held else
+             split_laps3(g, *laps_per_direction(dcfg), seed=int(dcfg.split_seed)) for folder, g in groups.items()]
+    if not parts:
+        return Splits([], [], [])
+    return Splits(_round_robin([p[0] for p in parts]), _round_robin([p[1] for p in parts]),
+                  [x for p in parts for x in p[2]])
 
 
 def laps_hash(paths: list[Path]) -> str:

@@ -13,15 +13,15 @@ from hmt_core.errors import ConfigError
 from hmt_core.models.checkpoint import load_handover_fit, save_handover_fit
 from hmt_core.config.schema import handover_value
 from hmt_core.models.dispatcher import Dispatcher
-from hmt_core.data.splits import Splits, split_data
-from hmt_core.train.laps import frames_files
+from hmt_core.data.splits import Splits
+from hmt_core.train.laps import data_splits
 
 log = logging.getLogger("hmt_core.evaluate")
 
 
 def _splits(cfg: DictConfig) -> Splits:
     progress = bool((cfg.get("trainer") or {}).get("progress", True))
-    return split_data(cfg.data, frames_files(cfg.data, cfg.paths.data_dir, progress=progress))
+    return data_splits(cfg, progress=progress)
 
 
 def test_laps(cfg: DictConfig) -> list[Path]:

@@ -22,6 +22,7 @@ from hmt_core.config.schema import handover_value
 from hmt_core.errors import ConfigError
 from hmt_core.models.checkpoint import load_handover_fit, load_models
 from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
+from hmt_core.sim.generate import resolve_tracks
 from hmt_core.sim.setup import SimSetup
 from hmt_core.sim.track import find_track_file
 from hmt_core.tasks import DIRECTIONS, get_tasks
@@ -31,14 +32,13 @@ from .closed_loop import _json_ready, run_closed_loop
 COLUMNS = ("track", "pilot", "direction", "laps_clean", "laps", "cones_moved", "task_accuracy", "steering_mse")
 
 
-def track_list(value) -> list[str]:
-    """``tracks=`` as a list of names/paths (one line when it is not one)."""
-    if isinstance(value, (ListConfig, list, tuple)):
-        items = [str(v) for v in value]
-    elif isinstance(value, str) and value.strip():
-        items = [v.strip() for v in value.split(",") if v.strip()]
-    else:
-        items = []
+def track_list(value, data_dir=".") -> list[str]:
+    """``tracks=`` as a list of names/paths: a list of bundled names, track files and generated sets
+    (``{generated: n, seed: s}``, written under ``<data_dir>/tracks`` once: `resolve_tracks`), or a
+    comma-separated string; one line when it is none of these."""
+    if isinstance(value, str) and "," in value:
+        value = [v.strip() for v in value.split(",") if v.strip()]
+    items = resolve_tracks(value, data_dir, "tracks") if isinstance(value, (ListConfig, list, tuple, str)) else []
     if not items:
         raise ConfigError(f"tracks: must be a list of bundled track names or track files, got {value!r}")
     return items
@@ -87,7 +87,7 @@ def benchmark_tracks(cfg: DictConfig, out: Path, tasks=None) -> dict:
     directions = tuple(str(d) for d in c.directions)
     if not directions or any(d not in DIRECTIONS for d in directions):
         raise ConfigError(f"closed_loop.directions: must be a list of cw / ccw, got {list(c.directions)}")
-    tracks = load_tracks(track_list(cfg.tracks), tasks=tasks)
+    tracks = load_tracks(track_list(cfg.tracks, cfg.paths.data_dir), tasks=tasks)
     pilots = _pilots(cfg, tasks)
     out.mkdir(parents=True, exist_ok=True)
     rows, runs = [], {}

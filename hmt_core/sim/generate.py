@@ -21,9 +21,12 @@ seed gives byte-identical files.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import os
 import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -428,3 +431,90 @@ def _straight_only(plugin: str, gen, p: GenParams, v: VehicleModel, name: str) -
     limits = {"lane_width": p.lane_width[0], "cone_radius": p.cone_radius, "min_radius": p.min_radius,
               "max_radius": p.max_radius, "straight": tuple(p.straight), "min_turn_radius": v.min_turn_radius}
     return all("straight" in s for s in _segments(gen(np.random.default_rng(0), limits), plugin, name))
+
+
+# --- track lists in configs: names, files and generated sets -------------------------------------------
+
+GENERATED_KEYS = ("generated", "seed", "prefix", "tasks", "vehicle", "lane_width", "min_radius", "max_radius",
+                  "straight", "pieces", "cone_spacing", "cone_radius", "max_tries")
+
+
+def _plain(value):
+    if hasattr(value, "items"):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)) or type(value).__name__ == "ListConfig":
+        return [_plain(v) for v in value]
+    return value
+
+
+def generated_set(spec: dict, data_dir, key: str = "track") -> list[Path]:
+    """The tracks of a generated-set entry ``{generated: n, seed: s, [prefix, tasks, vehicle, any
+    GenParams key]}``: written once by `generate_tracks` under ``<data_dir>/tracks/<prefix>_s<seed>_n<n>-<hash
+    of the entry>`` and reused after (the same entry writes byte-identical files). A folder being written by
+    another process is finished in a temporary folder first and then renamed into place, so a reader never
+    sees half a set."""
+    spec = _plain(spec)
+    bad = sorted(set(spec) - set(GENERATED_KEYS))
+    if bad:
+        raise ConfigError(f"{key}: unknown key(s) {bad} in a generated set (known: {', '.join(GENERATED_KEYS)})")
+    n = spec["generated"]
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"{key}: generated must be a number of tracks >= 1, got {n!r}")
+    seed = spec.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"{key}: seed must be an integer >= 0, got {seed!r}")
+    prefix = str(spec.get("prefix", "gen"))
+    defaults = GenParams()
+    try:
+        params = GenParams(
+            lane_width=spec.get("lane_width", defaults.lane_width), min_radius=float(spec.get("min_radius", defaults.min_radius)),
+            max_radius=float(spec.get("max_radius", defaults.max_radius)), straight=spec.get("straight", defaults.straight),
+            pieces=spec.get("pieces", defaults.pieces), cone_spacing=float(spec.get("cone_spacing", defaults.cone_spacing)),
+            cone_radius=float(spec.get("cone_radius", defaults.cone_radius)),
+            max_tries=int(spec.get("max_tries", defaults.max_tries)))
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{key}: a generated set's parameters: {e}") from None
+    tag = hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    out = Path(str(data_dir)) / "tracks" / f"{prefix}_s{seed}_n{n}-{tag}"
+    names = [out / f"{prefix}_s{seed}_{k:03d}.yaml" for k in range(n)]
+    if all(p.is_file() for p in names):
+        return names
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        generate_tracks(n, seed, tmp, params, vehicle=spec.get("vehicle", "xmaxx"), prefix=prefix,
+                        tasks=spec.get("tasks"))
+    except ConfigError as e:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise ConfigError(f"{key}: {e.message}") from None
+    try:
+        os.rename(tmp, out)  # atomic; fails if another process got there first (its files are the same)
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not all(p.is_file() for p in names):
+            raise ConfigError(f"{key}: the folder of a generated set exists but is incomplete "
+                              "(delete it to write it again)", path=out) from None
+    return names
+
+
+def resolve_tracks(value, data_dir, key: str = "track") -> list[str]:
+    """A config's track list -> track names/files, in order: one bundled name or track file, or a list of
+    names, files and generated-set entries (`generated_set`). Empty (null, []) gives []."""
+    if value is None:
+        return []
+    if isinstance(value, str) or hasattr(value, "items"):
+        value = [value]
+    out: list[str] = []
+    for item in value:
+        if hasattr(item, "items"):
+            if "generated" not in item:
+                raise ConfigError(f"{key}: an entry that is a mapping must be a generated set "
+                                  f"({{generated: n, seed: s}}), got {_plain(item)}")
+            out += [str(p) for p in generated_set(item, data_dir, key)]
+        elif isinstance(item, str) and item.strip():
+            out.append(item.strip())
+        else:
+            raise ConfigError(f"{key}: each entry must be a track name, a track file or "
+                              f"{{generated: n, seed: s}}, got {item!r}")
+    return out

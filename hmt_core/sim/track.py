@@ -83,6 +83,14 @@ def find_track_file(name_or_path: str | Path) -> Path:
     return configs.find_file("track", name_or_path)
 
 
+def track_name(name_or_path: str | Path) -> str:
+    """The name a track's laps are filed under (its file's ``name``, else the file's stem), without building it."""
+    path = find_track_file(name_or_path)
+    data = configs.read_yaml(path)
+    name = data.get("name") if isinstance(data, dict) else None
+    return str(name) if name else path.stem
+
+
 def _num(d: dict, key: str, err, where: str = "", positive: bool = True, low: float | None = None,
          high: float | None = None) -> float:
     if key not in d:

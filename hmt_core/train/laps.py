@@ -27,10 +27,13 @@ from filelock import FileLock
 
 from hmt_core.config.schema import sim_seeds
 from hmt_core.data.datasets import base_laps
-from hmt_core.data.splits import laps_per_direction, split_data
+from hmt_core.data.splits import Splits, laps_per_direction, split_data
 from hmt_core.data.editor import output_name, process_folder
-from hmt_core.drive.record import SIM_DATA_VERSION, record_laps
+from hmt_core.drive.record import SIM_DATA_VERSION, lap_file_name, record_laps
 from hmt_core.errors import ConfigError
+from hmt_core.sim.generate import resolve_tracks
+from hmt_core.sim.track import find_track_file, track_name
+from hmt_core.tasks import DIRECTIONS
 
 FRAME_SUFFIXES = (".h5", ".hdf5")
 _PREPARED: dict[tuple[str, int], list[Path]] = {}  # datasets this process has already checked
@@ -47,37 +50,88 @@ def _one_seed(dcfg) -> int:
     return seeds[0]
 
 
-def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None) -> Path:
-    """The folder of one simulated dataset (track, seed and record_laps options name it); `seed`: one of
-    `sim_seeds` (None: the only one)."""
-    track = Path(str(dcfg.track)).stem if str(dcfg.track).endswith((".yaml", ".yml")) else str(dcfg.track)
-    name = f"{track}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{SIM_DATA_VERSION}"
+def sim_tracks(dcfg, data_dir) -> tuple[list[str], list[str]]:
+    """(training tracks, test-only tracks) of a sim data config: ``data.track`` and ``data.test_tracks``,
+    each a name, a file or a list of names, files and generated sets (`resolve_tracks`). A track on both
+    lists is refused: a test track must be one that no training saw."""
+    train = resolve_tracks(dcfg.track, data_dir, "data.track")
+    test = resolve_tracks(dcfg.get("test_tracks"), data_dir, "data.test_tracks")
+    if not train and not test:
+        raise ConfigError("data.track: no tracks given")
+    both = sorted({str(find_track_file(t).resolve()) for t in train} & {str(find_track_file(t).resolve()) for t in test})
+    if both:
+        raise ConfigError(f"data.test_tracks: {both[0]} is a training track too (data.track); test tracks must "
+                          "be tracks no training saw")
+    return train, test
+
+
+def _randomize(dcfg, data_dir, test_only: bool) -> bool | None:
+    """Domain randomization of one dataset's laps. Training tracks: ``data.randomize``, true/false or auto
+    (the default): on when the training laps come from more than one track (data across tracks), off for one
+    track (the bundled track's laps as ever). Test-only tracks: ``data.test_randomize`` (default false: the
+    plain evaluation; true for the one under randomization). None when ``data.sim.randomize`` says it."""
+    if "randomize" in (dcfg.get("sim") or {}):
+        return None
+    key = "data.test_randomize" if test_only else "data.randomize"
+    r = dcfg.get("test_randomize", False) if test_only else dcfg.get("randomize", "auto")
+    if r == "auto" and not test_only:
+        return len(resolve_tracks(dcfg.track, data_dir, "data.track")) > 1
+    if not isinstance(r, bool):
+        raise ConfigError(f"{key}: must be true, false{'' if test_only else ' or auto'}, got {r!r}")
+    return r
+
+
+def _sim_options(dcfg, data_dir, test_only: bool) -> dict:
     extra = dict(dcfg.get("sim") or {})
-    if str(dcfg.track).endswith((".yaml", ".yml")):
-        extra["track_file"] = str(Path(str(dcfg.track)).resolve())
+    if _randomize(dcfg, data_dir, test_only):
+        extra["randomize"] = True
+    return extra
+
+
+def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None, track: str | None = None,
+                    test_only: bool = False) -> Path:
+    """The folder of one simulated dataset (track, seed and record_laps options name it, a track file by its
+    contents); `seed`: one of `sim_seeds` (None: the only one); `track`: one of `sim_tracks` (None:
+    ``data.track``, one track); `test_only`: a test-only track's (its randomization is ``data.test_randomize``)."""
+    track = str(dcfg.track if track is None else track)
+    is_file = track.endswith((".yaml", ".yml"))
+    stem = Path(track).stem if is_file else track
+    name = f"{stem}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{SIM_DATA_VERSION}"
+    extra = _sim_options(dcfg, data_dir, test_only)
+    if is_file:
+        extra["track_sha256"] = hashlib.sha256(find_track_file(track).read_bytes()).hexdigest()
     if extra:
         name += "-" + hashlib.sha256(json.dumps(extra, sort_keys=True, default=str).encode()).hexdigest()[:8]
     return Path(data_dir) / "sim" / name
 
 
-def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int | None = None) -> list[Path]:
+def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int | None = None,
+                    track: str | None = None, test_only: bool = False) -> list[Path]:
     """Record and edit the simulated laps the config asks for if they are not there yet; returns the
-    hmt-frames files of those laps (train + validation + test laps per direction) of one seed (`seed`,
-    as `sim_dataset_dir`)."""
+    hmt-frames files of those laps (train + validation + test laps per direction; only the test laps of a
+    test-only track) of one seed and track (as `sim_dataset_dir`)."""
     seed = _one_seed(dcfg) if seed is None else int(seed)
-    root = sim_dataset_dir(dcfg, data_dir, seed)
+    track = str(dcfg.track if track is None else track)
+    root = sim_dataset_dir(dcfg, data_dir, seed, track, test_only)
     laps_dir, frames_dir = root / "laps", root / "frames"
-    n = sum(laps_per_direction(dcfg))
+    n = laps_per_direction(dcfg)[2] if test_only else sum(laps_per_direction(dcfg))
     key = (str(root.resolve()), n)
     if key in _PREPARED and all(p.exists() for p in _PREPARED[key]):
         return list(_PREPARED[key])
     root.mkdir(parents=True, exist_ok=True)
-    kwargs = dict(dcfg.get("sim") or {})
+    kwargs = _sim_options(dcfg, data_dir, test_only)
     kwargs.setdefault("progress", progress)
+    names = [lap_file_name(track_name(track), d, seed, bool(kwargs.get("randomize")), k)
+             for d in DIRECTIONS for k in range(n)]
+    frames = [frames_dir / output_name(laps_dir / name) for name in names]
     with FileLock(str(root / ".prepare.lock")):  # parallel jobs: one records, the others wait and reuse
-        laps = [Path(p) for p in record_laps(laps_dir, n, track=str(dcfg.track), seed=seed, **kwargs)]
-        process_folder(laps, frames_dir, progress=progress)
-    frames = [frames_dir / output_name(p) for p in laps]
+        if not all(p.is_file() for p in frames):  # every frames file there: the lap logs are not needed
+            laps = [Path(p) for p in record_laps(laps_dir, n, track=track, seed=seed, **kwargs)]
+            process_folder(laps, frames_dir, progress=progress)
+            frames = [frames_dir / output_name(p) for p in laps]
+            if not dcfg.get("keep_laps", True):
+                for lap in laps:  # a simulated lap is recorded again, the same, from its seed if ever needed
+                    lap.unlink(missing_ok=True)
     missing = [p.name for p in frames if not p.is_file()]
     if missing:
         raise ConfigError(f"the editor did not write {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}",
@@ -86,12 +140,21 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
     return frames
 
 
+def sim_datasets(dcfg, data_dir) -> list[tuple[str, int, bool]]:
+    """(track, seed, test only) of every simulated dataset of a data config: each training track with each
+    seed, then each test-only track with each seed."""
+    train, test = sim_tracks(dcfg, data_dir)
+    seeds = sim_seeds(dcfg)
+    return [(t, s, False) for t in train for s in seeds] + [(t, s, True) for t in test for s in seeds]
+
+
 def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path]:
-    """Every hmt-frames file of a data config (``cfg.data``): the simulated laps of every seed under
-    `data_dir` (recorded and edited first if needed), or ``frames_dir``'s files."""
+    """Every hmt-frames file of a data config (``cfg.data``): the simulated laps of every track and seed
+    under `data_dir` (recorded and edited first if needed), or ``frames_dir``'s files."""
     d = dcfg
     if d.source == "sim":
-        return [p for seed in sim_seeds(d) for p in ensure_sim_data(d, data_dir, progress=progress, seed=seed)]
+        return [p for t, s, test_only in sim_datasets(d, data_dir)
+                for p in ensure_sim_data(d, data_dir, progress=progress, seed=s, track=t, test_only=test_only)]
     folder = Path(str(d.frames_dir))
     if not folder.is_dir():
         raise ConfigError("data.frames_dir: no such folder", path=folder)
@@ -99,6 +162,22 @@ def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path
     if not files:
         raise ConfigError("data.frames_dir: the folder holds no hmt-frames (.h5) files", path=folder)
     return files
+
+
+def held_out_dirs(dcfg, data_dir) -> set[Path]:
+    """The frames folders whose laps are all test laps: those of ``data.test_tracks``."""
+    if dcfg.source != "sim" or not dcfg.get("test_tracks"):
+        return set()
+    return {sim_dataset_dir(dcfg, data_dir, s, t, True) / "frames" for t, s, test_only in sim_datasets(dcfg, data_dir)
+            if test_only}
+
+
+def data_splits(cfg, files: list[Path] | None = None, progress: bool = True) -> Splits:
+    """The (training, validation, test) laps of ``cfg.data`` (`split_data`, with the test-only tracks'
+    laps all on the test side); `files`: `frames_files` if None."""
+    if files is None:
+        files = frames_files(cfg.data, cfg.paths.data_dir, progress=progress)
+    return split_data(cfg.data, files, held_out=held_out_dirs(cfg.data, cfg.paths.data_dir))
 
 
 def model_task(model_cfg: dict, role: str, tasks) -> int | None:
@@ -149,7 +228,7 @@ def choose_epochs(cfg, model_cfg: dict, default: int = 10) -> int:
 
 def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:
     """(training base laps, validation laps, held-out test laps) for a model."""
-    train, val, test = split_data(cfg.data, files)
+    train, val, test = data_splits(cfg, files)
     n = choose_base_laps(cfg, model_cfg)
     if n is not None:
         if n > len(train):

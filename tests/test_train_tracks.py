@@ -1,0 +1,114 @@
+"""Data across tracks (issue 29): ``data.track`` as a list of bundled names, files and generated sets,
+``data.test_tracks`` whose laps are all test laps, domain randomization on by default across tracks, the
+raw lap logs dropped with ``data.keep_laps=false``; real recordings (5 fps laps), real track files."""
+from __future__ import annotations
+
+import hashlib
+
+import pytest
+
+from hmt_core.config import compose
+from hmt_core.config.schema import validate
+from hmt_core.data.datasets import base_laps
+from hmt_core.errors import ConfigError
+from hmt_core.sim.generate import GenParams, generate_tracks, generated_set, resolve_tracks
+from hmt_core.train import laps as train_data
+
+FIVE = "[straightaway,swerve,tight_turn,gradual_turn,chicane]"
+SMALL = ", pieces: [5, 5], straight: [1.5, 2.5], max_radius: 3.0}"  # short laps: fast to record
+GEN_A = "{generated: 2, seed: 3, tasks: " + FIVE + SMALL
+GEN_T = "{generated: 1, seed: 4, tasks: " + FIVE + SMALL
+
+
+def _cfg(data, *extra):
+    return validate(compose("train", ["model=srn_zone1", f"paths.data_dir={data}", "+data.sim.frame_rate=5",
+                                      "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+                                      "trainer.progress=false", *extra]))
+
+
+def _sha(paths):
+    return {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in paths}
+
+
+def test_laps_across_tracks_split_by_track_and_by_lap(tmp_path):
+    data = tmp_path / "data"
+    tracks = [f"data.track=[{GEN_A}]", f"data.test_tracks=[{GEN_T}]", "data.keep_laps=false"]
+    auto = _cfg(data, *tracks)  # randomize=auto: on for the training tracks (more than one), off for the test track
+    assert train_data._sim_options(auto.data, data, False)["randomize"] is True
+    assert "randomize" not in train_data._sim_options(auto.data, data, True)
+    cfg = _cfg(data, *tracks, "data.randomize=false", "data.test_randomize=true")  # plain laps record faster
+    train_tracks, test_tracks = train_data.sim_tracks(cfg.data, data)
+    assert len(train_tracks) == 2 and len(test_tracks) == 1
+    files = train_data.frames_files(cfg.data, data, progress=False)
+    assert len(files) == 2 * 4 + 2  # two training tracks: 1 train + 1 test lap per direction; the test track: 1 per direction
+    by_track = {}
+    for p in files:
+        by_track.setdefault(p.parent.parent.name.split("-seed")[0], []).append(p)
+    assert sorted(by_track) == sorted(["gen_s3_000", "gen_s3_001", "gen_s4_000"])
+    assert all("seed0_" in p.name for t in ("gen_s3_000", "gen_s3_001") for p in by_track[t])
+    assert all("seed0r_" in p.name for p in by_track["gen_s4_000"])  # test_randomize=true
+    # keep_laps=false: the raw logs are gone once the frames files are written
+    assert all(not any((p.parent.parent / "laps").glob("*.h5")) for p in files)
+
+    train, val, test = train_data.data_splits(cfg, files)
+    assert set(by_track["gen_s4_000"]) <= set(test)  # every lap of the test track is a test lap
+    assert not set(by_track["gen_s4_000"]) & set(train + val)
+    assert {p.parent.parent.name.split("-seed")[0] for p in train} == {"gen_s3_000", "gen_s3_001"}
+    assert not set(train) & set(test) and val == []
+    two = base_laps(train, 2)  # the first cw and ccw laps: base laps span the tracks (taken in turn)
+    assert len({p.parent.parent.name for p in train[:2]}) == 2 and len(two) == 2
+
+    # a second use records nothing (the frames files are there, the logs are not needed)
+    stamps = {p: p.stat().st_mtime_ns for p in files}
+    train_data._PREPARED.clear()
+    assert sorted(train_data.frames_files(cfg.data, data, progress=False)) == sorted(files)
+    assert {p: p.stat().st_mtime_ns for p in files} == stamps
+
+    # the model's laps: the same split through the training path's `split`
+    tr, va, te = train_data.split(cfg, files, {"name": "srn_zone1"})
+    assert set(tr) == set(train) and set(te) == set(test)
+
+
+def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):
+    cfg = _cfg(tmp_path)
+    root = train_data.sim_dataset_dir(cfg.data, tmp_path)
+    assert root.name == f"five_zone-seed0-v{train_data.SIM_DATA_VERSION}-" + root.name.split("-")[-1]
+    assert train_data._sim_options(cfg.data, tmp_path, False) == {"frame_rate": 5}  # randomize=auto, one track: off
+    assert train_data._sim_options(_cfg(tmp_path, "data.randomize=true").data, tmp_path, False)["randomize"] is True
+    assert "randomize" not in train_data._sim_options(cfg.data, tmp_path, True)  # test tracks: test_randomize=false
+
+
+def test_a_generated_set_is_written_once_and_is_the_generator_s_tracks(tmp_path):
+    spec = {"generated": 2, "seed": 9, "tasks": ["straightaway", "swerve", "tight_turn", "gradual_turn", "chicane"],
+            "pieces": [5, 6]}
+    paths = generated_set(spec, tmp_path / "d")
+    assert [p.name for p in paths] == ["gen_s9_000.yaml", "gen_s9_001.yaml"]
+    sums = _sha(paths)
+    again = resolve_tracks([dict(spec)], tmp_path / "d")
+    assert again == [str(p) for p in paths] and _sha(paths) == sums  # reused, not written again
+    direct = generate_tracks(2, 9, tmp_path / "g", tasks=spec["tasks"],
+                             params=GenParams(pieces=(5, 6)))
+    assert [hashlib.sha256(p.read_bytes()).hexdigest() for p in direct] == list(sums.values())
+    assert not list((tmp_path / "d" / "tracks").glob(".*"))  # no temporary folder left
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["data.track=[five_zone]", "data.test_tracks=[five_zone]"],
+     r"data.test_tracks: .*five_zone.yaml is a training track too \(data.track\)"),
+    (["data.track=[{generated: 0}]"], r"data.track: generated must be a number of tracks >= 1, got 0"),
+    (["data.track=[{generated: 1, colour: red}]"], r"data.track: unknown key\(s\) \['colour'\] in a generated set"),
+    (["data.test_tracks=[{seed: 1}]"], r"data.test_tracks: an entry that is a mapping must be a generated set"),
+    (["data.track=[{generated: 1, lane_width: 0.3}]"], r"data.track: lane_width"),
+])
+def test_bad_track_lists_are_one_line(tmp_path, extra, message):
+    cfg = _cfg(tmp_path, *extra)
+    with pytest.raises(ConfigError, match=message) as e:
+        train_data.frames_files(cfg.data, tmp_path, progress=False)
+    assert "\n" not in str(e.value)
+    assert not (tmp_path / "sim").exists()  # nothing recorded
+
+
+def test_bad_randomize_is_one_line(tmp_path):
+    cfg = _cfg(tmp_path, "data.randomize=sometimes")
+    with pytest.raises(ConfigError, match=r"data.randomize: must be true, false or auto, got 'sometimes'"):
+        train_data.sim_dataset_dir(cfg.data, tmp_path)
