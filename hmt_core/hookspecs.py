@@ -85,3 +85,19 @@ def hmt_segment_generators():
     A task without a generator does not appear on generated tracks; two plugins generating the same
     task end with an error naming both.
     """
+
+
+@hookspec
+def hmt_decision_engines():
+    """Return a mapping ``engine name -> factory``: the decision engines ``decision.engine=<name>`` picks
+    (``hmt_core.decision``; the core registers ``argmax`` and ``intent`` through this hook).
+
+    A factory is called as ``factory(task_ids, route_map, **options)``: ``task_ids`` the MCN's outputs'
+    task ids in order; ``route_map`` the track's forks in driving order, each
+    ``{"name": fork, "routes": {route: {"task": first task id, "side": "left" | "right" | "middle"}}}``
+    ([] without forks); ``options`` the config's ``decision`` keys (``intents``, ``destination``,
+    ``seed``, ``thresholds``, ``segments`` and any of the engine's own). It returns an object with
+    ``__call__(probs) -> output index`` (``probs``: the MCN's probabilities, one per output), ``reset()``
+    (a new run) and ``log``, a list with one dict per fork passage it decided
+    (``{"passage", "fork", "intended"}``).
+    """

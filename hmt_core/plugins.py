@@ -18,7 +18,7 @@ from .errors import ConfigError
 from .hookspecs import hookimpl  # noqa: F401  (kept importable from here)
 
 # The core's own features, loaded by module name as datasette does (no import of them here).
-DEFAULT_PLUGINS = {"core": "hmt_core.models.ops"}
+DEFAULT_PLUGINS = {"core": "hmt_core.models.ops", "decision": "hmt_core.decision"}
 # Third-party packages a default plugin may need that a car install (hmt-core[car]: a deploy bundle on
 # onnxruntime) does not have: without them the plugin is not registered (`unavailable` says why), and
 # what needs its hooks fails at its own import of the package.

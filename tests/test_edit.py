@@ -77,7 +77,8 @@ def test_round_trip(laps, tmp_path):
         assert f.throttle_pwm.tolist() == [1600] * N and np.all(f.frame_rate == 15.0)
         assert np.allclose(f.timestamp, 100.0 + np.arange(N) / 15.0)
         a = f.attrs
-        assert a["format"] == "hmt-frames" and a["version"] == 1 and f.direction == "cw"
+        assert a["format"] == "hmt-frames" and a["version"] == 2 and f.direction == "cw"
+        assert np.array_equal(f.options, 1 << f.zone.astype(np.int64))  # the log's options: the zone alone
         assert a["source_format"] == "hmt-lap" and a["track"] == "five_zone" and a["vehicle"] == "xmaxx"
         assert a["pwm_calibration"] == CAL.to_json() and "created_utc" in a
         assert a["source_file"] == src.name and a["zone_source"] == "log" and a["steering_out_of_range"] == 2
@@ -127,6 +128,23 @@ def test_zone_spec(laps, tmp_path):
         assert f.zone.tolist() == [2] * N
     table = zone_table(ss.values())
     assert "| 2 | 8 | 30 | 38 |" in table and "| 4 | 5 | 0 | 5 |" in table and "| all | 30 | 30 | 60 |" in table
+
+
+def test_zone_spec_option_sets(laps, tmp_path):
+    """Version 2 ranges may give the frames' option set; a range without one leaves its zone alone."""
+    spec = tmp_path / "zones.yaml"
+    spec.write_text("format: hmt-zones\nversion: 2\nlaps:\n  five_zone_cw_lap00:\n"
+                    "    - {start: 0, end: 5, zone: 4, options: [4, 2]}\n    - {start: 5, end: 8, zone: 1}\n")
+    s = process_lap(laps / "five_zone_cw_lap00.h5", tmp_path, zone_spec=spec, progress=False)
+    with FramesFile(s["output"]) as f:
+        assert f.options[:5].tolist() == [0b10100] * 5 and f.options[5:8].tolist() == [0b10] * 3
+        assert np.array_equal(f.options[8:], 1 << f.zone[8:].astype(np.int64))
+    for body, message in (("{start: 0, end: 5, zone: 4, options: [2]}", "must hold the range's zone 4"),
+                          ("{start: 0, end: 5, zone: 4, options: [4, 40]}", "task ids in \\[1, 31\\]")):
+        bad = tmp_path / "bad.yaml"
+        bad.write_text(f"laps:\n  five_zone_cw_lap00:\n    - {body}\n")
+        with pytest.raises(ConfigError, match=message):
+            process_lap(laps / "five_zone_cw_lap00.h5", tmp_path / "x.h5", zone_spec=bad, progress=False)
 
 
 @pytest.mark.parametrize("body, message", [

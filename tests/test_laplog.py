@@ -1,6 +1,8 @@
 """hmt-lap recorder, reader and repair, on real HDF5 files (and real SIGKILLs)."""
 from __future__ import annotations
 
+import hashlib
+
 import os
 import random
 import signal
@@ -16,7 +18,7 @@ import pytest
 
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.errors import LapLogError
-from hmt_core.data.laplog import LapReader, LapRecorder, check_and_repair
+from hmt_core.data.laplog import LapReader, LapRecorder, check_and_repair, mask_tasks, option_mask
 
 SMALL = (24, 32, 3)
 META = {"direction": "cw", "track": "five_zone", "vehicle": "xmaxx", "camera": "zed"}
@@ -53,8 +55,9 @@ def test_round_trip(tmp_path):
     p = record(tmp_path / "lap.h5", 20)
     with LapReader(p) as lap:
         assert len(lap) == 20 and lap.writer_state == "clean" and lap.frame_shape == SMALL
-        assert lap.attrs["format"] == "hmt-lap" and lap.attrs["version"] == 1
+        assert lap.attrs["format"] == "hmt-lap" and lap.attrs["version"] == 2
         assert {k: lap.attrs[k] for k in META} == META
+        assert np.array_equal(lap.array("options"), 1 << lap.array("zone").astype(np.int64))  # no options given: the zone
         assert lap.calibration == CAL and "created_utc" in lap.attrs
         check_frames(lap)
         assert lap[-1]["zone"] == lap[19]["zone"]
@@ -64,6 +67,25 @@ def test_round_trip(tmp_path):
     with h5py.File(p, "r") as f:  # a plain HDF5 reader sees a normal file with the spec's layout
         assert f["left"].chunks == (1, *SMALL) and f["left"].compression == "lzf"
         assert f["steering_pwm"].dtype == np.uint16 and int(f["committed"][()]) == 20
+
+
+def test_option_sets_round_trip_and_a_version_1_log_reads_as_single_option_frames(tmp_path):
+    p = tmp_path / "lap.h5"
+    with LapRecorder(p, **META, calibration=CAL, frame_shape=SMALL) as rec:
+        for i in range(6):
+            rec.append(frame(i, 0), frame(i, 1), 1500, 1500, 30.0, i / 30.0, zone=1, options=option_mask([1, 2]) if i > 2 else None)
+        with pytest.raises(LapLogError, match=r"frame 6: options must be a task bitmask in \[0, 2\*\*32\), got -1"):
+            rec.append(frame(6, 0), frame(6, 1), 1500, 1500, 30.0, 0.2, zone=1, options=-1)
+    with LapReader(p) as lap:
+        assert [mask_tasks(m) for m in lap.array("options")] == [[1]] * 3 + [[1, 2]] * 3
+        assert lap[4]["options"] == 0b110
+    with h5py.File(p, "r+") as f:  # what a version 1 recorder wrote: no options dataset
+        del f["options"]
+        f.attrs["version"] = 1
+    before = hashlib.sha256(p.read_bytes()).hexdigest()
+    with LapReader(p) as lap:
+        assert lap.version == 1 and [mask_tasks(m) for m in lap.array("options")] == [[1]] * 6
+    assert hashlib.sha256(p.read_bytes()).hexdigest() == before  # read-only
 
 
 def test_full_size_frames(tmp_path):
@@ -321,7 +343,7 @@ BAD = {
     "truncated": ("truncate", "truncated: "),
     "no format": (_set_attr("format", None), "missing root attribute 'format'"),
     "wrong format": (_set_attr("format", "hmt-frames"), "wrong format 'hmt-frames', expected 'hmt-lap'"),
-    "wrong version": (_set_attr("version", 2), "unsupported hmt-lap version 2"),
+    "wrong version": (_set_attr("version", 3), "unsupported hmt-lap version 3"),
     "no direction": (_set_attr("direction", None), "missing root attribute 'direction'"),
     "bad direction": (_set_attr("direction", "sideways"), "direction must be 'cw' or 'ccw'"),
     "bad calibration": (_set_attr("pwm_calibration", "{nope"), "root attribute 'pwm_calibration'"),

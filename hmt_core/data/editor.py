@@ -31,7 +31,7 @@ from .calibration import PwmCalibration
 from hmt_core.config import to_plain
 from hmt_core.errors import ConfigError, HmtError, LapLogError
 from .frames import COMPRESSION, FramesFile, FramesWriter
-from .laplog import CRASHED, LIVE, LapReader, write_error
+from .laplog import CRASHED, LIVE, LapReader, option_mask, single_options, write_error
 from .preprocess import NET_HW, stereo_to_input
 
 LAP_SUFFIXES = (".h5", ".hdf5")
@@ -39,7 +39,8 @@ OUT_SUFFIX = ".frames.h5"
 PARTIAL = ".partial"  # a car session's file before it is published (kept by a crash)
 BATCH = 32
 ZONES_FORMAT = "hmt-zones"
-ZONES_VERSION = 1
+ZONES_VERSION = 2  # 2 added a range's optional `options`; version 1 files read as before
+ZONES_READS = (1, 2)
 
 
 # --- zone spec -------------------------------------------------------------------------------------
@@ -48,6 +49,7 @@ class ZoneRange:
     start: int
     end: int | None  # exclusive; None = to the end of the lap
     zone: int
+    options: tuple[int, ...] | None = None  # the option set of these frames (None: the zone alone)
 
 
 @dataclass
@@ -83,8 +85,8 @@ class ZoneSpec:
             raise bad("expected a mapping with a 'laps' key")
         if "format" in data and data["format"] != ZONES_FORMAT:
             raise bad(f"format is {data['format']!r}, expected {ZONES_FORMAT!r}")
-        if "version" in data and data["version"] != ZONES_VERSION:
-            raise bad(f"unsupported version {data['version']!r} (this editor knows {ZONES_VERSION})")
+        if "version" in data and data["version"] not in ZONES_READS:
+            raise bad(f"unsupported version {data['version']!r} (this editor knows {', '.join(map(str, ZONES_READS))})")
         unknown = set(data) - {"format", "version", "laps"}
         if unknown:
             raise bad(f"unknown top-level keys {sorted(unknown)}")
@@ -98,11 +100,14 @@ class ZoneSpec:
             ranges = []
             for k, item in enumerate(items):
                 where = f"laps.{lap}[{k}]"
+                options = None
                 if isinstance(item, Mapping):
-                    extra = set(item) - {"start", "end", "zone"}
+                    extra = set(item) - {"start", "end", "zone", "options"}
                     if extra or "start" not in item or "zone" not in item:
-                        raise bad(f"{where}: a range is {{start, end, zone}} (end optional), got {dict(item)}")
+                        raise bad(f"{where}: a range is {{start, end, zone, options}} (end and options optional), "
+                                  f"got {dict(item)}")
                     start, end, zone = item["start"], item.get("end"), item["zone"]
+                    options = item.get("options")
                 elif isinstance(item, list) and len(item) == 3:
                     start, end, zone = item
                 else:
@@ -114,7 +119,14 @@ class ZoneSpec:
                     raise bad(f"{where}: need 0 <= start < end, got start={start} end={end}")
                 if zone != -1 and not 1 <= zone <= 127:
                     raise bad(f"{where}: zone must be a task id in [1, 127] (or -1), got {zone}")
-                ranges.append(ZoneRange(start, end, zone))
+                if options is not None:
+                    if (not isinstance(options, list) or not options
+                            or not all(isinstance(o, int) and not isinstance(o, bool) and 1 <= o <= 31 for o in options)):
+                        raise bad(f"{where}: options must be a list of task ids in [1, 31], got {options!r}")
+                    if zone not in options:
+                        raise bad(f"{where}: options {options} must hold the range's zone {zone}")
+                    options = tuple(sorted(set(options)))
+                ranges.append(ZoneRange(start, end, zone, options))
             ordered = sorted(ranges, key=lambda r: r.start)
             for a, b in itertools.pairwise(ordered):
                 if a.end is None or a.end > b.start:
@@ -127,6 +139,18 @@ class ZoneSpec:
 
     def ranges_for(self, lap_path) -> list[ZoneRange] | None:
         return self.laps.get(_lap_key(Path(lap_path).name))
+
+    def apply_options(self, lap_path, options: np.ndarray, zones: np.ndarray) -> np.ndarray:
+        """The option sets of one lap's frames: a range's `options` where given, its zone alone where not (a
+        relabelled frame's logged options no longer hold), the log's elsewhere. Call after `apply`."""
+        ranges = self.ranges_for(lap_path)
+        if ranges is None:
+            return options
+        out = options.copy()
+        for r in ranges:
+            end = len(out) if r.end is None else r.end
+            out[r.start:end] = option_mask(r.options) if r.options else single_options(zones[r.start:end])
+        return out
 
     def apply(self, lap_path, zones: np.ndarray) -> tuple[np.ndarray, str]:
         """(labels, where they came from: 'log', 'spec' or 'log+spec') for one lap's frames."""
@@ -214,7 +238,8 @@ def _params(lap: LapReader, calib: PwmCalibration, spec: ZoneSpec | None, allow_
     ranges = spec.ranges_for(lap.path) if spec else None
     return {"source_name": lap.path.name, "source_frames": len(lap),
             "source_created_utc": lap.attrs["created_utc"], "calibration": calib.as_dict(),
-            "zone_ranges": None if ranges is None else [[r.start, r.end, r.zone] for r in ranges],
+            "zone_ranges": None if ranges is None else [[r.start, r.end, r.zone] + ([list(r.options)] if r.options else [])
+                                                        for r in ranges],
             "allow_unlabelled": bool(allow_unlabelled), "frame_hw": list(NET_HW)}
 
 
@@ -277,6 +302,7 @@ def process_lap(src, dst, calibration=None, zone_spec=None, allow_unlabelled: bo
         steering = calib.to_steering(pwm).astype(np.float32)
         out_of_range = int(calib.out_of_range(pwm).sum())
         zones, zone_source = lap_labels(lap, spec, allow_unlabelled)
+        options = spec.apply_options(src, lap.array("options"), zones) if spec else lap.array("options")
         attrs = dict(lap.attrs)
         attrs.update(
             source_format=attrs.pop("format"), source_version=attrs.pop("version"), source_file=src.name,
@@ -294,7 +320,7 @@ def process_lap(src, dst, calibration=None, zone_spec=None, allow_unlabelled: bo
                 if len(buf) == BATCH or i == len(lap) - 1:
                     lo = i + 1 - len(buf)
                     sl = slice(lo, i + 1)
-                    w.append(np.stack(buf), steering[sl], zones[sl], throttle[sl], rate[sl], ts[sl])
+                    w.append(np.stack(buf), steering[sl], zones[sl], throttle[sl], rate[sl], ts[sl], options[sl])
                     bar.update(len(buf))
                     buf = []
             bar.close()

@@ -1,8 +1,9 @@
-"""Edited frames (format ``hmt-frames``, version 1): what the editor writes and training reads.
+"""Edited frames (format ``hmt-frames``, version 2): what the editor writes and training reads.
 
 One HDF5 file per lap (spec: ``docs/lap-log.md``): ``x`` (N, 6, 94, 168) uint8 network input (left RGB
 then right RGB, one frame per chunk), ``steering`` (N,) float32 in [-100, 100], ``zone`` (N,) int8,
-``throttle_pwm`` (N,) uint16, ``frame_rate`` (N,) float32, ``timestamp`` (N,) float64, and as root
+``throttle_pwm`` (N,) uint16, ``frame_rate`` (N,) float32, ``timestamp`` (N,) float64, ``options`` (N,)
+uint32 (version 2: the option set, a task bitmask; a version 1 file reads as one option per frame), and as root
 attributes the source lap's attributes plus what the editor did.
 
 `FramesWriter` is atomic: it writes a hidden temporary file in the destination folder and renames it
@@ -28,13 +29,14 @@ import numpy as np
 
 from hmt_core.errors import LapLogBusy, LapLogError
 from hmt_core.tasks import DIRECTIONS
-from .laplog import (CLEAN, RESERVE_BYTES, NoSpace, SpaceGuard, _check_attrs, _close_healthy, _H5Reader, abandon,
+from .laplog import (ADDED_IN, CLEAN, RESERVE_BYTES, NoSpace, SpaceGuard, _check_attrs, _close_healthy, _H5Reader, abandon,
                      check_dataset, check_size_limit, flush_and_close, open_hdf5, os_fsync, remove_orphans,
-                     write_error)
+                     single_options, write_error)
 from .preprocess import NET_HW
 
 FORMAT = "hmt-frames"
-VERSION = 1
+VERSION = 2  # 2 added `options`
+READS = (1, 2)
 CHANNELS = 6
 SCALARS: dict[str, np.dtype] = {
     "steering": np.dtype(np.float32),
@@ -42,6 +44,7 @@ SCALARS: dict[str, np.dtype] = {
     "throttle_pwm": np.dtype(np.uint16),
     "frame_rate": np.dtype(np.float32),
     "timestamp": np.dtype(np.float64),
+    "options": np.dtype(np.uint32),
 }
 COMPRESSION = "lzf"
 SCALAR_CHUNK = 1024
@@ -103,8 +106,9 @@ class FramesWriter:
     def __len__(self) -> int:
         return self._n
 
-    def append(self, x, steering, zone, throttle_pwm, frame_rate, timestamp) -> None:
-        """One frame (x of shape (6, h, w), scalars) or a batch (x (B, 6, h, w), arrays of length B)."""
+    def append(self, x, steering, zone, throttle_pwm, frame_rate, timestamp, options=None) -> None:
+        """One frame (x of shape (6, h, w), scalars) or a batch (x (B, 6, h, w), arrays of length B); `options`
+        None: each frame's zone alone."""
         if self._f is None:
             raise LapLogError("append() after commit() or abort()", self.path)
         x = np.asarray(x)
@@ -114,8 +118,10 @@ class FramesWriter:
         if x.ndim != 4 or x.shape[1:] != (CHANNELS, h, w) or x.dtype != np.uint8:
             raise LapLogError(f"x is {x.dtype}{list(x.shape)}, expected uint8 [B, {CHANNELS}, {h}, {w}]", self.path)
         b = x.shape[0]
+        if options is None:
+            options = single_options(np.atleast_1d(np.asarray(zone)))
         values = {"steering": steering, "zone": zone, "throttle_pwm": throttle_pwm, "frame_rate": frame_rate,
-                  "timestamp": timestamp}
+                  "timestamp": timestamp, "options": options}
         arrays = {}
         for name, v in values.items():
             a = np.atleast_1d(np.asarray(v))
@@ -207,7 +213,7 @@ class FramesWriter:
 
 
 def write_frames(path, *, x, steering, zone, throttle_pwm=None, frame_rate=None, timestamp=None,
-                 attrs: Mapping, overwrite: bool = False, compression: str | None = COMPRESSION) -> Path:
+                 attrs: Mapping, overwrite: bool = False, compression: str | None = COMPRESSION, options=None) -> Path:
     """Write a whole hmt-frames file from arrays (x (N, 6, h, w) uint8); missing scalars default to
     throttle 1500 us, 30 fps and timestamps i / 30."""
     x = np.asarray(x)
@@ -217,7 +223,7 @@ def write_frames(path, *, x, steering, zone, throttle_pwm=None, frame_rate=None,
     timestamp = np.arange(n) / 30.0 if timestamp is None else timestamp
     with FramesWriter(path, attrs=attrs, frame_hw=x.shape[2:], overwrite=overwrite, compression=compression) as w:
         if n:
-            w.append(x, steering, zone, throttle_pwm, frame_rate, timestamp)
+            w.append(x, steering, zone, throttle_pwm, frame_rate, timestamp, options)
     return Path(path)
 
 
@@ -240,19 +246,23 @@ class FramesFile(_H5Reader):
 
     def _validate(self) -> None:
         f, path = self._f, self.path
-        self.attrs = _check_attrs(f, path, FORMAT, VERSION,
+        self.attrs = _check_attrs(f, path, FORMAT, READS,
                                   {"hmt-lap": " (this is a raw lap log; run python -m hmt_core.edit on it)"})
+        self.version = int(self.attrs["version"])
         if self.attrs.get("direction") not in DIRECTIONS:
             raise LapLogError(f"direction must be 'cw' or 'ccw', got {self.attrs.get('direction')!r}", path)
         self.x = check_dataset(f, path, "x", np.dtype(np.uint8), 4, tail_text=f"(N, {CHANNELS}, H, W)")
         if self.x.shape[1] != CHANNELS:
             raise LapLogError(f"dataset 'x' has shape {self.x.shape}, expected (N, {CHANNELS}, H, W)", path)
-        arrays = {name: check_dataset(f, path, name, dt, 1, tail_text="(N,)") for name, dt in SCALARS.items()}
+        arrays = {name: check_dataset(f, path, name, dt, 1, tail_text="(N,)") for name, dt in SCALARS.items()
+                  if self.version >= ADDED_IN.get(name, 1)}
         lengths = {"x": self.x.shape[0], **{k: v.shape[0] for k, v in arrays.items()}}
         if len(set(lengths.values())) != 1:
             raise LapLogError("dataset lengths disagree: " + ", ".join(f"{k}={v}" for k, v in lengths.items()), path)
         for name, ds in arrays.items():
             setattr(self, name, ds[:])
+        if "options" not in arrays:
+            self.options = single_options(self.zone)
         if not np.all(np.isfinite(self.steering)) or np.any(np.abs(self.steering) > 100):
             raise LapLogError("dataset 'steering' has values outside [-100, 100]", path)
 

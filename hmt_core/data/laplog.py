@@ -87,7 +87,8 @@ except (ImportError, AttributeError):  # pragma: no cover - not Linux
     fcntl = _OFD_SETLK = _OFD_GETLK = None
 
 FORMAT = "hmt-lap"
-VERSION = 1
+VERSION = 2  # 2 added `options`; version 1 files read as single-option frames
+READS = (1, 2)
 FRAME_DATASETS = ("left", "right")
 SCALAR_DATASETS: dict[str, np.dtype] = {
     "steering_pwm": np.dtype(np.uint16),
@@ -95,7 +96,32 @@ SCALAR_DATASETS: dict[str, np.dtype] = {
     "frame_rate": np.dtype(np.float32),
     "timestamp": np.dtype(np.float64),
     "zone": np.dtype(np.int8),
+    "options": np.dtype(np.uint32),  # bit t set: task id t is an option (a route the car can take): `option_mask`
 }
+ADDED_IN = {"options": 2}  # scalar datasets newer than version 1: derived from `zone` when a file lacks them
+
+
+def option_mask(tasks) -> int:
+    """Task ids (each in 0..31) -> the `options` bitmask."""
+    m = 0
+    for t in tasks:
+        t = int(t)
+        if not 0 <= t <= 31:
+            raise ValueError(f"an option's task id must be in 0..31, got {t}")
+        m |= 1 << t
+    return m
+
+
+def mask_tasks(mask: int) -> list[int]:
+    """The `options` bitmask -> sorted task ids."""
+    return [t for t in range(32) if int(mask) >> t & 1]
+
+
+def single_options(zone: np.ndarray) -> np.ndarray:
+    """The option set of frames labelled with one task and no alternative (a version 1 file): 1 << zone,
+    0 for unlabelled (-1) frames."""
+    z = np.asarray(zone, dtype=np.int64)
+    return np.where((z >= 0) & (z <= 31), np.left_shift(1, np.clip(z, 0, 31)), 0).astype(np.uint32)
 COMMITTED = "committed"
 REQUIRED_ATTRS = ("format", "version", "direction", "track", "vehicle", "camera", "created_utc", "pwm_calibration")
 TEXT_ATTRS = ("direction", "track", "vehicle", "camera", "created_utc", "pwm_calibration")
@@ -625,14 +651,19 @@ class LapRecorder:
         return a
 
     def append(self, left, right, steering_pwm: int, throttle_pwm: int, frame_rate: float,
-               timestamp: float, zone: int = -1) -> None:
+               timestamp: float, zone: int = -1, options: int | None = None) -> None:
         """Append one frame: left/right H x W x 3 uint8 RGB, pulse widths in microseconds, the
-        recording frame rate, the capture time in seconds, the zone label (-1: not labelled)."""
+        recording frame rate, the capture time in seconds, the zone label (-1: not labelled), the option
+        set (`option_mask` of the tasks of every route the car could take; None: the zone alone)."""
         if self._f is None:
             raise LapLogError("append() after close()", self.path)
         left, right = self._check_frame("left", left), self._check_frame("right", right)
+        if options is None:
+            options = (1 << int(zone)) if 0 <= int(zone) <= 31 else 0
+        if int(options) != options or not 0 <= int(options) < 1 << 32:
+            raise LapLogError(f"frame {self._n}: options must be a task bitmask in [0, 2**32), got {options!r}", self.path)
         values = {"steering_pwm": steering_pwm, "throttle_pwm": throttle_pwm, "frame_rate": frame_rate,
-                  "timestamp": timestamp, "zone": zone}
+                  "timestamp": timestamp, "zone": zone, "options": int(options)}
         for name in ("steering_pwm", "throttle_pwm"):
             v = values[name]
             if int(v) != v or not 0 <= int(v) <= 65535:
@@ -763,7 +794,7 @@ def publish(tmp, path) -> Path:
 
 
 # --- reader ----------------------------------------------------------------------------------------
-def _check_attrs(f: h5py.File, path: Path, fmt: str, version: int, other_formats: dict[str, str]) -> dict:
+def _check_attrs(f: h5py.File, path: Path, fmt: str, version, other_formats: dict[str, str]) -> dict:
     """The root attributes every hmt file needs; raises one LapLogError per problem found first."""
     attrs = plain_attrs(f.attrs)
     if "format" not in attrs:
@@ -778,8 +809,10 @@ def _check_attrs(f: h5py.File, path: Path, fmt: str, version: int, other_formats
         v = int(attrs["version"])
     except (TypeError, ValueError):
         v = None
-    if v != version:
-        raise LapLogError(f"unsupported {fmt} version {attrs['version']!r} (this reader knows version {version})", path)
+    known = tuple(version) if isinstance(version, (tuple, list)) else (version,)
+    if v not in known:
+        raise LapLogError(f"unsupported {fmt} version {attrs['version']!r} (this reader knows version "
+                          f"{', '.join(str(k) for k in known)})", path)
     return attrs
 
 
@@ -843,8 +876,9 @@ class LapReader(_H5Reader):
     def _validate(self) -> None:
         f, path = self._f, self.path
         try:
-            self.attrs = _check_attrs(f, path, FORMAT, VERSION,
+            self.attrs = _check_attrs(f, path, FORMAT, READS,
                                       {"hmt-frames": " (this is an edited frames file, not a lap log)"})
+            self.version = int(self.attrs["version"])
             for key in REQUIRED_ATTRS:
                 if key not in self.attrs:
                     raise LapLogError(f"missing root attribute '{key}'", path)
@@ -865,6 +899,8 @@ class LapReader(_H5Reader):
             self._ds = {"left": left, "right": check_dataset(f, path, "right", np.dtype(np.uint8), 4,
                                                               self.frame_shape, f"(N, {h}, {w}, 3) like 'left'")}
             for name, dt in SCALAR_DATASETS.items():
+                if self.version < ADDED_IN.get(name, 1):
+                    continue  # derived below
                 self._ds[name] = check_dataset(f, path, name, dt, 1, tail_text="(N,)")
             lengths = {name: ds.shape[0] for name, ds in self._ds.items()}
             committed = None
@@ -886,6 +922,8 @@ class LapReader(_H5Reader):
                                       "(damaged: fewer frames than committed)", path)
             self._n = n
             self._scalars = {name: ds[:n] for name, ds in self._ds.items() if name in SCALAR_DATASETS}
+            if "options" not in self._scalars:
+                self._scalars["options"] = single_options(self._scalars["zone"])
         except LapLogError:
             raise
         except (OSError, RuntimeError, KeyError, ValueError) as e:
@@ -908,14 +946,16 @@ class LapReader(_H5Reader):
         s = self._scalars
         return {"left": left, "right": right, "steering_pwm": int(s["steering_pwm"][i]),
                 "throttle_pwm": int(s["throttle_pwm"][i]), "frame_rate": float(s["frame_rate"][i]),
-                "timestamp": float(s["timestamp"][i]), "zone": int(s["zone"][i])}
+                "timestamp": float(s["timestamp"][i]), "zone": int(s["zone"][i]),
+                "options": int(s["options"][i])}
 
     def __iter__(self):
         for i in range(self._n):
             yield self[i]
 
     def array(self, name: str) -> np.ndarray:
-        """A whole scalar dataset (steering_pwm, throttle_pwm, frame_rate, timestamp, zone), committed frames."""
+        """A whole scalar dataset (steering_pwm, throttle_pwm, frame_rate, timestamp, zone, options), committed
+        frames (a version 1 file's options: its zones, one option each)."""
         if name not in self._scalars:
             raise KeyError(f"{name!r} is not a scalar dataset of a lap log (one of {list(SCALAR_DATASETS)})")
         return self._scalars[name].copy()
@@ -954,6 +994,7 @@ def _write_clean_copy(lap: LapReader, dst: Path) -> None:
         guard = SpaceGuard(dst, 0)
         guard.ensure(needed)  # reserve it all now: HDF5 then never meets a full disk
         out.attrs.update({k: v for k, v in lap._f.attrs.items()})
+        out.attrs["version"] = np.int64(VERSION)  # the copy holds every dataset of this version (options derived)
         for name in FRAME_DATASETS:
             src = lap._ds[name]
             ds = out.create_dataset(name, shape=(n, *src.shape[1:]), maxshape=(None, *src.shape[1:]),

@@ -53,11 +53,13 @@ SIM_DATA_VERSION = 4
 
 def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: int = 0, frame_rate: float | None = None,
                 randomize: bool = False, directions=DIRECTIONS, vehicle="xmaxx", camera="zed",
-                progress: bool = True, tasks=None, report: dict | None = None) -> list[Path]:
+                progress: bool = True, tasks=None, report: dict | None = None, routes="random") -> list[Path]:
     """Record `laps_per_direction` laps each way; returns every lap file (cw laps, then ccw), existing or new.
 
     `report`, if given, is filled with what happened: frames and wall time per direction, frames per
-    second, cones moved and off-track events while recording, the drive loop's per-part timing."""
+    second, cones moved and off-track events while recording, the drive loop's per-part timing.
+    `routes`: on a track with forks, the expert's route at each fork passage (`Expert`; default: drawn at
+    random, seeded, so that both routes are in the laps); a track without forks ignores it."""
     from tqdm import tqdm
 
 
@@ -78,7 +80,7 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
             rep["directions"][direction] = {"recorded": 0, "reused": n}
             continue
         last = max(missing)
-        run = setup.run(direction, slip=True)
+        run = setup.run(direction, slip=True, routes=routes)
         world = run.world
 
         def wanted(lap: int, missing=missing, last=last) -> bool:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+from hmt_core.data.laplog import option_mask
 from hmt_core.data.preprocess import stereo_to_input
 from hmt_core.sim.camera import StereoRenderer
 from hmt_core.sim.world import World
@@ -34,6 +35,7 @@ class SimCamera:
         record["telemetry"] = tel
         record["time"] = tel["time"]
         record["zone"] = tel["zone_ahead"] if tel["lap"] >= 0 else -1  # the label: the task the camera sees
+        record["options"] = option_mask(tel["options"]) if tel["lap"] >= 0 else 0  # every route's task ahead
         record["lap"] = tel["lap"]
         record["cam/frame_rate"] = self.frame_rate
         record["cam/dt"] = 1.0 / self.frame_rate

@@ -56,7 +56,11 @@ class Expert:
     """Pure-pursuit driver with per-zone speed, human-like noise and seeded drift-and-recover."""
 
     def __init__(self, track: Track, vehicle: VehicleModel, tasks=None, seed: int = 0, noise: bool = True,
-                 drift: bool = True, params: ExpertParams | None = None, hand_tau: float | None = None):
+                 drift: bool = True, params: ExpertParams | None = None, hand_tau: float | None = None,
+                 routes=None):
+        """`routes`, on a track with forks: the route to take at each fork passage: None (the track's own),
+        "random" (seeded, per passage), a list of route names (one per passage, cycled), or a callable
+        (fork name, passage number) -> route name."""
         if tasks is None:
 
             tasks = get_tasks()
@@ -70,6 +74,8 @@ class Expert:
             self.hand_tau = 0.0
         self.seed = int(seed)
         self.throttle_lut = {t.id: float(t.throttle) for t in tasks}
+        self.routes = routes
+        self.base_track = track
         self.reset()
 
     def reset(self) -> None:
@@ -82,6 +88,10 @@ class Expert:
         self.drift_target = 0.0
         self.aim_offset = 0.0
         self.cooldown = self.p.drift_refractory
+        self.track = self.base_track
+        self.route_rng = np.random.default_rng([self.seed, 777])  # its own stream: plain tracks draw nothing
+        self.passages = 0
+        self._decided: str | None = None  # the fork whose route is chosen for the passage under way
 
     # --- pieces --------------------------------------------------------------------------------
     def throttle_at(self, s: float, speed: float) -> float:
@@ -126,6 +136,28 @@ class Expert:
             self.drift_phase, self.cooldown = "idle", p.drift_refractory
         return self.aim_offset
 
+    def _plan(self, s: float) -> bool:
+        """Approaching a fork (within `PLAN_AHEAD` m of its split): choose this passage's route and follow it
+        (True when it chose one now)."""
+        fa = self.track.fork_ahead(s, PLAN_AHEAD)
+        if fa is None:
+            self._decided = None
+            return False
+        if self._decided == fa[0]:
+            return False
+        fork = next(f for f in self.track.forks if f.name == fa[0])
+        names = list(fork.routes)
+        k, self.passages = self.passages, self.passages + 1
+        if self.routes == "random":
+            route = names[int(self.route_rng.integers(len(names)))]
+        elif callable(self.routes):
+            route = self.routes(fork.name, k)
+        else:
+            route = list(self.routes)[k % len(self.routes)]
+        self.track = self.track.variant({fork.name: route})
+        self._decided = fork.name
+        return True
+
     # --- the command ---------------------------------------------------------------------------
     def command(self, x: float, y: float, heading: float, speed: float, s: float, time: float | None = None,
                 dt: float | None = None) -> tuple[float, float]:
@@ -134,6 +166,10 @@ class Expert:
             dt = 0.0 if (time is None or self.t_last is None) else max(0.0, time - self.t_last)
         if time is not None:
             self.t_last = time
+        if self.track.forks:  # on its own route (the world's s may be another route's: their lengths differ)
+            s = self.track.project(x, y, s_hint=s)[0]
+            if self.routes is not None and self._plan(s):
+                s = self.track.project(x, y, s_hint=s)[0]
         aim = self._drift(s, dt)
         steer = self.pursuit(x, y, heading, speed, s, aim)
         if self.noise_on and dt > 0:
@@ -145,6 +181,9 @@ class Expert:
             steer = b * self.out + (1 - b) * steer
         self.out = float(np.clip(steer, -100.0, 100.0))
         return self.out, self.throttle_at(s, speed)
+
+
+PLAN_AHEAD = 4.0  # m before a fork's split where the expert chooses its route
 
 
 class ExpertPilot(Pilot):

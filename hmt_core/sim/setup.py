@@ -75,14 +75,16 @@ class SimSetup:
     def direction_seed(self, direction: str) -> int:
         return self.seed * 2 + (0 if direction == "cw" else 1)
 
-    def run(self, direction: str, run_up: float = RUN_UP, expert_noise: bool = True, slip: bool = False) -> SimRun:
+    def run(self, direction: str, run_up: float = RUN_UP, expert_noise: bool = True, slip: bool = False,
+            routes=None) -> SimRun:
         """One direction's world, renderer and expert. `slip=True` (recording) disturbs the car with
         `Slip` episodes instead of having the expert drift on purpose, so recorded steering is always
-        the expert's correction at the pose the camera sees."""
+        the expert's correction at the pose the camera sees. `routes`: the expert's route at each fork
+        (`Expert`; a track without forks ignores it)."""
         t = self.track.oriented(direction)
         seed = self.direction_seed(direction)
         expert = Expert(t, self.vehicle, self.tasks, seed=seed, noise=expert_noise,
-                        drift=expert_noise and not slip, params=self.expert_params)
+                        drift=expert_noise and not slip, params=self.expert_params, routes=routes)
         speed = self.vehicle.target_speed(expert.throttle_at(-run_up, 0.0))
         world = World.at(t, self.vehicle, s=-run_up, speed=speed)
         if slip:

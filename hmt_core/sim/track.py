@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -56,6 +57,9 @@ MAX_CLOSURE_TOLERANCE = 1.0  # m
 MAX_START_COORD = 1e5  # m, |x| and |y| of the start line
 MAX_ARC_ANGLE = 360.0  # deg, |angle_deg| of one arc
 MAX_ARC_RADIUS = 1e5  # m (a larger one is a straight to float precision)
+MAX_FORKS = 8
+MAX_ROUTE_COMBINATIONS = 32  # every combination of routes is built and checked as a loop
+ROUTE_NAME = r"[A-Za-z_][A-Za-z0-9_-]*"
 
 
 @dataclass(frozen=True)
@@ -67,10 +71,164 @@ class Segment:
     length: float
     radius: float | None = None
     angle: float = 0.0  # radians, signed
+    name: str | None = None  # optional (a destination for the decision engine's planner)
+    fork: str | None = None  # the fork whose route this segment is on (None: the main loop)
+    route: str | None = None
 
     @property
     def curvature(self) -> float:
         return 0.0 if self.radius is None else math.copysign(1.0 / self.radius, self.angle)
+
+
+@dataclass(frozen=True)
+class Fork:
+    """Where the lane splits into routes that rejoin later: route name -> its segments, in file order."""
+
+    name: str
+    index: int  # position in the file's segment list
+    routes: dict  # name -> list[Segment]
+
+    def first_zone(self, route: str, reversed_: bool = False) -> int:
+        """The driving task a car meets first on `route` (from the split in the file's order, or from the
+        rejoin when driving against it)."""
+        segs = self.routes[route]
+        return (segs[-1] if reversed_ else segs[0]).zone
+
+
+def _key(choice: dict) -> tuple:
+    return tuple(sorted(choice.items()))
+
+
+def _flatten(items: list, choice: dict) -> list[Segment]:
+    out = []
+    for it in items:
+        out += it.routes[choice[it.name]] if isinstance(it, Fork) else [it]
+    return out
+
+
+def _parse_fork(sd: dict, i: int, where: str, parse_segment, err, taken: list[str]) -> Fork:
+    """``{fork: {name: x, routes: {a: [segments], b: [segments]}}}`` -> Fork (one line naming the file if bad)."""
+    extra = set(sd) - {"fork"}
+    f = sd["fork"]
+    if extra or not isinstance(f, dict):
+        raise err(f"{where}a fork is {{fork: {{name: <name>, routes: {{<route>: [segments], ...}}}}}}"
+                  + (f" (unknown key(s) {sorted(extra)})" if extra else ""))
+    bad = set(f) - {"name", "routes"}
+    if bad:
+        raise err(f"{where}fork: unknown key(s) {sorted(bad)} (allowed: name, routes)")
+    name = f.get("name", f"fork{len(taken) + 1}")
+    if not isinstance(name, str) or not re.fullmatch(ROUTE_NAME, name):
+        raise err(f"{where}fork: 'name' must be a name (letters, digits, '_', '-'), got {name!r}")
+    if name in taken:
+        raise err(f"{where}fork: the name {name!r} is taken by another fork")
+    routes = f.get("routes")
+    if not isinstance(routes, dict) or len(routes) < 2:
+        n = len(routes) if isinstance(routes, dict) else 0
+        raise err(f"{where}fork {name!r}: needs at least two routes under 'routes' (a fork with {n} route"
+                  f"{'' if n == 1 else 's'} is no fork)")
+    out = {}
+    for r, segs in routes.items():
+        if not isinstance(r, str) or not re.fullmatch(ROUTE_NAME, r):
+            raise err(f"{where}fork {name!r}: a route name must be a name (letters, digits, '_', '-'), got {r!r}")
+        if not isinstance(segs, list) or not segs:
+            raise err(f"{where}fork {name!r}: route {r!r} must be a list of at least one segment")
+        out[r] = [replace(parse_segment(sd2, i, f"{where}fork {name!r}: route {r!r}: segment {k + 1}: "), fork=name, route=r)
+                  for k, sd2 in enumerate(segs)]
+    return Fork(name, i, out)
+
+
+def _check_forks(items, forks, pose0, lane, cone_r, err, tol) -> None:
+    """Each fork's routes rejoin (same end pose from the same start), part (somewhere further apart than a
+    lane and a cone, then never close again until the merge) and start with different driving tasks."""
+    for f in forks:
+        before = []
+        for it in items:
+            if it is f:
+                break
+            before += it.routes[next(iter(it.routes))] if isinstance(it, Fork) else [it]
+        _, start = Track._integrate(before, pose0)
+        ends, lines = {}, {}
+        for r, segs in f.routes.items():
+            _, ends[r] = Track._integrate(segs, start)
+            lines[r] = _polyline(segs, start)
+        names = list(f.routes)
+        r0 = names[0]
+        for r in names[1:]:
+            gap = math.hypot(ends[r][0] - ends[r0][0], ends[r][1] - ends[r0][1])
+            dh = math.degrees((ends[r][2] - ends[r0][2] + math.pi) % (2 * math.pi) - math.pi)
+            if gap > tol or abs(dh) > 1.0:
+                raise err(f"fork {f.name!r}: route {r!r} ends {gap:.3f} m from where route {r0!r} ends (heading off by "
+                          f"{dh:.1f} deg): the routes of a fork must rejoin (tolerance {tol} m, 1 deg)")
+        need = lane + 2 * cone_r
+        for a, b in itertools.combinations(names, 2):
+            za, zb = f.routes[a][0].zone, f.routes[b][0].zone
+            if za == zb or f.routes[a][-1].zone == f.routes[b][-1].zone:
+                raise err(f"fork {f.name!r}: routes {a!r} and {b!r} start (or end) with the same driving task: a car "
+                          "chooses between routes by their tasks, so each route must begin and end with its own")
+            pa, pb = lines[a], lines[b]
+            d = np.sqrt(((pb[:, None, :] - pa[None, :, :]) ** 2).sum(-1)).min(axis=1)  # route b's samples to route a
+            apart = d >= need
+            if not apart.any():
+                raise err(f"fork {f.name!r}: routes {a!r} and {b!r} never part (their centrelines stay within "
+                          f"{need:.2f} m, a lane and a cone, of each other): their lanes overlap")
+            first, last = int(np.argmax(apart)), len(apart) - 1 - int(np.argmax(apart[::-1]))
+            if not apart[first:last + 1].all():
+                k = first + int(np.argmin(apart[first:last + 1]))
+                raise err(f"fork {f.name!r}: routes {a!r} and {b!r} come back within {d[k]:.2f} m of each other near "
+                          f"({pb[k, 0]:.2f}, {pb[k, 1]:.2f}) m before they rejoin: their lanes overlap")
+
+
+def _polyline(segs: list[Segment], start, ds: float = 0.1) -> np.ndarray:
+    pts = []
+    x, y, h = start
+    for seg in segs:
+        n = max(2, math.ceil(seg.length / ds))
+        u = np.linspace(0.0, seg.length, n)
+        if seg.radius is None:
+            pts.append(np.stack([x + u * math.cos(h), y + u * math.sin(h)], 1))
+        else:
+            k = seg.curvature
+            h2 = h + k * u
+            pts.append(np.stack([x + (np.sin(h2) - math.sin(h)) / k, y - (np.cos(h2) - math.cos(h)) / k], 1))
+        x, y, h = Track._integrate([seg], (x, y, h))[1]
+    return np.concatenate(pts)
+
+
+def _union_cones(variants: list, lane: float, cone_r: float, spacing: float):
+    """The cones of every combination of routes, once each (one of two closer than half a spacing), less
+    those inside another route's lane."""
+    cones = np.concatenate([v.cones for v in variants])
+    shade = np.concatenate([v.cone_shade for v in variants])
+    side = np.concatenate([v.cone_side for v in variants])
+    keep = np.ones(len(cones), bool)
+    for i in range(len(cones)):
+        if keep[i]:
+            d = np.hypot(*(cones[i + 1:] - cones[i]).T)
+            keep[i + 1:][d < spacing / 2] = False
+    inside_limit = lane / 2 - 2 * cone_r
+    for v in variants:
+        step = max(1, round(0.05 / v.ds))
+        line = np.stack([v.x[::step], v.y[::step]], 1)
+        for lo in range(0, len(cones), 256):
+            c = cones[lo:lo + 256]
+            d = np.sqrt(((c[:, None, :] - line[None]) ** 2).sum(-1)).min(1)
+            keep[lo:lo + 256] &= d >= inside_limit
+    return cones[keep], shade[keep], side[keep]
+
+
+def _fork_spans(v, items) -> list[tuple[str, float, float]]:
+    """(fork, split s, rejoin s) of a combination of routes, in the file's order (ccw instances)."""
+    out, s = [], 0.0
+    for it in items:
+        if isinstance(it, Fork):
+            n = sum(sg.length for sg in it.routes[v.route[it.name]])
+            out.append((it.name, s, s + n))
+            s += n
+        else:
+            s += it.length
+    if v.reversed:
+        out = [(n, (v.length - b) % v.length, (v.length - a) % v.length) for n, a, b in out]
+    return sorted(out, key=lambda sp: sp[1])
 
 
 def bundled_tracks() -> list[str]:
@@ -178,6 +336,9 @@ class Track:
     cone_side: np.ndarray  # (M,) +1 left / -1 right boundary of the file's segment order
     reversed: bool = False  # True when this instance runs against the file's segment order
     meta: dict = field(default_factory=dict)
+    forks: list = field(default_factory=list)  # the file's forks (Fork), in file order; [] for a plain loop
+    route: dict = field(default_factory=dict)  # fork name -> the route this instance takes
+    fork_spans: list = field(default_factory=list)  # (fork name, split s, rejoin s) in this instance's direction
 
     # --- loading -------------------------------------------------------------------------------
     @classmethod
@@ -235,9 +396,7 @@ class Track:
             raise err("'segments' must be a list of at least two segments")
         if len(segs_in) > MAX_SEGMENTS:
             raise err(f"'segments': {len(segs_in)} segments, more than the simulator takes ({MAX_SEGMENTS})")
-        segments = []
-        for i, sd in enumerate(segs_in):
-            where = f"segment {i + 1}: "
+        def parse_segment(sd, i: int, where: str) -> Segment:
             if not isinstance(sd, dict):
                 raise err(f"{where}must be a mapping like {{zone: 1, straight: 3.0}}, got {sd!r}")
             if "zone" not in sd:
@@ -248,28 +407,187 @@ class Track:
                 raise err(f"{where}needs exactly one of 'straight: <length>' or 'arc: {{radius, angle_deg}}'"
                           + (f" (unknown key(s) {sorted(extra)})" if extra else ""))
             zone = _resolve_zone(sd["zone"], tasks, err, where)
+            name = sd.get("name")
+            if name is not None and not isinstance(name, str):
+                raise err(f"{where}'name' must be a string, got {name!r}")
             if kinds[0] == "straight":
-                segments.append(Segment(i, zone, _num(sd, "straight", err, where)))
+                return Segment(i, zone, _num(sd, "straight", err, where), name=name)
+            a = sd["arc"]
+            if not isinstance(a, dict):
+                raise err(f"{where}'arc' must be a mapping {{radius, angle_deg}}, got {a!r}")
+            r = _num(a, "radius", err, where + "arc: ", high=MAX_ARC_RADIUS)
+            ang = math.radians(_num(a, "angle_deg", err, where + "arc: ", False, -MAX_ARC_ANGLE, MAX_ARC_ANGLE))
+            if ang == 0:
+                raise err(f"{where}arc: 'angle_deg' must not be 0")
+            if r < lane / 2 + cone_r:
+                raise err(f"{where}arc radius {r} m is too tight for a {lane} m lane "
+                          f"(the inner cone row would fold; need > {lane / 2 + cone_r:.2f} m)")
+            return Segment(i, zone, r * abs(ang), r, ang, name=name)
+
+        items: list = []  # Segment, or Fork (its routes' segments)
+        for i, sd in enumerate(segs_in):
+            where = f"segment {i + 1}: "
+            if isinstance(sd, dict) and "fork" in sd:
+                items.append(_parse_fork(sd, i, where, parse_segment, err, [f.name for f in items if isinstance(f, Fork)]))
             else:
-                a = sd["arc"]
-                if not isinstance(a, dict):
-                    raise err(f"{where}'arc' must be a mapping {{radius, angle_deg}}, got {a!r}")
-                r = _num(a, "radius", err, where + "arc: ", high=MAX_ARC_RADIUS)
-                ang = math.radians(_num(a, "angle_deg", err, where + "arc: ", False, -MAX_ARC_ANGLE, MAX_ARC_ANGLE))
-                if ang == 0:
-                    raise err(f"{where}arc: 'angle_deg' must not be 0")
-                if r < lane / 2 + cone_r:
-                    raise err(f"{where}arc radius {r} m is too tight for a {lane} m lane "
-                              f"(the inner cone row would fold; need > {lane / 2 + cone_r:.2f} m)")
-                segments.append(Segment(i, zone, r * abs(ang), r, ang))
+                items.append(parse_segment(sd, i, where))
+        forks = [f for f in items if isinstance(f, Fork)]
+        if len(forks) > MAX_FORKS:
+            raise err(f"'segments': {len(forks)} forks, more than the simulator takes ({MAX_FORKS})")
+        segments = _flatten(items, {f.name: next(iter(f.routes)) for f in forks})
         length = sum(sg.length for sg in segments)
         if length > MAX_TRACK_LENGTH:
             raise err(f"track is {length:.0f} m long; the simulator takes tracks up to {MAX_TRACK_LENGTH:.0f} m "
                       "of centreline (MAX_TRACK_LENGTH)")
 
-        t = cls._build(data.get("name", Path(source).stem), source, lane, spacing, cone_r, cone_h,
-                       colors.astype(np.uint8), pattern, segments, (x0, y0, h0), err, tol)
-        return t
+        args = (data.get("name", Path(source).stem), source, lane, spacing, cone_r, cone_h,
+                colors.astype(np.uint8), pattern)
+        if not forks:
+            return cls._build(*args, segments, (x0, y0, h0), err, tol)
+        return cls._build_forked(args, items, forks, (x0, y0, h0), err, tol)
+
+    @classmethod
+    def _build_forked(cls, args, items, forks, pose0, err, tol) -> Track:
+        """A track with forks: every combination of routes is built and checked as a loop of its own (closure,
+        no crossing, lanes apart), the routes of each fork must start alike, rejoin and part; the cones are
+        those of every combination, once each, less any that would stand inside another route's lane (so the
+        cone rows open where the lanes part and close where they merge)."""
+        _check_forks(items, forks, pose0, args[2], args[4], err, tol)
+        choices = [dict(zip([f.name for f in forks], c)) for c in itertools.product(*[list(f.routes) for f in forks])]
+        if len(choices) > MAX_ROUTE_COMBINATIONS:
+            raise err(f"{len(choices)} combinations of routes, more than the simulator takes ({MAX_ROUTE_COMBINATIONS})")
+        variants = {}
+        for choice in choices:
+            where = ", ".join(f"{k}={v}" for k, v in choice.items())
+
+            def verr(msg, where=where):
+                return err(f"with routes {where}: {msg}")
+
+            v = cls._build(*args, _flatten(items, choice), pose0, verr, tol)
+            v.route = dict(choice)
+            variants[_key(choice)] = v
+        cones, shade, side = _union_cones(list(variants.values()), args[2], args[4], args[3])
+        shared = {"items": items, "forks": forks, "variants": variants}
+        for v in variants.values():
+            v.cones, v.cone_shade, v.cone_side = cones, shade, side
+            v.forks = forks
+            v.meta = {**v.meta, "forked": shared}
+            v.fork_spans = _fork_spans(v, items)
+        return variants[_key(choices[0])]
+
+    # --- routes --------------------------------------------------------------------------------
+    def variant(self, route: dict | None) -> Track:
+        """This track with the given routes at its forks (fork name -> route name; forks not named keep
+        this instance's route), in this instance's direction. One line naming the file for an unknown fork or
+        route."""
+        if not self.forks:
+            if route:
+                raise ConfigError(f"route: the track has no forks, got {route}", path=self.source)
+            return self
+        want = dict(self.route)
+        for k, r in (route or {}).items():
+            fork = next((f for f in self.forks if f.name == k), None)
+            if fork is None:
+                raise ConfigError(f"route: no fork {k!r} on this track (forks: {', '.join(f.name for f in self.forks)})",
+                                  path=self.source)
+            if r not in fork.routes:
+                raise ConfigError(f"route: fork {k!r} has no route {r!r} (routes: {', '.join(fork.routes)})",
+                                  path=self.source)
+            want[k] = r
+        cache = self.meta["forked"].setdefault("oriented", {})
+        key = (_key(want), self.direction)
+        if key not in cache:
+            cache[key] = self.meta["forked"]["variants"][_key(want)].oriented(self.direction)
+        return cache[key]
+
+    def parting(self, fork: str) -> float:
+        """Metres from the split of `fork` (this instance's direction) until this instance's route is more
+        than half a lane from every other route's centreline: where a car is committed to its route."""
+        cache = self.meta["forked"].setdefault("parting", {})
+        key = (_key(self.route), self.direction, fork)
+        if key not in cache:
+            name, a, b = next(sp for sp in self.fork_spans if sp[0] == fork)
+            n = int(((b - a) % self.length) / 0.05)
+            u = a + 0.05 * np.arange(n)
+            px, py, _ = self.pose_at(u)
+            far = np.ones(n, bool)
+            for sib in self.siblings(fork):
+                if sib.route[fork] == self.route[fork]:
+                    continue
+                step = max(1, round(0.05 / sib.ds))
+                lx, ly = sib.x[::step], sib.y[::step]
+                d = np.sqrt((px[:, None] - lx[None]) ** 2 + (py[:, None] - ly[None]) ** 2).min(1)
+                far &= d > self.lane_width / 2
+            cache[key] = float(0.05 * int(np.argmax(far))) if far.any() else float((b - a) % self.length)
+        return cache[key]
+
+    def options_at(self, s: float, lookahead: float) -> list[int]:
+        """The driving tasks a car at arc length `s` can still take within `lookahead` m: its own zone there,
+        and, where the split of a fork lies within `lookahead` ahead or the car is past it but not yet
+        committed (`parting`), the first task of every route of that fork. Sorted task ids."""
+        out = {self.zone_at(s)}
+        if self.forks:
+            fa = self.fork_ahead(s, lookahead)
+            if fa is not None:
+                name, a, _ = fa
+                past = (float(s) - a) % self.length
+                if past > self.length / 2 or past <= self.parting(name):  # ahead of the split, or not yet parted
+                    f = next(f for f in self.forks if f.name == name)
+                    out |= {f.first_zone(r, self.reversed) for r in f.routes}
+        return sorted(out)
+
+    def route_map(self) -> list[dict]:
+        """The forks in this instance's driving order, for a decision engine (`hmt_core.decision`):
+        ``[{"name", "routes": {route: {"task": first task id, "side": left | right | middle}}}]``."""
+        out = []
+        for name, _, _ in self.fork_spans:
+            f = next(f for f in self.forks if f.name == name)
+            side = self.route_side(name)
+            out.append({"name": name, "routes": {r: {"task": f.first_zone(r, self.reversed), "side": side[r]}
+                                                 for r in f.routes}})
+        return out
+
+    def named_segments(self) -> dict[str, str | None]:
+        """Segment name -> the route it is on (None: the main loop), for a decision engine's destinations."""
+        out: dict[str, str | None] = {}
+        for it in self.meta.get("forked", {}).get("items", self.segments):
+            for seg in (sum(it.routes.values(), []) if isinstance(it, Fork) else [it]):
+                if seg.name:
+                    out[seg.name] = seg.route
+        return out
+
+    def siblings(self, fork: str) -> list[Track]:
+        """This instance with each route of `fork` (the other forks' routes as they are), in its direction."""
+        f = next(f for f in self.forks if f.name == fork)
+        return [self.variant({fork: r}) for r in f.routes]
+
+    def fork_ahead(self, s: float, within: float) -> tuple[str, float, float] | None:
+        """The fork whose split lies within `within` m ahead of arc length `s` or that `s` is inside of:
+        (name, split s, rejoin s) in this instance's direction; None if there is none."""
+        u = float(s) % self.length
+        for name, a, b in self.fork_spans:
+            ahead = (a - u) % self.length
+            if ahead <= within or a <= u <= b:
+                return name, a, b
+        return None
+
+    def route_side(self, fork: str) -> dict[str, str]:
+        """Route name -> 'left' | 'right' (| 'middle') as a driver sees them at the split of `fork`, in this
+        instance's direction: ordered by their lateral offset where they are furthest apart."""
+        sib = self.siblings(fork)
+        spans = {v.route[fork]: next(sp for sp in v.fork_spans if sp[0] == fork) for v in sib}
+        ref = sib[0]
+        a = spans[ref.route[fork]][1]
+        hx, hy, hh = (float(q) for q in ref.pose_at(a))
+        lat = {}
+        for v in sib:
+            va, vb = spans[v.route[fork]][1:]
+            mid = va + 0.5 * ((vb - va) % v.length)
+            x, y, _ = (float(q) for q in v.pose_at(mid))
+            lat[v.route[fork]] = -(x - hx) * math.sin(hh) + (y - hy) * math.cos(hh)
+        order = sorted(lat, key=lambda r: -lat[r])
+        names = ["left"] + ["middle"] * (len(order) - 2) + ["right"]
+        return dict(zip(order, names))
 
     # --- construction --------------------------------------------------------------------------
     @staticmethod
@@ -396,9 +714,11 @@ class Track:
         if direction == self.direction:
             return self
         j = (-np.arange(len(self.s))) % len(self.s)  # sample at s' = length - s
+        spans = [(n, (self.length - b) % self.length, (self.length - a) % self.length) for n, a, b in self.fork_spans]
         return replace(self, direction=direction, x=self.x[j], y=self.y[j],
                        heading=(self.heading[j] + math.pi + math.pi) % (2 * math.pi) - math.pi,
-                       curvature=-self.curvature[j], zone=self.zone[j], reversed=not self.reversed)
+                       curvature=-self.curvature[j], zone=self.zone[j], reversed=not self.reversed,
+                       fork_spans=sorted(spans, key=lambda sp: sp[1]))
 
     # --- queries -------------------------------------------------------------------------------
     @property

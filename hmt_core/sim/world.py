@@ -39,6 +39,19 @@ class ConeEvent:
 
 
 LABEL_LOOKAHEAD = 0.5  # m: a recorded frame's zone is the zone this far ahead of the car
+OPTION_LOOKAHEAD = 3.0  # m: a recorded frame's option set holds the tasks of every route the car can take this far ahead
+SWITCH_MARGIN = 0.05  # m: inside a fork the car is on the route whose centreline is nearest, by at least this
+COMMIT_MARGIN = 1.0  # m past a route's parting point (`Track.parting`) after which the car's route is fixed until the rejoin
+
+
+@dataclass
+class ForkPassage:
+    """One drive through a fork: which route the car took (the route it was on when it left the fork)."""
+
+    fork: str
+    lap: int
+    route: str
+    time: float
 
 
 class Slip:
@@ -92,6 +105,8 @@ class World:
         self.off_track_log: list[tuple[float, int, float]] = []  # (time, lap, s)
         self.closest = math.inf  # smallest gap seen between the footprint and a cone base (m)
         self.s, self.offset = self.track.project(self.state.x, self.state.y)
+        self.passages: list[ForkPassage] = []
+        self._inside: str | None = None  # the fork the car is in (between its split and its rejoin)
 
     # --- set-up --------------------------------------------------------------------------------
     @classmethod
@@ -149,12 +164,43 @@ class World:
             ds = (s_new - self.s + self.track.length / 2) % self.track.length - self.track.length / 2
             self.progress += ds
             self.s = s_new
+            if self.track.forks:
+                self._route()
             self._collide()
             off = abs(self.offset) > self.track.lane_width / 2
             if off and not self.off_track:
                 self.off_track_events += 1
                 self.off_track_log.append((self.time, self.lap, self.s))
             self.off_track = off
+
+    def _route(self) -> None:
+        """On a track with forks: from a fork's split until it is committed (`COMMIT_MARGIN` past where its routes
+        part) the car is on whichever route's centreline is nearest (the track switches to that combination of
+        routes, progress kept); then its route holds until the rejoin (near the merge the routes are close
+        again); leaving a fork logs the passage."""
+        inside = next((sp for sp in self.track.fork_spans if sp[1] <= self.s <= sp[2]), None)
+        if inside is not None and self.s - inside[1] <= self.track.parting(inside[0]) + COMMIT_MARGIN:
+            best, s_b, off_b = self.track, self.s, self.offset
+            for sib in self.track.siblings(inside[0]):
+                if sib.route == self.track.route:
+                    continue
+                s2, off2 = sib.project(self.state.x, self.state.y, s_hint=self.s)
+                if abs(off2) + SWITCH_MARGIN < abs(off_b):
+                    best, s_b, off_b = sib, s2, off2
+            if best is not self.track:
+                laps = math.floor(self.progress / self.track.length)
+                self.track, self.s, self.offset = best, s_b, off_b
+                self.progress = laps * best.length + s_b
+        now = inside[0] if inside is not None else None
+        if self._inside is not None and now != self._inside:
+            self.passages.append(ForkPassage(self._inside, self.lap, self.track.route[self._inside], self.time))
+        self._inside = now
+
+    @property
+    def options(self) -> list[int]:
+        """The task ids of every route the car can still take within `OPTION_LOOKAHEAD` (its zone ahead's, and
+        at a fork, the first task of each route): the option set a recorded frame is labelled with."""
+        return sorted(set(self.track.options_at(self.s + LABEL_LOOKAHEAD, OPTION_LOOKAHEAD)) | {self.zone_ahead})
 
     def _collide(self) -> None:
         ctr, hl, hw = self.vehicle.footprint(self.state)
@@ -196,7 +242,7 @@ class World:
                 "lap": self.lap, "progress": self.progress,
                 "lap_fraction": self.lap_fraction, "time": self.time, "cones_moved": self.cones_moved,
                 "off_track": self.off_track, "off_track_events": self.off_track_events,
-                "direction": self.track.direction}
+                "direction": self.track.direction, "options": self.options, "route": dict(self.track.route)}
 
 
 def check_drivable(track: Track, vehicle: VehicleModel) -> None:
