@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.hmt-setup
 
-.PHONY: setup system demo test test-slow bench lint zoo-table clean
+.PHONY: setup system demo test test-slow bench lint zoo-table screenshots clean
 
 $(STAMP): pyproject.toml setup.py plugins/hmt_zoo/pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -34,6 +34,9 @@ bench: setup
 lint: setup            ## ruff, and the layering contracts of pyproject.toml (also checked by make test)
 	$(BIN)/ruff check hmt_core plugins tests benchmarks
 	$(BIN)/lint-imports
+
+screenshots: setup system   ## docs/img/view-*.png and monitor.png, taken by the browser tests (docs/view.md)
+	HMT_SCREENSHOTS=docs/img $(BIN)/python -m pytest -q tests/test_view.py tests/test_monitor.py
 
 zoo-table: setup       ## the README's model table
 	$(BIN)/hmt summary all=true readme=README.md

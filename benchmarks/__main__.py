@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks import common  # noqa: E402
 
 BENCHMARKS = (("dispatcher", "dispatch"), ("deploy bundle", "bundle"), ("simulator", "sim"), ("data loader", "loader"),
-              ("training step", "train_step"))
+              ("training step", "train_step"), ("live monitor", "monitor"))
 
 
 class Tee(io.TextIOBase):

@@ -28,6 +28,8 @@ closed_loop:
   seed: 1
   video: true
   baseline: true           # drive PilotNet closed loop too
+  intents: null            # a track with forks: the routes to take (evaluate.yaml), e.g. random
+  destination: null
 hydra:
   output_subdir: null
   run:

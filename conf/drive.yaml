@@ -22,9 +22,17 @@ providers: null           # a bundle pilot: onnxruntime execution providers, pre
 eager: true               # car: every servant encodes every frame (constant latency, no catch-up at a task switch)
 warm: null                # eager=false: also encode, every frame, the servants of the tasks the MCN gives at least this
                           # probability (e.g. 0.05): most switches find their servant warm, implausible ones cost nothing
+intents: null             # a track with forks (docs/tracks.md#forks): the route at each fork passage, in driving
+                          # order ([swerve, left, any, ...]) or random; the hierarchy's decision engine follows them
+                          # (hmt_core.decision), the expert drives them (recording, pilot=expert)
+destination: null         # or a route / named segment that the planner turns into such a queue
 out_dir: data/drive       # recording mode: lap logs go here
 max_seconds: 0            # stop after this long (simulated time on sim, wall time on the car); 0: no limit
 profile: true             # print per-part timing at the end
+monitor:                  # the live page (docs/view.md): frames, the MCN, commands, timing, faults, mode buttons
+  enabled: false          # monitor.enabled=true (or monitor=true) serves it while the loop runs, from its own thread
+  host: 127.0.0.1         # loopback only; listening beyond this machine needs an explicit monitor.host=0.0.0.0
+  port: 8765              # 0: any free port (printed at start, with the token that mode changes need)
 sim:
   track: five_zone
   direction: ccw

@@ -34,6 +34,10 @@ closed_loop:
   seed: 1
   video: true
   baseline: true            # drive PilotNet too
+  intents: null             # a track with forks (docs/tracks.md#forks): the route to take at each fork passage, in
+                            # driving order ([swerve, left, any, ...]), or random (a seeded draw per passage); the
+                            # hierarchy's decision engine follows them (hmt_core.decision), PilotNet cannot
+  destination: null         # or a route / named segment that the engine's planner turns into such a queue
 hydra:
   output_subdir: null
   run:

@@ -25,6 +25,9 @@ forks or on a car without a track file) and the config's ``decision`` keys; it r
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 
 from .errors import ConfigError
@@ -147,6 +150,16 @@ class IntentEngine:
         self.quiet = 0
         self.log: list[dict] = []
 
+    def push(self, intent: str) -> None:
+        """Queue one more intent (a key, a transmitter channel, the live page): for the next fork not yet
+        decided. One line when no fork of the track has such a route."""
+        intent = str(intent)
+        known = {*_route_names(self.route_map), *SIDES, ANY}
+        if intent not in known:
+            raise ConfigError(f"intent: {intent!r} is not a route of this track (one of: {', '.join(sorted(known))})")
+        self.random = False
+        self.queue.append(intent)
+
     def _index(self, task: int) -> int | None:
         return self.task_ids.index(task) if task in self.task_ids else None
 
@@ -186,6 +199,19 @@ class IntentEngine:
             self.quiet = 0
         i = route_idx.get(self.engaged) if self.engaged else None
         return int(np.argmax(probs)) if i is None else int(i)
+
+
+def read_thresholds(folder, names: list[str]) -> list[float] | None:
+    """The option thresholds ``hmt evaluate`` fitted (``<folder>/options.json``), in the order of `names`
+    (the MCN's tasks); None where there is no such file (the engine then uses `DEFAULT_THRESHOLD`)."""
+    path = Path(str(folder)) / "options.json"
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+        return [float(doc["thresholds"].get(n, DEFAULT_THRESHOLD)) for n in names]
+    except (ValueError, KeyError, TypeError, AttributeError):
+        raise ConfigError("not an options file of hmt evaluate ({thresholds: {task: value}})", path) from None
 
 
 @hookimpl

@@ -225,7 +225,7 @@ def test_closed_loop_follows_random_intents_and_reports_every_fork_passage(tmp_p
     r = run_closed_loop(pilot, track="fork", laps=2, out_dir=tmp_path / "h", video=False, intents="random", seed=4)
     for d in ("cw", "ccw"):
         fp = r["directions"][d]["fork_passages"]
-        assert fp["with_intent"] >= 2 and fp["followed_share"] == 1.0
+        assert fp["with_intent"] >= 2 and fp["followed_share"] == 1.0 and fp["followed"] == fp["with_intent"]
         assert r["directions"][d]["cones_moved"] == 0
     intended = [p["intended"] for d in ("cw", "ccw") for p in r["directions"][d]["fork_passages"]["passages"]]
     assert {"straight", "swerve"} <= set(intended)  # the seeded draw picks both
@@ -244,3 +244,24 @@ def test_with_no_intent_the_plain_track_closed_loop_is_unchanged(tmp_path):
     pilot = OraclePilot(setup.track, setup.vehicle)
     r = run_closed_loop(pilot, track="five_zone", laps=1, out_dir=tmp_path, video=False, directions=["ccw"])
     assert "fork_passages" not in r["directions"]["ccw"] and r["directions"]["ccw"]["cones_moved"] == 0
+
+
+# --- the commands ----------------------------------------------------------------------------------
+def _hmt(*args):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "hmt_core.drive", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_hmt_drive_takes_the_intended_routes_and_bad_intents_are_one_line():
+    r = _hmt("sim.track=fork", "intents=[left]", "sim.laps=1", "sim.direction=cw", "profile=false")
+    assert r.returncode == 0, r.stderr
+    assert "fork passages (taken route): island straight (lap 0)" in r.stdout  # driven cw, the left route is the straight
+    assert "cones moved 0, off-track events 0" in r.stdout
+    for args, line in ((["sim.track=fork", "intents=[tunnel]"],
+                        "error: intents: entry 1 ('tunnel') is not a route of fork 'island'"),
+                       (["destination=mars"], "error: destination: 'mars' is not on the track"),
+                       (["intents=[left]"], "error: intents: the track has no forks")):
+        r = _hmt(*args)
+        assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith(line), r.stderr

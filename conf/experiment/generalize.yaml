@@ -1,6 +1,6 @@
 # @package _global_
 # Tracks never seen (docs/tracks.md, docs/results.md "tracks never seen"): the hierarchy and PilotNet train
-# on 4 generated tracks (domain randomization on: data across tracks) and are tested on 20 other generated
+# on 4 generated tracks (domain randomization on: data across tracks) and are tested on 10 other generated
 # tracks that no training saw (their laps are all test laps), and on the bundled five-zone track, which
 # none of them trained on either (closed loop here; offline with data.test_tracks=[five_zone]).
 #   hmt demo experiment=generalize                      # record, train the seven models, evaluate, drive
@@ -23,7 +23,7 @@ data:
   track:        # training (and validation) tracks
     - {generated: 4, seed: 1000, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}
   test_tracks:  # every lap of these is a test lap
-    - {generated: 20, seed: 2000, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}
+    - {generated: 10, seed: 2000, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}
   randomize: auto               # on: more than one training track
   test_randomize: false         # the plain test; true: the same tracks under randomization
   keep_laps: false              # a randomized lap's raw log is ~0.8 GB: keep only the frames files

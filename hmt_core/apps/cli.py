@@ -19,6 +19,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "efficiency": ("efficiency", "the data-efficiency study: hierarchy vs PilotNet over training-set sizes"),
     "laplog": ("laplog", "laplog check files=[...]: validate lap logs, repair those whose writer died"),
     "export": ("export", "checkpoints -> a deploy bundle: ONNX models, bundle.json, parity against torch"),
+    "view": ("view", "the lap browser: laps, frames, steering, zones, labelling, checkpoints overlaid (a local web app)"),
 }
 
 

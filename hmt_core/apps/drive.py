@@ -13,19 +13,22 @@ import threading
 import time
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, ListConfig
 
 from hmt_core.config import hydra_app
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.drive.hardware import BoardLink, FixedRequest, KeyRequest, SwitchRequest, ZedCamera
+from hmt_core.drive.monitor import Control, LatestRequest, Monitor, monitor_settings
 from hmt_core.drive.parts import CommandMap, DriveFault, LapRecorderPart
 from hmt_core.drive.pilots import load_pilot
 from hmt_core.drive.simulator import SimActuator, SimCamera
 from hmt_core.drive.vehicle import build_vehicle
+from hmt_core.decision import check_intents, make_engine, plan, read_thresholds, resolve_intent
 from hmt_core.errors import ConfigError
 from hmt_core.sim.camera import check_frame_rate
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.sim.setup import SimSetup
+from hmt_core.sim.track import Track
 
 from ._common import output_folder
 
@@ -34,13 +37,17 @@ def _stamp() -> str:
     return time.strftime("%Y%m%d-%H%M%S")
 
 
-def build_sim(cfg: DictConfig):
-    """The simulator's loop for `cfg` (returns the loop and the world)."""
+def build_sim(cfg: DictConfig, monitor: Monitor | None = None):
+    """The simulator's loop for `cfg` (returns the loop and the world); with a `monitor`, its part (the
+    page's mode buttons switch between manual and `cfg.mode`)."""
 
     s = cfg.sim
     setup = SimSetup.create(str(s.track), str(s.vehicle), str(s.camera), seed=int(s.seed), randomize=bool(s.randomize))
     direction = str(s.direction)
-    run = setup.run(direction)
+    intents, destination = cfg.get("intents"), cfg.get("destination")
+    intents = list(intents) if isinstance(intents, ListConfig) else intents
+    routes = expert_routes(intents, destination, setup.track.oriented(direction))
+    run = setup.run(direction, routes=routes)
     rate = float(setup.camera.frame_rate) if s.frame_rate is None else check_frame_rate(s.frame_rate, key="sim.frame_rate")
     laps, max_s = int(s.laps), float(cfg.max_seconds)
 
@@ -54,7 +61,8 @@ def build_sim(cfg: DictConfig):
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            track=setup.track, vehicle=setup.vehicle, seed=int(s.seed), smoothing=cfg.get("smoothing"),
                            handover=cfg.get("handover"), threads=int(cfg.get("threads", 1)),
-                           providers=cfg.get("providers"), warm=cfg.get("warm"))
+                           providers=cfg.get("providers"), warm=cfg.get("warm"), routes=routes)
+        intent_engine(cfg, pilot, run.track, intents, destination, monitor, seed=int(s.seed))
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir))
@@ -63,10 +71,52 @@ def build_sim(cfg: DictConfig):
             lambda lap: out / f"drive_{setup.track.name}_{direction}_{stamp}_lap{lap:02d}.h5" if lap >= 0 else None,
             direction=direction, track=setup.track.name, vehicle=setup.vehicle.name, camera=setup.camera.name,
             calibration=setup.vehicle.calibration)
+    part = monitor.mode_part(("manual", str(cfg.mode)), apply_modes=True) if monitor is not None else None
     loop = build_vehicle(SimCamera(run.world, run.renderer, frame_rate=rate), SimActuator(run.world, stop_when=stop),
                          mode=str(cfg.mode), pilot=pilot, user=user, recorder=recorder,
-                         commands=CommandMap.of(setup.vehicle))
+                         commands=CommandMap.of(setup.vehicle), extra=[part] if part is not None else None)
+    if part is not None:
+        part.profiler = loop.profiler
     return loop, run.world, recorder
+
+
+def intent_engine(cfg, pilot, track, intents, destination, monitor=None, seed: int = 0):
+    """Hand the hierarchy's decision to an ``intent`` engine (`hmt_core.decision`) on a track with forks when
+    intents or a destination are given, or the live page can queue them (its "next intent" buttons); returns
+    the engine (None: the pilot keeps its own, argmax)."""
+    if not hasattr(pilot, "decide") or (intents is None and destination is None and (monitor is None or not track.forks)):
+        return None
+    engine = make_engine("intent", [t.id for t in pilot.tasks], track.route_map(), intents=intents,
+                         destination=destination, seed=seed, segments=track.named_segments(),
+                         thresholds=read_thresholds(cfg.pilot, [t.name for t in pilot.tasks]))
+    pilot.decide = engine
+    if monitor is not None and track.forks:
+        routes = sorted({r for f in track.route_map() for r in f["routes"]})
+        monitor.add_control(Control("intent", "next intent", (*routes, "left", "right"), engine.push,
+                                    current=lambda: engine.queue[0] if engine.queue else None))
+    return engine
+
+
+def expert_routes(intents, destination, track):
+    """The expert's route at each fork (it drives the simulator in recording mode and as `pilot=expert`):
+    the intents themselves (route names, left/right; `any`: the fork's first route), the planner's queue for a
+    destination, random (seeded), or None (the track's first routes). Checked against the track's forks."""
+    if intents is None and destination is None:
+        return None
+    rm = track.route_map()
+    if intents == "random":
+        if not rm:
+            raise ConfigError("intents: random: the track has no forks, so there is no route to choose")
+        return "random"
+    queue = plan(destination, rm, track.named_segments()) if destination is not None else check_intents(intents, rm)
+    if not rm:
+        return None
+
+    def route(fork: str, k: int) -> str:
+        f = rm[k % len(rm)]
+        r = resolve_intent(queue[k], f) if k < len(queue) else None
+        return r or next(iter(f["routes"]))
+    return route
 
 
 def _mode_request(d, mode: str):
@@ -92,7 +142,7 @@ def _mode_request(d, mode: str):
     raise ConfigError(f"deploy.mode_request.source must be switch, key or none, got {source!r}")
 
 
-def build_car(cfg: DictConfig):
+def build_car(cfg: DictConfig, monitor: Monitor | None = None):
     """The car's loop: ZED camera, the board's receiver and actuator (returns the loop). The car starts in
     manual; the mode changes only on a request (deploy.mode_request) that the board acknowledges."""
 
@@ -114,6 +164,8 @@ def build_car(cfg: DictConfig):
     if not max_frame_age > 0:
         raise ConfigError(f"deploy.camera.max_frame_age_ms must be positive, got {max_frame_age * 1e3:g}")
     request = _mode_request(d, str(cfg.mode))
+    if monitor is not None:  # the page's buttons are one more request source; the board acknowledges as ever
+        request = LatestRequest(request, monitor.request)
     board_id = a.get("board_id")
     dev = d.camera.device
     cam = ZedCamera(int(dev) if str(dev).isdigit() else str(dev), int(d.camera.width), int(d.camera.height),
@@ -129,15 +181,25 @@ def build_car(cfg: DictConfig):
     print(f"board: firmware {link.firmware}, protocol {link.info.version}, board id {link.info.board_id}, "
           f"mode {link.board_mode}")
     try:
-        return _car_loop(cfg, cam, link, cal, commands, rate_hz)
+        return _car_loop(cfg, cam, link, cal, commands, rate_hz, monitor)
     except BaseException:  # a bad pilot or output folder: nothing ran, leave the board in manual
         link.shutdown()
         cam.shutdown()
         raise
 
 
+def car_track(d) -> Track:
+    """The car's track (``deploy.track``: a bundled name or a track file describing the real cones), in
+    ``deploy.direction``: where intents need its forks."""
+    try:
+        return Track.load(str(d.track)).oriented(str(d.direction))
+    except ConfigError as e:
+        raise ConfigError(f"deploy.track: intents need the real track as a track file with its forks "
+                          f"(docs/tracks.md#forks): {e.message}") from None
+
+
 def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibration, commands: CommandMap,
-              rate_hz: float):
+              rate_hz: float, monitor: Monitor | None = None):
     d = cfg.deploy
     pilot = None
     if cfg.mode == "autonomous":
@@ -145,6 +207,10 @@ def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibrat
                            eager=bool(cfg.get("eager", True)), smoothing=cfg.get("smoothing"),
                            handover=cfg.get("handover"), threads=int(cfg.get("threads", 1)),
                            providers=cfg.get("providers"), warm=cfg.get("warm"))
+        intents, destination = cfg.get("intents"), cfg.get("destination")
+        intents = list(intents) if isinstance(intents, ListConfig) else intents
+        if intents is not None or destination is not None:  # the real track's file: its forks, as the car drives
+            intent_engine(cfg, pilot, car_track(d), intents, destination, monitor)
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir)) / f"car_{_stamp()}.h5"
@@ -153,9 +219,13 @@ def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibrat
     extra = []
     if float(cfg.max_seconds) > 0:
         extra.append(_StopAfter(float(cfg.max_seconds)))
+    part = monitor.mode_part(("manual", str(cfg.mode))) if monitor is not None else None
+    extra += [part] if part is not None else []
     # the loop starts in the board's mode (manual after the handshake); `cfg.mode` is what a request engages
     loop = build_vehicle(cam, link, mode=link.board_mode, pilot=pilot, user=link.receiver(), recorder=recorder,
                          extra=extra, rate_hz=rate_hz, commands=commands)
+    if part is not None:
+        part.profiler = loop.profiler
     return loop, None, recorder
 
 
@@ -180,6 +250,8 @@ def run_loop(cfg: DictConfig, loop, world=None, recorder=None) -> None:
         print("faults: " + ", ".join(f"{k} {v}" for k, v in sorted(loop.faults.items())))
     if world is not None:
         print(f"laps {max(world.lap, 0)}, cones moved {world.cones_moved}, off-track events {world.off_track_events}")
+        if world.passages:
+            print("fork passages (taken route): " + ", ".join(f"{p.fork} {p.route} (lap {p.lap})" for p in world.passages))
     if recorder is not None:
         for p in recorder.written:
             print(f"wrote {p}")
@@ -226,8 +298,16 @@ def main(cfg: DictConfig) -> None:
         output_folder("out_dir", cfg.out_dir)
     if cfg.platform == "sim" and int(cfg.sim.laps) <= 0 and float(cfg.max_seconds) <= 0:
         print("running until Ctrl-C (sim.laps=0, max_seconds=0)")
-    loop, world, recorder = (build_sim if cfg.platform == "sim" else build_car)(cfg)
-    run_loop(cfg, loop, world, recorder)
+    mon = monitor_settings(cfg)  # the live page (docs/view.md#the-live-monitor): its own thread, never waited on
+    monitor = Monitor(mon["host"], mon["port"]).start() if mon is not None else None
+    try:
+        if monitor is not None:
+            monitor.announce()
+        loop, world, recorder = (build_sim if cfg.platform == "sim" else build_car)(cfg, monitor)
+        run_loop(cfg, loop, world, recorder)
+    finally:
+        if monitor is not None:
+            monitor.shutdown()
 
 
 if __name__ == "__main__":

@@ -292,6 +292,8 @@ class DriveAppConf:
     providers: Any = None
     eager: bool = True
     warm: Any = None
+    intents: Any = None  # a track with forks: the route per fork passage (a queue, or "random")
+    destination: str | None = None  # or where to go: the planner makes the queue
     out_dir: str = "data/drive"
     max_seconds: float = 0.0
     profile: bool = True
@@ -350,6 +352,8 @@ class EvalClosedLoopConf:
     seed: int = 1
     video: bool = True
     baseline: bool = True
+    intents: Any = None  # a track with forks: a queue of routes per fork passage, or "random"
+    destination: str | None = None  # or a route / named segment the decision engine's planner reaches
 
 
 @dataclass

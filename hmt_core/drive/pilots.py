@@ -40,8 +40,9 @@ def _needs_torch(p: Path) -> None:
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
                seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int | str | None = 0,
-               threads: int = 1, providers=None, warm: float | None = None):
-    """``expert`` (needs the simulator's track and vehicle), a deploy bundle folder, a folder of
+               threads: int = 1, providers=None, warm: float | None = None, routes=None):
+    """``expert`` (needs the simulator's track and vehicle; `routes`: its route at each fork, `Expert`), a
+    deploy bundle folder, a folder of
     checkpoints (the hierarchy if it holds the classifier, else its single servant), or one servant
     checkpoint file.
     `eager`: the pilot encodes each frame for every servant (constant latency, see Dispatcher); `warm`:
@@ -57,7 +58,7 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         if track is None or vehicle is None:
             raise ConfigError("pilot=expert drives the simulator only (it reads the simulator's privileged state)")
 
-        return ExpertPilot(track=track, vehicle=vehicle, seed=seed)
+        return ExpertPilot(track=track, vehicle=vehicle, seed=seed, routes=routes)
     p = Path(str(spec))
     if is_bundle(p):
         h = None if handover is None else handover_value(handover, allow_auto=True)

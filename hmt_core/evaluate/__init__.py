@@ -32,7 +32,7 @@ import json
 import logging
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, ListConfig
 
 from hmt_core.models.checkpoint import load_models, read_checkpoint_meta
 from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
@@ -42,6 +42,7 @@ from hmt_core.train.tracking import Tracker
 from .closed_loop import run_closed_loop
 from .handover import set_handover, test_laps, val_laps
 from .offline import near_boundary, offline_metrics, pooled_mse, score_laps
+from .options import option_report
 from .report import format_summary, quality_bar, write_figures, write_report
 
 __all__ = ["evaluate", "format_summary", "metrics_for_tracking", "offline_metrics", "pooled_mse", "quality_bar",
@@ -73,11 +74,12 @@ def evaluate(cfg: DictConfig) -> dict:
                smoothing={n: m.smoothing for n, m in models.items() if m.role == "servant"}, handover=dispatcher.handover)
     if handover_fit:
         res["handover_fit"] = handover_fit
+    res["options"] = option_report(dispatcher, val_laps(cfg), laps, ckpts)
     if cfg.closed_loop.enabled:
         pilots = {"hierarchical": dispatcher}
         if baseline is not None and cfg.closed_loop.baseline:
             pilots["pilotnet"] = baseline
-        res["closed_loop"] = closed_loop(pilots, cfg.closed_loop, out)
+        res["closed_loop"] = closed_loop(pilots, cfg.closed_loop, out, res["options"]["thresholds"])
     write_figures(out, scores, res, tasks)
     res["report"] = str(write_report(out, res, tasks))
     (out / "metrics.json").write_text(json.dumps(res, indent=1, default=str))
@@ -104,12 +106,16 @@ def base_laps_of(folder, names) -> dict[str, int]:
     return out
 
 
-def closed_loop(pilots: dict, c: DictConfig, out: Path) -> dict:
+def closed_loop(pilots: dict, c: DictConfig, out: Path, thresholds=None) -> dict:
     """`run_closed_loop` for each pilot with the evaluate config's ``closed_loop`` settings (the video of
-    the hierarchical model only), each into ``<out>/closed_loop_<name>``."""
+    the hierarchical model only), each into ``<out>/closed_loop_<name>``; on a track with forks the
+    ``intents`` (or ``destination``) go to the hierarchy's decision engine with the option `thresholds`."""
+    intents = c.get("intents")
+    intents = list(intents) if isinstance(intents, (list, tuple, ListConfig)) else intents
     return {name: run_closed_loop(pilot, track=str(c.track), laps=int(c.laps), directions=tuple(c.directions),
                                   out_dir=out / f"closed_loop_{name}", seed=int(c.seed),
-                                  video=bool(c.video) and name == "hierarchical")
+                                  video=bool(c.video) and name == "hierarchical", intents=intents,
+                                  destination=c.get("destination"), thresholds=thresholds)
             for name, pilot in pilots.items()}
 
 

@@ -30,8 +30,10 @@ import json
 import math
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
+import imageio_ffmpeg
 import numpy as np
 
 from hmt_core.drive.parts import CommandMap
@@ -40,6 +42,7 @@ from hmt_core.drive.vehicle import build_vehicle
 from hmt_core.errors import HmtError
 from hmt_core.sim.camera import check_frame_rate
 from hmt_core.sim.expert import Expert
+from hmt_core.decision import make_engine
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DIRECTIONS
 from hmt_core.train.plots import pyplot, save_figure
@@ -55,11 +58,13 @@ class ShadowExpert:
 
     name = "shadow_expert"
 
-    def __init__(self, expert):
-        self.expert = expert
+    def __init__(self, expert, world=None):
+        self.expert, self.world = expert, world
 
     def run(self, record: dict) -> None:
         t = record["telemetry"]
+        if self.world is not None and self.world.track.forks:
+            self.expert.track = self.world.track  # at a fork: the expert on the route the car is on
         record["expert/steering"] = self.expert.pursuit(t["x"], t["y"], t["heading"], t["speed"], t["s"])
 
 
@@ -119,10 +124,15 @@ class _Logger:
         img = np.ascontiguousarray(rec["cam/left"][:, :, ::-1])  # RGB -> BGR for the writer
         if self.writer is None:
             self.video_path.parent.mkdir(parents=True, exist_ok=True)
-            self.writer = cv2.VideoWriter(str(self.video_path), cv2.VideoWriter_fourcc(*"mp4v"), self.rate,
-                                          (img.shape[1], img.shape[0]))
-            if not self.writer.isOpened():
-                raise HmtError("OpenCV cannot open an mp4v video writer", path=self.video_path)
+            # H.264 (yuv420p, faststart) plays in browsers; the ffmpeg binary ships in imageio-ffmpeg's wheel
+            gen = imageio_ffmpeg.write_frames(str(self.video_path), (img.shape[1], img.shape[0]), fps=self.rate,
+                                              codec="libx264", pix_fmt_in="bgr24", macro_block_size=2,
+                                              ffmpeg_log_level="error", output_params=["-movflags", "+faststart"])
+            try:
+                gen.send(None)
+            except (OSError, RuntimeError) as e:
+                raise HmtError(f"ffmpeg cannot start an H.264 video writer ({e})", path=self.video_path) from None
+            self.writer = SimpleNamespace(write=gen.send, release=gen.close)
         draw_overlay(img, zone=t["zone"], zone_name=self.names.get(t["zone"], "?"),
                      task=None if d is None else self.names.get(int(d.task_id), str(d.task_id)),
                      steering=rec["act/steering"], expert=rec.get("expert/steering"), throttle=rec["act/throttle"],
@@ -263,11 +273,31 @@ def _json_ready(o):
     return o
 
 
+def fork_passages(world, engine=None) -> dict:
+    """Each fork passage of a run: fork, lap, the route taken and (with an intent engine) the intended one,
+    paired in order; with the share of intended passages whose route was the intended one."""
+    intended = {e["passage"]: e["intended"] for e in (engine.log if engine is not None else [])}
+    rows = [{"fork": p.fork, "lap": p.lap, "taken": p.route, "intended": intended.get(k)}
+            for k, p in enumerate(world.passages)]
+    with_intent = [r for r in rows if r["intended"]]
+    return {"passages": rows, "with_intent": len(with_intent),
+            "followed": sum(r["taken"] == r["intended"] for r in with_intent),
+            "followed_share": (sum(r["taken"] == r["intended"] for r in with_intent) / len(with_intent)
+                               if with_intent else None),
+            "taken": {r: sum(x["taken"] == r for x in rows) for r in sorted({x["taken"] for x in rows})}}
+
+
 def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIONS, out_dir="runs/closed_loop",
                     seed: int = 0, video: bool = True, vehicle="xmaxx", camera="zed", frame_rate: float | None = None,
                     randomize: bool = False, video_lap: int = 0, tasks=None, name: str | None = None,
-                    progress: bool = False) -> dict:
-    """Drive `pilot` (a `hmt_core.interfaces.Pilot`) `laps` laps each way; report, plot, video, JSON."""
+                    progress: bool = False, intents=None, destination: str | None = None,
+                    thresholds=None) -> dict:
+    """Drive `pilot` (a `hmt_core.interfaces.Pilot`) `laps` laps each way; report, plot, video, JSON.
+
+    On a track with forks each direction's report lists every fork passage: the route the car took and,
+    when `intents` (a queue, or ``random``: a seeded draw per passage) or a `destination` is given and the
+    pilot has a decision hook (``pilot.decide``: the hierarchy), the intended route, handed to an
+    ``intent`` decision engine (`hmt_core.decision`) with the track's route map for that direction."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     setup = SimSetup.create(track, vehicle, camera, seed=seed, randomize=randomize, tasks=tasks)
@@ -286,12 +316,24 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
         run = setup.run(direction)
         world = run.world
         shadow = Expert(run.track, setup.vehicle, setup.tasks, noise=False, drift=False)
+        engine = None
+        if (intents is not None or destination is not None) and hasattr(pilot, "decide"):
+            engine = make_engine("intent", [t.id for t in pilot.tasks], run.track.route_map(), intents=intents,
+                                 destination=destination, seed=seed * 2 + i, thresholds=thresholds,
+                                 segments=run.track.named_segments())
         logger = _Logger(world, laps, lap_limit, video_lap if (video and i == 0) else None,
                          video_path if i == 0 else None, rate, setup.tasks)
         loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=rate), SimActuator(world), mode="autonomous",
-                             pilot=pilot, extra=[ShadowExpert(shadow), logger], commands=CommandMap.of(setup.vehicle))
+                             pilot=pilot, extra=[ShadowExpert(shadow, world), logger], commands=CommandMap.of(setup.vehicle))
         t0 = time.perf_counter()
-        loop.run()
+        decide = getattr(pilot, "decide", None)
+        try:
+            if engine is not None:
+                pilot.decide = engine
+            loop.run()
+        finally:
+            if engine is not None:
+                pilot.decide = decide
         wall = time.perf_counter() - t0
         frames = loop.profiler.stats().get("loop", {}).get("calls", 0)
         frames_total += frames
@@ -318,6 +360,8 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
             "frames": frames, "seconds": wall, "frames_per_s": frames / max(wall, 1e-9),
             "laps": per_lap,
         }
+        if run.track.forks:
+            result["directions"][direction]["fork_passages"] = fork_passages(world, engine)
         dr = result["directions"][direction]
         dr.update(passed=dr["pass"], off_track=dr["off_track_events"], steering_mse_vs_expert=dr["steering_mse"])
         k = video_lap if any(lp["lap"] == video_lap for lp in per_lap) else (per_lap[0]["lap"] if per_lap else None)

@@ -154,6 +154,12 @@ def _closed_loop_lines(out: Path, cl: dict) -> list[str]:
             lines.append(f"| {name} | {d} | {dr['laps_completed']} | {dr['cones_moved']} | {dr['off_track']} | "
                          f"{dr['steering_mse_vs_expert']:.2f} | {'pass' if dr['passed'] else 'fail'} |")
         lines.append(f"| {name} | both | | | | | **{'PASS' if r['passed'] else 'FAIL'}** |")
+    passages = [(name, d, p) for name, r in cl.items() for d, dr in r["directions"].items()
+                for p in (dr.get("fork_passages") or {}).get("passages", [])]
+    if passages:
+        lines += ["", "### Fork passages: the intended and the taken route", "",
+                  "| pilot | direction | lap | fork | intended | taken |", "|---|---|---:|---|---|---|"]
+        lines += [f"| {n} | {d} | {p['lap']} | {p['fork']} | {p['intended'] or '-'} | {p['taken']} |" for n, d, p in passages]
     for name, r in cl.items():
         for key in ("plot", "video"):
             for d, p in (r.get(f"{key}s") or {}).items():
@@ -243,6 +249,24 @@ def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
     return rows
 
 
+def _pct(v) -> str:
+    return "-" if v is None else f"{100 * v:.1f}%"
+
+
+def fork_lines(name: str, r: dict) -> list[str]:
+    """One line per direction with fork passages: how many followed the intent, and the routes taken."""
+    out = []
+    for d, dr in r["directions"].items():
+        fp = dr.get("fork_passages")
+        if not fp:
+            continue
+        taken = ", ".join(f"{k} {v}" for k, v in fp["taken"].items())
+        intent = (f"intended route taken at {fp['followed']}/{fp['with_intent']} passages "
+                  f"({_pct(fp['followed_share'])}); " if fp["with_intent"] else "no intent (cannot follow one); ")
+        out.append(f"  {name} {d} forks: {intent}routes taken: {taken}")
+    return out
+
+
 def format_summary(res: dict) -> str:
     """The evaluation in a few lines, as `hmt evaluate` and the demo print it."""
     rows = []
@@ -269,9 +293,15 @@ def format_summary(res: dict) -> str:
     if both and "pilotnet_mse" in both:
         rows.append(f"both directions: whole-lap MSE hierarchical {both['hierarchical_mse']:.2f} vs PilotNet "
                     f"{both['pilotnet_mse']:.2f}; hierarchical minus PilotNet {_difference_text(both)}")
+    for d, o in ((res.get("options") or {}).get("directions") or {}).items():
+        if o["fork_frames"]:
+            rows.append(f"{d}: MCN option sets at forks ({o['fork_frames']} frames) precision {_pct(o['fork']['precision'])} "
+                        f"recall {_pct(o['fork']['recall'])}; away from forks precision {_pct(o['away']['precision'])} "
+                        f"recall {_pct(o['away']['recall'])}")
     for name, r in (res.get("closed_loop") or {}).items():
         per = "; ".join(f"{d} {dr['laps_completed']} laps, {dr['cones_moved']} cones" for d, dr in r["directions"].items())
         rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")
+        rows += fork_lines(name, r)
     rows.append("quality bar:")
     rows += [f"  [{'x' if ok else ' '}] {name}: {figs}" for name, ok, figs in quality_bar(res)]
     rows.append(f"report: {res['report']}")

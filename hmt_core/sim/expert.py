@@ -194,11 +194,12 @@ class ExpertPilot(Pilot):
     the telemetry says, with one expert per direction (seeded ``seed``), as a closed-loop run needs."""
 
     def __init__(self, expert: Expert | None = None, *, track: Track | None = None,
-                 vehicle: VehicleModel | None = None, tasks=None, seed: int = 0, noise: bool = True):
+                 vehicle: VehicleModel | None = None, tasks=None, seed: int = 0, noise: bool = True, routes=None):
         if expert is None and (track is None or vehicle is None):
             raise ValueError("ExpertPilot needs an Expert, or a track and a vehicle")
         self.fixed = expert
         self.track, self.vehicle, self.seed, self.noise = track, vehicle, int(seed), bool(noise)
+        self.routes = routes  # on a track with forks: each direction's expert's route plan (`Expert`)
         self.experts: dict[str, Expert] = {}
         if expert is not None:
             tasks = expert.tasks
@@ -219,7 +220,8 @@ class ExpertPilot(Pilot):
         d = direction or self.track.direction
         if d not in self.experts:
             self.experts[d] = Expert(self.track.oriented(d), self.vehicle, self.tasks,
-                                     seed=self.seed * 2 + (0 if d == "cw" else 1), noise=self.noise, drift=self.noise)
+                                     seed=self.seed * 2 + (0 if d == "cw" else 1), noise=self.noise, drift=self.noise,
+                                     routes=self.routes)
         return self.experts[d]
 
     @property
