@@ -38,6 +38,7 @@ closed_loop:
                             # driving order ([swerve, left, any, ...]), or random (a seeded draw per passage); the
                             # hierarchy's decision engine follows them (hmt_core.decision), PilotNet cannot
   destination: null         # or a route / named segment that the engine's planner turns into such a queue
+  randomize: false          # drive under the simulator's domain randomization (lighting, floor, cone shades, camera pitch)
 hydra:
   output_subdir: null
   run:

@@ -354,6 +354,7 @@ class EvalClosedLoopConf:
     baseline: bool = True
     intents: Any = None  # a track with forks: a queue of routes per fork passage, or "random"
     destination: str | None = None  # or a route / named segment the decision engine's planner reaches
+    randomize: bool = False  # the simulator's domain randomization while driving (lighting, floor, cones, camera)
 
 
 @dataclass

@@ -115,7 +115,8 @@ def closed_loop(pilots: dict, c: DictConfig, out: Path, thresholds=None) -> dict
     return {name: run_closed_loop(pilot, track=str(c.track), laps=int(c.laps), directions=tuple(c.directions),
                                   out_dir=out / f"closed_loop_{name}", seed=int(c.seed),
                                   video=bool(c.video) and name == "hierarchical", intents=intents,
-                                  destination=c.get("destination"), thresholds=thresholds)
+                                  destination=c.get("destination"), thresholds=thresholds,
+                                  randomize=bool(c.get("randomize", False)))
             for name, pilot in pilots.items()}
 
 

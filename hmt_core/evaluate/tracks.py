@@ -95,7 +95,7 @@ def benchmark_tracks(cfg: DictConfig, out: Path, tasks=None) -> dict:
         for pname, pilot in pilots.items():
             res = run_closed_loop(pilot, track=path, laps=laps, directions=directions, out_dir=out / label / pname,
                                   seed=int(c.seed), video=bool(c.video) and pname == "hierarchical", tasks=tasks,
-                                  name=pname)
+                                  name=pname, randomize=bool(c.get("randomize", False)))
             runs.setdefault(label, {})[pname] = res["json"]
             for d in directions:
                 r = res["directions"][d]
@@ -107,12 +107,13 @@ def benchmark_tracks(cfg: DictConfig, out: Path, tasks=None) -> dict:
                              "task_accuracy": _finite(r["task_accuracy"]) if pname == "hierarchical" else None,
                              "steering_mse": _finite(r["steering_mse"]), "stopped": r["stopped"]})
     res = {"checkpoints": str(cfg.checkpoints), "laps": laps, "directions": list(directions), "seed": int(c.seed),
+           "randomize": bool(c.get("randomize", False)),
            "tracks": {label: str(path) for label, path in tracks}, "rows": rows, "runs": runs}
     res["table"] = format_tracks(res)
     res["json"] = str(out / "tracks.json")
     Path(res["json"]).write_text(json.dumps(_json_ready(res), indent=1))
     (out / "tracks.md").write_text(f"# Held-out-track benchmark\n\nCheckpoints `{cfg.checkpoints}`, {laps} lap(s) "
-                                   f"per direction, seed {int(c.seed)}.\n\n{markdown_table(res)}\n")
+                                   f"per direction, seed {int(c.seed)}{', domain randomization on' if res['randomize'] else ''}.\n\n{markdown_table(res)}\n")
     return res
 
 
