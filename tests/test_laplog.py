@@ -293,6 +293,19 @@ def test_crashed_file_reads_and_repairs(tmp_path):
         assert all(f[k].shape[0] == n for k in ("left", "right", "zone", "timestamp"))
 
 
+def test_a_crashed_lap_open_twice_in_one_process_reads_as_crashed_both_times(tmp_path):
+    """HDF5 hands a second open of a file this process has open the same file (no refusal): the state
+    comes from the superblock's flags, not from whether the open succeeded (the lap browser's threads)."""
+    path, committed = _crashed_lap(tmp_path)
+    with LapReader(path) as first:
+        with LapReader(path) as second:
+            assert first.writer_state == second.writer_state == "crashed"
+            assert len(first) == len(second) == committed
+    good = record(tmp_path / "good.h5", 5)
+    with LapReader(good) as a, LapReader(good) as b:
+        assert a.writer_state == b.writer_state == "clean"
+
+
 def test_check_cli(tmp_path):
     crashed, n = _crashed_lap(tmp_path)
     good = record(tmp_path / "good.h5", 5)

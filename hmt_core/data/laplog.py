@@ -463,6 +463,17 @@ def remove_orphans(folder, kinds=("init", "repair", "tmp"), min_age_s: float = O
     return removed
 
 
+def _marked_open(path: Path) -> bool:
+    """Whether the file's superblock (version 2 or 3, at the start of the file, as h5py writes it) is
+    marked open for writing (its file consistency flags: write access or SWMR write)."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(12)
+    except OSError:
+        return False
+    return len(head) == 12 and head[:8] == b"\x89HDF\r\n\x1a\n" and head[8] in (2, 3) and bool(head[11] & 0x05)
+
+
 def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
     """Open an HDF5 file read-only -> (file, writer state). Every way it can fail is a one-line
     `LapLogError` naming the file: missing, a folder, empty, not HDF5, truncated, unreadable."""
@@ -481,8 +492,11 @@ def open_hdf5(path: Path, writer_check: bool = True) -> tuple[h5py.File, str]:
         raise LapLogError("not an HDF5 file (no HDF5 signature)", path)
     try:
         f = h5py.File(h5py.h5f.open(str(path).encode(), h5py.h5f.ACC_RDONLY, fapl=_fapl()))
-        # In the recorder's own process HDF5 shares the writer's open file instead of refusing it.
-        return f, LIVE if writer_check and writer_alive(path) else CLEAN
+        # In a process that has the file open already (the recorder's own, or a reader's of a crashed lap)
+        # HDF5 shares that open file instead of refusing it: the superblock's flags still tell.
+        if writer_check and writer_alive(path):
+            return f, LIVE
+        return f, CRASHED if _marked_open(path) else CLEAN
     except OSError as e:
         msg = str(e)
         m = re.search(r"truncated file: eof = (\d+).*stored_eof = (\d+)", msg)
