@@ -265,3 +265,25 @@ def test_hmt_drive_takes_the_intended_routes_and_bad_intents_are_one_line():
                        (["intents=[left]"], "error: intents: the track has no forks")):
         r = _hmt(*args)
         assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith(line), r.stderr
+
+
+def test_keyboard_intents_queue_for_the_next_fork_and_leave_the_mode(fork, capsys):
+    import os
+
+    from hmt_core.drive.hardware import KeyRequest
+
+    engine = IntentEngine([1, 2, 3, 4, 5], fork.route_map())
+    r, w = os.pipe()
+    with os.fdopen(r) as stream:
+        keys = KeyRequest("autonomous", stream=stream, on_intent=engine.push)
+        os.write(w, b"e\n")
+        assert keys.desired(None) == "autonomous"
+        os.write(w, b"i left\ni tunnel\ni straight\n")
+        assert keys.desired(None) == "autonomous"  # intents do not touch the mode
+        os.write(w, b"x\n")
+        assert keys.desired(None) == "manual"  # any other line is manual, as ever
+    os.close(w)
+    assert engine.queue == ["left", "straight"]
+    out = capsys.readouterr().out
+    assert "intent queued: left" in out and "warning: intent: 'tunnel' is not a route of this track" in out
+    assert engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) == 1  # ccw: left is the swerve

@@ -80,11 +80,12 @@ def build_sim(cfg: DictConfig, monitor: Monitor | None = None):
     return loop, run.world, recorder
 
 
-def intent_engine(cfg, pilot, track, intents, destination, monitor=None, seed: int = 0):
+def intent_engine(cfg, pilot, track, intents, destination, monitor=None, seed: int = 0, live: bool = False):
     """Hand the hierarchy's decision to an ``intent`` engine (`hmt_core.decision`) on a track with forks when
-    intents or a destination are given, or the live page can queue them (its "next intent" buttons); returns
-    the engine (None: the pilot keeps its own, argmax)."""
-    if not hasattr(pilot, "decide") or (intents is None and destination is None and (monitor is None or not track.forks)):
+    intents or a destination are given, or intents may be queued while it drives (`live`: the keyboard; a
+    `monitor`: the live page's "next intent" buttons); returns the engine (None: the pilot keeps argmax)."""
+    queued_later = (live or monitor is not None) and bool(track.forks)
+    if not hasattr(pilot, "decide") or (intents is None and destination is None and not queued_later):
         return None
     engine = make_engine("intent", [t.id for t in pilot.tasks], track.route_map(), intents=intents,
                          destination=destination, seed=seed, segments=track.named_segments(),
@@ -181,7 +182,8 @@ def build_car(cfg: DictConfig, monitor: Monitor | None = None):
     print(f"board: firmware {link.firmware}, protocol {link.info.version}, board id {link.info.board_id}, "
           f"mode {link.board_mode}")
     try:
-        return _car_loop(cfg, cam, link, cal, commands, rate_hz, monitor)
+        return _car_loop(cfg, cam, link, cal, commands, rate_hz, monitor,
+                         keys=request if isinstance(request, KeyRequest) else None)
     except BaseException:  # a bad pilot or output folder: nothing ran, leave the board in manual
         link.shutdown()
         cam.shutdown()
@@ -199,7 +201,7 @@ def car_track(d) -> Track:
 
 
 def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibration, commands: CommandMap,
-              rate_hz: float, monitor: Monitor | None = None):
+              rate_hz: float, monitor: Monitor | None = None, keys: KeyRequest | None = None):
     d = cfg.deploy
     pilot = None
     if cfg.mode == "autonomous":
@@ -209,8 +211,19 @@ def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibrat
                            providers=cfg.get("providers"), warm=cfg.get("warm"))
         intents, destination = cfg.get("intents"), cfg.get("destination")
         intents = list(intents) if isinstance(intents, ListConfig) else intents
+        engine = None
         if intents is not None or destination is not None:  # the real track's file: its forks, as the car drives
-            intent_engine(cfg, pilot, car_track(d), intents, destination, monitor)
+            engine = intent_engine(cfg, pilot, car_track(d), intents, destination, monitor)
+        elif monitor is not None or keys is not None:  # intents may come from the page or the keyboard
+            try:
+                track = car_track(d)
+            except ConfigError:
+                track = None
+            if track is not None and track.forks:
+                engine = intent_engine(cfg, pilot, track, [], None, monitor, live=True)
+        if engine is not None and keys is not None:
+            keys.on_intent = engine.push
+            print("intents from the keyboard: i <route> + Enter (i left, i right, or a route name) for the next fork")
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir)) / f"car_{_stamp()}.h5"

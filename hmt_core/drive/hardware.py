@@ -173,12 +173,15 @@ class SwitchRequest:
 
 
 class KeyRequest:
-    """The keyboard (stdin): a line ``e`` requests `engaged`, ``m`` (or any other line) manual."""
+    """The keyboard (stdin): a line ``e`` requests `engaged`, ``m`` (or any other line) manual; with
+    `on_intent` (a decision engine's ``push``), ``i <route>`` (``i left``, ``i swerve``) queues an intent
+    for the next fork and leaves the mode as it is (a bad one is printed, not driven)."""
 
-    def __init__(self, engaged: str, stream=None):
+    def __init__(self, engaged: str, stream=None, on_intent=None):
         self.engaged = engaged
         self.stream = stream or sys.stdin
         self.want: str | None = None
+        self.on_intent = on_intent
 
     def desired(self, link: BoardLink) -> str | None:
         with contextlib.suppress(OSError, ValueError):
@@ -186,6 +189,14 @@ class KeyRequest:
                 line = self.stream.readline()
                 if not line:
                     break
+                words = line.strip().split()
+                if self.on_intent is not None and len(words) == 2 and words[0].lower() == "i":
+                    try:
+                        self.on_intent(words[1])
+                        print(f"intent queued: {words[1]}")
+                    except HmtError as e:
+                        print(f"warning: {e.message}")
+                    continue
                 self.want = self.engaged if line.strip().lower() == "e" else "manual"
         return self.want
 
