@@ -3,13 +3,21 @@ the cones where lanes part and merge, the expert on a given route, option-set la
 engines (argmax bit for bit, intents, destinations, a plugin's own) and closed loop with intents."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
+from hmt_core.apps.drive import intent_engine
 from hmt_core.data.editor import process_folder
 from hmt_core.data.frames import FramesFile
 from hmt_core.data.laplog import LapReader, mask_tasks
 from hmt_core.decision import ArgmaxEngine, IntentEngine, check_intents, engine_names, make_engine, plan
+from hmt_core.drive.hardware import KeyRequest
+from hmt_core.drive.monitor import Monitor
 from hmt_core.drive.record import record_laps
 from hmt_core.errors import ConfigError
 from hmt_core.evaluate.closed_loop import run_closed_loop
@@ -248,9 +256,6 @@ def test_with_no_intent_the_plain_track_closed_loop_is_unchanged(tmp_path):
 
 # --- the commands ----------------------------------------------------------------------------------
 def _hmt(*args):
-    import subprocess
-    import sys
-
     return subprocess.run([sys.executable, "-m", "hmt_core.drive", *args], capture_output=True, text=True, timeout=600)
 
 
@@ -268,10 +273,6 @@ def test_hmt_drive_takes_the_intended_routes_and_bad_intents_are_one_line():
 
 
 def test_keyboard_intents_queue_for_the_next_fork_and_leave_the_mode(fork, capsys):
-    import os
-
-    from hmt_core.drive.hardware import KeyRequest
-
     engine = IntentEngine([1, 2, 3, 4, 5], fork.route_map())
     r, w = os.pipe()
     with os.fdopen(r) as stream:
@@ -287,3 +288,17 @@ def test_keyboard_intents_queue_for_the_next_fork_and_leave_the_mode(fork, capsy
     out = capsys.readouterr().out
     assert "intent queued: left" in out and "warning: intent: 'tunnel' is not a route of this track" in out
     assert engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) == 1  # ccw: left is the swerve
+
+
+def test_the_live_page_gets_a_next_intent_row_that_queues_for_the_next_fork(fork):
+    setup = SimSetup.create("fork", "xmaxx", "zed")
+    pilot = OraclePilot(setup.track, setup.vehicle)
+    monitor = Monitor("127.0.0.1", 0)  # not started: only its controls are used here
+    engine = intent_engine(OmegaConf.create({"pilot": "expert"}), pilot, fork.oriented("ccw"), None, None, monitor)
+    assert pilot.decide is engine and engine.queue == []
+    row = monitor.controls["intent"]
+    assert set(row.choices) == {"straight", "swerve", "left", "right"}
+    row.handler("left")
+    assert engine.queue == ["left"] and row.current() == "left"
+    assert engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) == 1  # ccw: left is the swerve
+    assert intent_engine(OmegaConf.create({"pilot": "expert"}), pilot, Track.load("five_zone"), None, None, monitor) is None
