@@ -1,8 +1,11 @@
-"""The option-set figures of a trained MCN alone (no servants needed): thresholds fitted on the experiment's
-validation laps, precision and recall on its test laps, at forks and away (`hmt_core.evaluate.options`,
-what `hmt evaluate` reports for a whole hierarchy). docs/results.md, "the fork track".
+"""A trained MCN alone (no servants needed) on an experiment's test laps: its task accuracy per direction,
+split into the laps of test-only tracks (`data.test_tracks`: tracks no training saw) and those of the
+training tracks; and its option sets: thresholds fitted on the validation laps, precision and recall at
+forks and away (`hmt_core.evaluate.options`, what `hmt evaluate` reports for a whole hierarchy).
+docs/results.md, "the fork track" and "tracks never seen".
 
     python scripts/mcn_options.py runs/fork/checkpoints experiment=fork
+    python scripts/mcn_options.py runs/generalize/checkpoints experiment=generalize
 """
 from __future__ import annotations
 
@@ -17,7 +20,8 @@ from hmt_core.config.schema import validate
 from hmt_core.evaluate.options import fit_thresholds, lap_options, option_metrics
 from hmt_core.models.checkpoint import load_models
 from hmt_core.tasks import get_tasks
-from hmt_core.train.laps import data_splits
+from hmt_core.data.frames import FramesFile
+from hmt_core.train.laps import data_splits, held_out_dirs
 
 
 class Classifier:
@@ -41,13 +45,27 @@ def main(folder: str, *overrides: str) -> None:
     tasks = get_tasks()
     mcn = Classifier(load_models(folder, ["mcn"])["mcn"], tasks)
     v, t = lap_options(mcn, val), lap_options(mcn, test)
+    unseen = {str(d.resolve()) for d in held_out_dirs(cfg.data, cfg.paths.data_dir)}
+    ids = np.array([x.id for x in tasks])
+    hits: dict = {}
+    for lap, d in zip(test, t):
+        with FramesFile(lap) as f:
+            zone = np.asarray(f.zone[:], dtype=np.int64)
+        known = np.isin(zone, ids)
+        group = ("unseen tracks" if str(lap.parent.resolve()) in unseen else "training tracks", d["direction"])
+        ok = ids[np.argmax(d["probs"], 1)][known] == zone[known]
+        hits.setdefault(group, []).append(ok)
+    for (group, direction), oks in sorted(hits.items()):
+        ok = np.concatenate(oks)
+        print(f"MCN accuracy, {group}, {direction}: {100 * ok.mean():.1f}% of {len(ok)} frames ({len(oks)} laps)")
     thr = fit_thresholds(v)
     print(json.dumps({"thresholds": dict(zip([x.name for x in tasks], thr)), "validation_laps": len(v),
                       "test_laps": len(t), "fitted": option_metrics(t, thr)}, indent=1))
     for th in (0.2, 0.1, 0.05):
         m = option_metrics(t, [th] * len(tasks))
-        print(f"every threshold {th}: " + "; ".join(
-            f"{d} fork recall {m[d]['fork']['recall']:.3f}, away precision {m[d]['away']['precision']:.3f}" for d in m))
+        if any(m[d]["fork_frames"] for d in m):
+            print(f"every threshold {th}: " + "; ".join(
+                f"{d} fork recall {m[d]['fork']['recall']:.3f}, away precision {m[d]['away']['precision']:.3f}" for d in m))
 
 
 if __name__ == "__main__":
