@@ -3,7 +3,6 @@ subprocess, its page in a real headless browser (Playwright + Debian's chromium)
 button changes the loop's mode, a change without the token is refused; and the mode-request sources
 combined as on the car. With HMT_SCREENSHOTS=<folder> (make screenshots) the page is saved as a PNG."""
 import json
-import os
 import queue
 import re
 import signal
@@ -13,7 +12,6 @@ import threading
 import time
 import urllib.error
 import urllib.request
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -22,27 +20,7 @@ import pytest
 from hmt_core.drive.hardware import SwitchRequest
 from hmt_core.drive.monitor import LatestRequest, Monitor, MonitorRequest, monitor_settings
 
-CHROMIUM = "/usr/bin/chromium"
-SHOTS = os.environ.get("HMT_SCREENSHOTS")
-
-try:
-    from playwright.sync_api import sync_playwright
-except ModuleNotFoundError:
-    sync_playwright = None
-
-NEEDS = None if sync_playwright is not None and os.path.exists(CHROMIUM) else (
-    "the browser tests need playwright (pip install playwright) and Debian's chromium (apt-get install chromium)")
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if NEEDS:
-        pytest.skip(NEEDS)
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-        yield b
-        b.close()
-
+from conftest import shot
 
 class Drive:
     """`hmt drive` in a subprocess; its stdout lines are collected by a thread."""
@@ -129,9 +107,7 @@ def test_the_page_shows_a_live_frame_and_the_mode_button_changes_the_loop(browse
         assert page.locator("#task").inner_text() != "-"  # the pilot's task
         assert "ms" in page.locator("#timing").inner_text()
         assert page.locator("#mode-recording").is_disabled()  # this run was built for manual and autonomous
-        if SHOTS:
-            Path(SHOTS).mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(Path(SHOTS) / "monitor.png"), full_page=True)
+        shot(page, "monitor.png")
         page.click("#mode-manual")
         page.wait_for_selector("body[data-mode='manual']")
         drive.wait_for(r"^mode: manual \(monitor\)$")

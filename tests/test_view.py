@@ -6,7 +6,6 @@ and the H.264 export. With HMT_SCREENSHOTS=<folder> (make screenshots) the pages
 import base64
 import hashlib
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -39,35 +38,9 @@ from hmt_core.view.laps import find_lap, runs
 from hmt_core.view.server import LapBrowser, make_app
 from hmt_core.view.video import export_lap
 
-from conftest import randomize_head
+from conftest import randomize_head, shot
 
-CHROMIUM = "/usr/bin/chromium"
 RATE = 3.0  # frames per second of the recorded laps: ~95 frames a lap, same code as 15
-SHOTS = os.environ.get("HMT_SCREENSHOTS")
-
-try:
-    from playwright.sync_api import sync_playwright
-except ModuleNotFoundError:
-    sync_playwright = None
-
-NEEDS = None if sync_playwright is not None and os.path.exists(CHROMIUM) else (
-    "the browser tests need playwright (pip install playwright) and Debian's chromium (apt-get install chromium)")
-
-
-def shot(page, name: str) -> None:
-    if SHOTS:
-        Path(SHOTS).mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(Path(SHOTS) / name), full_page=True)
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if NEEDS:
-        pytest.skip(NEEDS)
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
-        yield b
-        b.close()
 
 
 @pytest.fixture
