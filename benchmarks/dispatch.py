@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         x = torch.as_tensor(f)
         hist.append(x)
         del hist[:-d.max_history]
-        probs = torch.softmax(d.classifier(x[None, None]), 1)[0].numpy()
+        probs = d.classifier.probabilities(d.classifier(x[None, None]))[0].numpy()
         s = d.servants[tasks[d.decide(probs)].id]
         win = hist[-s.history:]
         win = [win[0]] * (s.history - len(win)) + win

@@ -35,6 +35,7 @@ from .hookspecs import hookimpl
 from .plugins import get_manager
 
 DEFAULT_THRESHOLD = 0.2  # an output at or above this probability is an option (before a fit)
+OPTIONS_FILE = "options.json"  # the fitted thresholds, beside the checkpoints (hmt evaluate) and in a bundle
 RELEASE = 5  # frames with at most one of the fork's route tasks among the options: the passage is over
 SIDES = ("left", "right")
 ANY = "any"
@@ -204,7 +205,7 @@ class IntentEngine:
 def read_thresholds(folder, names: list[str]) -> list[float] | None:
     """The option thresholds ``hmt evaluate`` fitted (``<folder>/options.json``), in the order of `names`
     (the MCN's tasks); None where there is no such file (the engine then uses `DEFAULT_THRESHOLD`)."""
-    path = Path(str(folder)) / "options.json"
+    path = Path(str(folder)) / OPTIONS_FILE
     if not path.is_file():
         return None
     try:

@@ -20,9 +20,12 @@ import numpy as np
 
 class Classifier:
     """Marker interface of a task classifier. Attributes: `input_shape` (C, H, W), `n_tasks`,
-    `history` (1). Call: (B, 1, C, H, W) -> logits (B, n_tasks), in the task registry's order."""
+    `history` (1), `head` (``softmax``: the one task, the paper's MCN; ``options``: a sigmoid per task, the
+    option set of issue 30). Call: (B, 1, C, H, W) -> logits (B, n_tasks), in the task registry's order;
+    `probabilities(logits)` -> what the decision engine weighs."""
 
     role = "classifier"
+    head = "softmax"
 
 
 class Servant:
@@ -41,7 +44,7 @@ class Decision:
 
     task_id: int  # zone id of the chosen task
     task_name: str
-    probs: np.ndarray  # MCN softmax over registered tasks (registry order)
+    probs: np.ndarray  # MCN probabilities over registered tasks (registry order; `Classifier.probabilities`)
     steering: float  # servant output clamped to [-100, 100], then low-passed (extra["raw"]: before the filter)
     throttle: float  # the chosen task's throttle, in [0, 1]
     extra: dict = field(default_factory=dict)

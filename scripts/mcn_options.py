@@ -35,7 +35,7 @@ class Classifier:
         out = []
         for a in range(0, len(x), 256):
             feats = self.model.encode(torch.as_tensor(np.asarray(x[a:a + 256])))
-            out.append(torch.softmax(self.model.decode({k: v[:, None] for k, v in feats.items()}), 1).numpy())
+            out.append(self.model.probabilities(self.model.decode({k: v[:, None] for k, v in feats.items()})).numpy())
         return np.concatenate(out)
 
 

@@ -14,16 +14,19 @@ from hmt_core.drive import protocol as P
 
 
 class Board:
-    """Streams STATUS every 20 ms (while `streaming`) with the receiver's `rc` (None: no receiver) and `aux`,
+    """Streams STATUS every 20 ms (while `streaming`) with the receiver's `rc` (None: no receiver), `aux` and
+    `intent` (the intent channel's pulse width, 0: none; a test sets `board.intent` to move the switch),
     answers HELLO and MODE_REQUEST (`accept`: whether it takes a requested mode), and records the host's
     packets; `pull()` closes the master (the USB cable pulled), `reset()` is a reset of the board (a BOOT
     packet, back in manual, no session)."""
 
-    def __init__(self, rc=(1733, 1650), aux=0, streaming=True, version=P.PROTOCOL_VERSION, board_id=1, accept=True):
+    def __init__(self, rc=(1733, 1650), aux=0, streaming=True, version=P.PROTOCOL_VERSION, board_id=1, accept=True,
+                 intent=0):
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)  # no echo before pyserial configures the port
         self.port = os.ttyname(self.slave)
         self.rc, self.aux, self.version, self.board_id, self.accept = rc, aux, version, board_id, accept
+        self.intent = intent
         self.streaming = threading.Event()
         if streaming:
             self.streaming.set()
@@ -56,8 +59,8 @@ class Board:
         s, t = self.rc if self.rc is not None else (0, 0)
         flags = (P.FLAG_RC_LOST if self.rc is None else 0) | (0 if self.session else P.FLAG_NO_SESSION)
         self._send(P.STATUS, mode=P.MODE_CODE[self.mode], flags=flags, rc_steering_us=s, rc_throttle_us=t,
-                   rc_aux_us=self.aux, out_steering_us=1500, out_throttle_us=1500, last_cmd_seq=0, rx_ok=0,
-                   rx_bad_crc=0, rx_bad_frame=0, rx_stale=0, rx_rejected=0, uptime_ms=0)
+                   rc_aux_us=self.aux, rc_intent_us=self.intent, out_steering_us=1500, out_throttle_us=1500,
+                   last_cmd_seq=0, rx_ok=0, rx_bad_crc=0, rx_bad_frame=0, rx_stale=0, rx_rejected=0, uptime_ms=0)
 
     def _handle(self, pk: P.Packet):
         self.packets.append(pk)

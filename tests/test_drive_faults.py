@@ -14,16 +14,20 @@ import time
 import cv2
 import numpy as np
 import pytest
+from omegaconf import OmegaConf
 
+from hmt_core.apps import drive as drive_app
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.data.laplog import LapReader
 from hmt_core.drive import ArduinoSerial, CommandMap, ModeSwitch, SimActuator, SimCamera, ZedCamera, build_vehicle
 from hmt_core.drive import protocol as P
-from hmt_core.drive.hardware import FixedRequest, KeyRequest, SwitchRequest
+from hmt_core.decision import IntentEngine
+from hmt_core.drive.hardware import FixedRequest, IntentSwitch, KeyRequest, SwitchRequest
 from hmt_core.drive.parts import DriveFault
-from hmt_core.errors import HmtError
+from hmt_core.errors import ConfigError, HmtError
 from hmt_core.interfaces import Decision, Pilot
 from hmt_core.sim.setup import SimSetup
+from hmt_core.tasks import get_tasks
 
 from board_emulator import Board
 
@@ -560,3 +564,148 @@ def test_drive_cli_ctrl_c_sends_neutral_and_manual(tmp_path, sig):
     (log,) = list((tmp_path / "logs").iterdir())
     with LapReader(log) as lap:
         assert len(lap) >= 5
+
+
+# --- the transmitter's intent channel ---------------------------------------------------------------------
+ISLAND = [{"name": "island", "routes": {"straight": {"task": 1, "side": "right"}, "swerve": {"task": 2, "side": "left"}}}]
+
+
+def _intent_ticks(b, link, switch):
+    """tick(us): the emulated board's intent channel at `us` for a few STATUS packets, then one loop tick (the
+    receiver part reads the board, the switch its latest reading); returns what the switch queued."""
+    part, rec = link.receiver(), {"mode": "manual"}
+
+    def tick(us):
+        b.intent = us
+        time.sleep(0.06)
+        part.run(rec)
+        n = len(switch.queued)
+        switch.run(rec)
+        return switch.queued[n:]
+    return tick
+
+
+def test_the_intent_channel_queues_one_intent_per_move_of_the_switch(capsys):
+    b = Board(intent=1100)  # the switch is already at "left" when the host starts
+    got = []
+    try:
+        link = ArduinoSerial(b.port, CM)
+        tick = _intent_ticks(b, link, IntentSwitch(got.append, link=link))
+        assert tick(1100) == [] and tick(1100) == []  # held since the start: nothing until seen in the middle
+        assert tick(1500) == []  # the middle: nothing
+        assert tick(1100) == ["left"] and tick(1100) == [] and tick(1250) == []  # held low: one left
+        assert tick(1500) == [] and tick(1500) == []
+        assert tick(1900) == ["right"] and tick(1900) == [] and tick(2000) == []  # moved high: one right
+        assert tick(0) == [] and tick(0) == [] and tick(1900) == []  # no channel: nothing, and no new move after it
+        assert tick(1699) == [] and tick(1300) == ["left"]  # the thresholds: at or below 1300, at or above 1700
+        assert tick(1301) == [] and tick(1700) == ["right"]
+        link.shutdown()
+    finally:
+        b.close()
+    assert got == ["left", "right", "left", "right"]
+    out = capsys.readouterr().out
+    assert out.count("intent queued: left (the transmitter's intent channel)") == 2
+
+    b = Board()  # no intent channel at all (rc_intent_us 0): nothing, ever
+    got = []
+    try:
+        link = ArduinoSerial(b.port, CM)
+        tick = _intent_ticks(b, link, IntentSwitch(got.append, link=link))
+        assert [tick(0) for _ in range(4)] == [[]] * 4 and got == []
+        link.shutdown()
+    finally:
+        b.close()
+
+    with pytest.raises(ConfigError, match=r"deploy.intent_channel: left_below_us \(1700\) must be below "
+                                          r"right_above_us \(1300\)"):
+        IntentSwitch(got.append, 1700, 1300)
+
+
+def test_an_intent_from_the_transmitter_reaches_the_decision_engine(capsys):
+    engine = IntentEngine([1, 2], ISLAND, intents=[])
+    b = Board(intent=1500)
+    try:
+        link = ArduinoSerial(b.port, CM)
+        tick = _intent_ticks(b, link, IntentSwitch(engine.push, link=link))
+        for us in (1500, 1000, 1000, 1500, 2000, 2000, 1500, 1000):
+            tick(us)
+        link.shutdown()
+    finally:
+        b.close()
+    assert engine.queue == ["left", "right", "left"]
+    assert engine(np.array([0.6, 0.4])) == 1  # the first fork: left is the swerve (task 2)
+
+    def refuse(intent):  # an engine that does not take it: one warning line, nothing queued, no fault
+        raise ConfigError(f"intent: {intent!r} is not a route of this track")
+    sw = IntentSwitch(refuse)
+    status = type("Link", (), {"status": type("S", (), {"rc_intent_us": 1500})()})()
+    sw.read(status)
+    status.status.rc_intent_us = 1900
+    assert sw.read(status) is None and sw.queued == []
+    assert "warning: the transmitter's intent channel: intent: 'right' is not a route of this track" in \
+        capsys.readouterr().out
+
+
+class _ForkPilot(FramePilot):
+    """A hierarchy (the registry's tasks) with a decision hook: the drive app hands it an intent engine."""
+
+    def __init__(self):
+        super().__init__()
+        self.tasks = list(get_tasks())
+        self.decide = lambda p: int(np.argmax(p))
+
+
+def _car_cfg(tmp_path, track):
+    return OmegaConf.create({"mode": "autonomous", "pilot": str(tmp_path), "classifier": "mcn", "pilot_throttle": 0.5,
+                             "max_seconds": 0, "intents": None, "destination": None,
+                             "deploy": {"name": "xmaxx", "track": track, "direction": "ccw"}})
+
+
+def test_the_car_loop_wires_the_intent_channel_into_the_engine_on_a_track_with_forks(tmp_path, monkeypatch, capsys):
+    video = write_video(tmp_path / "zed.avi", 5)
+    b = Board(intent=1500)
+    channel = {"left_below_us": 1300, "right_above_us": 1700}
+    try:
+        link = ArduinoSerial(b.port, CM)
+        pilot = _ForkPilot()
+        monkeypatch.setattr(drive_app, "load_pilot", lambda *a, **k: pilot)
+        cam = ZedCamera(str(video))
+        loop, _, _ = drive_app._car_loop(_car_cfg(tmp_path, "fork"), cam, link, CAL, CM, 15.0, channel=channel)
+        (switch,) = [p for p in loop.parts if isinstance(p, IntentSwitch)]
+        engine = pilot.decide
+        assert isinstance(engine, IntentEngine) and switch.on_intent == engine.push and switch.link is link
+        assert "intents from the transmitter: the intent channel (D3)" in capsys.readouterr().out
+        tick = _intent_ticks(b, link, switch)
+        for us in (1500, 1100, 1100, 1500, 1900):
+            tick(us)
+        assert engine.queue == ["left", "right"]
+        # no intent channel configured, or a track without forks: no switch in the loop
+        for track, ch in (("fork", None), ("five_zone", channel)):
+            pilot = _ForkPilot()
+            loop, _, _ = drive_app._car_loop(_car_cfg(tmp_path, track), cam, link, CAL, CM, 15.0, channel=ch)
+            assert not [p for p in loop.parts if isinstance(p, IntentSwitch)]
+        cam.shutdown()
+        link.shutdown()
+    finally:
+        b.close()
+
+
+def test_intent_channel_settings_are_checked_in_one_line():
+    check = drive_app._intent_channel
+    assert check(OmegaConf.create({"intent_channel": None})) is None
+    assert check(OmegaConf.create({"intent_channel": {"left_below_us": 1200}})) == \
+        {"left_below_us": 1200, "right_above_us": 1700}
+    for value, problem in (({"left_below_us": 1800}, "left_below_us (1800) must be below right_above_us (1700)"),
+                           ({"left_below_us": "low"}, "left_below_us must be a pulse width in whole us, 800..2200, "
+                                                      "got 'low'"),
+                           ({"right_above_us": 2500}, "right_above_us must be a pulse width in whole us"),
+                           ({"left_below": 1300}, "unknown key 'left_below'"),
+                           (1300, "must be {left_below_us, right_above_us} or null, got 1300")):
+        with pytest.raises(ConfigError) as e:
+            check(OmegaConf.create({"intent_channel": value}))
+        assert str(e.value).startswith("deploy.intent_channel: ") and problem in str(e.value), str(e.value)
+
+
+def test_drive_cli_a_bad_intent_channel_is_one_line(tmp_path):
+    r = drive("mode=autonomous", "deploy.intent_channel.right_above_us=1200", cwd=tmp_path)
+    one_error_line(r, "error: deploy.intent_channel: left_below_us (1300) must be below right_above_us (1200)")

@@ -27,7 +27,8 @@ import pytest
 from hmt_core.data.calibration import PwmCalibration
 from hmt_core.data.laplog import LapReader
 from hmt_core.drive import protocol as P
-from hmt_core.drive.hardware import BoardLink, FixedRequest
+from hmt_core.decision import IntentEngine
+from hmt_core.drive.hardware import BoardLink, FixedRequest, IntentSwitch
 from hmt_core.drive.parts import CommandMap
 from hmt_core.drive.vehicle import Vehicle
 from hmt_core.errors import HmtError
@@ -38,6 +39,8 @@ CAL = PwmCalibration(1100.0, 1520.0, 1940.0)
 CM = CommandMap(CAL, 1500.0, 2000.0)
 INSTALL = "apt-get install gcc-avr avr-libc simavr libsimavr-dev"
 TOL = 2.0  # us: commands -> pulse widths
+FW = "1.1.0"  # FW_MAJOR.FW_MINOR.FW_PATCH in firmware/src/protocol.h
+ISLAND = [{"name": "island", "routes": {"straight": {"task": 1, "side": "right"}, "swerve": {"task": 2, "side": "left"}}}]
 
 
 def _missing() -> str | None:
@@ -113,8 +116,10 @@ class Sim:
         self.p.stdin.write(line + "\n")
         self.p.stdin.flush()
 
-    def rc(self, steer: int, thr: int, aux: int = 1000) -> None:
-        self.cmd(f"RC {steer} {thr} {aux}")
+    def rc(self, steer: int, thr: int, aux: int = 1000, intent: int | None = None) -> None:
+        """The receiver's pulse widths (0: no pulses); `intent` None: the intent channel as it was (a
+        3-value command, as before the intent channel existed)."""
+        self.cmd(f"RC {steer} {thr} {aux}" if intent is None else f"RC {steer} {thr} {aux} {intent}")
 
     def mark(self, before: str = "") -> float:
         """The simulated time now (us); `before`: a command the harness runs at the same simulated time."""
@@ -189,7 +194,7 @@ def near(values, target, tol=TOL) -> bool:
 def test_handshake_reports_versions_and_starts_in_manual(sim):
     link = BoardLink(sim.port, CM)
     try:
-        assert (link.info.version, link.firmware, link.info.board_id) == (P.PROTOCOL_VERSION, "1.0.0", 1)
+        assert (link.info.version, link.firmware, link.info.board_id) == (P.PROTOCOL_VERSION, FW, 1)
         assert link.board_mode == "manual" and not link.status.flags & P.FLAG_NO_SESSION
         st = wait_status(link, lambda st: st.rx_ok >= 1)
         assert st.rx_bad_crc == st.rx_bad_frame == st.rx_stale == 0
@@ -215,7 +220,7 @@ def test_protocol_version_mismatch_is_one_line_before_anything_moves(fw, tmp_pat
         sim.rc(1500, 1500, 2000)
         with pytest.raises(HmtError) as e:
             BoardLink(sim.port, CM)
-        assert str(e.value).startswith(f"{sim.port}: protocol version mismatch: the board's firmware 1.0.0 speaks "
+        assert str(e.value).startswith(f"{sim.port}: protocol version mismatch: the board's firmware {FW} speaks "
                                        f"version 99, this host version {P.PROTOCOL_VERSION}")
         video = write_video(tmp_path / "zed.avi", 10)
         r = subprocess.run([sys.executable, "-m", "hmt_core.drive", "platform=car", "mode=autonomous",
@@ -383,6 +388,59 @@ def test_manual_passes_the_receiver_through_and_a_lost_receiver_is_neutral(sim):
         link.shutdown()
 
 
+def test_the_intent_channel_is_measured_and_reported_in_status(sim):
+    """D3 (PE5, INT5): the intent channel's pulses are measured as the aux channel's (Timer5, 800..2200 us
+    taken) and reported as STATUS rc_intent_us; 0 while no pulse ever came. The other channels, the mode
+    and the pass-through are as before."""
+    link = BoardLink(sim.port, CM)
+    try:
+        sim.rc(1600, 1550, 1900)  # a 3-value command: no intent pulses
+        wait_status(link, lambda st: (st.rc_steering_us, st.rc_throttle_us, st.rc_aux_us) == (1600, 1550, 1900))
+        time.sleep(0.1)
+        st = wait_status(link, lambda st: True)
+        assert st.rc_intent_us == 0 and st.out_throttle_us == 1550 and st.mode == P.MODE_CODE["manual"]
+        for w in (1100, 1500, 1900, 1234, 2190, 810):
+            sim.rc(1600, 1550, 1900, w)
+            wait_status(link, lambda st, w=w: abs(st.rc_intent_us - w) <= TOL)
+            got = []
+            for _ in range(5):  # steady: the next STATUS packets say the same
+                n = link.status.seq
+                st = wait_status(link, lambda st, n=n: st.seq != n)
+                got.append(st.rc_intent_us)
+            assert near(got, w) and (st.rc_steering_us, st.rc_throttle_us, st.rc_aux_us) == (1600, 1550, 1900), got
+        sim.rc(1600, 1550, 1900, 2500)  # out of range (as on the aux channel): not taken, the last one stays
+        time.sleep(0.1)
+        assert abs(wait_status(link, lambda st: True).rc_intent_us - 810) <= TOL
+        sim.rc(1500, 1500, 1000)  # a 3-value command keeps the intent channel's width
+        sim.rc(1500, 1500, 1000, 1900)
+        wait_status(link, lambda st: abs(st.rc_intent_us - 1900) <= TOL)
+        sim.rc(1500, 1500, 1000)
+        time.sleep(0.1)
+        assert abs(wait_status(link, lambda st: st.rc_aux_us == 1000).rc_intent_us - 1900) <= TOL
+        t0 = sim.mark()
+        time.sleep(0.1)
+        assert near(sim.widths("thr", t0, sim.mark()), 1500)  # the receiver still passes through
+    finally:
+        link.shutdown()
+
+
+def test_an_intent_from_the_transmitter_reaches_the_decision_engine(sim):
+    """End to end: the lever on D3 -> the firmware's STATUS -> `IntentSwitch` -> the engine's queue."""
+    engine = IntentEngine([1, 2], ISLAND, intents=[])
+    sim.rc(1500, 1500, 1000, 1500)
+    link = BoardLink(sim.port, CM)
+    switch = IntentSwitch(engine.push, link=link)
+    try:
+        for w in (1500, 1000, 1000, 1500, 2000, 2000, 0):
+            sim.rc(1500, 1500, 1000, w)
+            time.sleep(0.08)
+            wait_status(link, lambda st: True)
+            switch.run({})
+    finally:
+        link.shutdown()
+    assert engine.queue == ["left", "right"] and switch.queued == ["left", "right"]
+
+
 def test_a_command_for_another_mode_is_rejected(sim):
     link = BoardLink(sim.port, CM)
     sim.rc(1500, 1500, 1000)
@@ -499,7 +557,7 @@ def test_drive_cli_records_from_the_simulated_board(sim, tmp_path):
                         f"deploy.camera.device={video}", f"deploy.arduino.port={sim.port}", "deploy.rate_hz=15",
                         f"out_dir={tmp_path / 'logs'}"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
-    assert "board: firmware 1.0.0, protocol 1, board id 1, mode manual" in r.stdout
+    assert f"board: firmware {FW}, protocol {P.PROTOCOL_VERSION}, board id 1, mode manual" in r.stdout
     assert "mode: recording (board acknowledged)" in r.stdout and "mode: manual (board acknowledged)" in r.stdout
     (log,) = list((tmp_path / "logs").iterdir())
     with LapReader(log) as lap:

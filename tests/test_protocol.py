@@ -19,8 +19,8 @@ EXAMPLES = {
     P.BOOT: dict(version=1, fw_major=1, fw_minor=0, fw_patch=0, board_id=0xDEADBEEF, mode=0, reset_cause=1),
     P.HELLO_ACK: dict(version=1, fw_major=1, fw_minor=2, fw_patch=3, board_id=1, mode=0, reset_cause=0),
     P.STATUS: dict(mode=2, flags=P.FLAG_FAILSAFE | P.FLAG_RC_LOST, rc_steering_us=0, rc_throttle_us=0, rc_aux_us=1900,
-                   out_steering_us=1600, out_throttle_us=1500, last_cmd_seq=65535, rx_ok=10, rx_bad_crc=1,
-                   rx_bad_frame=2, rx_stale=3, rx_rejected=4, uptime_ms=123456),
+                   rc_intent_us=1100, out_steering_us=1600, out_throttle_us=1500, last_cmd_seq=65535, rx_ok=10,
+                   rx_bad_crc=1, rx_bad_frame=2, rx_stale=3, rx_rejected=4, uptime_ms=123456),
     P.MODE_ACK: dict(mode=0, requested=2, accepted=0, reason=1, request_seq=7),
 }
 

@@ -23,6 +23,10 @@ mode_request:             # what changes the mode (the board must acknowledge it
   source: switch          # switch (the transmitter's aux channel, on D2) | key (stdin: e + Enter / m + Enter) | none
   engage_above_us: 1700   # aux above: request `mode` (autonomous only after the switch was seen released)
   release_below_us: 1300  # aux below: request manual
+intent_channel:           # the transmitter's intent channel (on D3; a 3-position switch or a momentary lever):
+  left_below_us: 1300     # autonomous on a track with forks: a move to at or below this queues `left` for the
+  right_above_us: 1700    # next fork, to at or above this `right`; back to the middle before the next one;
+                          # null: no intent channel (a channel that never pulses does nothing either)
 rate_hz: 15               # loop rate
 calibration: {left_us: 1100, center_us: 1520, right_us: 1940}   # steering PWM (the editor reads it back)
 throttle_pwm: {neutral_us: 1500, full_us: 2000}

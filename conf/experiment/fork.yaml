@@ -1,25 +1,28 @@
 # @package _global_
 # The decision engine on a track that forks (docs/tracks.md#forks, docs/results.md "forks"): the demo's
-# schedule on the bundled fork track, whose recorded laps take the straight or the swerve route at random
-# (seeded), so that the MCN learns both as options at the split; closed loop with a random intent per fork
+# schedule on the bundled fork track, whose recorded laps take the straight and the swerve route in turn
+# (so both are in every split, both ways); the classifier is `mcn_options`, the MCN with an option head trained on the recorded option
+# sets, so that it names both routes' tasks at the split; closed loop with a random intent per fork
 # passage (seeded), 10 laps each way: the table of intended against taken routes, the hierarchy and PilotNet.
 #   hmt demo experiment=fork
+# (then drive or export its checkpoints with classifier=mcn_options)
+classifier: mcn_options
 schedule:
   name: fork          # the demo writes runs/fork
   scale: 1.0
   lap_scale: 1.0
   models:
-    mcn:       {base_laps: 8, epochs: 10}
+    mcn_options: {base_laps: 12, epochs: 10}
     srn_zone1: {base_laps: 8, epochs: 12}
-    srn_zone2: {base_laps: 8, epochs: 25}
+    srn_zone2: {base_laps: 12, epochs: 25}   # the swerve is on every other lap: all 12 training laps
     srn_zone3: {base_laps: 8, epochs: 10}
     srn_zone4: {base_laps: 8, epochs: 8}
     srn_zone5: {base_laps: 8, epochs: 8}
     pilotnet:  {base_laps: 8, epochs: 6}
 data:
   track: fork
-  train_laps_per_direction: 4
-  val_laps_per_direction: 1   # the kept epoch, the low-pass and the option thresholds
+  train_laps_per_direction: 6
+  val_laps_per_direction: 2   # the kept epoch, the low-pass and the option thresholds (both routes)
   test_laps_per_direction: 2
 closed_loop:
   track: fork
@@ -34,4 +37,4 @@ trainer:
   augment:
     mirror: 0.5
   early_stopping:
-    patience: 4
+    patience: 6

@@ -4,8 +4,8 @@
  *
  * - its USART0 is bridged to a pseudo-terminal (the host code opens the slave with pyserial); bytes from
  *   the host reach the AVR at the line rate of 115200 baud (one byte per 10 bit times of simulated time);
- * - it feeds receiver pulses into D49 (PL0, steering), D48 (PL1, throttle) and D2 (PE4, aux), one frame
- *   every 20 ms, channels 3 ms apart, widths set on stdin;
+ * - it feeds receiver pulses into D49 (PL0, steering), D48 (PL1, throttle), D2 (PE4, aux) and D3 (PE5,
+ *   intent), one frame every 20 ms, channels 3 ms apart, widths set on stdin;
  * - it measures the servo (D11, PB5) and ESC (D12, PB6) pulses and the fail-safe LED (D13, PB7) in
  *   simulated time;
  * - simulated time is paced to the wall clock (x `--speed`), so the host's timing is the real one.
@@ -17,7 +17,8 @@
  *   RXEND <t>                        a frame delimiter (0x00) from the host reached the AVR's receiver
  *   RESET <t>                        the AVR was reset (stdin RESET)
  *   MARK <id> <t>                    answer to stdin MARK <id>
- * stdin commands: RC <steer_us> <thr_us> <aux_us> (0: no pulses on that channel), RESET, MARK <id>, QUIT.
+ * stdin commands: RC <steer_us> <thr_us> <aux_us> [<intent_us>] (0: no pulses on that channel; without
+ * <intent_us> the intent channel keeps its width, no pulses at the start), RESET, MARK <id>, QUIT.
  */
 #define _GNU_SOURCE
 #include <errno.h>
@@ -54,7 +55,8 @@ typedef struct {
     int high;
     int cur;
 } rc_channel_t;
-static rc_channel_t rc[3];
+#define RC_CHANNELS 4 /* steering, throttle, aux, intent */
+static rc_channel_t rc[RC_CHANNELS];
 
 static avr_cycle_count_t rc_tick(avr_t *a, avr_cycle_count_t when, void *param)
 {
@@ -158,7 +160,7 @@ static void read_pty(void)
 static void start_timers(void)
 {
     avr_cycle_timer_register(avr, CYCLES_PER_BYTE, feed_tick, NULL);
-    for (int i = 0; i < 3; i++) {
+    for (int i = 0; i < RC_CHANNELS; i++) {
         rc[i].high = 0;
         avr_cycle_timer_register(avr, (avr_cycle_count_t)(1000 + 3000 * i) * CYCLES_PER_US, rc_tick, &rc[i]);
     }
@@ -171,16 +173,19 @@ static int quit;
 
 static void command(char *s)
 {
-    int a, b, c;
+    int a, b, c, d;
     char id[64];
-    if (sscanf(s, "RC %d %d %d", &a, &b, &c) == 3) {
+    int n = sscanf(s, "RC %d %d %d %d", &a, &b, &c, &d);
+    if (n >= 3) {
         rc[0].width_us = a;
         rc[1].width_us = b;
         rc[2].width_us = c;
+        if (n == 4) /* the intent channel: optional, so that 3-value commands keep working */
+            rc[3].width_us = d;
     } else if (!strncmp(s, "RESET", 5)) {
         printf("RESET %.4f\n", t_us(avr->cycle));
         avr_reset(avr); /* this also cancels the cycle timers: start ours again */
-        for (int i = 0; i < 3; i++)
+        for (int i = 0; i < RC_CHANNELS; i++)
             if (rc[i].high)
                 avr_raise_irq(rc[i].irq, 0); /* a pulse cut by the reset */
         outs[0].rise = outs[1].rise = 0;
@@ -270,6 +275,7 @@ int main(int argc, char **argv)
     /* simavr keeps polling a "low level" INT4 every cycle once the pin fell while EICRB was still 0 (as at
      * reset), even after the firmware chose "any change": the real chip does not; switch that off */
     avr_extint_set_strict_lvl_trig(avr, 4, 0);
+    avr_extint_set_strict_lvl_trig(avr, 5, 0); /* the same for INT5 (the intent channel) */
     uart_in = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT), uart_out, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON), uart_xon, NULL);
@@ -277,6 +283,7 @@ int main(int argc, char **argv)
     rc[0].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('L'), 0);
     rc[1].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('L'), 1);
     rc[2].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('E'), 4);
+    rc[3].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('E'), 5);
     start_timers();
     /* the pulses as Timer1's output compare units drive D11 / D12 (with COM1x1 set the timer, not PORTB,
      * owns the pin; simavr would also pass PORTB writes to the pin's IRQ) */

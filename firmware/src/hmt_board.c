@@ -7,6 +7,7 @@
  *   receiver steering  -> D49 (PL0, ICP4: Timer4 input capture, 0.5 us)
  *   receiver throttle  -> D48 (PL1, ICP5: Timer5 input capture, 0.5 us)
  *   receiver aux / mode switch channel -> D2 (PE4, INT4, timed with Timer5)
+ *   receiver intent channel (a 3-position switch or a momentary lever) -> D3 (PE5, INT5, timed with Timer5)
  *   steering servo     <- D11 (PB5, OC1A)   ESC <- D12 (PB6, OC1B): Timer1 fast PWM, 50 Hz, 0.5 us steps
  *   status LED         <- D13 (PB7): lit while the command fail-safe holds the throttle at neutral
  *
@@ -57,13 +58,14 @@ static uint32_t now_us(void)
     return ms * 1000UL + (uint32_t)t * 4;
 }
 
-/* ---- the receiver: input capture on Timer4 / Timer5, INT4 for the aux channel ----------------- */
+/* ---- the receiver: input capture on Timer4 / Timer5, INT4 / INT5 for the aux / intent channels -- */
 #define CH_STEER 0
 #define CH_THR 1
 #define CH_AUX 2
-static volatile uint16_t rc_rise[3];
-static volatile uint16_t rc_us[3];
-static volatile uint32_t rc_ms[3];
+#define CH_INTENT 3
+static volatile uint16_t rc_rise[4];
+static volatile uint16_t rc_us[4];
+static volatile uint32_t rc_ms[4];
 static volatile uint8_t rc_seen;
 
 static inline void rc_width(uint8_t ch, uint16_t ticks)
@@ -109,6 +111,15 @@ ISR(INT4_vect)
         rc_rise[CH_AUX] = t;
     else
         rc_width(CH_AUX, (uint16_t)(t - rc_rise[CH_AUX]));
+}
+
+ISR(INT5_vect) /* the intent channel: as the aux channel, on its own pin */
+{
+    uint16_t t = TCNT5;
+    if (PINE & (1 << PE5))
+        rc_rise[CH_INTENT] = t;
+    else
+        rc_width(CH_INTENT, (uint16_t)(t - rc_rise[CH_INTENT]));
 }
 
 /* ---- serial: interrupt-driven rings --------------------------------------------------------- */
@@ -241,12 +252,13 @@ static void send_hello(uint8_t type)
 
 static void send_status(void)
 {
-    uint16_t s, t, a;
+    uint16_t s, t, a, i;
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE)
     {
         s = rc_us[CH_STEER];
         t = rc_us[CH_THR];
         a = rc_us[CH_AUX];
+        i = rc_us[CH_INTENT];
     }
     pkt_begin(PKT_STATUS);
     put8(mode);
@@ -254,6 +266,7 @@ static void send_status(void)
     put16((flags & FLAG_RC_LOST) ? 0 : s);
     put16((flags & FLAG_RC_LOST) ? 0 : t);
     put16(a);
+    put16(i); /* the intent channel: 0 if none ever came (protocol version 2) */
     put16(out_steer);
     put16(out_thr);
     put16(last_cmd_seq);
@@ -518,9 +531,10 @@ static void init(void)
     TCCR5A = 0;
     TCCR5B = (1 << ICNC5) | (1 << ICES5) | (1 << CS51);
     TIMSK5 = (1 << ICIE5);
-    DDRE &= (uint8_t)~(1 << PE4);
-    EICRB = (EICRB & (uint8_t)~((1 << ISC41) | (1 << ISC40))) | (1 << ISC40); /* INT4 on any change */
-    EIMSK |= (1 << INT4);
+    DDRE &= (uint8_t)~((1 << PE4) | (1 << PE5));
+    EICRB = (EICRB & (uint8_t)~((1 << ISC41) | (1 << ISC40) | (1 << ISC51) | (1 << ISC50))) | (1 << ISC40) |
+            (1 << ISC50); /* INT4 (aux) and INT5 (intent) on any change */
+    EIMSK |= (1 << INT4) | (1 << INT5);
 
     /* time: Timer0 CTC at 1 kHz */
     TCCR0A = (1 << WGM01);

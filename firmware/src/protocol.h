@@ -1,14 +1,14 @@
-/* The board protocol, version 1 (docs/protocol.md; the host's twin is hmt_core/drive/protocol.py).
+/* The board protocol, version 2 (docs/protocol.md; the host's twin is hmt_core/drive/protocol.py).
  * A packet is COBS(type | seq u16 | payload | crc16) followed by 0x00; all fields little-endian;
  * crc16 is CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) over type, seq and payload. */
 #ifndef HMT_PROTOCOL_H
 #define HMT_PROTOCOL_H
 
 #ifndef PROTOCOL_VERSION
-#define PROTOCOL_VERSION 1
+#define PROTOCOL_VERSION 2 /* 2: STATUS carries rc_intent_us (the intent channel, D3) */
 #endif
 #define FW_MAJOR 1
-#define FW_MINOR 0
+#define FW_MINOR 1 /* 1.1: the intent channel (D3) */
 #define FW_PATCH 0
 #ifndef BOARD_ID
 #define BOARD_ID 1UL

@@ -76,6 +76,7 @@ def evaluate_config(cfg: DictConfig, out: Path) -> DictConfig:
     """The evaluate config of the demo's last step: its checkpoints and report folder under `out`, and
     the demo's data, closed-loop, tracking and handover settings (an experiment bundle's included)."""
     return compose_with("evaluate", checkpoints=str(out / "checkpoints"), out_dir=str(out / "report"),
+                        classifier=cfg.classifier, baseline=cfg.baseline,
                         paths=study_paths(cfg), tracking={"enabled": cfg.tracking.enabled},
                         handover=handover_value(cfg.get("handover"), allow_auto=True),
                         data=cfg.data, closed_loop=cfg.closed_loop)

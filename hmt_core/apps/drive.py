@@ -17,7 +17,7 @@ from omegaconf import DictConfig, ListConfig
 
 from hmt_core.config import hydra_app
 from hmt_core.data.calibration import PwmCalibration
-from hmt_core.drive.hardware import BoardLink, FixedRequest, KeyRequest, SwitchRequest, ZedCamera
+from hmt_core.drive.hardware import BoardLink, FixedRequest, IntentSwitch, KeyRequest, SwitchRequest, ZedCamera
 from hmt_core.drive.monitor import Control, LatestRequest, Monitor, monitor_settings
 from hmt_core.drive.parts import CommandMap, DriveFault, LapRecorderPart
 from hmt_core.drive.pilots import load_pilot
@@ -143,6 +143,31 @@ def _mode_request(d, mode: str):
     raise ConfigError(f"deploy.mode_request.source must be switch, key or none, got {source!r}")
 
 
+INTENT_CHANNEL_KEYS = {"left_below_us": 1300, "right_above_us": 1700}
+
+
+def _intent_channel(d) -> dict | None:
+    """The transmitter's intent channel settings (deploy.intent_channel: {left_below_us, right_above_us},
+    null: no intent channel), checked: whole pulse widths in 800..2200 us, left below right (`IntentSwitch`)."""
+    c = d.get("intent_channel")
+    if c is None:
+        return None
+    if not isinstance(c, (dict, DictConfig)):
+        raise ConfigError(f"deploy.intent_channel: must be {{left_below_us, right_above_us}} or null, got {c!r}")
+    unknown = sorted(set(c) - set(INTENT_CHANNEL_KEYS))
+    if unknown:
+        raise ConfigError(f"deploy.intent_channel: unknown key {unknown[0]!r} (the keys: "
+                          f"{', '.join(INTENT_CHANNEL_KEYS)})")
+    out = {}
+    for key, default in INTENT_CHANNEL_KEYS.items():
+        v = c.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or not 800 <= v <= 2200:
+            raise ConfigError(f"deploy.intent_channel: {key} must be a pulse width in whole us, 800..2200, got {v!r}")
+        out[key] = v
+    IntentSwitch(None, **out)  # the same check as at the run: left below right
+    return out
+
+
 def build_car(cfg: DictConfig, monitor: Monitor | None = None):
     """The car's loop: ZED camera, the board's receiver and actuator (returns the loop). The car starts in
     manual; the mode changes only on a request (deploy.mode_request) that the board acknowledges."""
@@ -165,6 +190,7 @@ def build_car(cfg: DictConfig, monitor: Monitor | None = None):
     if not max_frame_age > 0:
         raise ConfigError(f"deploy.camera.max_frame_age_ms must be positive, got {max_frame_age * 1e3:g}")
     request = _mode_request(d, str(cfg.mode))
+    channel = _intent_channel(d)  # checked before the camera and the board are opened
     if monitor is not None:  # the page's buttons are one more request source; the board acknowledges as ever
         request = LatestRequest(request, monitor.request)
     board_id = a.get("board_id")
@@ -183,7 +209,7 @@ def build_car(cfg: DictConfig, monitor: Monitor | None = None):
           f"mode {link.board_mode}")
     try:
         return _car_loop(cfg, cam, link, cal, commands, rate_hz, monitor,
-                         keys=request if isinstance(request, KeyRequest) else None)
+                         keys=request if isinstance(request, KeyRequest) else None, channel=channel)
     except BaseException:  # a bad pilot or output folder: nothing ran, leave the board in manual
         link.shutdown()
         cam.shutdown()
@@ -201,9 +227,11 @@ def car_track(d) -> Track:
 
 
 def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibration, commands: CommandMap,
-              rate_hz: float, monitor: Monitor | None = None, keys: KeyRequest | None = None):
+              rate_hz: float, monitor: Monitor | None = None, keys: KeyRequest | None = None,
+              channel: dict | None = None):
     d = cfg.deploy
     pilot = None
+    extra = []
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            eager=bool(cfg.get("eager", True)), smoothing=cfg.get("smoothing"),
@@ -211,10 +239,12 @@ def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibrat
                            providers=cfg.get("providers"), warm=cfg.get("warm"))
         intents, destination = cfg.get("intents"), cfg.get("destination")
         intents = list(intents) if isinstance(intents, ListConfig) else intents
-        engine = None
+        engine, track = None, None
         if intents is not None or destination is not None:  # the real track's file: its forks, as the car drives
-            engine = intent_engine(cfg, pilot, car_track(d), intents, destination, monitor)
-        elif monitor is not None or keys is not None:  # intents may come from the page or the keyboard
+            track = car_track(d)
+            engine = intent_engine(cfg, pilot, track, intents, destination, monitor)
+        elif monitor is not None or keys is not None or channel is not None:
+            # intents may come from the page, the keyboard or the transmitter's intent channel
             try:
                 track = car_track(d)
             except ConfigError:
@@ -224,12 +254,16 @@ def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibrat
         if engine is not None and keys is not None:
             keys.on_intent = engine.push
             print("intents from the keyboard: i <route> + Enter (i left, i right, or a route name) for the next fork")
+        if engine is not None and channel is not None and track.forks:
+            # after the receiver part: it reads the STATUS that part took; an intent counts from the next tick
+            extra.append(IntentSwitch(engine.push, **channel, link=link))
+            print(f"intents from the transmitter: the intent channel (D3) at or below {channel['left_below_us']} us "
+                  f"queues left, at or above {channel['right_above_us']} us right, for the next fork")
     recorder = None
     if cfg.mode == "recording":
         out = Path(str(cfg.out_dir)) / f"car_{_stamp()}.h5"
         recorder = LapRecorderPart(lambda lap: out, direction=str(d.direction), track=str(d.track), vehicle=str(d.name),
                                    camera="zed", calibration=cal, keep_partial_lap=True)
-    extra = []
     if float(cfg.max_seconds) > 0:
         extra.append(_StopAfter(float(cfg.max_seconds)))
     part = monitor.mode_part(("manual", str(cfg.mode))) if monitor is not None else None

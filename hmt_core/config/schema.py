@@ -277,6 +277,7 @@ class DeployConf:
     throttle_pwm: ThrottlePwmConf = field(default_factory=ThrottlePwmConf)
     start_mode: str = "manual"
     mode_request: Any = None  # {source: switch|key|none, engage_above_us, release_below_us}: checked by the drive app
+    intent_channel: Any = None  # {left_below_us, right_above_us} or null (no intent channel): checked by the drive app
 
 
 @dataclass

@@ -218,13 +218,17 @@ def _history_indices(i: int, history: int) -> np.ndarray:
 
 class ClassifierDataset(_Frames):
     """Every frame whose zone is a registered task: item (x uint8 (1, 6, H, W), label int64 class index
-    in the registry's order). Frames of other zones (and unlabelled ones) are skipped."""
+    in the registry's order). Frames of other zones (and unlabelled ones) are skipped. `options`: items
+    are (x, label, option targets float32 (n_tasks,)), 1 for every registered task in the frame's recorded
+    option set (``options`` of hmt-frames v2; a v1 file's frames: their own zone) and always for the
+    label, the targets of a classifier with ``head: options``."""
 
-    def __init__(self, paths, tasks: TaskRegistry, cache: bool = False):
+    def __init__(self, paths, tasks: TaskRegistry, cache: bool = False, options: bool = False):
         super().__init__(paths, cache)
         self.tasks = tasks
         lut = tasks.label_map()
-        fis, idx, labels = [], [], []
+        fis, idx, labels, targets = [], [], [], []
+        ids = np.asarray(tasks.ids, dtype=np.int64)
         for fi, z in enumerate(self.zone):
             z = z.astype(np.int64)
             ok = (z >= 0) & (z < len(lut))
@@ -234,7 +238,14 @@ class ClassifierDataset(_Frames):
             fis.append(np.full(len(keep), fi, np.int64))
             idx.append(keep)
             labels.append(lab[keep])
+            if options:
+                with FramesFile(self.paths[fi]) as f:
+                    masks = np.asarray(f.options[:], dtype=np.int64)[keep]
+                t = ((masks[:, None] >> ids[None, :]) & 1).astype(np.float32)
+                t[np.arange(len(keep)), lab[keep]] = 1.0
+                targets.append(t)
         self._fi, self._i, self.labels = np.concatenate(fis), np.concatenate(idx), np.concatenate(labels)
+        self.targets = np.concatenate(targets) if options else None
         if self.cache:
             self._fill_cache({fi: self._i[self._fi == fi] for fi in range(len(self.paths))})
 
@@ -243,8 +254,11 @@ class ClassifierDataset(_Frames):
 
     def __getitem__(self, k: int):
         fi, i = int(self._fi[k]), int(self._i[k])
-        x = self._read(fi, np.array([i]))
-        return torch.from_numpy(np.ascontiguousarray(x)), torch.tensor(self.labels[k], dtype=torch.int64)
+        x = torch.from_numpy(np.ascontiguousarray(self._read(fi, np.array([i]))))
+        label = torch.tensor(self.labels[k], dtype=torch.int64)
+        if self.targets is None:
+            return x, label
+        return x, label, torch.from_numpy(self.targets[k])
 
     def _item_zones(self) -> np.ndarray:
         return _zones_at(self.zone, self._fi, self._i)

@@ -18,6 +18,8 @@ firmware/, 115200 baud:
   acknowledges (``MODE_ACK``); the car starts in manual (the board after every reset too), and the
   mode changes only on an explicit request (`SwitchRequest`: the transmitter's aux channel;
   `KeyRequest`: the keyboard; `FixedRequest`: a fixed mode, for tests and recording sessions);
+- the transmitter's intent channel (``rc_intent_us`` in STATUS) queues ``left`` / ``right`` intents for
+  the next fork (`IntentSwitch`, a loop part);
 - a board that resets mid-run (its ``BOOT`` packet) is handshaken again and stays in manual (it is in
   manual after a reset): the loop never drives a board it has not handshaken, and goes on only where
   the driver has the transmitter (one warning line, counted as ``board_reset``).
@@ -199,6 +201,53 @@ class KeyRequest:
                     continue
                 self.want = self.engaged if line.strip().lower() == "e" else "manual"
         return self.want
+
+
+class IntentSwitch:
+    """The transmitter's intent channel (the board's D3: a three-position switch or a momentary lever) as a
+    loop part: the channel moving into the low position (at or below `left_below_us`) queues ``left``, into
+    the high one (at or above `right_above_us`) ``right``, through `on_intent` (a decision engine's
+    ``push``); the middle queues nothing. One intent per move: a switch held off the middle queues one, and
+    it must come back to the middle before the next. A switch already off the middle when the host starts
+    queues nothing until it has been seen in the middle (as `SwitchRequest`'s autonomous). No intent
+    channel (``rc_intent_us`` 0: no pulse ever came, or no STATUS yet) does nothing. An intent the engine
+    refuses is one warning line, not a fault."""
+
+    name = "intent_switch"
+
+    def __init__(self, on_intent, left_below_us: int = 1300, right_above_us: int = 1700,
+                 link: BoardLink | None = None):
+        if not left_below_us < right_above_us:
+            raise ConfigError(f"deploy.intent_channel: left_below_us ({left_below_us}) must be below "
+                              f"right_above_us ({right_above_us})")
+        self.on_intent, self.lo, self.hi, self.link = on_intent, int(left_below_us), int(right_above_us), link
+        self.armed = False  # seen in the middle since the last intent (or the start)
+        self.queued: list[str] = []  # the intents it queued, in order
+
+    def read(self, link) -> str | None:
+        """Take the board's latest reading of the channel; returns the intent it queued, if any."""
+        st = link.status
+        us = 0 if st is None else st.rc_intent_us
+        if not us:
+            return None  # no intent channel: nothing (and a channel that comes back keeps its state)
+        if self.lo < us < self.hi:
+            self.armed = True
+            return None
+        if not self.armed:
+            return None  # still held since the last intent (or since the start)
+        self.armed = False
+        intent = "left" if us <= self.lo else "right"
+        try:
+            self.on_intent(intent)
+        except HmtError as e:
+            warn(f"the transmitter's intent channel: {e.message}")
+            return None
+        self.queued.append(intent)
+        print(f"intent queued: {intent} (the transmitter's intent channel)", flush=True)
+        return intent
+
+    def run(self, record: dict) -> None:
+        self.read(self.link)
 
 
 # --- the receiver part ------------------------------------------------------------------------------------

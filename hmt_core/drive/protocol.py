@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 from cobs import cobs
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: STATUS carries rc_intent_us (the transmitter's intent channel, D3)
 MAX_PACKET = 48  # bytes before COBS (the firmware's buffer)
 
 # host -> board
@@ -65,7 +65,7 @@ LAYOUT = {
     HEARTBEAT: "<",
     BOOT: "<BBBBIBB",  # protocol version, firmware major, minor, patch, board id, mode, reset cause (MCUSR)
     HELLO_ACK: "<BBBBIBB",
-    STATUS: "<BBHHHHHHHHHHHI",  # mode, flags, rc steering/throttle/aux us, out steering/throttle us,
+    STATUS: "<BBHHHHHHHHHHHHI",  # mode, flags, rc steering/throttle/aux/intent us, out steering/throttle us,
     # last command seq, rx ok, rx bad crc, rx bad frame, rx stale, rx rejected, uptime ms
     MODE_ACK: "<BBBBH",  # mode now, mode requested, accepted, reason, the request's seq
 }
@@ -76,8 +76,9 @@ FIELDS = {
     HEARTBEAT: (),
     BOOT: ("version", "fw_major", "fw_minor", "fw_patch", "board_id", "mode", "reset_cause"),
     HELLO_ACK: ("version", "fw_major", "fw_minor", "fw_patch", "board_id", "mode", "reset_cause"),
-    STATUS: ("mode", "flags", "rc_steering_us", "rc_throttle_us", "rc_aux_us", "out_steering_us", "out_throttle_us",
-             "last_cmd_seq", "rx_ok", "rx_bad_crc", "rx_bad_frame", "rx_stale", "rx_rejected", "uptime_ms"),
+    STATUS: ("mode", "flags", "rc_steering_us", "rc_throttle_us", "rc_aux_us", "rc_intent_us", "out_steering_us",
+             "out_throttle_us", "last_cmd_seq", "rx_ok", "rx_bad_crc", "rx_bad_frame", "rx_stale", "rx_rejected",
+             "uptime_ms"),
     MODE_ACK: ("mode", "requested", "accepted", "reason", "request_seq"),
 }
 NAMES = {HELLO: "HELLO", COMMAND: "COMMAND", MODE_REQUEST: "MODE_REQUEST", HEARTBEAT: "HEARTBEAT", BOOT: "BOOT",

@@ -51,15 +51,28 @@ class _Progress:
 SIM_DATA_VERSION = 4
 
 
+def alternate_routes(track, offset: int = 0):
+    """The expert's route plan that takes each fork's routes in turn (`Expert`'s callable form):
+    passage k at a fork of routes r_0..r_m-1 takes r_((k + offset) mod m)."""
+    names = {f.name: list(f.routes) for f in track.forks}
+
+    def choose(fork: str, k: int) -> str:
+        return names[fork][(k + offset) % len(names[fork])]
+
+    return choose
+
+
 def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: int = 0, frame_rate: float | None = None,
                 randomize: bool = False, directions=DIRECTIONS, vehicle="xmaxx", camera="zed",
-                progress: bool = True, tasks=None, report: dict | None = None, routes="random") -> list[Path]:
+                progress: bool = True, tasks=None, report: dict | None = None, routes="alternate") -> list[Path]:
     """Record `laps_per_direction` laps each way; returns every lap file (cw laps, then ccw), existing or new.
 
     `report`, if given, is filled with what happened: frames and wall time per direction, frames per
     second, cones moved and off-track events while recording, the drive loop's per-part timing.
-    `routes`: on a track with forks, the expert's route at each fork passage (`Expert`; default: drawn at
-    random, seeded, so that both routes are in the laps); a track without forks ignores it."""
+    `routes`: on a track with forks, the expert's route at each fork passage (`Expert`), or ``alternate``
+    (the default): each fork's routes in turn, passage after passage, the second direction starting one
+    route on, so that every route is in the training, validation and test laps of both directions alike;
+    a track without forks ignores it."""
     from tqdm import tqdm
 
 
@@ -72,7 +85,7 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
     rep = report if report is not None else {}
     rep.update({"track": name, "frame_rate": rate, "directions": {}, "frames": 0, "seconds": 0.0})
     lap_s = setup.expected_lap_seconds()
-    for direction in directions:
+    for d_index, direction in enumerate(directions):
         paths = [out / lap_file_name(name, direction, seed, randomize, k) for k in range(n)]
         all_paths += paths
         missing = {k for k, p in enumerate(paths) if not p.exists()}
@@ -80,7 +93,8 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
             rep["directions"][direction] = {"recorded": 0, "reused": n}
             continue
         last = max(missing)
-        run = setup.run(direction, slip=True, routes=routes)
+        run = setup.run(direction, slip=True, routes=alternate_routes(setup.track, d_index)
+                        if routes == "alternate" else routes)
         world = run.world
 
         def wanted(lap: int, missing=missing, last=last) -> bool:

@@ -15,11 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from hmt_core.data.frames import FramesFile
-from hmt_core.decision import DEFAULT_THRESHOLD
+from hmt_core.decision import DEFAULT_THRESHOLD, OPTIONS_FILE
 from hmt_core.tasks import DIRECTIONS
 
 GRID = tuple(np.round(np.arange(0.05, 0.96, 0.05), 2))
-OPTIONS_FILE = "options.json"
 
 
 def lap_options(dispatcher, laps) -> list[dict]:

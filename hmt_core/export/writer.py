@@ -38,6 +38,7 @@ from torch import nn
 
 from hmt_core import __version__
 from hmt_core.data.preprocess import NET_HW
+from hmt_core.decision import OPTIONS_FILE
 from hmt_core.errors import ConfigError
 from hmt_core.models.builder import GraphModel
 from hmt_core.models.ops import RNN_GATES, WindowRNN
@@ -60,7 +61,7 @@ class _Probs(nn.Module):
         self.m = m
 
     def forward(self, frames):
-        return torch.softmax(self.m(frames.unsqueeze(1)), dim=1)
+        return self.m.probabilities(self.m(frames.unsqueeze(1)))
 
 
 class _FrameServant(nn.Module):
@@ -215,7 +216,7 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
     if classifier is not None:
         mcn = models[classifier]
         with torch.no_grad():
-            ref = torch.softmax(mcn(torch.as_tensor(frames)[:, None]), 1).numpy()
+            ref = mcn.probabilities(mcn(torch.as_tensor(frames)[:, None])).numpy()
         got = pilot.classifier.run(None, {"frames": frames})[0]
         agree = np.argmax(got, 1) == np.argmax(ref, 1)
         figures[classifier] = {"max_abs_prob_diff": float(np.abs(got - ref).max()),
@@ -325,8 +326,12 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
                           "sha256": {n: sha256(src / f"{n}.safetensors") for n in names
                                      if (src / f"{n}.safetensors").is_file()}}}
         if kind == "hierarchy":
-            doc["classifier"] = {"name": classifier, "model": f"{classifier}.onnx"}
+            doc["classifier"] = {"name": classifier, "model": f"{classifier}.onnx", "head": models[classifier].head,
+                                 "options": None}
             _onnx_export(_Probs(models[classifier]), (example,), tmp / f"{classifier}.onnx", ["frames"], ["probs"], "n")
+            if (src / OPTIONS_FILE).is_file():  # the option thresholds hmt evaluate fitted: the car's decision engine
+                shutil.copyfile(src / OPTIONS_FILE, tmp / OPTIONS_FILE)
+                doc["classifier"]["options"] = OPTIONS_FILE
         for t in registry:
             if t.servant not in doc["servants"]:
                 doc["servants"][t.servant] = _export_servant(models[t.servant], tmp, example)

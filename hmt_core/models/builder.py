@@ -43,8 +43,9 @@ from hmt_core.tasks import get_tasks
 from .ops import Normalize, Op, OpError, TensorInfo, WindowRNN
 
 MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs",
-              "smoothing"}
+              "smoothing", "head"}
 ROLES = ("classifier", "servant")
+HEADS = ("softmax", "options")  # a classifier's outputs: one task (softmax) | every task available (sigmoid each)
 
 
 @dataclass
@@ -136,6 +137,12 @@ class GraphModel(nn.Module):
         self.output_scale = float(cfg.get("output_scale", 100.0 if self.role == "servant" else 1.0))
         # servants: steering_t = (1 - s) * output_t + s * steering_(t-1) (hmt_core.models.dispatcher.low_pass)
         self.smoothing = smoothing_value(cfg.get("smoothing", 0.0), "model key 'smoothing'", source)
+        # classifiers: softmax (the paper's MCN: the one task) | options (multi-label: each output a sigmoid,
+        # "this task is available here", trained on the recorded option sets; issue 30)
+        self.head = str(cfg.get("head", "softmax"))
+        if self.head not in HEADS or (self.role != "classifier" and "head" in cfg):
+            raise self._err(f"model key 'head' is for classifiers, one of {HEADS}; got {cfg.get('head')!r}"
+                            + ("" if self.role == "classifier" else f" on a {self.role}"))
         if n_tasks is None:
             n_tasks = len(get_tasks())
         self.n_tasks = n_tasks
@@ -313,6 +320,11 @@ def _live_forward(module: nn.Module, *xs):
 
 class ClassifierNet(GraphModel, Classifier):
     """A GraphModel with role ``classifier``: (B, 1, C, H, W) -> task logits (B, n_tasks)."""
+
+    def probabilities(self, logits: torch.Tensor) -> torch.Tensor:
+        """Logits (B, n_tasks) -> per-task probabilities: a softmax (they sum to 1) or, with
+        ``head: options``, a sigmoid per task (each says whether that task is available)."""
+        return torch.sigmoid(logits) if self.head == "options" else torch.softmax(logits, dim=1)
 
 
 class ServantNet(GraphModel, Servant):

@@ -221,7 +221,7 @@ class Dispatcher(Pilot):
         shared: dict[tuple, dict] = {}  # frame indices -> what the models share on that batch
         feats = self.classifier.encode(x[None], shared=shared.setdefault((t,), {}), live=True)
         logits = self.classifier.decode({k: v[:, None] for k, v in feats.items()}, live=True)
-        probs = torch.softmax(logits, dim=1)[0].cpu().numpy()
+        probs = self.classifier.probabilities(logits)[0].cpu().numpy()
         task = self.tasks[self.decide(probs)]
         if self.current is not None and task.id != self.current:
             self.outgoing, self.switched = self.current, t
@@ -267,8 +267,8 @@ class Dispatcher(Pilot):
     def classify_lap(self, frames, chunk: int = 256) -> np.ndarray:
         """MCN probabilities for every frame of a lap: (N, n_tasks)."""
         n = len(frames)
-        out = [torch.softmax(self.classifier.decode({k: v[:, None] for k, v in self._encode(
-            self.classifier, frames, a, min(a + chunk, n)).items()}), 1).cpu().numpy() for a in range(0, n, chunk)]
+        out = [self.classifier.probabilities(self.classifier.decode({k: v[:, None] for k, v in self._encode(
+            self.classifier, frames, a, min(a + chunk, n)).items()})).cpu().numpy() for a in range(0, n, chunk)]
         return np.concatenate(out) if out else np.zeros((0, len(self.tasks)), dtype=np.float32)
 
     @torch.no_grad()
@@ -363,6 +363,9 @@ class _ConstantClassifier(torch.nn.Module):
 
     def forward(self, x):
         return x.new_zeros((x.shape[0], 1), dtype=torch.float32)
+
+    def probabilities(self, logits):
+        return torch.softmax(logits, dim=1)
 
 
 class _SingleDispatch(Dispatcher):

@@ -2,7 +2,9 @@
 over them (a training epoch, a held-out evaluation).
 
 Losses as in the paper: softmax cross-entropy for classifiers; TensorFlow's ``l2_loss`` (half the sum
-of squared errors, steering in [-100, 100]) for servants.
+of squared errors, steering in [-100, 100]) for servants. A classifier with ``head: options`` (issue 30)
+learns the recorded option sets instead: binary cross-entropy of each output's sigmoid, summed over the
+tasks of a frame (a frame's loss), against 1 for every task in the frame's option set.
 
 Recurrent servants train on segments: an item is ``history - 1 + L`` consecutive frames whose L
 windows target L steering values; the frames are encoded once per item and the windows are formed
@@ -154,7 +156,8 @@ class Job:
     def _make_dataset(self, paths, train: bool):
         c = self.cfg
         if self.role == "classifier":
-            return D.ClassifierDataset(paths, self.tasks, cache=bool(c.data.cache))
+            return D.ClassifierDataset(paths, self.tasks, cache=bool(c.data.cache),
+                                       options=self.model.head == "options")
         margin = int(c.trainer.zone_margin) if train else 0  # validation and test stay on the zone
         if self.recurrent:
             seg = int(c.trainer.segment_len if train else c.trainer.eval_segment_len)
@@ -208,24 +211,27 @@ class Job:
 
     # steps ---------------------------------------------------------------------------------------
     def _batch(self, batch, train: bool = False):
-        """(prediction, target, weight mask or None) for one batch, on the device; `train`: augmented
-        as ``trainer.augment`` says."""
+        """(prediction, target, weight mask, option targets or None) for one batch, on the device;
+        `train`: augmented as ``trainer.augment`` says."""
         dev, acfg = self.device, self.cfg.trainer.augment
         if isinstance(batch, dict):
             x, y = batch["x"], batch["y"].float()
             if train:
                 x, y = augment_batch(x, y, acfg, servant=True)
             x = fit_input(x.to(dev, non_blocking=True), self.model.input_shape)
-            return segment_predict(self.model, x), y.to(dev), batch["mask"].to(dev)
-        x, y = batch
+            return segment_predict(self.model, x), y.to(dev), batch["mask"].to(dev), None
+        x, y, *opts = batch  # a classifier with head: options also has its option targets
         if train:
-            x, y = augment_batch(x, y, acfg, servant=self.role == "servant")
+            x, y = augment_batch(x, y, acfg, servant=self.role == "servant")  # a mirror keeps the tasks
         x = fit_input(x.to(dev, non_blocking=True), self.model.input_shape)
-        return self.model(x), y.to(dev), None
+        return self.model(x), y.to(dev), None, (opts[0].to(dev) if opts else None)
 
-    def _loss_sum(self, pred, y, mask) -> tuple[torch.Tensor, int]:
-        """(summed loss, count): cross-entropy for classifiers, l2_loss = 0.5 * sum of squares for servants."""
+    def _loss_sum(self, pred, y, mask, opts=None) -> tuple[torch.Tensor, int]:
+        """(summed loss, count): cross-entropy for classifiers (with option targets `opts`: each output's
+        binary cross-entropy, summed per frame), l2_loss = 0.5 * sum of squares for servants."""
         if self.role == "classifier":
+            if opts is not None:
+                return F.binary_cross_entropy_with_logits(pred, opts, reduction="sum"), int(y.numel())
             return F.cross_entropy(pred, y.long(), reduction="sum"), int(y.numel())
         err = (pred - y) ** 2
         if mask is not None:
@@ -248,8 +254,8 @@ class Job:
         for i, batch in enumerate(it):
             if t.limit_batches is not None and i >= t.limit_batches:
                 break
-            pred, y, mask = self._batch(batch, train=True)
-            loss, count = self._loss_sum(pred, y, mask)
+            pred, y, mask, opts = self._batch(batch, train=True)
+            loss, count = self._loss_sum(pred, y, mask, opts)
             # classifiers: mean cross-entropy per batch; servants: TF l2_loss summed over the batch. With
             # data parallelism, gradients are averaged over ranks: scale the sum so the average is the sum.
             obj = loss / max(1, count) if self.role == "classifier" else loss * self.info.world
@@ -288,8 +294,8 @@ class Job:
             d = per_dir.setdefault(direction, {"y": [], "p": []})
             seg = int(self.cfg.trainer.eval_segment_len)
             for batch in DataLoader(sub, batch_size=max(1, bs // seg) if self.recurrent else bs, collate_fn=collate):
-                pred, y, mask = self._batch(batch)
-                loss, count = self._loss_sum(pred, y, mask)
+                pred, y, mask, opts = self._batch(batch)
+                loss, count = self._loss_sum(pred, y, mask, opts)
                 sums["loss"] += float(loss)
                 sums["n"] += count
                 if self.role == "classifier":
