@@ -43,7 +43,9 @@ def main(folder: str, *overrides: str) -> None:
     cfg = validate(compose("train", ["model=mcn", "trainer.progress=false", *overrides]))
     _, val, test = data_splits(cfg)
     tasks = get_tasks()
-    mcn = Classifier(load_models(folder, ["mcn"])["mcn"], tasks)
+    name = str(cfg.get("classifier") or "mcn")  # the experiment's classifier (experiment=fork: mcn_options)
+    mcn = Classifier(load_models(folder, [name])[name], tasks)
+    print(f"classifier {name} ({mcn.model.head} head)")
     v, t = lap_options(mcn, val), lap_options(mcn, test)
     unseen = {str(d.resolve()) for d in held_out_dirs(cfg.data, cfg.paths.data_dir)}
     ids = np.array([x.id for x in tasks])
