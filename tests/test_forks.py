@@ -302,3 +302,23 @@ def test_the_live_page_gets_a_next_intent_row_that_queues_for_the_next_fork(fork
     assert engine.queue == ["left"] and row.current() == "left"
     assert engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) == 1  # ccw: left is the swerve
     assert intent_engine(OmegaConf.create({"pilot": "expert"}), pilot, Track.load("five_zone"), None, None, monitor) is None
+
+
+def test_a_passage_the_car_never_completed_counts_as_not_followed():
+    """The engine decided a passage (intent swerve) but the run ended there (the car left the lane before it
+    committed): the passage is reported with no route taken and is not followed."""
+    from types import SimpleNamespace
+
+    from hmt_core.evaluate.closed_loop import fork_passages
+    from hmt_core.evaluate.report import fork_lines
+
+    world = SimpleNamespace(lap=3, passages=[SimpleNamespace(fork="island", lap=k, route="straight") for k in range(3)])
+    engine = SimpleNamespace(log=[{"passage": k, "fork": "island", "intended": i}
+                                  for k, i in enumerate(["straight", "straight", "straight", "swerve"])])
+    assert fork_passages(world, engine)["with_intent"] == 3  # all laps driven: the last is the next lap's
+    fp = fork_passages(world, engine, ended_early=True)
+    assert fp["with_intent"] == 4 and fp["followed"] == 3 and fp["followed_share"] == 0.75
+    assert fp["passages"][-1] == {"fork": "island", "lap": 3, "taken": None, "intended": "swerve"}
+    assert fp["taken"] == {"straight": 3} and fp["unfinished"] == 1
+    line = fork_lines("hierarchical", {"directions": {"ccw": {"fork_passages": fp}}})[0]
+    assert "3/4 passages (75.0%)" in line and "1 not completed" in line

@@ -14,9 +14,14 @@ schedule:
   models:
     mcn_options: {base_laps: 12, epochs: 10}
     srn_zone1: {base_laps: 8, epochs: 12}
-    srn_zone2: {base_laps: 12, epochs: 25}   # the swerve is on every other lap: all 12 training laps
-    srn_zone3: {base_laps: 8, epochs: 10}
-    srn_zone4: {base_laps: 8, epochs: 8}
+    srn_zone2: {base_laps: 12, epochs: 40, trainer: {zone_margin: 15}}
+    # the swerve is on every other lap: all 12 training laps; and the 15 frames before its runs, where the
+    # expert already turns in (up to -32 on a validation lap while the frames are still the approach's
+    # straightaway): at the fork the intent hands SRN 2 the car from the approach on, so it must steer there
+    srn_zone3: {base_laps: 12, epochs: 30}   # one short tight turn a lap (30 frames): 8 laps x 10 epochs underfit
+    srn_zone4: {base_laps: 8, epochs: 12, trainer: {scheduler: {warmup_epochs: 1}}}
+    # SRN 4 without the warm-up stalled here (train and validation MSE 600-700 over 8 epochs: a constant
+    # output, as PilotNet's in experiment=quality); its first epoch now runs at a tenth of the learning rate
     srn_zone5: {base_laps: 8, epochs: 8}
     pilotnet:  {base_laps: 8, epochs: 6}
 data:

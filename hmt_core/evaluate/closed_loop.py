@@ -273,18 +273,27 @@ def _json_ready(o):
     return o
 
 
-def fork_passages(world, engine=None) -> dict:
+def fork_passages(world, engine=None, ended_early: bool = False) -> dict:
     """Each fork passage of a run: fork, lap, the route taken and (with an intent engine) the intended one,
-    paired in order; with the share of intended passages whose route was the intended one."""
-    intended = {e["passage"]: e["intended"] for e in (engine.log if engine is not None else [])}
+    paired in order; with the share of intended passages whose route was the intended one. A passage the
+    engine decided that the car never completed because the run ended there early (`ended_early`: it left
+    the lane or hit cones and fewer laps than asked were driven) has no route taken (``taken`` None) and
+    counts as not followed; a run that drove all its laps ends on the start line, where a fork just ahead
+    may already be decided: that passage is not one of the run's."""
+    log = engine.log if engine is not None else []
+    intended = {e["passage"]: e["intended"] for e in log}
     rows = [{"fork": p.fork, "lap": p.lap, "taken": p.route, "intended": intended.get(k)}
             for k, p in enumerate(world.passages)]
+    if ended_early:
+        rows += [{"fork": e["fork"], "lap": world.lap, "taken": None, "intended": e["intended"]}
+                 for e in log if e["passage"] >= len(world.passages)]
     with_intent = [r for r in rows if r["intended"]]
     return {"passages": rows, "with_intent": len(with_intent),
             "followed": sum(r["taken"] == r["intended"] for r in with_intent),
             "followed_share": (sum(r["taken"] == r["intended"] for r in with_intent) / len(with_intent)
                                if with_intent else None),
-            "taken": {r: sum(x["taken"] == r for x in rows) for r in sorted({x["taken"] for x in rows})}}
+            "taken": {r: sum(x["taken"] == r for x in rows) for r in sorted({x["taken"] for x in rows} - {None})},
+            "unfinished": sum(r["taken"] is None for r in rows)}
 
 
 def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIONS, out_dir="runs/closed_loop",
@@ -361,7 +370,7 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
             "laps": per_lap,
         }
         if run.track.forks:
-            result["directions"][direction]["fork_passages"] = fork_passages(world, engine)
+            result["directions"][direction]["fork_passages"] = fork_passages(world, engine, ended_early=done < laps)
         dr = result["directions"][direction]
         dr.update(passed=dr["pass"], off_track=dr["off_track_events"], steering_mse_vs_expert=dr["steering_mse"])
         k = video_lap if any(lp["lap"] == video_lap for lp in per_lap) else (per_lap[0]["lap"] if per_lap else None)

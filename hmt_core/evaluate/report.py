@@ -159,7 +159,7 @@ def _closed_loop_lines(out: Path, cl: dict) -> list[str]:
     if passages:
         lines += ["", "### Fork passages: the intended and the taken route", "",
                   "| pilot | direction | lap | fork | intended | taken |", "|---|---|---:|---|---|---|"]
-        lines += [f"| {n} | {d} | {p['lap']} | {p['fork']} | {p['intended'] or '-'} | {p['taken']} |" for n, d, p in passages]
+        lines += [f"| {n} | {d} | {p['lap']} | {p['fork']} | {p['intended'] or '-'} | {p['taken'] or 'none: the run ended there'} |" for n, d, p in passages]
     for name, r in cl.items():
         for key in ("plot", "video"):
             for d, p in (r.get(f"{key}s") or {}).items():
@@ -261,6 +261,8 @@ def fork_lines(name: str, r: dict) -> list[str]:
         if not fp:
             continue
         taken = ", ".join(f"{k} {v}" for k, v in fp["taken"].items())
+        if fp.get("unfinished"):
+            taken += f"; {fp['unfinished']} not completed (the run ended at the fork)"
         intent = (f"intended route taken at {fp['followed']}/{fp['with_intent']} passages "
                   f"({_pct(fp['followed_share'])}); " if fp["with_intent"] else "no intent (cannot follow one); ")
         out.append(f"  {name} {d} forks: {intent}routes taken: {taken}")
