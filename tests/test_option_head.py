@@ -70,9 +70,12 @@ def test_option_targets_hold_every_recorded_option_and_the_label(fork_frames):
     assert len(ClassifierDataset([lap], get_tasks())[0]) == 2  # the softmax MCN's items stay (x, label)
 
 
+HW = (32, 56)  # a third of the camera's resolution: the fork band and the zones still show
+
+
 def _small(frames_dir, out, model, epochs=8):
     return compose("train", ["data=frames", f"data.frames_dir={frames_dir}", "data.train_laps_per_direction=2",
-                             "data.test_laps_per_direction=1", f"paths.output_dir={out}", "model.input=[6,47,84]",
+                             "data.test_laps_per_direction=1", f"paths.output_dir={out}", f"model.input=[6,{HW[0]},{HW[1]}]",
                              "trainer.progress=false", "tracking=none", f"model={model}", f"trainer.epochs={epochs}",
                              "trainer.optimizer.lr=0.003"])
 
@@ -91,8 +94,8 @@ def test_an_option_head_learns_both_routes_at_the_fork_where_the_softmax_names_o
     for m, r in res.items():
         mcn = load_models(Path(r["checkpoint"]).parent)[m]
         assert mcn.head == ("options" if m == "mcn_options" else "softmax")
-        d = Dispatcher(mcn, {t.id: build_model(t.servant, input_shape=[6, 47, 84]) for t in get_tasks()}, get_tasks())
-        probs = d.classify_lap(torch.nn.functional.interpolate(torch.as_tensor(x).float(), size=(47, 84),
+        d = Dispatcher(mcn, {t.id: build_model(t.servant, input_shape=[6, *HW]) for t in get_tasks()}, get_tasks())
+        probs = d.classify_lap(torch.nn.functional.interpolate(torch.as_tensor(x).float(), size=HW,
                                                                mode="area").round().to(torch.uint8).numpy())
         named[m] = float(np.mean((probs[fork][:, col] >= 0.5).all(1)))  # both routes' tasks named
         away = probs[~fork].argmax(1) == get_tasks().label_map()[zone[~fork].astype(int)]
