@@ -5,8 +5,8 @@
 # refuses a test_* metric); the test laps stay unseen until the chosen model's final figure.
 #   hmt train hparams_search=lean_srn_zone1                       (multirun is implied)
 #   hmt runs pareto=<the sweep's parent run id>           (cost against validation figure, the front marked)
-# Budget: 20 trials x 8 epochs, estimated at 1 h on a 2-core CPU from the demo's epoch times (not yet run
-# at this budget); the finalists then train on the full schedule of experiment=quality. History lengths stay the paper's (1, no rnn).
+# Budget: 20 trials x 8 epochs: 13.8 min on a 2-core CPU on the default (demo-sized) laps, where no trial met
+# the bound (docs/results.md, "the lean search, zone 1"); the finalists then train on the full schedule of experiment=quality. History lengths stay the paper's (1, no rnn).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
 # Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/srn_zone1.yaml.
 defaults:
