@@ -1,15 +1,17 @@
 """Dispatcher benchmark: live step latency of the hierarchical model against PilotNet alone.
 
-    python benchmarks/dispatch.py [--frames 200] [--threads 1]
+    python benchmarks/dispatch.py [--frames 200] [--threads 1] [--zoo paper,lean]
 
 The baseline (1.0x) is PilotNet alone (`SingleServant.step`), measured in the same run on the same
-frames. `Dispatcher.step` caches each frame's per-frame features (lazy: the chosen servant only,
-catching up on its window at a task switch; eager: every servant encodes every frame, the car's
-default, no catch-up). "recompute" runs the chosen servant's full forward on its whole window at
-every step (what a naive implementation of the recurrent SRNs does). `run_lap` is the batched path
-over the same frames (throughput only). The MCN's choice is forced through a fixed schedule that
-switches task every 25 frames into every servant in turn. Untrained zoo models (same cost), one torch
-thread by default. Ratios are each path's p50 and p99 over PilotNet's p50.
+frames, once before each zoo's rows. For each zoo (conf/zoo/: `paper`, the paper's networks; `lean`, the
+lean hierarchy of issue 26): `Dispatcher.step` eager (every servant encodes every frame, no catch-up),
+eager with the fused stem (`fuse=True`: the first layers the models share run in one call; eager + fuse
+is the car's default, conf/drive.yaml), and lazy (the chosen servant only, catching up on its window at
+a task switch); "recompute" runs the chosen servant's full forward on its whole window at every step
+(a naive recurrent SRN); `run_lap` is the batched path over the same frames (throughput only). The
+MCN's choice is forced through a fixed schedule that switches task every 25 frames into every servant
+in turn. Untrained models (the same cost as trained ones), one torch thread by default. Ratios are each
+path's p50 and p99 over PilotNet's p50; the last column is a path's p99 over its own p50.
 """
 from __future__ import annotations
 
@@ -43,10 +45,25 @@ class Forced:
         return v
 
 
+def zoo_models(zoo: str, tasks) -> dict:
+    """{name in the registry's terms: model} of a zoo: the classifier under "mcn", each servant under
+    its task's name in the plugin's registry (so that `Dispatcher.from_registry` composes either zoo)."""
+    from hmt_core.models.builder import build_model
+    from hmt_core.train.compose import compose
+
+    z = compose("evaluate", [f"zoo={zoo}"])
+    lean = tasks.with_servants(z.servants)
+    models = {"mcn": build_model(str(z.classifier)).eval()}
+    for t, u in zip(tasks, lean):
+        models[t.servant] = build_model(u.servant).eval()
+    return models
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--zoo", default="paper,lean", help="comma-separated zoos (conf/zoo/)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     from benchmarks.common import machine
@@ -55,12 +72,11 @@ def main(argv=None) -> int:
     from hmt_core.tasks import get_tasks
 
     tasks = get_tasks()
-    models = {n: build_model(n).eval() for n in ["mcn", "pilotnet", *[t.servant for t in tasks]]}
+    pilotnet = build_model("pilotnet").eval()
     frames = np.random.default_rng(0).integers(0, 256, (a.frames, 6, 94, 168), dtype=np.uint8)
     seq = schedule(a.frames, len(tasks))
-    rows = []  # (name, frames/s, p50 ms, p99 ms)
 
-    def timed(name, fn):
+    def timed(rows, name, fn):
         lat = []
         t0 = time.perf_counter()
         for f in frames:
@@ -70,40 +86,48 @@ def main(argv=None) -> int:
         total = time.perf_counter() - t0
         rows.append((name, a.frames / total, 1e3 * np.percentile(lat, 50), 1e3 * np.percentile(lat, 99)))
 
-    timed("PilotNet alone, `SingleServant.step` (baseline)", SingleServant(models["pilotnet"]).step)
-    eager = Dispatcher.from_registry(models, decide=Forced(seq), eager=True)
-    timed("`Dispatcher.step`, eager (the car's default)", eager.step)
-    lazy = Dispatcher.from_registry(models, decide=Forced(seq))
-    timed("`Dispatcher.step`, lazy", lazy.step)
-
-    d = Dispatcher.from_registry(models, decide=Forced(seq))
-    hist: list = []
-
-    @torch.inference_mode()
-    def naive(f):
-        x = torch.as_tensor(f)
-        hist.append(x)
-        del hist[:-d.max_history]
-        probs = d.classifier.probabilities(d.classifier(x[None, None]))[0].numpy()
-        s = d.servants[tasks[d.decide(probs)].id]
-        win = hist[-s.history:]
-        win = [win[0]] * (s.history - len(win)) + win
-        return s(torch.stack(win)[None])
-
-    timed("recompute the chosen servant's whole window every step", naive)
-    batched = Dispatcher.from_registry(models, decide=Forced(seq))
-    t0 = time.perf_counter()
-    batched.run_lap(frames)
-    rows.append(("`Dispatcher.run_lap` (batched, whole lap; throughput only)", a.frames / (time.perf_counter() - t0),
-                 float("nan"), float("nan")))
-    base = rows[0][2]
     print(f"dispatcher, {a.frames} frames, forced task switch every 25 frames into every servant, "
-          f"{a.threads} torch thread(s), untrained zoo models; {machine()}, {time.strftime('%Y-%m-%d')}\n")
-    print("| path | frames/s | p50 ms | p99 ms | p50 / PilotNet p50 | p99 / PilotNet p50 | p99 / own p50 |\n"
-          "|---|---:|---:|---:|---:|---:|---:|")
-    for name, fps, p50, p99 in rows:
-        print(f"| {name} | {fps:.1f} | {p50:.2f} | {p99:.2f} | {p50 / base:.2f}x | {p99 / base:.2f}x | "
-              f"{p99 / p50:.2f}x |".replace("nanx", "-").replace("nan", "-"))
+          f"{a.threads} torch thread(s), untrained models; {machine()}, {time.strftime('%Y-%m-%d')}\n")
+    print("| zoo | path | MACs / step | weights | frames/s | p50 ms | p99 ms | p50 / PilotNet p50 | "
+          "p99 / PilotNet p50 | p99 / own p50 |\n|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for zoo in [z.strip() for z in a.zoo.split(",") if z.strip()]:
+        models = zoo_models(zoo, tasks)
+        macs = sum(m.step_macs() for m in models.values())
+        weights = sum(m.n_params for m in models.values())
+        rows: list = []  # (name, frames/s, p50 ms, p99 ms)
+        timed(rows, "PilotNet alone, `SingleServant.step` (baseline)", SingleServant(pilotnet).step)
+        eager = Dispatcher.from_registry(models, decide=Forced(seq), eager=True)
+        timed(rows, "`Dispatcher.step`, eager", eager.step)
+        fused = Dispatcher.from_registry(models, decide=Forced(seq), eager=True, fuse=True)
+        timed(rows, "`Dispatcher.step`, eager + fused stem (the car's default)", fused.step)
+        lazy = Dispatcher.from_registry(models, decide=Forced(seq))
+        timed(rows, "`Dispatcher.step`, lazy", lazy.step)
+        d = Dispatcher.from_registry(models, decide=Forced(seq))
+        hist: list = []
+
+        @torch.inference_mode()
+        def naive(f, d=d, hist=hist):
+            x = torch.as_tensor(f)
+            hist.append(x)
+            del hist[:-d.max_history]
+            probs = d.classifier.probabilities(d.classifier(x[None, None]))[0].numpy()
+            s = d.servants[tasks[d.decide(probs)].id]
+            win = hist[-s.history:]
+            win = [win[0]] * (s.history - len(win)) + win
+            return s(torch.stack(win)[None])
+
+        timed(rows, "recompute the chosen servant's whole window every step", naive)
+        batched = Dispatcher.from_registry(models, decide=Forced(seq))
+        t0 = time.perf_counter()
+        batched.run_lap(frames)
+        rows.append(("`Dispatcher.run_lap` (batched, whole lap; throughput only)", a.frames / (time.perf_counter() - t0),
+                     float("nan"), float("nan")))
+        base = rows[0][2]
+        for i, (name, fps, p50, p99) in enumerate(rows):
+            cost = (f"{pilotnet.step_macs() / 1e6:.1f}M | {pilotnet.n_params:,}" if i == 0
+                    else f"{macs / 1e6:.1f}M | {weights:,}")
+            print(f"| {zoo} | {name} | {cost} | {fps:.1f} | {p50:.2f} | {p99:.2f} | {p50 / base:.2f}x | "
+                  f"{p99 / base:.2f}x | {p99 / p50:.2f}x |".replace("nanx", "-").replace("nan", "-"))
     return 0
 
 

@@ -6,13 +6,13 @@
 defaults:
   - paths: default
   - tracking: mlflow
+  - zoo: paper              # the classifier and the servant of each task (conf/zoo/: paper | lean)
   - _self_
   - experiment: demo
 
-out_dir: ${paths.output_dir}/${schedule.name}   # runs/demo, runs/quality, runs/paper
+out_dir: ${paths.output_dir}/${schedule.name}${zoo_suffix}   # runs/demo, runs/quality, runs/paper (zoo=lean: runs/demo-lean, ...)
 seed: 0
 plugins: null
-classifier: mcn
 baseline: pilotnet
 handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering
                            # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best

@@ -4,13 +4,13 @@
 # Arduino (deploy/car.yaml, docs/deploy.md).
 defaults:
   - deploy: car
+  - zoo: paper              # the classifier and the servant of each task (conf/zoo/: paper | lean)
   - override hydra/job_logging: stdout
   - _self_
 platform: sim             # sim | car
 mode: autonomous          # manual | recording | autonomous
 pilot: expert             # expert (simulator only) | deploy bundle (hmt export; onnxruntime, no torch) |
                           # folder of checkpoints (mcn + servants) | one servant's .safetensors
-classifier: mcn           # the classifier's model name in a checkpoint folder
 pilot_throttle: 0.5       # throttle of a servant driving alone (PilotNet)
 smoothing: null           # steering low-pass of every servant: null keeps each checkpoint's (trainer.smoothing); 0 turns it off
 handover: null            # frames from a task switch on in which the outgoing and the incoming servant share the steering
@@ -20,6 +20,8 @@ threads: 1                # a bundle pilot: onnxruntime intra-op threads per net
 providers: null           # a bundle pilot: onnxruntime execution providers, preferred first (null: CPU; a Jetson:
                           # [TensorrtExecutionProvider, CUDAExecutionProvider, CPUExecutionProvider])
 eager: true               # car: every servant encodes every frame (constant latency, no catch-up at a task switch)
+fuse: true                # checkpoints: the live step runs the first layers that its models share (the same kernels
+                          # and strides: zoo=lean's convolutions) in one call for all of them (docs/performance.md)
 warm: null                # eager=false: also encode, every frame, the servants of the tasks the MCN gives at least this
                           # probability (e.g. 0.05): most switches find their servant warm, implausible ones cost nothing
 intents: null             # a track with forks (docs/tracks.md#forks): the route at each fork passage, in driving

@@ -3,13 +3,13 @@
 defaults:
   - paths: default
   - tracking: mlflow
+  - zoo: paper              # the classifier and the servant of each task (conf/zoo/: paper | lean)
   - _self_
   - experiment: demo
 
 out_dir: ${paths.output_dir}/efficiency
 seed: 0
 plugins: null
-classifier: mcn
 classifier_checkpoint: null  # a trained MCN (.safetensors) to reuse instead of training one on every training lap
 baseline: pilotnet
 base_laps: [2, 4, 8]       # totals, half per direction; at most 2 x data.train_laps_per_direction

@@ -10,11 +10,11 @@ defaults:
   - paths: default
   - data: sim
   - tracking: mlflow
+  - zoo: paper              # the classifier and the servant of each task (conf/zoo/: paper | lean)
   - _self_
   - experiment: demo         # the laps of the demo (whose checkpoints are the default below)
 
 checkpoints: ${paths.output_dir}/demo/checkpoints
-classifier: mcn
 baseline: pilotnet          # null: no baseline
 baseline_throttle: 0.5
 handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering

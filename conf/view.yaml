@@ -4,11 +4,11 @@
 # frames, steering and zones, labelling (saved to the zone spec the editor reads), with checkpoints the
 # MCN's task and each servant's steering. Lap logs are only read.
 defaults:
+  - zoo: paper              # the classifier and the servant of each task (conf/zoo/: paper | lean)
   - override hydra/job_logging: stdout
   - _self_
 laps: ???                 # a folder of hmt-lap files (data=<folder> on the command line is the same)
 checkpoints: null         # a folder of checkpoints (mcn + the servants): overlay their output on each lap
-classifier: mcn           # the classifier's model name in the checkpoint folder
 zone_spec: null           # the zone spec that labelling reads and saves (null: <data>/zones.yaml); hmt edit zone_spec=...
 host: 127.0.0.1           # loopback; another address serves the pages (and labelling) beyond this machine
 port: 8780                # 0: any free port

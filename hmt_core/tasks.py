@@ -1,7 +1,7 @@
 """Driving tasks (zones) as data. Plugins register them; the MCN has one class per registered task."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from .errors import ConfigError
 from .plugins import HmtPluginManager, get_manager
@@ -62,6 +62,16 @@ class TaskRegistry:
     def servants(self) -> list[str]:
         """The servant model name of every task, in class order."""
         return [t.servant for t in self.tasks]
+
+    def with_servants(self, servants=None) -> TaskRegistry:
+        """This registry with other servants for some tasks (a zoo's ``servants``: task name -> servant
+        model name, conf/zoo/); an unknown task name is a ConfigError naming the registered ones."""
+        servants = dict(servants or {})
+        names = [t.name for t in self.tasks]
+        unknown = sorted(set(servants) - set(names))
+        if unknown:
+            raise ConfigError(f"servants: no driving task named {', '.join(map(repr, unknown))} (registered: {names})")
+        return TaskRegistry([replace(t, servant=str(servants.get(t.name, t.servant))) for t in self.tasks])
 
     def label_map(self):
         """numpy lookup array: zone id -> class index (-1 for unknown ids)."""

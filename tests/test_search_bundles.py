@@ -14,6 +14,7 @@ from hmt_core.models.builder import build_model
 from hmt_core.tasks import get_tasks
 
 BUNDLES = {"lean_mcn": "mcn", **{f"lean_{s}": s for s in get_tasks().servants() if s.startswith("srn_zone")}}
+# bundle -> the paper model its lean model stands in for (and trains as: `schedule_as`)
 
 
 def _choices(spec: str) -> list:
@@ -25,12 +26,13 @@ def _choices(spec: str) -> list:
 @pytest.mark.parametrize("name", sorted(BUNDLES))
 def test_a_lean_search_bundle_composes_and_its_whole_space_builds(name):
     cfg = compose("train", [f"hparams_search={name}"], return_hydra_config=True)
-    assert cfg.model.name == BUNDLES[name]
+    assert cfg.model.name == f"lean_{BUNDLES[name]}" and cfg.model.schedule_as == BUNDLES[name]
+    assert cfg.schedule.name == "quality" and BUNDLES[name] in cfg.schedule.models  # experiment=quality's laps
     assert cfg.objective == "shallow" and cfg.search.cost == "macs" and cfg.search.metric.startswith("val_")
     assert cfg.search.bound == (0.98 if cfg.model.role == "classifier" else 8.0)
     assert cfg.data.val_laps_per_direction >= 1
     params = {k: _choices(v) for k, v in cfg.hydra.sweeper.params.items()}
-    assert len(params) >= 5 and cfg.hydra.sweeper.n_trials >= 16
+    assert len(params) >= 5 and cfg.hydra.sweeper.n_trials >= 6
     base = build_model(to_plain(cfg.model))
     for pick in (min, max):
         m = OmegaConf.create(to_plain(cfg.model))
@@ -38,4 +40,4 @@ def test_a_lean_search_bundle_composes_and_its_whole_space_builds(name):
             OmegaConf.update(m, key[len("model."):], pick(values, key=str) if isinstance(values[0], str) else pick(values))
         model = build_model(to_plain(m))
         assert model.history == base.history  # the paper's history lengths stay
-        assert model.step_macs() > 0
+        assert 0 < model.step_macs() < build_model(BUNDLES[name]).step_macs()  # every point is leaner than the paper's

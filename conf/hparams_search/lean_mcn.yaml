@@ -1,16 +1,18 @@
 # @package _global_
-# The lean hierarchy's search (issue 26) for the MCN: the cheapest classifier at drive time (MACs per live
-# step, what the car pays every frame; `hmt summary model=mcn` counts them) whose val_accuracy on the
-# validation laps meets accuracy >= 98%. Trials are scored on the validation laps only (the objective
-# refuses a test_* metric); the test laps stay unseen until the chosen model's final figure.
+# The lean hierarchy's search (issue 26) for the MCN: the cheapest classifier at drive time (MACs per live step,
+# what the car pays every frame; `hmt summary model=lean_mcn` counts them) whose val_accuracy on the validation
+# laps meets accuracy >= 98%. Trials are scored on the validation laps only (the objective refuses a test_*
+# metric); the test laps stay unseen until the chosen model's final figure.
 #   hmt train hparams_search=lean_mcn                       (multirun is implied)
 #   hmt runs pareto=<the sweep's parent run id>           (cost against validation figure, the front marked)
-# Budget: 20 trials x 6 epochs, estimated at 2 h on a 2-core CPU from the demo's epoch times (not yet run
-# at this budget); the finalists then train on the full schedule of experiment=quality. History lengths stay the paper's (1).
+# Data: experiment=quality's laps (20 base laps, 2 validation laps per direction), at 6 epochs a trial
+# against the quality schedule's 20 (the finalists train on the full schedule). Budget and what it
+# chose: docs/results.md, "the lean zoo". History lengths stay the paper's (1).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
-# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/mcn.yaml.
+# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_mcn.yaml.
 defaults:
-  - override /model: mcn
+  - override /model: lean_mcn
+  - override /experiment: quality
   - override /hydra/sweeper: optuna
   - override /hydra/sweeper/sampler: tpe
 
@@ -20,8 +22,6 @@ search:
   bound: 0.98
   penalty: 10.0
   cost: macs
-data:
-  val_laps_per_direction: 1
 trainer:
   epochs: 6
 
@@ -31,15 +31,14 @@ hydra:
     direction: minimize
     study_name: lean_mcn
     storage: null
-    n_trials: 20
+    n_trials: 6
     n_jobs: 1
     sampler:
       seed: ${seed}
-      n_startup_trials: 8
+      n_startup_trials: 4
     params:
-      model.layers.1.out: choice(8, 12, 16, 24)
-      model.layers.1.stride: choice(2, 3, 4)
-      model.layers.2.out: choice(12, 24, 36)
-      model.layers.2.stride: choice(1, 2)
-      model.layers.3.out: choice(16, 32, 48)
-      model.layers.4.kernel: choice(2, 3)
+      model.layers.1.out: choice(8, 12, 16)
+      model.layers.1.stride: choice(3, 4)
+      model.layers.2.out: choice(16, 24, 32)
+      model.layers.3.out: choice(24, 32, 48)
+      model.layers.4.kernel: choice(1, 2)

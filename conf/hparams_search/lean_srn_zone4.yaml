@@ -1,16 +1,18 @@
 # @package _global_
-# The lean hierarchy's search (issue 26) for zone 4 (gradual turn): the cheapest servant at drive time (MACs per live
-# step, what the car pays every frame; `hmt summary model=srn_zone4` counts them) whose val_mse on the
-# validation laps meets MSE <= 8. Trials are scored on the validation laps only (the objective
-# refuses a test_* metric); the test laps stay unseen until the chosen model's final figure.
+# The lean hierarchy's search (issue 26) for zone 4 (gradual turn): the cheapest servant at drive time (MACs per live step,
+# what the car pays every frame; `hmt summary model=lean_srn_zone4` counts them) whose val_mse on the validation
+# laps meets MSE <= 8 on its zone. Trials are scored on the validation laps only (the objective refuses a test_*
+# metric); the test laps stay unseen until the chosen model's final figure.
 #   hmt train hparams_search=lean_srn_zone4                       (multirun is implied)
 #   hmt runs pareto=<the sweep's parent run id>           (cost against validation figure, the front marked)
-# Budget: 20 trials x 6 epochs, estimated at 2.5 h on a 2-core CPU from the demo's epoch times (not yet run
-# at this budget); the finalists then train on the full schedule of experiment=quality. History lengths stay the paper's (40).
+# Data: experiment=quality's laps (8 base laps, 2 validation laps per direction), at 15 epochs a trial
+# against the quality schedule's 50 (the finalists train on the full schedule). Budget and what it
+# chose: docs/results.md, "the lean zoo". History lengths stay the paper's (40).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
-# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/srn_zone4.yaml.
+# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_srn_zone4.yaml.
 defaults:
-  - override /model: srn_zone4
+  - override /model: lean_srn_zone4
+  - override /experiment: quality
   - override /hydra/sweeper: optuna
   - override /hydra/sweeper/sampler: tpe
 
@@ -20,10 +22,8 @@ search:
   bound: 8.0
   penalty: 10.0
   cost: macs
-data:
-  val_laps_per_direction: 1
 trainer:
-  epochs: 6
+  epochs: 15
 
 hydra:
   mode: MULTIRUN
@@ -31,15 +31,15 @@ hydra:
     direction: minimize
     study_name: lean_srn_zone4
     storage: null
-    n_trials: 20
+    n_trials: 6
     n_jobs: 1
     sampler:
       seed: ${seed}
-      n_startup_trials: 8
+      n_startup_trials: 4
     params:
-      model.layers.1.out: choice(16, 32, 64)
-      model.layers.1.stride: choice(2, 3, 4)
-      model.layers.2.out: choice(8, 16, 24)
-      model.layers.3.kernel: choice(2, 3, 4)
+      model.layers.1.out: choice(8, 12, 16)
+      model.layers.1.stride: choice(3, 4)
+      model.layers.2.out: choice(16, 24, 32)
+      model.layers.3.kernel: choice(1, 2)
       model.layers.5.hidden: choice(16, 32, 64)
-      model.layers.5.cell: choice(elman, gru)
+      model.layers.5.cell: choice(elman, gru, lstm)

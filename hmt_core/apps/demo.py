@@ -33,7 +33,7 @@ _say = functools.partial(say, "demo")
 
 def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str, dict]:
     """Train every model of the hierarchy and the baseline; checkpoints land in out/checkpoints."""
-    names = [cfg.classifier, *get_tasks().servants(), cfg.baseline]
+    names = [cfg.classifier, *get_tasks().with_servants(cfg.get("servants")).servants(), cfg.baseline]
     ckpts = out / "checkpoints"
     ckpts.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -45,7 +45,7 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str
             continue
         tcfg = train_config(cfg, name, out / "train" / name,
                             tracking={"run_name": name, "parent_run_id": parent_run_id})
-        laps, epochs = schedule_entry(tcfg, name)
+        laps, epochs = schedule_entry(tcfg, name, tcfg.model.get("schedule_as"))
         _say(f"({i}/{len(names)}) training {name}: {epochs or tcfg.trainer.epochs} epochs on "
              f"{laps or 'all'} base laps")
         t0 = time.time()
@@ -76,7 +76,7 @@ def evaluate_config(cfg: DictConfig, out: Path) -> DictConfig:
     """The evaluate config of the demo's last step: its checkpoints and report folder under `out`, and
     the demo's data, closed-loop, tracking and handover settings (an experiment bundle's included)."""
     return compose_with("evaluate", checkpoints=str(out / "checkpoints"), out_dir=str(out / "report"),
-                        classifier=cfg.classifier, baseline=cfg.baseline,
+                        classifier=cfg.classifier, servants=cfg.get("servants") or {}, baseline=cfg.baseline,
                         paths=study_paths(cfg), tracking={"enabled": cfg.tracking.enabled},
                         handover=handover_value(cfg.get("handover"), allow_auto=True),
                         data=cfg.data, closed_loop=cfg.closed_loop)

@@ -79,7 +79,7 @@ def _study_point(name: str, base_laps: int | None) -> dict:
 def run(cfg: DictConfig) -> dict:
     out = Path(str(cfg.out_dir))
     out.mkdir(parents=True, exist_ok=True)
-    tasks = get_tasks()
+    tasks = get_tasks().with_servants(cfg.get("servants"))
     if cfg.get("classifier_checkpoint"):
         ck = Path(str(cfg.classifier_checkpoint))
         if not ck.is_file():

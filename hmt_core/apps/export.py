@@ -15,7 +15,7 @@ from ._common import output_folder
 def main(cfg) -> None:
     out = output_folder("out", cfg.out)
     cal = cfg.get("deploy", {}).get("calibration")
-    report = export_bundle(str(cfg.checkpoints), out, classifier=str(cfg.classifier),
+    report = export_bundle(str(cfg.checkpoints), out, classifier=str(cfg.classifier), servants=cfg.get("servants"),
                            throttle=float(cfg.pilot_throttle), handover=cfg.get("handover"),
                            calibration=OmegaConf.to_container(cal, resolve=True) if cal is not None else None,
                            parity_n=int(cfg.parity_frames), parity_sim=int(cfg.parity_sim),

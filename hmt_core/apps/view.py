@@ -51,7 +51,8 @@ def _app(cfg) -> None:
         raise ConfigError(f"port: must be a port number, got {cfg.port!r}") from None
     if not 0 <= port <= 65535:
         raise ConfigError(f"port: must be in [0, 65535], got {port}")
-    browser = LapBrowser(data, zone_spec=cfg.zone_spec, checkpoints=cfg.checkpoints, classifier=str(cfg.classifier))
+    browser = LapBrowser(data, zone_spec=cfg.zone_spec, checkpoints=cfg.checkpoints, classifier=str(cfg.classifier),
+                         servants=cfg.get("servants"))
     serve(browser, str(cfg.host), port)
 
 

@@ -40,7 +40,8 @@ def _needs_torch(p: Path) -> None:
 
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
                seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int | str | None = 0,
-               threads: int = 1, providers=None, warm: float | None = None, routes=None):
+               threads: int = 1, providers=None, warm: float | None = None, routes=None, servants=None,
+               fuse: bool = False):
     """``expert`` (needs the simulator's track and vehicle; `routes`: its route at each fork, `Expert`), a
     deploy bundle folder, a folder of
     checkpoints (the hierarchy if it holds the classifier, else its single servant), or one servant
@@ -52,7 +53,9 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
     steering (a number; ``auto``: the fitted value, a checkpoint folder's ``handover.json`` or the
     bundle's own; None: the bundle's own, a hard switch for checkpoints);
     `threads`: onnxruntime's intra-op threads per network of a bundle; `providers`: its onnxruntime
-    execution providers in order of preference (None: the CPU's)."""
+    execution providers in order of preference (None: the CPU's); `servants`: a checkpoint folder's
+    zoo, task name -> servant model (conf/zoo/; a bundle records its own); `fuse`: a checkpoint
+    folder's live step runs the first layers its models share in one call (`Dispatcher`)."""
 
     if str(spec) == "expert":
         if track is None or vehicle is None:
@@ -72,10 +75,11 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         models = load_models(p)
         set_smoothing(models, smoothing)
         if classifier in models:
+            tasks = get_tasks().with_servants(servants)
             if handover_value(handover, allow_auto=True) == "auto":
-
-                handover = load_handover_fit(p, [classifier, *get_tasks().servants()])["chosen"]
-            return Dispatcher.from_registry(models, classifier=classifier, eager=eager, handover=handover, warm=warm)
+                handover = load_handover_fit(p, [classifier, *tasks.servants()])["chosen"]
+            return Dispatcher.from_registry(models, classifier=classifier, tasks=tasks, eager=eager, handover=handover,
+                                            warm=warm, fuse=fuse)
         servants = [m for m in models.values() if m.role == "servant"]
         if len(servants) == 1:
             return SingleServant(servants[0], throttle=throttle)

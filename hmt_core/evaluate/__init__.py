@@ -54,7 +54,7 @@ ARTIFACT_SUFFIXES = (".png", ".md", ".json", ".mp4")  # what of the report folde
 
 def evaluate(cfg: DictConfig) -> dict:
     """Run the evaluation of a folder of checkpoints; returns the metrics (also in metrics.json)."""
-    tasks = get_tasks()
+    tasks = get_tasks().with_servants(cfg.get("servants"))
     ckpts = Path(str(cfg.checkpoints))
     hierarchy = [cfg.classifier, *tasks.servants()]
     names = hierarchy + ([cfg.baseline] if cfg.baseline else [])

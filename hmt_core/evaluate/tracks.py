@@ -79,7 +79,7 @@ def _finite(v):
 def benchmark_tracks(cfg: DictConfig, out: Path, tasks=None) -> dict:
     """Drive the checkpoints of an evaluate config on ``cfg.tracks``; returns {rows, tracks, runs, json,
     table} (also ``<out>/tracks.json`` and ``<out>/tracks.md``)."""
-    tasks = tasks if tasks is not None else get_tasks()
+    tasks = tasks if tasks is not None else get_tasks().with_servants(cfg.get("servants"))
     c = cfg.closed_loop
     laps = int(c.laps)
     if laps < 1:

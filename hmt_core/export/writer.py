@@ -265,7 +265,7 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
 def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "mcn", throttle: float = 0.5,
                   handover: int | str | None = None, calibration: dict | None = None, parity_n: int = 96,
                   parity_sim: int = 600, parity_track: str = "five_zone", seed: int = 0,
-                  overwrite: bool = False) -> dict:
+                  overwrite: bool = False, servants: dict | None = None) -> dict:
     """Write the bundle of a checkpoint folder (the hierarchy if it holds `classifier`, else its one
     servant, driven at `throttle`) to `out`; returns the report. `handover`: frames, ``auto`` (the
     folder's fitted handover.json, which must be there), or None (the fitted one if the folder has a
@@ -275,7 +275,7 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise ConfigError("the bundle folder exists and is not empty (overwrite=true replaces it)", path=out)
     models = load_models(src)
-    tasks = get_tasks()
+    tasks = get_tasks().with_servants(servants)  # `servants`: a zoo's task -> servant names (conf/zoo/)
     if classifier in models:
         kind = "hierarchy"
         names = [classifier, *tasks.servants()]

@@ -43,7 +43,7 @@ from hmt_core.tasks import get_tasks
 from .ops import Normalize, Op, OpError, TensorInfo, WindowRNN
 
 MODEL_KEYS = {"name", "role", "input", "output_scale", "layers", "task", "description", "base_laps", "epochs",
-              "smoothing", "head"}
+              "smoothing", "head", "schedule_as"}
 ROLES = ("classifier", "servant")
 HEADS = ("softmax", "options")  # a classifier's outputs: one task (softmax) | every task available (sigmoid each)
 
@@ -242,6 +242,8 @@ class GraphModel(nn.Module):
         fresh output), and with a layer that reads the model's input and depends on nothing learned
         (`normalize`) taken from `shared` when another model already computed it on the same frames."""
         for lay in layers:
+            if lay.name in values:  # given by the caller (the dispatcher's fused stem, models/fuse.py)
+                continue
             mod = self.mods[lay.name]
             if lay.name in self.projected:
                 values[lay.name] = mod.recur(values[self.projected[lay.name][0]])
@@ -255,13 +257,16 @@ class GraphModel(nn.Module):
                 values[lay.name] = _live_forward(mod, *[values[s] for s in lay.inputs])
         return values
 
-    def encode(self, frames: torch.Tensor, shared: dict | None = None, live: bool = False) -> dict[str, torch.Tensor]:
+    def encode(self, frames: torch.Tensor, shared: dict | None = None, live: bool = False,
+               given: dict | None = None) -> dict[str, torch.Tensor]:
         """Per-frame part: (N, C, H, W) -> {handoff name: (N, ...)}. Run once per frame.
 
         ``live=True`` (the dispatcher's live step, eval mode under torch.inference_mode): the same
         numbers through `_run_live`; `shared`, a dict the caller keeps for one batch of frames, lets
-        the models that read that batch compute its input normalization once between them."""
-        values = self._run(self.frame_layers, {"input": frames}, live or shared is not None, shared)
+        the models that read that batch compute its input normalization once between them; `given`:
+        {layer name: its output on these frames} already computed (the fused stem), not run again."""
+        values = self._run(self.frame_layers, {"input": frames, **(given or {})}, live or shared is not None or
+                           given is not None, shared)
         for name, (key, src) in self.projected.items():
             values[key] = self.mods[name].project(values[src])
         return {k: values[k] for k in self.handoff}

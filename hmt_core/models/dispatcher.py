@@ -52,6 +52,7 @@ from hmt_core.interfaces import Decision, Pilot, live_servants
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
 from .builder import GraphModel
+from .fuse import FusedStem
 
 
 
@@ -152,7 +153,7 @@ class _ServantState:
 class Dispatcher(Pilot):
     def __init__(self, classifier: GraphModel, servants: dict[int, GraphModel], tasks: TaskRegistry,
                  device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None, eager: bool = False,
-                 handover: int = 0, warm: float | None = None):
+                 handover: int = 0, warm: float | None = None, fuse: bool = False):
         if classifier.role != "classifier":
             raise ConfigError(f"model {classifier.name!r} is a {classifier.role}, not a classifier")
         if classifier.n_tasks != len(tasks):
@@ -173,6 +174,10 @@ class Dispatcher(Pilot):
         self.warm = warm_value(warm)
         self.handover = handover_value(handover)
         self.max_history = max(s.history for s in self.servants.values())
+        # fuse: the live step runs the first layers that models share (same kernels and strides) in one call
+        # for all the models that encode a frame (models/fuse.py); the same steering to within float rounding
+        unique = list({id(m): m for m in [self.classifier, *self.servants.values()]}.values())
+        self.stem = FusedStem(unique) if fuse else None
         self.reset()
 
     @classmethod
@@ -219,7 +224,11 @@ class Dispatcher(Pilot):
         while next(iter(self.raw)) <= t - self.max_history:  # keep the longest window's frames only
             self.raw.popitem(last=False)
         shared: dict[tuple, dict] = {}  # frame indices -> what the models share on that batch
-        feats = self.classifier.encode(x[None], shared=shared.setdefault((t,), {}), live=True)
+        fused: dict[int, dict] = {}  # id(model) -> its first layers' outputs on this frame, from the fused stem
+        if self.stem is not None and self.eager:  # every model encodes this frame: one stem for all of them
+            fused = self.stem(x[None], [self.classifier, *self.servants.values()], shared.setdefault((t,), {}))
+        feats = self.classifier.encode(x[None], shared=shared.setdefault((t,), {}), live=True,
+                                       given=fused.get(id(self.classifier)))
         logits = self.classifier.decode({k: v[:, None] for k, v in feats.items()}, live=True)
         probs = self.classifier.probabilities(logits)[0].cpu().numpy()
         task = self.tasks[self.decide(probs)]
@@ -228,9 +237,13 @@ class Dispatcher(Pilot):
         self.current = task.id
         sharing = self.outgoing is not None and t - self.switched < self.handover
         encoded = 0
-        for tid in live_servants(self.servants, self.tasks.ids, probs, task.id, self.outgoing if sharing else None,
-                                 self.eager, self.warm):
-            encoded += self._update_cache(tid, t, shared)
+        live = live_servants(self.servants, self.tasks.ids, probs, task.id, self.outgoing if sharing else None,
+                             self.eager, self.warm)
+        if self.stem is not None and not self.eager:  # the servants that encode only this frame share a stem
+            fresh = [self.servants[tid] for tid in live if self._todo(tid, t) == [t]]
+            fused = self.stem(x[None], fresh, shared.setdefault((t,), {})) if len(fresh) > 1 else {}
+        for tid in live:
+            encoded += self._update_cache(tid, t, shared, fused)
         raw, sm = self._decode(task.id, t), self.servants[task.id].smoothing
         if sharing:  # the handover: the outgoing servant's output and low-pass averaged in
             raw = 0.5 * (raw + self._decode(self.outgoing, t))
@@ -246,16 +259,24 @@ class Dispatcher(Pilot):
         window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
         return float(servant.decode(window, live=True)[0].clamp(-100.0, 100.0))
 
-    def _update_cache(self, tid: int, t: int, shared: dict[tuple, dict] | None = None) -> int:
+    def _todo(self, tid: int, t: int) -> list[int]:
+        """The frames of servant `tid`'s window at step t that it has not encoded yet."""
+        st = self.states[tid]
+        return sorted({max(i, 0) for i in range(t - st.model.history + 1, t + 1)} - set(st.cache))
+
+    def _update_cache(self, tid: int, t: int, shared: dict[tuple, dict] | None = None,
+                      fused: dict[int, dict] | None = None) -> int:
         """Encode the frames of servant `tid`'s window at step t that it has not encoded yet; forget
         the ones that left the window. Returns how many frames were encoded. `shared`: frame indices
-        -> the dict the models encoding that same batch share (`GraphModel.encode`)."""
+        -> the dict the models encoding that same batch share (`GraphModel.encode`); `fused`: id(model)
+        -> its first layers' outputs on frame t alone (the fused stem), used when t is all it encodes."""
         servant, st = self.servants[tid], self.states[tid]
         h = servant.history
-        todo = sorted({max(i, 0) for i in range(t - h + 1, t + 1)} - set(st.cache))
+        todo = self._todo(tid, t)
         if todo:
             memo = None if shared is None else shared.setdefault(tuple(todo), {})
-            feats = servant.encode(torch.stack([self._frame(i) for i in todo]), shared=memo, live=True)
+            given = (fused or {}).get(id(servant)) if todo == [t] else None
+            feats = servant.encode(torch.stack([self._frame(i) for i in todo]), shared=memo, live=True, given=given)
             for j, i in enumerate(todo):
                 st.cache[i] = {k: v[j] for k, v in feats.items()}
         for i in [i for i in st.cache if i < t - h + 1 and i != 0]:
@@ -355,7 +376,7 @@ class SingleServant(Pilot):
 class _ConstantClassifier(torch.nn.Module):
     role, n_tasks, history, handoff = "classifier", 1, 1, ["input"]
 
-    def encode(self, x, shared=None, live=False):
+    def encode(self, x, shared=None, live=False, given=None):
         return {"input": x.new_zeros((x.shape[0], 1), dtype=torch.float32)}
 
     def decode(self, feats, live=False):

@@ -189,6 +189,7 @@ class WindowRNN(nn.Module):
     def __init__(self, in_f: int, hidden: int, frames: int, cell: str = "elman"):
         super().__init__()
         self.frames, self.cell = frames, cell
+        self._eye: torch.Tensor | None = None  # the fused fold's identity input weights (`recur`), made on first use
         if cell == "elman":
             self.rnn = nn.RNN(in_f, hidden, nonlinearity="relu", batch_first=True)
         else:
@@ -203,27 +204,26 @@ class WindowRNN(nn.Module):
         return nn.functional.linear(x, self.rnn.weight_ih_l0, self.rnn.bias_ih_l0)
 
     def recur(self, p: torch.Tensor) -> torch.Tensor:
-        """Per window: projected frames (B, T, gates * hidden), T >= frames -> last hidden state (B, hidden)."""
+        """Per window: projected frames (B, T, gates * hidden), T >= frames -> last hidden state (B, hidden).
+        The fold runs in torch's own fused recurrence (``torch.gru`` / ``torch.lstm`` / ``torch.rnn_relu``,
+        one call for the whole window, not one Python step per frame) with the input term already
+        computed: its input weights are the identity and its input bias zero, which leave the
+        projected frames unchanged bit for bit."""
         if p.shape[1] < self.frames:
             raise ValueError(f"rnn needs {self.frames} frames of history, got {p.shape[1]}")
-        w, b = self.rnn.weight_hh_l0, self.rnn.bias_hh_l0
-        h = c = None  # h_0 = c_0 = 0: the first step has no hidden-to-hidden term but its bias
-        for t in range(p.shape[1] - self.frames, p.shape[1]):
-            g = p[:, t]
-            gh = b.expand_as(g) if h is None else nn.functional.linear(h, w, b)
-            if self.cell == "elman":
-                h = torch.relu(g + gh)
-            elif self.cell == "gru":  # torch.nn.GRU: r, z, n
-                ir, iz, inn = g.chunk(3, 1)
-                hr, hz, hn = gh.chunk(3, 1)
-                r, z = torch.sigmoid(ir + hr), torch.sigmoid(iz + hz)
-                n = torch.tanh(inn + r * hn)
-                h = (1 - z) * n if h is None else n + z * (h - n)
-            else:  # torch.nn.LSTM: i, f, g, o
-                i, f, gg, o = (g + gh).chunk(4, 1)
-                c = torch.sigmoid(i) * torch.tanh(gg) + (0 if c is None else torch.sigmoid(f) * c)
-                h = torch.sigmoid(o) * torch.tanh(c)
-        return h
+        p = p[:, p.shape[1] - self.frames:]
+        n = p.shape[-1]
+        eye = self._eye
+        if eye is None or eye.shape[0] != n or eye.dtype != p.dtype or eye.device != p.device:
+            eye = self._eye = torch.eye(n, dtype=p.dtype, device=p.device)
+        zero = eye.new_zeros(n)
+        params = [eye, self.rnn.weight_hh_l0, zero, self.rnn.bias_hh_l0]
+        h0 = p.new_zeros((1, p.shape[0], self.rnn.hidden_size))
+        train = self.training and torch.is_grad_enabled()
+        if self.cell == "lstm":
+            return torch.lstm(p, (h0, h0), params, True, 1, 0.0, train, False, True)[1][0]
+        fold = torch.gru if self.cell == "gru" else torch.rnn_relu
+        return fold(p, h0, params, True, 1, 0.0, train, False, True)[1][0]
 
     def forward(self, x):  # (B, T, F) raw per-frame features with T >= frames
         x = x[:, -self.frames:]

@@ -194,9 +194,13 @@ def model_task(model_cfg: dict, role: str, tasks) -> int | None:
     return None
 
 
-def schedule_entry(cfg, model_name: str) -> tuple[int | None, int | None]:
-    """(base laps, epochs) of the active schedule for a model, scaled; (None, None) without one."""
+def schedule_entry(cfg, model_name: str, schedule_as: str | None = None) -> tuple[int | None, int | None]:
+    """(base laps, epochs) of the active schedule for a model, scaled; (None, None) without one. A model
+    the schedule does not name follows the entry of its config's `schedule_as` (a lean servant trains as
+    the paper servant of its task does)."""
     s = cfg.get("schedule")
+    if s is not None and model_name not in s.models and schedule_as is not None:
+        model_name = str(schedule_as)
     if s is None or model_name not in s.models:
         return None, None
     e = s.models[model_name]
@@ -209,7 +213,7 @@ def choose_base_laps(cfg, model_cfg: dict) -> int | None:
     """Total base laps for this model (None: every training lap)."""
     if cfg.data.base_laps is not None:
         return int(cfg.data.base_laps)
-    laps, _ = schedule_entry(cfg, str(model_cfg.get("name")))
+    laps, _ = schedule_entry(cfg, str(model_cfg.get("name")), model_cfg.get("schedule_as"))
     if laps is not None:
         return laps
     if model_cfg.get("base_laps") is not None:
@@ -220,7 +224,7 @@ def choose_base_laps(cfg, model_cfg: dict) -> int | None:
 def choose_epochs(cfg, model_cfg: dict, default: int = 10) -> int:
     if cfg.trainer.epochs is not None:
         return int(cfg.trainer.epochs)
-    _, epochs = schedule_entry(cfg, str(model_cfg.get("name")))
+    _, epochs = schedule_entry(cfg, str(model_cfg.get("name")), model_cfg.get("schedule_as"))
     if epochs is not None:
         return epochs
     return int(model_cfg.get("epochs") or default)

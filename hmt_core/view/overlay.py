@@ -24,9 +24,9 @@ from .laps import open_lap
 class Overlays:
     """The checkpoints of one folder, loaded once, and the overlay of each lap, computed once."""
 
-    def __init__(self, folder, classifier: str = "mcn"):
+    def __init__(self, folder, classifier: str = "mcn", servants: dict | None = None):
         self.folder = Path(str(folder))
-        tasks = get_tasks()
+        tasks = get_tasks().with_servants(servants)  # a zoo's task -> servant names (conf/zoo/)
         models = load_models(self.folder, [classifier, *tasks.servants()])
         self.dispatcher = Dispatcher.from_registry(models, classifier=classifier, tasks=tasks)
         self.tasks = tasks

@@ -51,7 +51,7 @@ def _print(msg: str) -> None:
 class LapBrowser:
     """The state behind the pages: the data folder, the zone spec's path, the checkpoints' overlays."""
 
-    def __init__(self, data, zone_spec=None, checkpoints=None, classifier: str = "mcn",
+    def __init__(self, data, zone_spec=None, checkpoints=None, classifier: str = "mcn", servants: dict | None = None,
                  log: Callable[[str], None] = _print):
         self.data = Path(str(data))
         if not self.data.is_dir():
@@ -64,7 +64,7 @@ class LapBrowser:
             if Overlays is None:
                 raise ConfigError("checkpoints= runs the networks on torch, which this install lacks",
                                   path=checkpoints)
-            self.overlays = Overlays(checkpoints, classifier=classifier)
+            self.overlays = Overlays(checkpoints, classifier=classifier, servants=servants)
         self.lock = threading.Lock()  # one save of the spec at a time
 
     def warn(self, msg: str) -> None:

@@ -1,0 +1,102 @@
+"""The fused stem (hmt_core/models/fuse.py, issue 26): the first layers the models share run in one call,
+and the live step steers as without it and as `run_lap` does, for the lean zoo and the paper's."""
+import numpy as np
+import pytest
+import torch
+
+from hmt_core.config.app import compose
+from hmt_core.models.builder import build_model
+from hmt_core.models.dispatcher import Dispatcher
+from hmt_core.models.fuse import FusedStem, chain
+from hmt_core.tasks import get_tasks
+
+from conftest import randomize_head
+
+SHAPE = [6, 47, 84]  # half-size frames keep the test quick; the models are the zoos' own YAML
+SEQ = [0] * 8 + [1] * 12 + [4] * 20 + [2] * 6 + [3] * 9 + [1] * 3 + [0] * 4 + [4] * 8
+
+
+class Schedule:
+    def __init__(self, seq):
+        self.seq, self.i = seq, 0
+
+    def __call__(self, probs):
+        v = self.seq[self.i % len(self.seq)]
+        self.i += 1
+        return v
+
+
+def zoo(name: str) -> tuple[dict, object]:
+    """{model name: model} of a zoo (conf/zoo/) with random heads, and its task registry."""
+    z = compose("evaluate", [f"zoo={name}"])
+    tasks = get_tasks().with_servants(z.servants)
+    names = [str(z.classifier), *tasks.servants()]
+    torch.manual_seed(0)
+    models = {n: randomize_head(build_model(n, input_shape=SHAPE), seed=i).eval() for i, n in enumerate(names)}
+    return models, tasks, str(z.classifier)
+
+
+@pytest.fixture(scope="module", params=["lean", "paper"])
+def zoo_models(request):
+    return (request.param, *zoo(request.param))
+
+
+def test_lean_zoo_fuses_its_shared_convolutions_and_poolings():
+    models, tasks, classifier = zoo("lean")
+    stem = FusedStem(list(models.values()))
+    (norm, root), = stem._plan(tuple(sorted(id(m) for m in models.values())))
+    assert norm == ("normalize", -1.0, 1.0 / 127.5)
+    members, stage, children, level = root
+    assert len(members) == 6 and level == 1 and stage.conv.groups == 1  # one convolution for the six
+    assert stage.conv.out_channels == sum(m.mods[chain(m)[1][0].name][0].out_channels for m in members)
+    # the MCN and SRNs 1-4 go on with the same 3x3 convolution (one grouped call); SRN 5 branches off
+    (conv2,) = children
+    assert {m.name for m in conv2[0]} == {classifier, *[s for s in tasks.servants() if s != "lean_srn_zone5"]}
+    assert conv2[1].conv.groups == 5
+    (pool,) = conv2[2]  # SRNs 1-4 pool alike; the MCN has a third convolution first
+    assert {m.name for m in pool[0]} == {f"lean_srn_zone{i}" for i in range(1, 5)} and pool[1].conv is None
+
+
+def test_fused_outputs_are_the_models_own_layers():
+    models, _, _ = zoo("lean")
+    x = torch.as_tensor(np.random.default_rng(3).integers(0, 256, (1, *SHAPE), dtype=np.uint8))
+    stem = FusedStem(list(models.values()))
+    with torch.inference_mode():
+        given = stem(x, list(models.values()), {})
+        for m in models.values():
+            plain = m.encode(x)
+            fused = m.encode(x, live=True, given=given[id(m)])
+            assert len(given[id(m)]) >= 2  # the normalization and at least the first convolution came from the stem
+            for k in plain:
+                torch.testing.assert_close(fused[k], plain[k], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("eager,warm", [(True, None), (False, 0.15)])
+def test_fused_step_steers_as_the_plain_step_and_run_lap(zoo_models, eager, warm):
+    name, models, tasks, classifier = zoo_models
+    frames = np.random.default_rng(5).integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
+    kw = dict(classifier=classifier, tasks=tasks, eager=eager, warm=warm, handover=2)
+    plain = Dispatcher.from_registry(models, decide=Schedule(SEQ), **kw)
+    fused = Dispatcher.from_registry(models, decide=Schedule(SEQ), fuse=True, **kw)
+    a, b = [plain.step(f) for f in frames], [fused.step(f) for f in frames]
+    assert [x.task_id for x in a] == [x.task_id for x in b]
+    np.testing.assert_allclose([x.steering for x in b], [x.steering for x in a], atol=1e-3)
+    np.testing.assert_allclose(np.stack([x.probs for x in b]), np.stack([x.probs for x in a]), atol=1e-5)
+    assert np.ptp([x.steering for x in a]) > 1.0  # the servants steer (random heads): the check can fail
+    plain.decide = Schedule(SEQ)
+    lap = plain.run_lap(frames, chunk=16)
+    np.testing.assert_allclose([x.steering for x in b], lap["steering"], atol=1e-3)
+    assert fused.stem is not None and plain.stem is None
+
+
+def test_models_without_a_shared_start_run_unfused():
+    """A model whose first layer is not the normalization of its input, or the only one of its kind,
+    gets no stem: it runs its own layers."""
+    odd = build_model({"name": "odd", "role": "servant", "input": SHAPE, "layers": [
+        {"op": "conv2d", "out": 4, "kernel": 3, "stride": 2}, {"op": "flatten"}, {"op": "linear", "out": 1}]})
+    lone = build_model({"name": "lone", "role": "servant", "input": SHAPE, "layers": [
+        {"op": "normalize"}, {"op": "conv2d", "out": 4, "kernel": 7, "stride": 5}, {"op": "flatten"},
+        {"op": "linear", "out": 1}]})
+    assert chain(odd) == (None, [])
+    stem = FusedStem([odd, lone])
+    assert stem(torch.zeros((1, *SHAPE), dtype=torch.uint8), [odd, lone], {}) == {}
