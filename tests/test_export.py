@@ -13,6 +13,7 @@ import pytest
 import torch
 from torch import nn
 
+from hmt_core.config.app import compose
 from hmt_core.errors import ConfigError
 from hmt_core.export import writer
 from hmt_core.export.runtime import BUNDLE_FILE, BundlePilot, load_bundle
@@ -369,3 +370,21 @@ def test_the_runtime_imports_nothing_of_the_torch_side():
     g = grimp.build_graph("hmt_core")
     for side in ("hmt_core.models", "hmt_core.export.writer", "hmt_core.train", "hmt_core.evaluate"):
         assert not g.chain_exists("hmt_core.export.runtime", side, as_packages=True), side
+
+
+def test_the_lean_zoo_exports_with_parity_and_its_servants_in_the_bundle(tmp_path):
+    """zoo=lean (conf/zoo/lean.yaml): `hmt export zoo=lean` writes the lean MCN and the lean servants, the
+    bundle's task rows name them (the car drives the bundle without the zoo's config), and it steers as
+    the torch step does."""
+    z = compose("export", ["zoo=lean", "checkpoints=x", "out=y"])
+    tasks = get_tasks().with_servants(z.servants)
+    ck = make_checkpoints(tmp_path / "ck", [str(z.classifier), *tasks.servants()])
+    report = writer.export_bundle(ck, tmp_path / "b", classifier=str(z.classifier), servants=z.servants,
+                                  parity_n=N, parity_sim=0)
+    h = report["parity"]["switching"]["hierarchy"]
+    assert h["max_abs_steering_diff_step"] <= 1e-3 and h["task_agreement_step"] == 1.0
+    doc = load_bundle(tmp_path / "b")
+    assert doc["classifier"]["name"] == "lean_mcn"
+    assert [t["servant"] for t in doc["tasks"]] == [f"lean_srn_zone{i}" for i in range(1, 6)]
+    with pytest.raises(ConfigError, match="servants: no driving task named 'hairpin'"):
+        writer.export_bundle(ck, tmp_path / "c", classifier=str(z.classifier), servants={"hairpin": "x"})

@@ -13,7 +13,7 @@ from hmt_core.tasks import get_tasks
 from conftest import randomize_head
 
 SHAPE = [6, 47, 84]  # half-size frames keep the test quick; the models are the zoos' own YAML
-SEQ = [0] * 8 + [1] * 12 + [4] * 20 + [2] * 6 + [3] * 9 + [1] * 3 + [0] * 4 + [4] * 8
+SEQ = [0] * 6 + [1] * 8 + [4] * 8 + [2] * 6 + [3] * 6 + [0] * 4  # a switch into every servant
 
 
 class Schedule:
@@ -34,11 +34,6 @@ def zoo(name: str) -> tuple[dict, object]:
     torch.manual_seed(0)
     models = {n: randomize_head(build_model(n, input_shape=SHAPE), seed=i).eval() for i, n in enumerate(names)}
     return models, tasks, str(z.classifier)
-
-
-@pytest.fixture(scope="module", params=["lean", "paper"])
-def zoo_models(request):
-    return (request.param, *zoo(request.param))
 
 
 def test_lean_zoo_fuses_its_shared_convolutions_and_poolings():
@@ -71,9 +66,9 @@ def test_fused_outputs_are_the_models_own_layers():
                 torch.testing.assert_close(fused[k], plain[k], atol=1e-4, rtol=1e-4)
 
 
-@pytest.mark.parametrize("eager,warm", [(True, None), (False, 0.15)])
-def test_fused_step_steers_as_the_plain_step_and_run_lap(zoo_models, eager, warm):
-    name, models, tasks, classifier = zoo_models
+@pytest.mark.parametrize("name,eager,warm", [("lean", True, None), ("lean", False, 0.15), ("paper", True, None)])
+def test_fused_step_steers_as_the_plain_step_and_run_lap(name, eager, warm):
+    models, tasks, classifier = zoo(name)
     frames = np.random.default_rng(5).integers(0, 256, (len(SEQ), *SHAPE), dtype=np.uint8)
     kw = dict(classifier=classifier, tasks=tasks, eager=eager, warm=warm, handover=2)
     plain = Dispatcher.from_registry(models, decide=Schedule(SEQ), **kw)

@@ -5,7 +5,7 @@
 # metric); the test laps stay unseen until the chosen model's final figure.
 #   hmt train hparams_search=lean_srn_zone5                       (multirun is implied)
 #   hmt runs pareto=<the sweep's parent run id>           (cost against validation figure, the front marked)
-# Data: experiment=quality's laps (8 base laps, 2 validation laps per direction), at 15 epochs a trial
+# Data: experiment=quality's laps (8 base laps, 2 validation laps per direction), at 10 epochs a trial
 # against the quality schedule's 50 (the finalists train on the full schedule). Budget and what it
 # chose: docs/results.md, "the lean zoo". History lengths stay the paper's (40).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
@@ -23,7 +23,7 @@ search:
   penalty: 10.0
   cost: macs
 trainer:
-  epochs: 15
+  epochs: 10
 
 hydra:
   mode: MULTIRUN
