@@ -221,7 +221,16 @@ class WindowRNN(nn.Module):
         h0 = p.new_zeros((1, p.shape[0], self.rnn.hidden_size))
         train = self.training and torch.is_grad_enabled()
         if self.cell == "lstm":
-            return torch.lstm(p, (h0, h0), params, True, 1, 0.0, train, False, True)[1][0]
+            if not torch.is_grad_enabled():  # oneDNN's LSTM: the fastest fold at drive time
+                return torch.lstm(p, (h0, h0), params, True, 1, 0.0, train, False, True)[1][0]
+            # training: oneDNN's LSTM forward is several times slower than torch's own kernel with autograd
+            # (benchmarks/train_step.py); torch's is used while it is switched off
+            enabled = torch._C._get_mkldnn_enabled()
+            torch._C._set_mkldnn_enabled(False)
+            try:
+                return torch.lstm(p, (h0, h0), params, True, 1, 0.0, train, False, True)[1][0]
+            finally:
+                torch._C._set_mkldnn_enabled(enabled)
         fold = torch.gru if self.cell == "gru" else torch.rnn_relu
         return fold(p, h0, params, True, 1, 0.0, train, False, True)[1][0]
 
