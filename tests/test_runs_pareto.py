@@ -31,6 +31,8 @@ def store(tmp_path):
                                                         "hmt.model": "srn_zone2", "hmt.role": "servant"})
         for k, v in {"step_macs": macs, "n_params": macs / 10, "val_mse": val, "test_mse": 1.0}.items():
             client.log_metric(r.info.run_id, k, v)
+        client.log_param(r.info.run_id, "model.layers.1.out", int(macs / 1e6))
+        client.log_param(r.info.run_id, "model.layers.1.kernel", 5)
         client.set_terminated(r.info.run_id)
     failed = client.create_run(exp, run_name="crashed", tags={MLFLOW_PARENT_RUN_ID: parent.info.run_id})
     client.log_metric(failed.info.run_id, "step_macs", 1.0)
@@ -44,12 +46,27 @@ def test_hmt_runs_pareto_marks_the_front_on_validation_figures(store):
                        capture_output=True, text=True, cwd=out)
     assert r.returncode == 0, r.stderr
     lines = r.stdout.strip().splitlines()
-    assert lines[0] == "front,name,macs,params,val,objective,run_id"
-    rows = list(csv.reader(lines[1:-1]))
+    assert lines[0] == "front,finalist,name,macs,params,val,objective,run_id"
+    rows = list(csv.reader(lines[1:-2]))
     # cheapest first; t2 (6e6, 7.9) is beaten by t4 (3e6, 7.2), t0 (4e6, 7.5) too; the failed run is left out
-    assert [(f, n) for f, n, *_ in rows] == [("*", "t3"), ("*", "t1"), ("*", "t4"), ("", "t0"), ("", "t2")]
-    assert all(row[4].startswith("val_mse=") for row in rows) and "test" not in r.stdout
-    assert lines[-1].startswith("5 trials, 3 on the Pareto front")
+    assert [(f, n) for f, _, n, *_ in rows] == [("*", "t3"), ("*", "t1"), ("*", "t4"), ("", "t0"), ("", "t2")]
+    assert [n for _, f, n, *_ in rows if f] == ["t4"]  # the best validation figure
+    assert all(row[5].startswith("val_mse=") for row in rows) and "test" not in r.stdout
+    assert lines[-2].startswith("5 trials, 3 on the Pareto front")
+    assert lines[-1].startswith("finalist (F, the best validation figure): t4 ") and lines[-1].endswith(
+        ": model.layers.1.out=3")  # only the values the trials differ in
+
+
+def test_hmt_runs_pareto_finalist_within_a_weight_budget(store):
+    out, parent = store
+    r = subprocess.run([HMT, "runs", f"pareto={parent}", f"paths.output_dir={out}", "max_params=250000"],
+                       capture_output=True, text=True, cwd=out)
+    assert r.returncode == 0, r.stderr
+    # t4 (300,000 weights) and t0, t2 are over the budget: t1 (200,000, val 9.1) beats t3 (100,000, val 12.0)
+    assert "finalist (F, the best validation figure within 250,000 weights): t1 " in r.stdout
+    r = subprocess.run([HMT, "runs", f"pareto={parent}", f"paths.output_dir={out}", "max_params=10"],
+                       capture_output=True, text=True, cwd=out)
+    assert r.returncode == 2 and "max_params: no trial" in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
 def test_hmt_runs_pareto_of_a_run_without_trials_is_one_line(store):

@@ -20,7 +20,14 @@ BUNDLES = {"lean_mcn": "mcn", **{f"lean_{s}": s for s in get_tasks().servants() 
 def _choices(spec: str) -> list:
     m = re.fullmatch(r"choice\((.*)\)", spec.strip())
     assert m, spec
-    return [int(v) if v.strip().lstrip("-").isdigit() else v.strip() for v in m.group(1).split(",")]
+    def value(v):
+        for kind in (int, float):
+            try:
+                return kind(v)
+            except ValueError:
+                pass
+        return v
+    return [value(v.strip()) for v in m.group(1).split(",")]
 
 
 @pytest.mark.parametrize("name", sorted(BUNDLES))
@@ -32,7 +39,7 @@ def test_a_lean_search_bundle_composes_and_its_whole_space_builds(name):
     assert cfg.search.bound == (0.98 if cfg.model.role == "classifier" else 8.0)
     assert cfg.data.val_laps_per_direction >= 1
     params = {k: _choices(v) for k, v in cfg.hydra.sweeper.params.items()}
-    assert len(params) >= 5 and cfg.hydra.sweeper.n_trials >= 6
+    assert len(params) >= 5 and cfg.hydra.sweeper.n_trials >= 4
     base = build_model(to_plain(cfg.model))
     for pick in (min, max):
         m = OmegaConf.create(to_plain(cfg.model))

@@ -5,11 +5,12 @@
 # metric); the test laps stay unseen until the chosen model's final figure.
 #   hmt train hparams_search=lean_mcn                       (multirun is implied)
 #   hmt runs pareto=<the sweep's parent run id>           (cost against validation figure, the front marked)
-# Data: experiment=quality's laps (20 base laps, 2 validation laps per direction), at 6 epochs a trial
+# Data: experiment=quality's laps (20 base laps, 2 validation laps per direction), at 5 epochs a trial
 # against the quality schedule's 20 (the finalists train on the full schedule). Budget and what it
 # chose: docs/results.md, "the lean zoo". History lengths stay the paper's (1).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
-# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_mcn.yaml.
+# The first convolution (12 kernels, 4x4, stride 4) is the zoo's shared stem, not searched: models that share it
+# run it in one call at drive time (models/fuse.py). Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_mcn.yaml.
 defaults:
   - override /model: lean_mcn
   - override /experiment: quality
@@ -23,7 +24,7 @@ search:
   penalty: 10.0
   cost: macs
 trainer:
-  epochs: 6
+  epochs: 5
 
 hydra:
   mode: MULTIRUN
@@ -31,14 +32,14 @@ hydra:
     direction: minimize
     study_name: lean_mcn
     storage: null
-    n_trials: 6
+    n_trials: 4
     n_jobs: 1
     sampler:
       seed: ${seed}
       n_startup_trials: 4
     params:
-      model.layers.1.out: choice(8, 12, 16)
-      model.layers.1.stride: choice(3, 4)
       model.layers.2.out: choice(16, 24, 32)
       model.layers.3.out: choice(24, 32, 48)
       model.layers.4.kernel: choice(1, 2)
+      model.layers.3.kernel: choice(2, 3)
+      model.layers.6.p: choice(0.1, 0.3)

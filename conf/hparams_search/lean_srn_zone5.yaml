@@ -9,7 +9,8 @@
 # against the quality schedule's 50 (the finalists train on the full schedule). Budget and what it
 # chose: docs/results.md, "the lean zoo". History lengths stay the paper's (40).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
-# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_srn_zone5.yaml.
+# The first convolution (12 kernels, 4x4, stride 4) is the zoo's shared stem, not searched: models that share it
+# run it in one call at drive time (models/fuse.py). Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_srn_zone5.yaml.
 defaults:
   - override /model: lean_srn_zone5
   - override /experiment: quality
@@ -31,14 +32,12 @@ hydra:
     direction: minimize
     study_name: lean_srn_zone5
     storage: null
-    n_trials: 6
+    n_trials: 5
     n_jobs: 1
     sampler:
       seed: ${seed}
       n_startup_trials: 4
     params:
-      model.layers.1.out: choice(8, 12, 16)
-      model.layers.1.stride: choice(3, 4)
       model.layers.5.out: choice(16, 24, 32)
       model.layers.2.kernel: choice(2, 4)
       model.layers.4.hidden: choice(16, 32)

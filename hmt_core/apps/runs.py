@@ -12,7 +12,10 @@ and parent run id. A multirun's children are listed under their parent.
 ``pareto=<parent run id>`` lists the trials of one sweep (an ``hparams_search`` bundle) by their live
 cost (``step_macs``: MACs per live step; ``params``) and the validation figure they were chosen on
 (``val_mse`` for a servant, ``val_accuracy`` for the classifier; never a test figure), and marks the
-Pareto front: the trials no other trial beats on both cost and figure at once.
+Pareto front: the trials no other trial beats on both cost and figure at once. The finalist (``F``)
+is the trial with the best validation figure (ties: the fewer MACs), among those with at most
+``max_params`` weights when it is given; the layer values that differ between the trials (what the
+search chose) are printed for it below the table, to be written into the model's YAML.
 """
 from __future__ import annotations
 
@@ -91,7 +94,7 @@ def run_rows(tcfg, limit: int = 50, model: str | None = None, parent: str | None
 
 
 COLUMNS = ["start", "name", "model", "params", "metric", "objective", "status", "run_id", "parent"]
-PARETO_COLUMNS = ["front", "name", "macs", "params", "val", "objective", "run_id"]
+PARETO_COLUMNS = ["front", "finalist", "name", "macs", "params", "val", "objective", "run_id"]
 
 
 def pareto_front(points: list[tuple[float, float]]) -> list[bool]:
@@ -100,9 +103,11 @@ def pareto_front(points: list[tuple[float, float]]) -> list[bool]:
     return [not any(c2 <= c and e2 <= e and (c2 < c or e2 < e) for c2, e2 in points) for c, e in points]
 
 
-def pareto_rows(tcfg, parent: str) -> list[dict]:
+def pareto_rows(tcfg, parent: str, max_params: int | None = None) -> list[dict]:
     """The finished trials of sweep `parent` with their live cost and validation figure, cheapest first,
-    ``front`` marking the Pareto front of (MACs per live step, validation error)."""
+    ``front`` marking the Pareto front of (MACs per live step, validation error), ``finalist`` the best
+    validation figure within `max_params` weights (the row's ``searched``: its layer values that differ
+    between the trials)."""
     client, exp, parent_tag = _store(tcfg)
     runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`{parent_tag}` = '{parent}'",
                               max_results=10000)
@@ -118,13 +123,21 @@ def pareto_rows(tcfg, parent: str) -> list[dict]:
         raise ConfigError(f"pareto: run {parent!r} has no finished trial with step_macs and a validation "
                           "figure (val_mse / val_accuracy; trials need data.val_laps_per_direction >= 1)")
     front = pareto_front([(c, e) for _, _, c, e in trials])
+    fits = [t for t in trials if max_params is None or t[0].data.metrics.get("n_params", float("inf")) <= max_params]
+    if not fits:
+        raise ConfigError(f"max_params: no trial of run {parent!r} has at most {max_params:,} weights")
+    best = min(fits, key=lambda t: (round(t[3], 6), t[2]))[0].info.run_id
+    layer_keys = sorted({k for r, *_ in trials for k in r.data.params if k.startswith("model.layers.")})
+    searched = [k for k in layer_keys if len({r.data.params.get(k) for r, *_ in trials}) > 1]
     rows = []
     for (r, key, macs, _), on in sorted(zip(trials, front), key=lambda t: (t[0][2], t[0][3])):
         m = r.data.metrics
-        rows.append({"front": "*" if on else "", "name": r.info.run_name or "", "macs": f"{int(macs):,}",
+        rows.append({"front": "*" if on else "", "finalist": "F" if r.info.run_id == best else "",
+                     "name": r.info.run_name or "", "macs": f"{int(macs):,}",
                      "params": f"{int(m['n_params']):,}" if "n_params" in m else "",
                      "val": _fmt_metric(key, m[key]),
-                     "objective": f"{m['objective']:.4g}" if "objective" in m else "", "run_id": r.info.run_id})
+                     "objective": f"{m['objective']:.4g}" if "objective" in m else "", "run_id": r.info.run_id,
+                     "searched": " ".join(f"{k}={r.data.params.get(k)}" for k in searched)})
     return rows
 
 
@@ -155,10 +168,13 @@ def main(cfg) -> None:
     if cfg.format not in ("table", "markdown", "csv"):
         raise ConfigError(f"format: must be table, markdown or csv, got {cfg.format!r}")
     if cfg.get("pareto"):
-        rows = pareto_rows(cfg.tracking, str(cfg.pareto))
+        rows = pareto_rows(cfg.tracking, str(cfg.pareto), cfg.get("max_params"))
         print(format_table(rows, cfg.format, PARETO_COLUMNS))
         n = sum(r["front"] == "*" for r in rows)
         print(f"{len(rows)} trials, {n} on the Pareto front (*) of MACs per live step against the validation figure")
+        (fin,) = [r for r in rows if r["finalist"]]
+        within = f" within {int(cfg.max_params):,} weights" if cfg.get("max_params") is not None else ""
+        print(f"finalist (F, the best validation figure{within}): {fin['name']} {fin['run_id']}: {fin['searched']}")
         return
     rows = run_rows(cfg.tracking, limit=cfg.limit, model=cfg.get("model"), parent=cfg.get("parent"))
     if not rows:

@@ -327,6 +327,7 @@ class RunsAppConf:
     model: str | None = None
     parent: str | None = None
     pareto: str | None = None
+    max_params: int | None = None
     format: str = "table"
     tracking: TrackingConf = field(default_factory=TrackingConf)
     paths: PathsConf = field(default_factory=PathsConf)
