@@ -9,7 +9,7 @@ limit: 50
 model: null
 parent: null
 pareto: null              # a sweep's parent run id: its trials' MACs per live step against their validation figure
-max_params: null          # with pareto: the finalist is the best validation figure among the trials with at most this
+max_params: null          # with pareto: the finalist is the search's best objective among the trials with at most this
                           # many weights (null: among all); its searched layer values are printed below the table
 format: table
 plugins: null

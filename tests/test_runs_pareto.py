@@ -50,10 +50,10 @@ def test_hmt_runs_pareto_marks_the_front_on_validation_figures(store):
     rows = list(csv.reader(lines[1:-2]))
     # cheapest first; t2 (6e6, 7.9) is beaten by t4 (3e6, 7.2), t0 (4e6, 7.5) too; the failed run is left out
     assert [(f, n) for f, _, n, *_ in rows] == [("*", "t3"), ("*", "t1"), ("*", "t4"), ("", "t0"), ("", "t2")]
-    assert [n for _, f, n, *_ in rows if f] == ["t4"]  # the best validation figure
+    assert [n for _, f, n, *_ in rows if f] == ["t4"]  # no objective logged: the best validation figure
     assert all(row[5].startswith("val_mse=") for row in rows) and "test" not in r.stdout
     assert lines[-2].startswith("5 trials, 3 on the Pareto front")
-    assert lines[-1].startswith("finalist (F, the best validation figure): t4 ") and lines[-1].endswith(
+    assert lines[-1].startswith("finalist (F, the search's best objective): t4 ") and lines[-1].endswith(
         ": model.layers.1.out=3")  # only the values the trials differ in
 
 
@@ -63,7 +63,7 @@ def test_hmt_runs_pareto_finalist_within_a_weight_budget(store):
                        capture_output=True, text=True, cwd=out)
     assert r.returncode == 0, r.stderr
     # t4 (300,000 weights) and t0, t2 are over the budget: t1 (200,000, val 9.1) beats t3 (100,000, val 12.0)
-    assert "finalist (F, the best validation figure within 250,000 weights): t1 " in r.stdout
+    assert "finalist (F, the search's best objective within 250,000 weights): t1 " in r.stdout
     r = subprocess.run([HMT, "runs", f"pareto={parent}", f"paths.output_dir={out}", "max_params=10"],
                        capture_output=True, text=True, cwd=out)
     assert r.returncode == 2 and "max_params: no trial" in r.stderr and len(r.stderr.strip().splitlines()) == 1

@@ -13,9 +13,11 @@ and parent run id. A multirun's children are listed under their parent.
 cost (``step_macs``: MACs per live step; ``params``) and the validation figure they were chosen on
 (``val_mse`` for a servant, ``val_accuracy`` for the classifier; never a test figure), and marks the
 Pareto front: the trials no other trial beats on both cost and figure at once. The finalist (``F``)
-is the trial with the best validation figure (ties: the fewer MACs), among those with at most
-``max_params`` weights when it is given; the layer values that differ between the trials (what the
-search chose) are printed for it below the table, to be written into the model's YAML.
+is the trial the search's own objective ranks first (``objective=shallow``: the cheapest within the
+quality bound, else the nearest to it; without an objective, the best validation figure; ties: the
+fewer MACs), among those with at most ``max_params`` weights when it is given; the layer values that
+differ between the trials (what the search chose) are printed for it below the table, to be written
+into the model's YAML.
 """
 from __future__ import annotations
 
@@ -106,8 +108,8 @@ def pareto_front(points: list[tuple[float, float]]) -> list[bool]:
 def pareto_rows(tcfg, parent: str, max_params: int | None = None) -> list[dict]:
     """The finished trials of sweep `parent` with their live cost and validation figure, cheapest first,
     ``front`` marking the Pareto front of (MACs per live step, validation error), ``finalist`` the best
-    validation figure within `max_params` weights (the row's ``searched``: its layer values that differ
-    between the trials)."""
+    objective (else validation figure) within `max_params` weights (the row's ``searched``: its layer
+    values that differ between the trials)."""
     client, exp, parent_tag = _store(tcfg)
     runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`{parent_tag}` = '{parent}'",
                               max_results=10000)
@@ -126,7 +128,7 @@ def pareto_rows(tcfg, parent: str, max_params: int | None = None) -> list[dict]:
     fits = [t for t in trials if max_params is None or t[0].data.metrics.get("n_params", float("inf")) <= max_params]
     if not fits:
         raise ConfigError(f"max_params: no trial of run {parent!r} has at most {max_params:,} weights")
-    best = min(fits, key=lambda t: (round(t[3], 6), t[2]))[0].info.run_id
+    best = min(fits, key=lambda t: (round(t[0].data.metrics.get("objective", t[3]), 6), t[2]))[0].info.run_id
     layer_keys = sorted({k for r, *_ in trials for k in r.data.params if k.startswith("model.layers.")})
     searched = [k for k in layer_keys if len({r.data.params.get(k) for r, *_ in trials}) > 1]
     rows = []
@@ -174,7 +176,7 @@ def main(cfg) -> None:
         print(f"{len(rows)} trials, {n} on the Pareto front (*) of MACs per live step against the validation figure")
         (fin,) = [r for r in rows if r["finalist"]]
         within = f" within {int(cfg.max_params):,} weights" if cfg.get("max_params") is not None else ""
-        print(f"finalist (F, the best validation figure{within}): {fin['name']} {fin['run_id']}: {fin['searched']}")
+        print(f"finalist (F, the search's best objective{within}): {fin['name']} {fin['run_id']}: {fin['searched']}")
         return
     rows = run_rows(cfg.tracking, limit=cfg.limit, model=cfg.get("model"), parent=cfg.get("parent"))
     if not rows:

@@ -1,7 +1,8 @@
 # The lean SRN for zone 1, straightaways (issue 26, `zoo=lean`): the paper servant's two convolutions and
-# hidden layer, the first convolution 4x4 at stride 4 (its costliest layer), narrower throughout.
-# Chosen by hparams_search=lean_srn_zone1 on validation laps (docs/results.md, "the lean zoo");
-# experiment schedules train it as the paper's `srn_zone1`.
+# hidden layer, the first convolution 4x4 at stride 4 (its costliest layer; the paper's: 5x5, stride 2),
+# narrower throughout. The widths are the finalist of hparams_search=lean_srn_zone1 on validation laps
+# (docs/results.md, "the lean zoo": trial #4); its pooling came out at 1 (none). Experiment schedules
+# train it as the paper's `srn_zone1`.
 name: lean_srn_zone1
 role: servant
 task: straightaway
@@ -10,9 +11,9 @@ input: [6, 94, 168]
 output_scale: 100
 layers:
   - {op: normalize}
-  - {op: conv2d, out: 12, kernel: 4, stride: 4}
+  - {op: conv2d, out: 16, kernel: 4, stride: 4}
   - {op: conv2d, out: 24, kernel: 3, stride: 2}
-  - {op: maxpool, kernel: 2}
+  - {op: maxpool, kernel: 1}
   - {op: flatten}
-  - {op: linear, out: 32}
+  - {op: linear, out: 16}
   - {op: linear, out: 1}
