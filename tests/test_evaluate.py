@@ -231,7 +231,11 @@ def test_quality_bar_criteria():
     assert met(res(hier=21.5)) == [True, True, False, True]
     assert met(res(passed=False)) == [True, True, True, False]
     assert met(res(laps=20)) == [True, True, True, False]  # SRNs 1, 4, 5 must make do with 8 base laps
-    assert "base laps zone1 20, zone4 20, zone5 20" in quality_bar(res(laps=20))[3][2]
+    assert "base laps srn_zone1 20, srn_zone4 20, srn_zone5 20" in quality_bar(res(laps=20))[3][2]
+    lean = res(laps=20)  # a zoo's servants (zoo=lean): the 8-lap rule follows the tasks, not the names
+    lean["servants"] = {"straightaway": "lean_srn_zone1", "gradual_turn": "lean_srn_zone4", "chicane": "lean_srn_zone5"}
+    lean["base_laps"] = {"lean_mcn": 20, "lean_srn_zone1": 8, "lean_srn_zone4": 8, "lean_srn_zone5": 8, "srn_zone1": 20}
+    assert met(lean)[3] is True and "base laps lean_srn_zone1 8, lean_srn_zone4 8, lean_srn_zone5 8" in quality_bar(lean)[3][2]
     unknown = res()
     unknown["base_laps"] = {}
     assert met(unknown)[3] is False and quality_bar(unknown)[3][2].endswith("base laps unknown")

@@ -71,6 +71,7 @@ def evaluate(cfg: DictConfig) -> dict:
     scores = score_laps(dispatcher, baseline, laps)
     res = offline_metrics(scores, tasks)
     res.update(checkpoints=str(cfg.checkpoints), base_laps=base_laps_of(ckpts, names),
+               servants={t.name: t.servant for t in tasks},
                smoothing={n: m.smoothing for n, m in models.items() if m.role == "servant"}, handover=dispatcher.handover)
     if handover_fit:
         res["handover_fit"] = handover_fit

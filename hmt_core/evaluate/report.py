@@ -18,7 +18,7 @@ from hmt_core.train.plots import pyplot, plot_confusion, plot_predictions, save_
 from .offline import NEAR_BOUNDARY, LapScore, near_boundary
 
 # the SRNs that the paper (Table 1) trains on 8 base laps; the quality bar asks the same of them
-PAPER_8_LAP_SERVANTS = ("srn_zone1", "srn_zone4", "srn_zone5")
+PAPER_8_LAP_TASKS = ("straightaway", "gradual_turn", "chicane")  # the paper trains their servants on 8 base laps
 SRN_SAMPLE_FRAMES = 400  # the SRN sample-prediction figures show each zone's first 400 held-out frames
 
 
@@ -240,10 +240,11 @@ def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
     cl = (res.get("closed_loop") or {}).get("hierarchical")
     if cl:
         laps = res.get("base_laps") or {}
-        few = all(laps.get(n, 0) <= 8 for n in PAPER_8_LAP_SERVANTS if n in laps) and bool(laps)
+        served = res.get("servants") or {}  # task name -> servant (a zoo's; the paper's srn_zone1, 4, 5)
+        eight = [served.get(t, f"srn_zone{i}") for t, i in zip(PAPER_8_LAP_TASKS, (1, 4, 5))]
+        few = all(laps.get(n, 0) <= 8 for n in eight if n in laps) and bool(laps)
         figs = ", ".join(f"{d} {x['laps_completed']} laps {x['cones_moved']} cones" for d, x in cl["directions"].items())
-        figs += "; base laps " + (", ".join(f"{n.replace('srn_', '')} {laps[n]}" for n in PAPER_8_LAP_SERVANTS
-                                           if n in laps) or "unknown")
+        figs += "; base laps " + (", ".join(f"{n} {laps[n]}" for n in eight if n in laps) or "unknown")
         rows.append(("hierarchical: 3 laps each way without moving a cone, SRNs 1, 4, 5 on <= 8 base laps",
                      bool(cl["passed"]) and few, figs))
     return rows
