@@ -60,8 +60,9 @@ def test_schedule_entry_trainer_keys_reach_that_model_alone():
 
 
 @pytest.mark.slow
-def test_demo_end_to_end_small(tmp_path):
-    cfg = compose("demo", [f"paths.data_dir={tmp_path / 'data'}", f"paths.output_dir={tmp_path / 'runs'}",
+@pytest.mark.parametrize("zoo", ["paper", "lean"])
+def test_demo_end_to_end_small(tmp_path, zoo):
+    cfg = compose("demo", [f"zoo={zoo}", f"paths.data_dir={tmp_path / 'data'}", f"paths.output_dir={tmp_path / 'runs'}",
                            f"out_dir={tmp_path / 'runs' / 'demo'}", "+data.sim.frame_rate=5",
                            "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
                            "schedule.scale=0.1", "schedule.models.srn_zone1.base_laps=2",
@@ -70,9 +71,11 @@ def test_demo_end_to_end_small(tmp_path):
                            "schedule.models.srn_zone3.base_laps=2", "schedule.models.pilotnet.base_laps=2",
                            "closed_loop.laps=1", "trainer.progress=false"])
     res = run_demo(cfg)
-    assert set(res["train"]) == {"mcn", "srn_zone1", "srn_zone2", "srn_zone3", "srn_zone4", "srn_zone5", "pilotnet"}
+    pre = "" if zoo == "paper" else "lean_"  # zoo=lean: the lean models, on the paper servants' schedule entries
+    assert set(res["train"]) == {f"{pre}{n}" for n in ("mcn", *[f"srn_zone{i}" for i in range(1, 6)])} | {"pilotnet"}
+    assert all(r["n_params"] and len(r["train_laps"]) == 2 for r in res["train"].values())  # base_laps=2 each
     assert (tmp_path / "runs" / "demo" / "report" / "report.md").is_file()
-    assert (tmp_path / "runs" / "demo" / "summary.md").read_text().count("| srn_zone") == 5
+    assert (tmp_path / "runs" / "demo" / "summary.md").read_text().count(f"| {pre}srn_zone") == 5
     assert set(res["evaluation"]["directions"]) == {"cw", "ccw"}
 
 
