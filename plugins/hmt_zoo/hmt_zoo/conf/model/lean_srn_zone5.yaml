@@ -1,8 +1,9 @@
 # The lean SRN for zone 5, the chicane (issue 26, `zoo=lean`): the paper servant's two branches off the
-# first convolution (one RNN on the near cones, one on a second convolution's wider view), each GRU over
-# the 40 past frames, concatenated into a fully connected layer; strided and narrower throughout.
-# Chosen by hparams_search=lean_srn_zone5 on validation laps (docs/results.md, "the lean zoo");
-# experiment schedules train it as `srn_zone5`.
+# first convolution (one RNN on the near cones, one on a second convolution's wider view), each over the
+# 40 past frames, concatenated into a fully connected layer. The first convolution is the zoo's shared
+# stem (12 kernels 4x4, stride 4); the pooling, widths and cells are the finalist of
+# hparams_search=lean_srn_zone5 on validation laps (docs/results.md, "the lean zoo": trial #3).
+# Experiment schedules train it as the paper's `srn_zone5`.
 name: lean_srn_zone5
 role: servant
 task: chicane
@@ -15,10 +16,10 @@ layers:
   - {op: maxpool, name: pool_a, kernel: 4}
   - {op: flatten, name: flat_a}
   - {op: rnn, name: rnn_a, hidden: 32, frames: 40, cell: lstm}
-  - {op: conv2d, name: conv2, from: conv1, out: 24, kernel: 3, stride: 2}
+  - {op: conv2d, name: conv2, from: conv1, out: 32, kernel: 3, stride: 2}
   - {op: maxpool, name: pool_b, kernel: 2}
   - {op: flatten, name: flat_b}
-  - {op: rnn, name: rnn_b, hidden: 32, frames: 40, cell: lstm}
+  - {op: rnn, name: rnn_b, hidden: 32, frames: 40, cell: elman}
   - {op: concat, name: memory, from: [rnn_a, rnn_b]}
   - {op: linear, name: fc, out: 32}
   - {op: linear, name: out, out: 1}
