@@ -1,7 +1,8 @@
-# The lean SRN for zone 3, tight turns (issue 26, `zoo=lean`): the paper servant's two convolutions and
-# an RNN over the 30 past frames, the first convolution 4x4 at stride 4, narrower throughout.
-# Chosen by hparams_search=lean_srn_zone3 on validation laps (docs/results.md, "the lean zoo");
-# experiment schedules train it as `srn_zone3`.
+# The lean SRN for zone 3, tight turns (issue 26, `zoo=lean`): the paper servant's two convolutions and an
+# Elman RNN over the 30 past frames, on the zoo's shared stem (12 kernels 4x4, stride 4; the paper's first
+# convolution: 24 kernels 5x5, stride 2). Its widths, pooling and cell are the finalist of
+# hparams_search=lean_srn_zone3 on validation laps (docs/results.md, "the lean zoo": trial #1, within the
+# bound at the search's 8 epochs). Experiment schedules train it as the paper's `srn_zone3`.
 name: lean_srn_zone3
 role: servant
 task: tight_turn
@@ -11,8 +12,8 @@ output_scale: 100
 layers:
   - {op: normalize}
   - {op: conv2d, name: conv1, out: 12, kernel: 4, stride: 4}
-  - {op: conv2d, name: conv2, out: 24, kernel: 3, stride: 2}
+  - {op: conv2d, name: conv2, out: 16, kernel: 3, stride: 2}
   - {op: maxpool, kernel: 2}
   - {op: flatten}
-  - {op: rnn, hidden: 32, frames: 30, cell: lstm}
+  - {op: rnn, hidden: 64, frames: 30}
   - {op: linear, out: 1}
