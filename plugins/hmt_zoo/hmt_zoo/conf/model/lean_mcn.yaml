@@ -1,8 +1,9 @@
-# The lean MCN (issue 26, `zoo=lean`): the MCN's shape (strided convolutions, one pooling, the one fully
-# connected output) at a fraction of its cost per live step. The first convolution, the costliest layer
-# of every model that reads the full 6x94x168 frame, takes 12 kernels of 4x4 at a stride of 4 (the paper MCN:
-# stride 2, 24 kernels, 13.3 M MACs alone). Chosen by hparams_search=lean_mcn on validation laps
-# (docs/results.md, "the lean zoo"); experiment schedules train it as the paper's `mcn`.
+# The lean MCN (issue 26, `zoo=lean`): the MCN's shape (strided convolutions, the one fully connected
+# output) at a fraction of its cost per live step. The first convolution, the costliest layer of every
+# model that reads the full 6x94x168 frame (the paper MCN's: 24 kernels 5x5 at stride 2, 13.3 M MACs), is
+# the zoo's shared stem: 12 kernels 4x4 at stride 4. The later widths, the pooling and the dropout are the
+# finalist of hparams_search=lean_mcn on validation laps (docs/results.md, "the lean zoo": trial #3; its
+# pooling came out at 1, none). Experiment schedules train it as the paper's `mcn`.
 name: lean_mcn
 role: classifier
 schedule_as: mcn
@@ -10,9 +11,9 @@ input: [6, 94, 168]
 layers:
   - {op: normalize}
   - {op: conv2d, out: 12, kernel: 4, stride: 4}
-  - {op: conv2d, out: 24, kernel: 3, stride: 2}
   - {op: conv2d, out: 32, kernel: 3, stride: 2}
-  - {op: maxpool, kernel: 2}
+  - {op: conv2d, out: 24, kernel: 3, stride: 2}
+  - {op: maxpool, kernel: 1}
   - {op: flatten}
-  - {op: dropout, p: 0.3}
+  - {op: dropout, p: 0.1}
   - {op: linear, out: tasks}
