@@ -36,23 +36,22 @@ def zoo(name: str) -> tuple[dict, object]:
     return models, tasks, str(z.classifier)
 
 
-def test_lean_zoo_fuses_its_shared_convolutions_and_poolings():
+def test_the_zoos_first_layers_fuse_into_one_call_and_alike_second_ones_into_a_grouped_one():
     models, tasks, classifier = zoo("lean")
     stem = FusedStem(list(models.values()))
     (norm, root), = stem._plan(tuple(sorted(id(m) for m in models.values())))
     assert norm == ("normalize", -1.0, 1.0 / 127.5)
-    members, stage, children, level, real = root
+    members, stage, children, level = root
     assert len(members) == 6 and level == 1 and stage.conv.groups == 1  # one convolution for the six
-    assert real == [m.mods[chain(m)[1][0].name][0].out_channels for m in members]  # 8, 12 or 16 kernels each
-    # the MCN and SRNs 1-4 go on with a 3x3 convolution at stride 2 (one grouped call, each group padded
-    # to the widest model's channels); SRN 5 pools first and goes on alone
-    (a, b, conv2), = children
-    assert {m.name for m in conv2[0]} == {classifier, *[s for s in tasks.servants() if s != "lean_srn_zone5"]}
-    assert conv2[1].conv.groups == 5 and conv2[1].conv.in_channels == 5 * 16
-    pools = [c[2] for c in conv2[2]]  # SRNs 1 and 2 pool alike (kernel 1), SRNs 3 and 4 alike (kernel 2)
-    assert sorted(sorted(m.name for m in p[0]) for p in pools) == [["lean_srn_zone1", "lean_srn_zone2"],
-                                                                   ["lean_srn_zone3", "lean_srn_zone4"]]
-    assert all(p[1].conv is None for p in pools)
+    assert stage.splits == [m.mods[chain(m)[1][0].name][0].out_channels for m in members]  # 8-16 kernels each
+    assert children == []  # the searches gave every second convolution its own widths: nothing alike to group
+    # the paper's zoo: the MCN and SRNs 1 and 3 go on with the same 24 -> 36 convolution, one grouped call
+    models, tasks, classifier = zoo("paper")
+    (_, root), = FusedStem(list(models.values()))._plan(tuple(sorted(id(m) for m in models.values())))
+    assert len(root[0]) == 6
+    groups = {frozenset(m.name for m in c[0]): c[1] for c in root[2]}
+    assert groups[frozenset({"mcn", "srn_zone1", "srn_zone3"})].conv.groups == 3
+    assert groups[frozenset({"srn_zone2", "srn_zone5"})].conv is None  # both pool 4x4 first: one pooling
 
 
 def test_fused_outputs_are_the_models_own_layers():

@@ -41,15 +41,16 @@ def _conv_of(module: nn.Module) -> tuple[nn.Conv2d, bool] | None:
 
 
 def _key(model: GraphModel, lay: Layer, level: int):
-    """What must be equal for a layer to fuse with another model's at this level (None: it cannot). The
-    channel counts need not be: a grouped convolution pads every group to the largest (zero kernels)."""
+    """What must be equal for a layer to fuse with another model's at this level (None: it cannot)."""
     mod = model.mods[lay.name]
     conv = _conv_of(mod)
     if conv is not None:
         c, relu = conv
         if c.groups != 1 or c.padding_mode != "zeros":
             return None
-        return ("conv", c.kernel_size, c.stride, c.padding, c.dilation, c.bias is not None, relu)
+        geometry = ("conv", c.kernel_size, c.stride, c.padding, c.dilation, c.bias is not None, relu)
+        # level 1 reads the one frame: any number of kernels; later levels become grouped convolutions
+        return geometry if level == 1 else (*geometry, c.in_channels, c.out_channels)
     if isinstance(mod, (nn.MaxPool2d, nn.AvgPool2d)):
         return (type(mod).__name__, str(mod))
     return None
@@ -72,35 +73,24 @@ def chain(model: GraphModel) -> tuple[tuple | None, list[Layer]]:
 
 
 class _Stage:
-    """One fused layer of a group of models: a convolution (level 1: one convolution of the frame with
-    every model's kernels; later levels: a grouped convolution, one group per model) or a pooling.
-    ``widths``: each model's block of output channels; a model's own channels are the first of its block,
-    the rest (up to `pad_to`, what the next level's groups need) are zero kernels with a zero bias."""
+    """One fused layer of a group: a convolution (grouped from level 2 on) or a pooling."""
 
-    def __init__(self, members: list[tuple[GraphModel, Layer]], level: int, in_widths: list[int] | None,
-                 pad_to: list[int]):
+    def __init__(self, members: list[tuple[GraphModel, Layer]], level: int):
+        self.names = [(id(m), lay.name) for m, lay in members]
         first = members[0][0].mods[members[0][1].name]
         conv = _conv_of(first)
-        if conv is None:  # a pooling keeps its input's blocks
-            self.pool, self.conv, self.widths = first, None, list(in_widths)
+        if conv is None:
+            self.pool, self.conv = first, None
+            self.splits = None  # a pooling keeps the channel split of its input
             return
         c, self.relu = conv
         convs = [_conv_of(m.mods[lay.name])[0] for m, lay in members]
-        self.widths = [max(k.out_channels, w) for k, w in zip(convs, pad_to)]
+        self.splits = [k.out_channels for k in convs]
+        weight = torch.cat([k.weight.detach() for k in convs]).clone()
+        bias = torch.cat([k.bias.detach() for k in convs]).clone() if c.bias is not None else None
         groups = 1 if level == 1 else len(convs)
-        if groups > 1:  # a grouped convolution: every group as wide as the widest
-            self.widths = [max(self.widths)] * groups
-        cin = c.in_channels if level == 1 else max(in_widths)
-        weight = torch.zeros((sum(self.widths), cin, *c.kernel_size), dtype=c.weight.dtype, device=c.weight.device)
-        bias = weight.new_zeros(sum(self.widths)) if c.bias is not None else None
-        row = 0
-        for k, w in zip(convs, self.widths):
-            weight[row:row + k.out_channels, :k.in_channels] = k.weight.detach()
-            if bias is not None:
-                bias[row:row + k.out_channels] = k.bias.detach()
-            row += w
-        self.conv = nn.Conv2d(cin * groups, weight.shape[0], c.kernel_size, c.stride, c.padding, c.dilation,
-                              groups=groups, bias=bias is not None).to(weight.device)
+        self.conv = nn.Conv2d(weight.shape[1] * groups, weight.shape[0], c.kernel_size, c.stride, c.padding,
+                              c.dilation, groups=groups, bias=bias is not None).to(weight.device)
         with torch.no_grad():
             self.conv.weight.copy_(weight)
             if bias is not None:
@@ -138,44 +128,29 @@ class FusedStem:
                 continue
             m = self.models[i]
             groups.setdefault((norm, _key(m, lays[0], 1)), []).append(m)
-        return [(norm, self._node(sorted(members, key=self._signature), 1)) for (norm, _), members in groups.items()
-                if len(members) >= 2]
+        return [(norm, self._node(members, 1)) for (norm, _), members in groups.items() if len(members) >= 2]
 
-    def _signature(self, m: GraphModel) -> tuple:
-        """A model's chain keys from level 2 on: sorted by it, the models that go on alike at every level
-        are next to each other, so that each child of a node reads one contiguous run of channels."""
-        return tuple(repr(_key(m, lay, i)) for i, lay in enumerate(self.chains[id(m)][1][1:], start=2))
+    def _node(self, members: list[GraphModel], level: int) -> tuple:
+        stage = _Stage([(m, self.chains[id(m)][1][level - 1]) for m in members], level)
+        subgroups: dict = {}
+        for m in members:
+            lays = self.chains[id(m)][1]
+            if len(lays) > level:
+                subgroups.setdefault(_key(m, lays[level], level + 1), []).append(m)
+        children = [self._node(sub, level + 1) for sub in subgroups.values() if len(sub) >= 2]
+        return members, stage, children, level
 
-    def _node(self, members: list[GraphModel], level: int, in_widths: list[int] | None = None) -> tuple:
-        """A tree node: (its models, its stage, [(first, end, child node)], its level, their channels)."""
-        lays = [self.chains[id(m)][1] for m in members]
-        nxt = [_key(m, ls[level], level + 1) if len(ls) > level else None for m, ls in zip(members, lays)]
-        runs, i = [], 0
-        while i < len(members):  # the runs of two or more models whose next layers fuse
-            j = i + 1
-            while j < len(members) and nxt[i] is not None and nxt[j] == nxt[i]:
-                j += 1
-            if nxt[i] is not None and j - i >= 2:
-                runs.append((i, j))
-            i = j
-        real = [int(ls[level - 1].info.shape[0]) for ls in lays]
-        pad_to = [0] * len(members)
-        for a, b in runs:
-            if nxt[a][0] == "conv":  # a grouped convolution next: every group as wide as the widest
-                pad_to[a:b] = [max(real[a:b])] * (b - a)
-        stage = _Stage([(m, ls[level - 1]) for m, ls in zip(members, lays)], level, in_widths, pad_to)
-        children = [(a, b, self._node(members[a:b], level + 1, stage.widths[a:b])) for a, b in runs]
-        return members, stage, children, level, real
-
-    def _run(self, node: tuple, x: torch.Tensor, out: dict) -> None:
-        members, stage, children, level, real = node
+    def _run(self, node: tuple, x: torch.Tensor, splits: list[int], out: dict) -> None:
+        members, stage, children, level = node
         y = stage(x)
-        starts = [0]
-        for m, w, r in zip(members, stage.widths, real):
-            out[id(m)][self.chains[id(m)][1][level - 1].name] = y.narrow(1, starts[-1], r)
-            starts.append(starts[-1] + w)
-        for a, b, child in children:
-            self._run(child, y.narrow(1, starts[a], starts[b] - starts[a]), out)
+        splits = stage.splits or splits
+        parts = dict(zip([id(m) for m in members], y.split(splits, dim=1)))
+        for m in members:
+            out[id(m)][self.chains[id(m)][1][level - 1].name] = parts[id(m)]
+        for child in children:
+            sub = child[0]
+            xs = y if len(sub) == len(members) else torch.cat([parts[id(m)] for m in sub], dim=1)
+            self._run(child, xs, [parts[id(m)].shape[1] for m in sub], out)
 
     def __call__(self, frames: torch.Tensor, models: list[GraphModel], shared: dict) -> dict[int, dict]:
         ids = tuple(sorted({id(m) for m in models}))
@@ -191,5 +166,5 @@ class FusedStem:
                 out[id(m)] = {self.norms[id(m)]: x}
             # channels-last: oneDNN's grouped convolutions and poolings are several times faster on it at one
             # frame (docs/performance.md); the models' own layers read the slices in any memory format
-            self._run(root, x.contiguous(memory_format=torch.channels_last), out)
+            self._run(root, x.contiguous(memory_format=torch.channels_last), [], out)
         return out
