@@ -11,19 +11,10 @@ from hmt_core.models.fuse import FusedStem, chain
 from hmt_core.tasks import get_tasks
 
 from conftest import randomize_head
+from test_dispatcher import Schedule
 
 SHAPE = [6, 47, 84]  # half-size frames keep the test quick; the models are the zoos' own YAML
 SEQ = [0] * 6 + [1] * 8 + [4] * 8 + [2] * 6 + [3] * 6 + [0] * 4  # a switch into every servant
-
-
-class Schedule:
-    def __init__(self, seq):
-        self.seq, self.i = seq, 0
-
-    def __call__(self, probs):
-        v = self.seq[self.i % len(self.seq)]
-        self.i += 1
-        return v
 
 
 def zoo(name: str) -> tuple[dict, object]:
