@@ -76,7 +76,6 @@ class _Stage:
     """One fused layer of a group: a convolution (grouped from level 2 on) or a pooling."""
 
     def __init__(self, members: list[tuple[GraphModel, Layer]], level: int):
-        self.names = [(id(m), lay.name) for m, lay in members]
         first = members[0][0].mods[members[0][1].name]
         conv = _conv_of(first)
         if conv is None:
