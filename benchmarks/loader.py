@@ -5,12 +5,14 @@
 Measured in one run, on this machine:
 - **loaders**: `ClassifierDataset` (batches of single frames) and `SegmentDataset` (segments of the
   largest servant's zone, history prepended) through a torch `DataLoader` with 0 and 2 worker
-  processes, shuffled, timed after the first batch (worker start-up excluded). "frames/s" counts every
+  processes, shuffled, timed after the first batch (worker start-up excluded); each read from its
+  files item by item (``data.cache=false``) and from memory (``cache=True``, what ``data.cache=auto``
+  does when the frames fit). "frames/s" counts every
   6x94x168 frame delivered, history and padding included: that is what the model reads.
 - **training steps** (forward, loss, backward, Adam step; CPU, torch's threads): the largest servant
   of the zoo (by MACs per sample; built from its YAML by `hmt_core.models.builder`) on segment batches
-  exactly as `hmt_core.train` forms them (every frame encoded once, each window decoded), and the MCN
-  on frame batches. If the builder cannot be imported, a hand-written stand-in with the same layer
+  exactly as `hmt_core.train` forms them (every frame encoded once, each window decoded), and the
+  paper's MCN and the lean zoo's (`lean_mcn`, issue 26) on frame batches. If the builder cannot be imported, a hand-written stand-in with the same layer
   sizes as the paper's Zone 5 SRN is used and the table says so.
 - **ratio** = loader frames/s / step frames/s: above 1 the loader keeps up with training on its own.
   The two are timed one after the other, not concurrently; with workers they would share the CPUs.
@@ -125,14 +127,18 @@ def largest_servant() -> tuple[nn.Module, str, str | None]:
     return m, f"stand-in Zone 5 SRN (hmt_core.models.builder not importable; history 40, {n:,} params)", "chicane"
 
 
-def classifier_model():
-    try:
-        from hmt_core.models.builder import build_model
+def classifier_models() -> list[tuple[nn.Module, str]]:
+    """[(model, description)] of the zoo classifiers there are: the paper's MCN, the lean zoo's."""
+    out = []
+    for name in ("mcn", "lean_mcn"):
+        try:
+            from hmt_core.models.builder import build_model
 
-        m = build_model("mcn")
-        return m, f"mcn (hmt_core.models.builder; {m.n_params:,} params)"
-    except Exception:  # noqa: BLE001
-        return None, None
+            m = build_model(name)
+        except Exception:  # noqa: BLE001 - builder or plugin not installed
+            continue
+        out.append((m, f"{name} (hmt_core.models.builder; {m.n_params:,} params)"))
+    return out
 
 
 def segment_predict(model, x):
@@ -200,6 +206,10 @@ def loader_rate(ds, batch_size: int, workers: int, seconds: float, frames_per_it
                 return items / dt, items * frames_per_item / dt
 
 
+def _read(cache: bool) -> str:
+    return "from memory" if cache else "from the files"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames-dir", default=None, help="a folder of hmt-frames files (default: synthetic laps)")
@@ -233,15 +243,19 @@ def main(argv=None) -> int:
     seg_ds = SegmentDataset(paths, task_id, history, seg)
     seg_frames = history - 1 + seg
 
-    rows = []
-    for workers in (0, 2):
-        ips, fps = loader_rate(cls_ds, args.batch_size, workers, args.seconds, 1)
-        rows.append([f"ClassifierDataset, batch {args.batch_size}", workers, f"{ips:.0f} frames", f"{fps:.0f}"])
-    for workers in (0, 2):
-        ips, fps = loader_rate(seg_ds, seg_items, workers, args.seconds, seg_frames)
-        rows.append([f"SegmentDataset zone {task_id}, history {history}, segment {seg}, batch {seg_items}",
-                     workers, f"{ips * seg:.0f} windows", f"{fps:.0f}"])
-    loader_fps = {"cls": [float(r[3]) for r in rows[:2]], "seg": [float(r[3]) for r in rows[2:]]}
+    rows = {"cls": [], "seg": []}
+    for cache in (False, True):
+        ds = ClassifierDataset(paths, tasks, cache=cache)
+        for workers in (0, 2):
+            ips, fps = loader_rate(ds, args.batch_size, workers, args.seconds, 1)
+            rows["cls"].append([f"ClassifierDataset, batch {args.batch_size}, {_read(cache)}", workers,
+                                f"{ips:.0f} frames", fps])
+    for cache in (False, True):
+        ds = SegmentDataset(paths, task_id, history, seg, cache=cache)
+        for workers in (0, 2):
+            ips, fps = loader_rate(ds, seg_items, workers, args.seconds, seg_frames)
+            rows["seg"].append([f"SegmentDataset zone {task_id}, history {history}, segment {seg}, batch {seg_items}, "
+                                f"{_read(cache)}", workers, f"{ips * seg:.0f} windows", fps])
 
     batch = next(iter(DataLoader(seg_ds, batch_size=seg_items, shuffle=True)))
     servant.train()
@@ -249,9 +263,8 @@ def main(argv=None) -> int:
     step_rows = [[f"train step: {servant_what}", "-", f"{seg_items * seg / dt:.1f} windows",
                   f"{seg_items * seg_frames / dt:.0f}"]]
     step_fps = {"seg": seg_items * seg_frames / dt}
-    mcn, mcn_what = classifier_model()
-    if mcn is not None:
-        x, y = next(iter(DataLoader(cls_ds, batch_size=args.batch_size, shuffle=True)))
+    x, y = next(iter(DataLoader(cls_ds, batch_size=args.batch_size, shuffle=True)))
+    for mcn, mcn_what in classifier_models():  # the last (the fastest: the lean MCN) sets the classifier ratios
         mcn.train()
         dt = time_steps(classifier_step(mcn, x, y), args.seconds)
         step_rows.append([f"train step: {mcn_what}, batch {args.batch_size}", "-",
@@ -261,15 +274,16 @@ def main(argv=None) -> int:
     print(f"# loader benchmark\n\n{machine()}; {data}; tasks: {tasks_what}\n")
     print("| what | workers | items/s | frames/s | ratio to the step |")
     print("|---|---:|---:|---:|---:|")
-    for kind, rs in (("cls", rows[:2]), ("seg", rows[2:])):
-        for r, f in zip(rs, loader_fps[kind], strict=True):
-            ref = step_fps.get(kind, step_fps["seg"])
-            print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {f / ref:.1f}x |")
+    for kind, rs in rows.items():
+        ref = step_fps.get(kind, step_fps["seg"])
+        for r in rs:
+            print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]:.0f} | {r[3] / ref:.1f}x |")
     for r in step_rows:
         print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | 1.0x |")
     print("\nframes/s counts every 6x94x168 frame read (segment history and padding included). Ratios: a "
-          "loader row over the step that consumes its batches (ClassifierDataset over the MCN step, "
-          "SegmentDataset over the largest servant's step). Loaders and steps timed one after the other.")
+          "loader row over the step that consumes its batches (ClassifierDataset over the last MCN step "
+          "listed, SegmentDataset over the largest servant's step); below 1 the step waits for its data. "
+          "Loaders and steps timed one after the other.")
     if tmp is not None:
         tmp.cleanup()
     return 0

@@ -151,6 +151,23 @@ def test_cache_gives_the_same_items(two_laps):
             assert all(torch.equal(u, v) for u, v in zip(a, b, strict=True))
 
 
+def test_cache_auto_caches_what_fits(two_laps, monkeypatch):
+    import hmt_core.data.datasets as D
+
+    auto = ServantDataset(two_laps, 2, 7, cache="auto")  # a few frames: they fit in any machine's memory
+    assert auto.cache is True and auto._cached
+    plain = ServantDataset(two_laps, 2, 7)
+    assert all(torch.equal(auto[k][0], plain[k][0]) for k in range(len(plain)))
+    frame = 6 * 94 * 168
+    monkeypatch.setattr(D, "available_bytes", lambda: 4 * frame * 5)  # room for 5 frames: not for these
+    tight = ServantDataset(two_laps, 2, 7, cache="auto")
+    assert tight.cache is False and not tight._cached
+    assert all(torch.equal(tight[k][0], plain[k][0]) for k in range(len(plain)))
+    assert D.cache_mode("AUTO") == "auto" and D.cache_mode("false") is False and D.cache_mode(True) is True
+    with pytest.raises(ConfigError, match="data.cache must be true, false or auto, got 'sometimes'"):
+        ServantDataset(two_laps, 2, 7, cache="sometimes")
+
+
 def test_dataloader_workers_open_their_own_handles(two_laps):
     ds = ServantDataset(two_laps, task_id=2, history=3)
     assert ds._handles == {}  # construction leaves no file open

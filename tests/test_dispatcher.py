@@ -80,7 +80,7 @@ def test_warm_servants_encode_ahead_and_steer_as_lazy(models):
         d = warm.step(f)
         b.append(d)
         plausible = {tasks[i].id for i, p in enumerate(d.probs) if p >= 0.2} | {d.task_id}
-        assert {tid for tid, st in warm.states.items() if t in st.cache} == plausible
+        assert {tid for tid, st in warm.states.items() if t in st} == plausible
     np.testing.assert_allclose([x.steering for x in a], [x.steering for x in b], atol=1e-3)
     assert sum(x.extra["encoded"] for x in b) < len(frames) * (len(models) - 1)  # less than eager
     with pytest.raises(ConfigError, match="warm must be null or a probability"):

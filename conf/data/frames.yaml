@@ -10,4 +10,5 @@ test_laps_per_direction: 4
 val_laps_per_direction: 0     # laps for per-epoch validation and early stopping; 0: the test laps do it
 split_seed: 0
 base_laps: null
-cache: false
+cache: auto                   # keep the frames in memory: true, false, or auto (when they fit in a
+                              # quarter of the memory available); the same numbers, only faster

@@ -19,4 +19,5 @@ test_laps_per_direction: 2
 val_laps_per_direction: 0     # laps for per-epoch validation and early stopping; 0: the test laps do it (as the paper)
 split_seed: 0
 base_laps: null               # null: the schedule's / the model's / every training lap
-cache: false                  # keep the frames in memory (small sets)
+cache: auto                   # keep the frames in memory: true, false, or auto (when they fit in a
+                              # quarter of the memory available); the same numbers, only faster

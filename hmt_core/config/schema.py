@@ -119,7 +119,8 @@ class DataConf:
     val_laps_per_direction: int = 0  # per-epoch validation / early stopping laps; 0: the test laps (as the paper)
     split_seed: int = 0
     base_laps: int | None = None  # laps the model trains on (half cw, half ccw); null: schedule/model/all
-    cache: bool = False  # keep the frames in memory
+    cache: Any = "auto"  # keep the frames in memory: true, false, or auto (when they fit in a quarter of the
+    # memory available; hmt_core.data.datasets.cache_fits)
 
 
 @dataclass

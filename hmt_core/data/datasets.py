@@ -17,7 +17,10 @@ list's order, so a smaller base set is a subset of a larger one.
 File handles: the constructor reads only the small arrays (zone, steering) and closes every file; each
 process (each DataLoader worker) opens its own h5py handles lazily on first read, keyed by its pid, so
 no handle is ever shared across a fork. ``cache=True`` reads the needed frames into memory once at
-construction (for small sets; forked workers share those pages).
+construction (forked workers share those pages); ``cache="auto"`` (``data.cache``'s default) does so
+when they take at most a quarter of the memory available at that moment (`cache_fits`), else reads
+each item from its file. A cached item is the same array as a read one; only the time differs (reading
+one frame from an lzf-chunked file costs about a millisecond, more than a shallow network's step).
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ import torch
 from torch.utils.data import Dataset
 
 from hmt_core.errors import ConfigError, HmtError
-from .frames import FramesFile
+from .frames import CHANNELS, FramesFile
 from hmt_core.tasks import DIRECTIONS, TaskRegistry
 
 
@@ -110,6 +113,33 @@ def base_laps(train_paths, n: int | None) -> list[Path]:
 
 
 # --- datasets --------------------------------------------------------------------------------------
+def cache_mode(value) -> bool | str:
+    """``data.cache`` as True, False or "auto"; anything else is a one-line ConfigError."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, str) and value.strip().lower() in ("auto", "true", "false"):
+        v = value.strip().lower()
+        return "auto" if v == "auto" else v == "true"
+    raise ConfigError(f"data.cache must be true, false or auto, got {value!r}")
+
+
+def available_bytes() -> int:
+    """Memory the system has available now (Linux: MemAvailable; elsewhere the free physical pages)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+
+
+def cache_fits(nbytes: int) -> bool:
+    """Whether ``cache="auto"`` keeps `nbytes` of frames in memory: at most a quarter of what is available."""
+    return nbytes <= available_bytes() // 4
+
+
 class _Frames(Dataset):
     """Shared machinery: per-file metadata, lazy per-process handles, optional in-memory cache."""
 
@@ -131,7 +161,7 @@ class _Frames(Dataset):
                                    f"{hw[0]}x{hw[1]}", p)
                 hw = f.frame_hw
         self.frame_hw = hw
-        self.cache = bool(cache)
+        self.cache = cache_mode(cache)
         self._pid: int | None = None
         self._handles: dict[int, h5py.File] = {}
         self._cached: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # file -> (row of frame or -1, frames)
@@ -155,9 +185,15 @@ class _Frames(Dataset):
         return block if len(block) == len(idx) and lo + len(idx) - 1 == hi else block[idx - lo]
 
     def _fill_cache(self, needed: dict[int, np.ndarray]) -> None:
-        """Read the frames each file needs into memory (contiguous runs read as slices)."""
+        """Read the frames each file needs into memory (contiguous runs read as slices); with
+        ``cache="auto"`` only when they fit (`cache_fits`), else `cache` becomes False."""
+        needed = {fi: np.unique(idx) for fi, idx in needed.items()}
+        if self.cache == "auto":
+            frame_bytes = CHANNELS * self.frame_hw[0] * self.frame_hw[1]  # uint8
+            self.cache = cache_fits(sum(len(v) for v in needed.values()) * frame_bytes)
+            if not self.cache:
+                return
         for fi, idx in needed.items():
-            idx = np.unique(idx)
             if not len(idx):
                 continue
             rows = np.full(len(self.zone[fi]), -1, np.int64)

@@ -316,7 +316,10 @@ class GraphModel(nn.Module):
 def _live_forward(module: nn.Module, *xs):
     """`module`'s eval-mode forward with the same torch ops, for `GraphModel._run_live`: its forward
     called directly (no module-call machinery), and a conv or linear followed by a ReLU (the ops'
-    ``act: relu``) applying the ReLU in place on the conv's fresh output."""
+    ``act: relu``) applying the ReLU in place on the conv's fresh output; dropout (eval mode) and the
+    identity pass their input on without a call."""
+    if isinstance(module, (nn.Dropout, nn.Identity)):
+        return xs[0]
     if (isinstance(module, nn.Sequential) and len(module) == 2 and isinstance(module[1], nn.ReLU)
             and isinstance(module[0], (nn.Conv2d, nn.Linear))):
         return torch.relu_(module[0].forward(*xs))

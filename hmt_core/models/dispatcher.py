@@ -143,11 +143,48 @@ def handover_servants(task_ids: np.ndarray, frames: int) -> np.ndarray:
 
 
 class _ServantState:
-    """Per-servant feature cache for live stepping: frame index -> {handoff: tensor}."""
+    """A servant's per-frame features for live stepping, in a ring of `history` slots: frame i's
+    features {handoff name: tensor} sit in slot i % history until frame i + history takes the slot,
+    when no window needs frame i any more (a window before the lap's first frame repeats frame 0,
+    which keeps slot 0 until frame `history`). Storing a frame is one copy per handoff tensor, and a
+    window is one `index_select` of each: no per-frame dicts, no stacking of `history` tensors."""
 
     def __init__(self, model: GraphModel):
         self.model = model
-        self.cache: OrderedDict[int, dict] = OrderedDict()
+        self.h = int(model.history)
+        self.held = [-1] * self.h  # the frame index in each slot (-1: none yet)
+        self.buf: dict[str, torch.Tensor] | None = None
+        self._phase: dict[int, torch.Tensor] = {}  # t % h -> the slots of a full window at t, oldest first
+
+    def __contains__(self, i: int) -> bool:
+        return self.held[i % self.h] == i
+
+    def store(self, frames: list[int], feats: dict[str, torch.Tensor]) -> None:
+        """Keep the features of `frames` (row j of each tensor of `feats` is frame frames[j]'s)."""
+        if self.buf is None:
+            self.buf = {k: v.new_empty((self.h, *v.shape[1:])) for k, v in feats.items()}
+        slots = [i % self.h for i in frames]
+        if len(frames) == 1:
+            for k, v in feats.items():
+                self.buf[k][slots[0]].copy_(v[0])
+        else:
+            idx = torch.as_tensor(slots, device=next(iter(feats.values())).device)
+            for k, v in feats.items():
+                self.buf[k].index_copy_(0, idx, v)
+        for i, slot in zip(frames, slots, strict=True):
+            self.held[slot] = i
+
+    def window(self, t: int) -> dict[str, torch.Tensor]:
+        """{handoff name: (1, history, ...)}: frames t - history + 1 .. t, oldest first, frame 0 repeated
+        before the lap's start."""
+        h = self.h
+        if t >= h - 1:
+            idx = self._phase.get(t % h)
+            if idx is None:
+                idx = self._phase[t % h] = torch.tensor([i % h for i in range(t - h + 1, t + 1)])
+        else:
+            idx = torch.tensor([max(i, 0) for i in range(t - h + 1, t + 1)])
+        return {k: v.index_select(0, idx.to(v.device))[None] for k, v in self.buf.items()}
 
 
 class Dispatcher(Pilot):
@@ -255,14 +292,12 @@ class Dispatcher(Pilot):
     def _decode(self, tid: int, t: int) -> float:
         """Servant `tid`'s steering at step t from its cached window."""
         servant, st = self.servants[tid], self.states[tid]
-        idx = [max(i, 0) for i in range(t - servant.history + 1, t + 1)]
-        window = {k: torch.stack([st.cache[i][k] for i in idx])[None] for k in servant.handoff}
-        return float(servant.decode(window, live=True)[0].clamp(-100.0, 100.0))
+        return float(servant.decode(st.window(t), live=True)[0].clamp(-100.0, 100.0))
 
     def _todo(self, tid: int, t: int) -> list[int]:
         """The frames of servant `tid`'s window at step t that it has not encoded yet."""
         st = self.states[tid]
-        return sorted({max(i, 0) for i in range(t - st.model.history + 1, t + 1)} - set(st.cache))
+        return [i for i in range(max(t - st.h + 1, 0), t + 1) if i not in st]
 
     def _update_cache(self, tid: int, t: int, shared: dict[tuple, dict] | None = None,
                       fused: dict[int, dict] | None = None) -> int:
@@ -271,16 +306,12 @@ class Dispatcher(Pilot):
         -> the dict the models encoding that same batch share (`GraphModel.encode`); `fused`: id(model)
         -> its first layers' outputs on frame t alone (the fused stem), used when t is all it encodes."""
         servant, st = self.servants[tid], self.states[tid]
-        h = servant.history
         todo = self._todo(tid, t)
         if todo:
             memo = None if shared is None else shared.setdefault(tuple(todo), {})
             given = (fused or {}).get(id(servant)) if todo == [t] else None
-            feats = servant.encode(torch.stack([self._frame(i) for i in todo]), shared=memo, live=True, given=given)
-            for j, i in enumerate(todo):
-                st.cache[i] = {k: v[j] for k, v in feats.items()}
-        for i in [i for i in st.cache if i < t - h + 1 and i != 0]:
-            del st.cache[i]
+            x = self._frame(t)[None] if todo == [t] else torch.stack([self._frame(i) for i in todo])
+            st.store(todo, servant.encode(x, shared=memo, live=True, given=given))
         return len(todo)
 
     # --- batched path --------------------------------------------------------------------------

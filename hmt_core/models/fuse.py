@@ -13,7 +13,11 @@ same shape. At one frame a step, each of those small layers costs mostly its cal
   convolution (``groups`` = the group's models, each group its model's own kernels) and a pooling one
   pooling over the concatenated channels;
 - each model's outputs of those layers are channel slices of the fused ones; the model then runs the
-  rest of its layers as usual (`GraphModel.encode(given=...)`).
+  rest of its layers as usual (`GraphModel.encode(given=...)`);
+- the fixed input normalization (x * scale + offset) is folded into the level-1 convolution when it
+  pads nothing (its kernels times scale, its bias plus offset times each kernel's sum: the same
+  function of the raw frame), so the frame goes in as it came, converted to float once; a model whose
+  other layers read the normalized frame gets it computed as before.
 
 The arithmetic is the same (the same kernels on the same inputs), but a fused convolution may take
 another of oneDNN's kernels than the separate ones, so the numbers can differ in the last bits: the
@@ -72,12 +76,21 @@ def chain(model: GraphModel) -> tuple[tuple | None, list[Layer]]:
     return ("normalize", norm.offset, norm.scale), out
 
 
-class _Stage:
-    """One fused layer of a group: a convolution (grouped from level 2 on) or a pooling."""
+def _reads(model: GraphModel, name: str, skip: list[Layer]) -> bool:
+    """Whether a layer of `model` other than those of `skip` reads `name`'s output, or hands it on."""
+    skipped = {lay.name for lay in skip}
+    return name in model.handoff or any(name in lay.inputs for lay in model.layers if lay.name not in skipped)
 
-    def __init__(self, members: list[tuple[GraphModel, Layer]], level: int):
+
+class _Stage:
+    """One fused layer of a group: a convolution (grouped from level 2 on) or a pooling. `norm`: the
+    (offset, scale) of an input normalization to fold into a level-1 convolution that pads nothing
+    (`folds` says whether it did)."""
+
+    def __init__(self, members: list[tuple[GraphModel, Layer]], level: int, norm: tuple[float, float] | None = None):
         first = members[0][0].mods[members[0][1].name]
         conv = _conv_of(first)
+        self.folds = False
         if conv is None:
             self.pool, self.conv = first, None
             self.splits = None  # a pooling keeps the channel split of its input
@@ -88,6 +101,12 @@ class _Stage:
         weight = torch.cat([k.weight.detach() for k in convs]).clone()
         bias = torch.cat([k.bias.detach() for k in convs]).clone() if c.bias is not None else None
         groups = 1 if level == 1 else len(convs)
+        if norm is not None and level == 1 and all(p == 0 for p in c.padding):
+            offset, scale = norm  # conv(x * scale + offset) = conv'(x): kernels * scale, bias + offset * sum(kernels)
+            shift = offset * weight.sum(dim=(1, 2, 3))
+            bias = shift if bias is None else bias + shift
+            weight = weight * scale
+            self.folds = True
         self.conv = nn.Conv2d(weight.shape[1] * groups, weight.shape[0], c.kernel_size, c.stride, c.padding,
                               c.dilation, groups=groups, bias=bias is not None).to(weight.device)
         with torch.no_grad():
@@ -114,6 +133,8 @@ class FusedStem:
         self.models = {id(m): m for m in models}
         self.chains = {id(m): chain(m) for m in models}
         self.norms = {id(m): m.frame_layers[0].name for m in models if self.chains[id(m)][0] is not None}
+        # the models that read their normalized frame elsewhere than in their first fused layer
+        self.reads_norm = {i: _reads(self.models[i], name, self.chains[i][1][:1]) for i, name in self.norms.items()}
         self._plans: dict[tuple, list] = {}
 
     def _plan(self, ids: tuple) -> list:
@@ -127,10 +148,10 @@ class FusedStem:
                 continue
             m = self.models[i]
             groups.setdefault((norm, _key(m, lays[0], 1)), []).append(m)
-        return [(norm, self._node(members, 1)) for (norm, _), members in groups.items() if len(members) >= 2]
+        return [(norm, self._node(members, 1, norm[1:])) for (norm, _), members in groups.items() if len(members) >= 2]
 
-    def _node(self, members: list[GraphModel], level: int) -> tuple:
-        stage = _Stage([(m, self.chains[id(m)][1][level - 1]) for m in members], level)
+    def _node(self, members: list[GraphModel], level: int, norm: tuple[float, float] | None = None) -> tuple:
+        stage = _Stage([(m, self.chains[id(m)][1][level - 1]) for m in members], level, norm)
         subgroups: dict = {}
         for m in members:
             lays = self.chains[id(m)][1]
@@ -157,13 +178,15 @@ class FusedStem:
             self._plans[ids] = self._plan(ids)
         out: dict[int, dict] = {}
         for norm, root in self._plans[ids]:
-            members = root[0]
+            members, stage = root[0], root[1]
             x = shared.get(norm)  # the same memo as GraphModel.encode's (one normalization per batch of frames)
-            if x is None:
+            if x is None and (not stage.folds or any(self.reads_norm[id(m)] for m in members)):
                 x = shared[norm] = members[0].mods[self.norms[id(members[0])]].forward(frames)
-            for m in members:
+            for m in members:  # None: a normalized frame that no layer of the model reads (folded)
                 out[id(m)] = {self.norms[id(m)]: x}
-            # channels-last: oneDNN's grouped convolutions and poolings are several times faster on it at one
-            # frame (docs/performance.md); the models' own layers read the slices in any memory format
-            self._run(root, x.contiguous(memory_format=torch.channels_last), [], out)
+            # channels-last: oneDNN's convolutions and poolings are faster on it at one frame (docs/performance.md),
+            # the models' own layers read the slices in any memory format; the raw frame converts cheapest as uint8
+            cl = torch.channels_last
+            self._run(root, frames.contiguous(memory_format=cl).float() if stage.folds else x.contiguous(memory_format=cl),
+                      [], out)
         return out

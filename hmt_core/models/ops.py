@@ -310,6 +310,8 @@ class _Pool(Op):
 
     def module(self):
         s = self.stride if self.stride is not None else self.kernel
+        if _pair(self.kernel) == (1, 1) and _pair(s) == (1, 1):  # a 1x1 pooling (the searches' "no pooling")
+            return nn.Identity()  # is the identity: the same numbers, no call
         return self.cls(_pair(self.kernel), _pair(s))
 
 

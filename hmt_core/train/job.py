@@ -156,13 +156,13 @@ class Job:
     def _make_dataset(self, paths, train: bool):
         c = self.cfg
         if self.role == "classifier":
-            return D.ClassifierDataset(paths, self.tasks, cache=bool(c.data.cache),
+            return D.ClassifierDataset(paths, self.tasks, cache=c.data.cache,
                                        options=self.model.head == "options")
         margin = int(c.trainer.zone_margin) if train else 0  # validation and test stay on the zone
         if self.recurrent:
             seg = int(c.trainer.segment_len if train else c.trainer.eval_segment_len)
-            return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=bool(c.data.cache), margin=margin)
-        return D.ServantDataset(paths, self.task, self.model.history, cache=bool(c.data.cache), margin=margin)
+            return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=c.data.cache, margin=margin)
+        return D.ServantDataset(paths, self.task, self.model.history, cache=c.data.cache, margin=margin)
 
     def _make_data(self):
         t = self.cfg.trainer
