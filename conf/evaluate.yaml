@@ -39,6 +39,9 @@ closed_loop:
                             # hierarchy's decision engine follows them (hmt_core.decision), PilotNet cannot
   destination: null         # or a route / named segment that the engine's planner turns into such a queue
   randomize: false          # drive under the simulator's domain randomization (lighting, floor, cone shades, camera pitch)
+  attribution: false        # where the closed-loop error lies: each run's frames also go through the other pilots
+                            # (the hierarchy routed by the true zone, PilotNet; the hierarchy on PilotNet's run),
+                            # and the error is split by misrouted frames, zone boundaries and the low-pass (slower)
 hydra:
   output_subdir: null
   run:

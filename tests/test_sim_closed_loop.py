@@ -86,3 +86,61 @@ def test_a_network_pilot_drives_through_the_same_loop(tmp_path):
     r = res["directions"]["cw"]
     assert r["frames"] > 10 and r["steering_mse"] is not None
     assert Path(res["json"]).exists()
+
+
+def test_attribution_splits_the_error_and_counts_switches():
+    from hmt_core.evaluate.closed_loop import attribution
+
+    n = 40
+    rows = np.zeros((n, 13))
+    rows[:, 0] = np.arange(n) // 20  # two laps
+    zone = np.array([1] * 20 + [2] * 20)
+    task = zone.copy()
+    task[[5, 25, 26]] = [3, 1, 1]  # three misrouted frames: a flicker in lap 1 (5 -> 6) and one in lap 2 (25 -> 27)
+    rows[:, 3], rows[:, 7] = zone, task
+    rows[:, 5] = 10.0  # the expert
+    rows[:, 4] = 10.0 + np.where(task != zone, 6.0, 1.0)  # error 6 where misrouted, 1 elsewhere
+    more = np.column_stack([rows[:, 4] + 1.0, np.full(n, 13.0)])  # raw (before the low-pass), one shadow
+    a = attribution(rows, more, ["shadow"], laps=2)
+    assert a["steering_mse"] == pytest.approx((3 * 36 + 37) / 40)
+    assert a["misrouted_share"] == pytest.approx(3 / 40)
+    assert a["misrouted_mse"] == pytest.approx(36.0) and a["routed_mse"] == pytest.approx(1.0)
+    assert a["raw_mse"] == pytest.approx((3 * 49 + 37 * 4) / 40)
+    assert a["shadows"] == {"shadow": pytest.approx(9.0)}
+    assert a["zone_changes_per_lap"] == 0.5 and a["task_switches_per_lap"] == 2.5  # 5 switches, 1 zone change
+    assert a["flickers_per_lap"] == 1.5  # switch pairs at most 5 frames apart: 5->6, 20->25, 25->27
+    assert a["near_boundary_share"] == pytest.approx(20 / 40)  # frames 10..29 around the change at 20
+    pilotnet = attribution(rows, more, ["shadow"], laps=2, routes=False)
+    assert pilotnet["misrouted_share"] is None and pilotnet["task_switches_per_lap"] is None
+
+
+def test_shadow_pilots_see_the_driving_pilots_frames(tmp_path):
+    """A shadow identical to the driving pilot steers what it steers, frame for frame; a hierarchy routed
+    by the ground-truth zone (untrained lean zoo) names the zone's task on every frame."""
+    from benchmarks.dispatch import zoo_models
+    from hmt_core.evaluate.closed_loop import ZoneRouted
+    from hmt_core.models.dispatcher import Dispatcher
+
+    setup = SimSetup.create("five_zone")
+    tasks = get_tasks()
+    routed = ZoneRouted(Dispatcher.from_registry(zoo_models("lean", tasks), tasks=tasks, eager=True, fuse=True))
+    seen = []
+    step = routed.step
+
+    def spy(frame, **telemetry):
+        d = step(frame, **telemetry)
+        seen.append((int(telemetry["zone"]), d.task_id))
+        return d
+
+    routed.step = spy
+    res = run_closed_loop(ExpertPilot(track=setup.track, vehicle=setup.vehicle, seed=7), laps=1, directions=("cw",),
+                          out_dir=tmp_path, video=False,
+                          shadows={"same": ExpertPilot(track=setup.track, vehicle=setup.vehicle, seed=7), "routed": routed})
+    a = res["directions"]["cw"]["attribution"]
+    assert a["frames"] > 300 and a["shadows"]["same"] == pytest.approx(a["steering_mse"])
+    assert a["misrouted_share"] is None and a["raw_mse"] is None  # the expert chooses no task, has no low-pass
+    assert a["zone_changes_per_lap"] >= 4 and 0 < a["near_boundary_share"] < 1
+    assert np.isfinite(a["shadows"]["routed"])
+    ids = {t.id for t in tasks}
+    assert len(seen) >= a["frames"] and all(t == z for z, t in seen if z in ids)
+    assert json.loads(Path(res["json"]).read_text())["directions"]["cw"]["attribution"]["shadows"]["same"] is not None

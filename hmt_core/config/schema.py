@@ -358,6 +358,7 @@ class EvalClosedLoopConf:
     intents: Any = None  # a track with forks: a queue of routes per fork passage, or "random"
     destination: str | None = None  # or a route / named segment the decision engine's planner reaches
     randomize: bool = False  # the simulator's domain randomization while driving (lighting, floor, cones, camera)
+    attribution: bool = False  # also run the other pilots on each run's frames: where the closed-loop error lies
 
 
 @dataclass

@@ -39,7 +39,7 @@ from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 from hmt_core.tasks import get_tasks
 from hmt_core.train.tracking import Tracker
 
-from .closed_loop import run_closed_loop
+from .closed_loop import ZoneRouted, run_closed_loop, twin
 from .handover import set_handover, test_laps, val_laps
 from .offline import near_boundary, offline_metrics, pooled_mse, score_laps
 from .options import option_report
@@ -80,7 +80,12 @@ def evaluate(cfg: DictConfig) -> dict:
         pilots = {"hierarchical": dispatcher}
         if baseline is not None and cfg.closed_loop.baseline:
             pilots["pilotnet"] = baseline
-        res["closed_loop"] = closed_loop(pilots, cfg.closed_loop, out, res["options"]["thresholds"])
+        shadows = None
+        if cfg.closed_loop.get("attribution"):  # the same frames through the other pilots (closed_loop.attribution)
+            shadows = {"hierarchical": {"zone_routed": ZoneRouted(dispatcher)}, "pilotnet": {"hierarchical": twin(dispatcher)}}
+            if baseline is not None:
+                shadows["hierarchical"]["pilotnet"] = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle))
+        res["closed_loop"] = closed_loop(pilots, cfg.closed_loop, out, res["options"]["thresholds"], shadows)
     write_figures(out, scores, res, tasks)
     res["report"] = str(write_report(out, res, tasks))
     (out / "metrics.json").write_text(json.dumps(res, indent=1, default=str))
@@ -107,17 +112,19 @@ def base_laps_of(folder, names) -> dict[str, int]:
     return out
 
 
-def closed_loop(pilots: dict, c: DictConfig, out: Path, thresholds=None) -> dict:
+def closed_loop(pilots: dict, c: DictConfig, out: Path, thresholds=None, shadows: dict | None = None) -> dict:
     """`run_closed_loop` for each pilot with the evaluate config's ``closed_loop`` settings (the video of
     the hierarchical model only), each into ``<out>/closed_loop_<name>``; on a track with forks the
-    ``intents`` (or ``destination``) go to the hierarchy's decision engine with the option `thresholds`."""
+    ``intents`` (or ``destination``) go to the hierarchy's decision engine with the option `thresholds`;
+    `shadows`: pilot name -> {name: shadow pilot} for that pilot's run (`run_closed_loop`'s attribution)."""
     intents = c.get("intents")
     intents = list(intents) if isinstance(intents, (list, tuple, ListConfig)) else intents
     return {name: run_closed_loop(pilot, track=str(c.track), laps=int(c.laps), directions=tuple(c.directions),
                                   out_dir=out / f"closed_loop_{name}", seed=int(c.seed),
                                   video=bool(c.video) and name == "hierarchical", intents=intents,
                                   destination=c.get("destination"), thresholds=thresholds,
-                                  randomize=bool(c.get("randomize", False)))
+                                  randomize=bool(c.get("randomize", False)),
+                                  shadows=None if shadows is None else shadows.get(name, {}))
             for name, pilot in pilots.items()}
 
 

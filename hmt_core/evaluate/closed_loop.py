@@ -13,12 +13,19 @@ and reports:
 - an MP4 of one lap (left camera, zone, task and steering drawn on it), checked to read back;
 - a PNG of steering over normalized distance, pilot against expert, one panel per direction (the
   paper's test-drive figure), with the zones shaded;
-- ``closed_loop.json`` with all of it; the function returns the same dict.
+- ``closed_loop.json`` with all of it; the function returns the same dict;
+- with `shadows` (name -> another `Pilot`), where the closed-loop error comes from (`attribution`):
+  each shadow steps on the very frames the driving pilot saw, without driving, so its error against
+  the expert is measured on the driving pilot's own trajectory: a hierarchy routed by the ground-truth
+  zone (`ZoneRouted`: what a perfect MCN would have steered there), PilotNet, or the hierarchy on
+  PilotNet's trajectory. Beside them the error is split by where it happens: the frames the MCN routed
+  to another task than the zone's, the frames near a zone boundary, and the steering before the
+  low-pass (the decision's ``raw``); and the task switches are counted against the zone changes.
 
 Result keys: ``passed`` (the criterion, both directions), ``criterion``, ``frames_per_s``, ``plot``
 (all directions), ``plots`` / ``videos`` (by direction), ``video_frames`` (read back), ``json``, and
 per direction in ``directions[d]``: ``laps_completed``, ``cones_moved``, ``off_track`` (events),
-``steering_mse_vs_expert``, ``zone_steering_mse``, ``throttle_by_zone``, ``task_accuracy``,
+``steering_mse_vs_expert``, ``zone_steering_mse``, ``throttle_by_zone``, ``task_accuracy``, ``attribution`` (with shadows),
 ``passed``, ``closest_cone_m``, ``cone_events`` and ``laps`` (the same per lap).
 
 It is the very same loop (`hmt_core.drive.build_vehicle`) as recording and the car; the simulator
@@ -36,7 +43,7 @@ import cv2
 import imageio_ffmpeg
 import numpy as np
 
-from hmt_core.drive.parts import CommandMap
+from hmt_core.drive.parts import CommandMap, PilotPart
 from hmt_core.drive.simulator import SimActuator, SimCamera
 from hmt_core.drive.vehicle import build_vehicle
 from hmt_core.errors import HmtError
@@ -46,6 +53,8 @@ from hmt_core.decision import make_engine
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DIRECTIONS
 from hmt_core.train.plots import pyplot, save_figure
+
+from .offline import NEAR_BOUNDARY
 
 CRITERION_LAPS = 3
 LOST_OFFSET = 2.0  # x lane width: the car is lost beyond this lateral offset ...
@@ -87,6 +96,8 @@ class _Logger:
         self.lap_seen = -1
         self.best_progress, self.best_time = -math.inf, 0.0
         self.stopped = "laps done"
+        self.shadows: list[str] = []  # the shadow pilots' names, whose steering each row of `more` holds
+        self.more: list[tuple] = []  # per row of `rows`: (the decision's raw steering, *each shadow's steering)
 
     def run(self, rec: dict) -> None:
         t = rec["telemetry"]
@@ -101,6 +112,9 @@ class _Logger:
                               rec["expert/steering"],
                               rec["act/throttle"], -1 if d is None else int(d.task_id), t["cones_moved"],
                               t["off_track_events"], t["time"], t["speed"], t["offset"]))
+            raw = (d.extra or {}).get("raw") if d is not None else None
+            self.more.append((math.nan if raw is None else float(raw),
+                              *(float(rec.get(f"shadow/{n}/steering", math.nan)) for n in self.shadows)))
             if self.video_path is not None and lap == self.video_lap and rec.get("cam/left") is not None:
                 self._video(rec, t, d)
         if self.writer is not None and lap != self.video_lap:
@@ -296,11 +310,78 @@ def fork_passages(world, engine=None, ended_early: bool = False) -> dict:
             "unfinished": sum(r["taken"] is None for r in rows)}
 
 
+def twin(dispatcher, decide=None):
+    """A second dispatcher over the same models and settings, with its own live state (a shadow pilot's);
+    `decide`: its decision hook (None: the original's)."""
+    d = dispatcher
+    return type(d)(d.classifier, d.servants, d.tasks, device=str(d.device), decide=decide or d.decide,
+                   eager=d.eager, handover=d.handover, warm=d.warm, fuse=d.stem is not None)
+
+
+class ZoneRouted:
+    """A hierarchy routed by the ground-truth zone (``telemetry["zone"]``) instead of its MCN's choice:
+    the steering a perfect MCN would give, with the same servants, handover and low-pass (a frame whose
+    zone is not a task falls back to the MCN). A shadow of `attribution`; its own dispatcher state."""
+
+    def __init__(self, dispatcher):
+        self.index = {t.id: i for i, t in enumerate(dispatcher.tasks)}
+        self.zone = -1
+        self.dispatcher = twin(dispatcher, decide=self._decide)
+
+    def _decide(self, probs) -> int:
+        return self.index.get(self.zone, int(np.argmax(probs)))
+
+    def reset(self) -> None:
+        self.dispatcher.reset()
+
+    def step(self, frame, **telemetry):
+        self.zone = int(telemetry.get("zone", -1))
+        return self.dispatcher.step(frame, **telemetry)
+
+
+FLICKER_FRAMES = 5  # a task switch undone within this many frames is a flicker
+
+
+def _switches(seq: np.ndarray) -> np.ndarray:
+    """Indices i where seq[i] != seq[i - 1]."""
+    return np.flatnonzero(seq[1:] != seq[:-1]) + 1 if len(seq) > 1 else np.zeros(0, np.int64)
+
+
+def attribution(rows: np.ndarray, more: np.ndarray, shadows: list[str], laps: int, routes: bool = True) -> dict:
+    """Where one direction's closed-loop steering error lies (rows and more as `_Logger` keeps them):
+    the whole MSE against the expert; the MSE before the low-pass (the decision's raw output); on the
+    frames routed to another task than the zone's and on the others; within `NEAR_BOUNDARY` of a
+    zone change and farther; task switches and flickers (a switch undone within `FLICKER_FRAMES`) per
+    lap against the zone changes per lap; and each shadow pilot's MSE on the same frames. `routes`: False
+    for a pilot that does not choose tasks (PilotNet), whose routing figures are then None."""
+    zone, steer, exp, task = rows[:, 3].astype(int), rows[:, 4], rows[:, 5], rows[:, 7].astype(int)
+    err = steer - exp
+    out: dict = {"frames": int(len(rows)), "steering_mse": _mse(err)}
+    raw = more[:, 0] if len(more) else np.zeros(0)
+    out["raw_mse"] = _mse(raw - exp) if len(raw) and np.isfinite(raw).all() else None
+    routed = (task >= 0) if routes else np.zeros(len(rows), bool)
+    wrong = routed & (task != zone)
+    out["misrouted_share"] = float(wrong.mean()) if routes and len(rows) else None
+    out["misrouted_mse"], out["routed_mse"] = _mse(err[wrong]), _mse(err[routed & ~wrong])
+    near = np.zeros(len(rows), bool)
+    for i in _switches(zone):
+        near[max(0, i - NEAR_BOUNDARY):i + NEAR_BOUNDARY] = True
+    out["near_boundary_share"] = float(near.mean()) if len(rows) else None
+    out["near_boundary_mse"], out["elsewhere_mse"] = _mse(err[near]), _mse(err[~near])
+    sw = _switches(task[routed]) if routed.any() else np.zeros(0, np.int64)
+    flicker = int(np.sum(np.diff(sw) <= FLICKER_FRAMES)) if len(sw) > 1 else 0
+    n = max(1, laps)
+    out.update(task_switches_per_lap=len(sw) / n if routes else None,
+               flickers_per_lap=flicker / n if routes else None, zone_changes_per_lap=len(_switches(zone)) / n)
+    out["shadows"] = {name: _mse(more[:, 1 + k] - exp) for k, name in enumerate(shadows)} if len(more) else {}
+    return out
+
+
 def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIONS, out_dir="runs/closed_loop",
                     seed: int = 0, video: bool = True, vehicle="xmaxx", camera="zed", frame_rate: float | None = None,
                     randomize: bool = False, video_lap: int = 0, tasks=None, name: str | None = None,
                     progress: bool = False, intents=None, destination: str | None = None,
-                    thresholds=None) -> dict:
+                    thresholds=None, shadows: dict | None = None) -> dict:
     """Drive `pilot` (a `hmt_core.interfaces.Pilot`) `laps` laps each way; report, plot, video, JSON.
 
     On a track with forks each direction's report lists every fork passage: the route the car took and,
@@ -332,8 +413,11 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
                                  segments=run.track.named_segments())
         logger = _Logger(world, laps, lap_limit, video_lap if (video and i == 0) else None,
                          video_path if i == 0 else None, rate, setup.tasks)
+        logger.shadows = list(shadows or {})
+        watchers = [PilotPart(p, prefix=f"shadow/{n}", name=f"shadow:{n}") for n, p in (shadows or {}).items()]
         loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=rate), SimActuator(world), mode="autonomous",
-                             pilot=pilot, extra=[ShadowExpert(shadow, world), logger], commands=CommandMap.of(setup.vehicle))
+                             pilot=pilot, extra=[ShadowExpert(shadow, world), *watchers, logger],
+                             commands=CommandMap.of(setup.vehicle))
         t0 = time.perf_counter()
         decide = getattr(pilot, "decide", None)
         try:
@@ -369,6 +453,10 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
             "frames": frames, "seconds": wall, "frames_per_s": frames / max(wall, 1e-9),
             "laps": per_lap,
         }
+        if shadows is not None:
+            more = np.array(logger.more, dtype=np.float64).reshape(-1, 1 + len(logger.shadows))
+            result["directions"][direction]["attribution"] = attribution(rows, more, logger.shadows, max(done, 1),
+                                                                         routes=hasattr(pilot, "decide"))
         if run.track.forks:
             result["directions"][direction]["fork_passages"] = fork_passages(world, engine, ended_early=done < laps)
         dr = result["directions"][direction]

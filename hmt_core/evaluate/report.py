@@ -145,6 +145,33 @@ def _zone_table(res: dict, tasks) -> list[str]:
     return lines
 
 
+def _f(v, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def attribution_lines(name: str, r: dict) -> list[str]:
+    """One line per direction of a closed-loop run's `attribution` (closed_loop.attribution=true): where
+    the steering error against the expert lies, and what the shadow pilots steer on the same frames."""
+    out = []
+    for d, dr in r["directions"].items():
+        a = dr.get("attribution")
+        if not a:
+            continue
+        parts = [f"MSE {_f(a['steering_mse'])} (before the low-pass {_f(a['raw_mse'])})"]
+        if a["misrouted_share"] is not None:
+            parts.append(f"misrouted frames {_f(100 * a['misrouted_share'], '.0f')}% at {_f(a['misrouted_mse'])}, "
+                         f"routed {_f(a['routed_mse'])}")
+        parts.append(f"near zone boundaries ({_f(100 * a['near_boundary_share'], '.0f')}% of frames) "
+                     f"{_f(a['near_boundary_mse'])}, elsewhere {_f(a['elsewhere_mse'])}")
+        if a["task_switches_per_lap"] is not None:
+            parts.append(f"{_f(a['task_switches_per_lap'])} task switches per lap ({_f(a['flickers_per_lap'])} "
+                         f"flickers; {_f(a['zone_changes_per_lap'])} zone changes)")
+        if a["shadows"]:
+            parts.append("the same frames through " + ", ".join(f"{k} {_f(v)}" for k, v in a["shadows"].items()))
+        out.append(f"  closed loop {name} {d}: " + "; ".join(parts))
+    return out
+
+
 def _closed_loop_lines(out: Path, cl: dict) -> list[str]:
     lines = ["", "## Closed loop on the simulator", "",
              "| pilot | direction | laps completed | cones moved | off track | steering MSE vs expert | "
@@ -160,6 +187,14 @@ def _closed_loop_lines(out: Path, cl: dict) -> list[str]:
         lines += ["", "### Fork passages: the intended and the taken route", "",
                   "| pilot | direction | lap | fork | intended | taken |", "|---|---|---:|---|---|---|"]
         lines += [f"| {n} | {d} | {p['lap']} | {p['fork']} | {p['intended'] or '-'} | {p['taken'] or 'none: the run ended there'} |" for n, d, p in passages]
+    attributed = [line for name, r in cl.items() for line in attribution_lines(name, r)]
+    if attributed:
+        lines += ["", "### Where the closed-loop error lies (`closed_loop.attribution=true`)", "",
+                  "Steering MSE against the noise-free expert on each run's frames: split by frames the MCN "
+                  "routed to another task than the zone's, and by frames within "
+                  f"{NEAR_BOUNDARY} of a zone change; before the steering low-pass; and the other pilots "
+                  "on the very same frames (zone_routed: the same servants routed by the true zone).", ""]
+        lines += [f"- {line.strip()}" for line in attributed]
     for name, r in cl.items():
         for key in ("plot", "video"):
             for d, p in (r.get(f"{key}s") or {}).items():
@@ -305,6 +340,7 @@ def format_summary(res: dict) -> str:
         per = "; ".join(f"{d} {dr['laps_completed']} laps, {dr['cones_moved']} cones" for d, dr in r["directions"].items())
         rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")
         rows += fork_lines(name, r)
+        rows += attribution_lines(name, r)
     rows.append("quality bar:")
     rows += [f"  [{'x' if ok else ' '}] {name}: {figs}" for name, ok, figs in quality_bar(res)]
     rows.append(f"report: {res['report']}")
