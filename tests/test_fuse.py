@@ -88,3 +88,38 @@ def test_models_without_a_shared_start_run_unfused():
     assert chain(odd) == (None, [])
     stem = FusedStem([odd, lone])
     assert stem(torch.zeros((1, *SHAPE), dtype=torch.uint8), [odd, lone], {}) == {}
+
+
+def _servant(name: str, layers: list) -> dict:
+    return {"name": name, "role": "servant", "input": SHAPE, "output_scale": 100,
+            "layers": [{"op": "normalize", "name": "norm"}, *layers, {"op": "linear", "name": "out", "out": 1}]}
+
+
+@pytest.mark.parametrize("padding", [0, 1])
+def test_the_normalization_folds_into_the_first_convolution_unless_it_pads(padding):
+    """Without padding the stem folds x * scale + offset into the fused kernels and bias (the raw frame goes
+    in); a model that also reads the normalized frame elsewhere still gets it; with padding (zeros of the
+    normalized frame, not of the raw one) nothing folds. Either way the models' outputs are their own."""
+    conv = {"op": "conv2d", "name": "c1", "kernel": 4, "stride": 4, "padding": padding}
+    plain = build_model(_servant("plain", [{**conv, "out": 8}, {"op": "flatten", "name": "f"}]))
+    branch = build_model(_servant("branch", [
+        {**conv, "out": 4}, {"op": "conv2d", "name": "side", "from": "norm", "out": 4, "kernel": 5, "stride": 5},
+        {"op": "flatten", "name": "f1", "from": "c1"}, {"op": "flatten", "name": "f2", "from": "side"},
+        {"op": "concat", "name": "cat", "from": ["f1", "f2"]}]))
+    models = [randomize_head(plain.eval(), seed=1), randomize_head(branch.eval(), seed=2)]
+    stem = FusedStem(models)
+    (_, root), = stem._plan(tuple(sorted(id(m) for m in models)))
+    assert root[1].folds is (padding == 0)
+    assert stem.reads_norm == {id(models[0]): False, id(models[1]): True}
+    x = torch.as_tensor(np.random.default_rng(5).integers(0, 256, (1, *SHAPE), dtype=np.uint8))
+    twin = randomize_head(build_model(_servant("twin", [{**conv, "out": 4}, {"op": "flatten", "name": "f"}])).eval(), 3)
+    alone = FusedStem([models[0], twin])  # no model of this pair reads the normalized frame after the stem
+    with torch.inference_mode():
+        given = stem(x, models, {})
+        assert all(given[id(m)]["norm"] is not None for m in models)  # the branch model reads it: computed once
+        given_pair = alone(x, [models[0], twin], {})
+        assert (given_pair[id(twin)]["norm"] is None) is (padding == 0)  # folded and read by nobody: not computed
+        for m, g in [(m, given[id(m)]) for m in models] + [(m, given_pair[id(m)]) for m in (models[0], twin)]:
+            want, got = m.encode(x), m.encode(x, live=True, given=g)
+            for k in want:
+                torch.testing.assert_close(got[k], want[k], atol=1e-4, rtol=1e-4)
