@@ -7,13 +7,14 @@ Measured in one run, on this machine:
   largest servant's zone, history prepended) through a torch `DataLoader` with 0 and 2 worker
   processes, shuffled, timed after the first batch (worker start-up excluded); each read from its
   files item by item (``data.cache=false``) and from memory (``cache=True``, what ``data.cache=auto``
-  does when the frames fit). "frames/s" counts every
-  6x94x168 frame delivered, history and padding included: that is what the model reads.
+  does when the frames fit). "frames/s" counts every 6x94x168 frame delivered, history and padding
+  included: that is what the model reads.
 - **training steps** (forward, loss, backward, Adam step; CPU, torch's threads): the largest servant
   of the zoo (by MACs per sample; built from its YAML by `hmt_core.models.builder`) on segment batches
   exactly as `hmt_core.train` forms them (every frame encoded once, each window decoded), and the
-  paper's MCN and the lean zoo's (`lean_mcn`, issue 26) on frame batches. If the builder cannot be imported, a hand-written stand-in with the same layer
-  sizes as the paper's Zone 5 SRN is used and the table says so.
+  paper's MCN and the lean zoo's (`lean_mcn`, issue 26) on frame batches. If the builder cannot be
+  imported, a hand-written stand-in with the same layer sizes as the paper's Zone 5 SRN is used and
+  the table says so.
 - **ratio** = loader frames/s / step frames/s: above 1 the loader keeps up with training on its own.
   The two are timed one after the other, not concurrently; with workers they would share the CPUs.
 

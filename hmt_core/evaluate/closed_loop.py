@@ -96,8 +96,8 @@ class _Logger:
         self.lap_seen = -1
         self.best_progress, self.best_time = -math.inf, 0.0
         self.stopped = "laps done"
-        self.shadows: list[str] = []  # the shadow pilots' names, whose steering each row of `more` holds
-        self.more: list[tuple] = []  # per row of `rows`: (the decision's raw steering, *each shadow's steering)
+        self.shadows: list[str] | None = None  # with an attribution: the shadow pilots' names (maybe none)
+        self.more: list[tuple] = []  # then per row of `rows`: (the decision's raw steering, *each shadow's)
 
     def run(self, rec: dict) -> None:
         t = rec["telemetry"]
@@ -112,9 +112,10 @@ class _Logger:
                               rec["expert/steering"],
                               rec["act/throttle"], -1 if d is None else int(d.task_id), t["cones_moved"],
                               t["off_track_events"], t["time"], t["speed"], t["offset"]))
-            raw = (d.extra or {}).get("raw") if d is not None else None
-            self.more.append((math.nan if raw is None else float(raw),
-                              *(float(rec.get(f"shadow/{n}/steering", math.nan)) for n in self.shadows)))
+            if self.shadows is not None:
+                raw = (d.extra or {}).get("raw") if d is not None else None
+                self.more.append((math.nan if raw is None else float(raw),
+                                  *(float(rec.get(f"shadow/{n}/steering", math.nan)) for n in self.shadows)))
             if self.video_path is not None and lap == self.video_lap and rec.get("cam/left") is not None:
                 self._video(rec, t, d)
         if self.writer is not None and lap != self.video_lap:
@@ -413,7 +414,7 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
                                  segments=run.track.named_segments())
         logger = _Logger(world, laps, lap_limit, video_lap if (video and i == 0) else None,
                          video_path if i == 0 else None, rate, setup.tasks)
-        logger.shadows = list(shadows or {})
+        logger.shadows = None if shadows is None else list(shadows)
         watchers = [PilotPart(p, prefix=f"shadow/{n}", name=f"shadow:{n}") for n, p in (shadows or {}).items()]
         loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=rate), SimActuator(world), mode="autonomous",
                              pilot=pilot, extra=[ShadowExpert(shadow, world), *watchers, logger],

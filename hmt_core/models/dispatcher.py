@@ -150,7 +150,6 @@ class _ServantState:
     window is one `index_select` of each: no per-frame dicts, no stacking of `history` tensors."""
 
     def __init__(self, model: GraphModel):
-        self.model = model
         self.h = int(model.history)
         self.held = [-1] * self.h  # the frame index in each slot (-1: none yet)
         self.buf: dict[str, torch.Tensor] | None = None
