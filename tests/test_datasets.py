@@ -8,7 +8,8 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from hmt_core.data.datasets import ClassifierDataset, SegmentDataset, ServantDataset, base_laps, split_laps, split_laps3
+from hmt_core.data.datasets import (ClassifierDataset, SegmentDataset, ServantDataset, base_laps, lead_steering, split_laps,
+                                    split_laps3)
 from hmt_core.errors import ConfigError, HmtError
 from hmt_core.data.frames import write_frames
 from hmt_core.tasks import DrivingTask, TaskRegistry
@@ -137,6 +138,23 @@ def test_zone_margin_widens_each_run(two_laps):
     assert float(seg[0]["y"][0]) == steering_of(1, 8) and int(seg[0]["mask"].sum()) == 12
     with pytest.raises(ConfigError, match="margin"):
         ServantDataset(two_laps, task_id=2, history=3, margin=-1)
+
+
+def test_label_lead_targets_the_steering_recorded_later(two_laps):
+    # lead 2: the frame i of a lap learns the steering of frame i + 2 of the same lap, the inputs unchanged
+    srv, srv2 = ServantDataset(two_laps, task_id=2, history=3), ServantDataset(two_laps, task_id=2, history=3, lead=2)
+    assert len(srv2) == len(srv)
+    for k in range(len(srv)):
+        (x, _), (x2, y2) = srv[k], srv2[k]
+        lap, i = ids(x)[-1]
+        assert torch.equal(x, x2) and float(y2) == steering_of(lap, min(i + 2, N - 1))
+    seg = SegmentDataset(two_laps, task_id=2, history=3, segment_len=20, lead=2)[0]  # frames 10..17
+    assert seg["y"][:8].tolist() == [steering_of(1, i + 2) for i in range(10, 18)]
+    # past the lap's end the last value repeats: nothing from the next lap's file leaks in
+    assert lead_steering(np.array([1.0, 2.0, 3.0]), 2).tolist() == [3.0, 3.0, 3.0]
+    assert lead_steering(np.array([1.0, 2.0]), 0).tolist() == [1.0, 2.0]
+    with pytest.raises(ConfigError, match="label_lead"):
+        ServantDataset(two_laps, task_id=2, history=3, lead=-1)
 
 
 def test_cache_gives_the_same_items(two_laps):

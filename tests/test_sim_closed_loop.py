@@ -114,6 +114,24 @@ def test_attribution_splits_the_error_and_counts_switches():
     assert pilotnet["misrouted_share"] is None and pilotnet["task_switches_per_lap"] is None
 
 
+def test_attribution_finds_a_pilot_that_steers_a_frame_late():
+    from hmt_core.evaluate.closed_loop import attribution
+
+    n = 60
+    rows = np.zeros((n, 13))
+    rows[:, 0] = np.arange(n) // 30  # two laps: the lag is measured within each
+    rows[:, 3] = rows[:, 7] = 1
+    rows[:, 5] = 10.0 * np.sin(np.arange(n) / 3.0)  # the expert
+    late = np.roll(rows[:, 5], 2)  # the pilot steers what the expert steered two frames before
+    late[[0, 1, 30, 31]] = rows[[0, 0, 30, 30], 5]
+    rows[:, 4] = late
+    a = attribution(rows, np.zeros((0, 1)), [], laps=2)
+    assert a["lag_frames"] == 2 and a["mse_by_lag"][2] == pytest.approx(0.0, abs=1e-12)
+    assert sorted(a["mse_by_lag"]) == [0, 1, 2, 3] and a["mse_by_lag"][0] > 10
+    rows[:, 4] = rows[:, 5]
+    assert attribution(rows, np.zeros((0, 1)), [], laps=2)["lag_frames"] == 0
+
+
 def test_shadow_pilots_see_the_driving_pilots_frames(tmp_path):
     """A shadow identical to the driving pilot steers what it steers, frame for frame; a hierarchy routed
     by the ground-truth zone (untrained lean zoo) names the zone's task on every frame."""

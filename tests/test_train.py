@@ -299,6 +299,7 @@ def test_config_errors_are_one_line(frames_dir, tmp_path):
         (["data.base_laps=10"], "wants 10 base laps but the training split has 4"),
         (["trainer.device=tpu"], "trainer.device: must be"),
         (["trainer.zone_margin=-2"], "trainer.zone_margin: must be >= 0 frames"),
+        (["trainer.label_lead=-1"], "trainer.label_lead: must be >= 0 frames"),
         (["trainer.ema_epochs=-1"], "trainer.ema_epochs: must be a number of epochs >= 0"),
     ]
     for extra, msg in cases:
@@ -375,3 +376,30 @@ def test_two_process_gloo_matches_single_process(frames_dir, tmp_path):
     w1, w2 = load_checkpoint(one["checkpoint"])[0].state_dict(), load_checkpoint(two["checkpoint"])[0].state_dict()
     for k in w1:
         assert torch.allclose(w1[k], w2[k], rtol=1e-3, atol=1e-4), k
+
+
+def test_label_lead_trains_and_scores_against_the_later_steering(frames_dir, tmp_path):
+    """trainer.label_lead=k: the checkpoint records k, and its held-out MSE is that of the network's
+    outputs against the steering recorded k frames after each input frame, not the frame's own."""
+    import numpy as np
+
+    from hmt_core.data.datasets import lead_steering
+    from hmt_core.data.frames import FramesFile
+    from hmt_core.models.dispatcher import servant_outputs
+    from hmt_core.train.job import fit_input
+
+    res = train(compose("train", small(frames_dir, tmp_path, "model=srn_zone1", "trainer.epochs=1", "seed=2",
+                                       "trainer.label_lead=3", "tracking.enabled=false")))
+    model, meta = load_checkpoint(res["checkpoint"])
+    assert meta["config"]["trainer"]["label_lead"] == 3
+    model.eval()
+    errs = {0: [], 3: []}
+    for name in meta["laps"]["test"]:
+        with FramesFile(frames_dir / name) as f:
+            zone, gt, x = f.zone[:], f.steering[:], f.x[:]
+        rows = np.flatnonzero(zone == 1)
+        pred = servant_outputs(model, fit_input(torch.as_tensor(x), model.input_shape), rows, "cpu")
+        for k in errs:
+            errs[k].append((pred - lead_steering(gt, k)[rows]) ** 2)
+    led, same = (float(np.concatenate(errs[k]).mean()) for k in (3, 0))
+    assert math.isclose(res["metrics"]["test_mse"], led, rel_tol=1e-4) and not math.isclose(led, same, rel_tol=1e-3)

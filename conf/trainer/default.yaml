@@ -6,6 +6,9 @@ segment_len: 16           # recurrent servants: consecutive windows per training
 eval_segment_len: 64
 zone_margin: 0            # servants: also train on this many frames either side of each run of their zone (the
                           # transitions the MCN may hand them early or late); validation and test stay on the zone
+label_lead: 0             # servants: learn the steering recorded this many frames after the input frame (a driver
+                          # steers a little late; with 0, the recorded lag is learned and driven); training,
+                          # validation, the low-pass fit and the test MSE all use that target (docs/training.md)
 ema_epochs: 0             # >0: validation, early stopping and the checkpoint use an exponential moving average of
                           # the weights over about this many epochs (hmt_core.train.optim.WeightAverage); 0: the raw weights
 optimizer:

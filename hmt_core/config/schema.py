@@ -80,6 +80,7 @@ class TrainerConf:
     segment_len: int = 16  # recurrent servants: consecutive windows per training item
     eval_segment_len: int = 64
     zone_margin: int = 0  # servants: also train on this many frames either side of each run of their zone
+    label_lead: int = 0  # servants: the target is the steering recorded this many frames later (the driver's lag)
     ema_epochs: float = 0.0  # validate, keep and save a moving average of the weights over ~this many epochs; 0: off
     optimizer: OptimizerConf = field(default_factory=OptimizerConf)
     scheduler: SchedulerConf = field(default_factory=SchedulerConf)
@@ -673,6 +674,8 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"trainer.ema_epochs: must be a number of epochs >= 0 (0: off), got {t.ema_epochs}")
     if t.zone_margin < 0:
         raise ConfigError(f"trainer.zone_margin: must be >= 0 frames, got {t.zone_margin}")
+    if t.label_lead < 0:
+        raise ConfigError(f"trainer.label_lead: must be >= 0 frames, got {t.label_lead}")
     if t.optimizer.lr <= 0 or not math.isfinite(t.optimizer.lr):
         raise ConfigError(f"trainer.optimizer.lr: must be > 0, got {t.optimizer.lr}")
     for key in ("train_laps_per_direction", "test_laps_per_direction"):

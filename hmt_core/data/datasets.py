@@ -10,6 +10,8 @@ list's order, so a smaller base set is a subset of a larger one.
   the frame and its history - 1 predecessors from the same lap, oldest first, y steering float32). The
   history may reach back across a zone boundary; before a lap's first frame, the first frame repeats.
   ``margin=m`` (training, ``trainer.zone_margin``) adds the m frames either side of each run of the zone.
+  ``lead=k`` (``trainer.label_lead``): the target is the steering recorded k frames later in the same lap
+  (`lead_steering`), the driver's reaction lag taken out of the labels.
 - `SegmentDataset`: runs of up to `segment_len` consecutive frames of one zone, with their history
   prepended once, for fast recurrent training: window j = x[j : j + history] has target y[j], exactly
   the `ServantDataset` item of that frame.
@@ -140,13 +142,29 @@ def cache_fits(nbytes: int) -> bool:
     return nbytes <= available_bytes() // 4
 
 
+def lead_steering(steering: np.ndarray, lead: int) -> np.ndarray:
+    """One lap's steering as a target `lead` frames ahead: frame i gets the steering recorded at frame
+    i + lead, the lap's last value repeated past its end. A recorded driver (a person's hands, the
+    simulator's expert with its ``hand_tau``) steers a little after the road calls for it; a network fed
+    the lagged steering learns the lag, and a recurrent servant, which sees the history, learns it best
+    (docs/results.md, "the lag the servants learned"). ``lead=0``: the recorded steering itself."""
+    lead = int(lead)
+    if lead < 0:
+        raise ConfigError(f"trainer.label_lead: must be >= 0 frames, got {lead}")
+    s = np.asarray(steering)
+    if lead == 0 or len(s) == 0:
+        return s
+    return np.concatenate([s[lead:], np.repeat(s[-1:], min(lead, len(s)))])[:len(s)]
+
+
 class _Frames(Dataset):
     """Shared machinery: per-file metadata, lazy per-process handles, optional in-memory cache."""
 
-    def __init__(self, paths, cache: bool = False):
+    def __init__(self, paths, cache: bool = False, lead: int = 0):
         self.paths = [Path(p) for p in paths]
         if not self.paths:
             raise ConfigError("a dataset needs at least one hmt-frames file")
+        self.lead = int(lead)
         self.zone: list[np.ndarray] = []
         self.steering: list[np.ndarray] = []
         self.direction: list[str] = []
@@ -154,7 +172,7 @@ class _Frames(Dataset):
         for p in self.paths:
             with FramesFile(p) as f:
                 self.zone.append(f.zone)
-                self.steering.append(f.steering)
+                self.steering.append(lead_steering(f.steering, self.lead))
                 self.direction.append(f.direction)
                 if hw is not None and f.frame_hw != hw:
                     raise HmtError(f"frames are {f.frame_hw[0]}x{f.frame_hw[1]}, the dataset's first file has "
@@ -305,8 +323,9 @@ class ServantDataset(_Frames):
     y float32 steering of the newest frame). x is the frame and its history - 1 predecessors in the
     same lap, oldest first; they may belong to other zones; at a lap's start the first frame repeats."""
 
-    def __init__(self, paths, task_id: int | None, history: int, cache: bool = False, margin: int = 0):
-        super().__init__(paths, cache)
+    def __init__(self, paths, task_id: int | None, history: int, cache: bool = False, margin: int = 0,
+                 lead: int = 0):
+        super().__init__(paths, cache, lead)
         if int(history) < 1 or int(margin) < 0:
             raise ConfigError(f"history must be >= 1 and margin >= 0, got {history} and {margin}")
         self.task_id, self.history = task_id, int(history)
@@ -343,8 +362,8 @@ class SegmentDataset(_Frames):
     (False on padding). Window j is ``x[j : j + history]`` with target ``y[j]``."""
 
     def __init__(self, paths, task_id: int | None, history: int, segment_len: int, cache: bool = False,
-                 margin: int = 0):
-        super().__init__(paths, cache)
+                 margin: int = 0, lead: int = 0):
+        super().__init__(paths, cache, lead)
         if int(history) < 1 or int(segment_len) < 1 or int(margin) < 0:
             raise ConfigError(f"history and segment_len must be >= 1 and margin >= 0, got {history}, "
                               f"{segment_len} and {margin}")

@@ -348,6 +348,9 @@ def _switches(seq: np.ndarray) -> np.ndarray:
     return np.flatnonzero(seq[1:] != seq[:-1]) + 1 if len(seq) > 1 else np.zeros(0, np.int64)
 
 
+MAX_LAG = 3  # frames: the attribution's lag search (`lag_mse`)
+
+
 def attribution(rows: np.ndarray, more: np.ndarray, shadows: list[str], laps: int, routes: bool = True) -> dict:
     """Where one direction's closed-loop steering error lies (rows and more as `_Logger` keeps them):
     the whole MSE against the expert; the MSE before the low-pass (the decision's raw output); on the
@@ -375,6 +378,20 @@ def attribution(rows: np.ndarray, more: np.ndarray, shadows: list[str], laps: in
     out.update(task_switches_per_lap=len(sw) / n if routes else None,
                flickers_per_lap=flicker / n if routes else None, zone_changes_per_lap=len(_switches(zone)) / n)
     out["shadows"] = {name: _mse(more[:, 1 + k] - exp) for k, name in enumerate(shadows)} if len(more) else {}
+    out["mse_by_lag"] = lag_mse(rows[:, 0], steer, exp)
+    out["lag_frames"] = min(out["mse_by_lag"], key=out["mse_by_lag"].get) if out["mse_by_lag"] else None
+    return out
+
+
+def lag_mse(lap: np.ndarray, steer: np.ndarray, exp: np.ndarray, most: int = MAX_LAG) -> dict[int, float]:
+    """The pilot's steering at frame i against the expert's at frame i - k, for k = 0..`most`, within each
+    lap: a pilot that steers like the expert a frame late scores best at k = 1. A network trained on
+    steering recorded with a driver's lag drives that lag (`trainer.label_lead` takes it out)."""
+    out = {}
+    for k in range(most + 1):
+        e = [steer[m][k:] - exp[m][:m.sum() - k] for m in (lap == v for v in np.unique(lap)) if m.sum() > k]
+        if e:
+            out[k] = _mse(np.concatenate(e))
     return out
 
 

@@ -168,6 +168,10 @@ def attribution_lines(name: str, r: dict) -> list[str]:
                          f"flickers; {_f(a['zone_changes_per_lap'])} zone changes)")
         if a["shadows"]:
             parts.append("the same frames through " + ", ".join(f"{k} {_f(v)}" for k, v in a["shadows"].items()))
+        if a.get("mse_by_lag"):
+            parts.append(f"against the expert 0-{max(map(int, a['mse_by_lag']))} frames earlier "
+                         + " / ".join(_f(v) for v in a["mse_by_lag"].values())
+                         + f" (best fit: {a['lag_frames']} frame{'' if a['lag_frames'] == 1 else 's'} late)")
         out.append(f"  closed loop {name} {d}: " + "; ".join(parts))
     return out
 

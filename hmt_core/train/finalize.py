@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from hmt_core.data.datasets import lead_steering
 from hmt_core.data.frames import FramesFile
 from hmt_core.models.checkpoint import save_checkpoint
 from hmt_core.models.dispatcher import fit_smoothing, low_pass, run_starts, servant_outputs
@@ -112,7 +113,8 @@ def lap_outputs(job: Job, laps) -> list[tuple[str, np.ndarray, np.ndarray]]:
     runs = []
     for p in laps:
         with FramesFile(p) as f:
-            zones, gt, direction = np.asarray(f.zone[:]), np.asarray(f.steering[:], dtype=np.float32), f.direction
+            zones, direction = np.asarray(f.zone[:]), f.direction
+            gt = lead_steering(np.asarray(f.steering[:], dtype=np.float32), job.lead)
             rows = np.arange(len(zones)) if job.task is None else np.flatnonzero(zones == int(job.task))
             if not len(rows):
                 continue

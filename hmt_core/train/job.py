@@ -119,6 +119,7 @@ class Job:
         self.role = self.model.role
         self.recurrent = self.role == "servant" and self.model.history > 1
         self.task = model_task(self.model_cfg, self.role, self.tasks)
+        self.lead = int(cfg.trainer.label_lead) if self.role == "servant" else 0
         self.epochs = choose_epochs(cfg, self.model_cfg, DEFAULT_EPOCHS)
         self.smoothing_spec = parse_smoothing(cfg.trainer.get("smoothing"))
         files = frames_files(cfg.data, cfg.paths.data_dir, progress=bool(cfg.trainer.progress))
@@ -161,8 +162,10 @@ class Job:
         margin = int(c.trainer.zone_margin) if train else 0  # validation and test stay on the zone
         if self.recurrent:
             seg = int(c.trainer.segment_len if train else c.trainer.eval_segment_len)
-            return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=c.data.cache, margin=margin)
-        return D.ServantDataset(paths, self.task, self.model.history, cache=c.data.cache, margin=margin)
+            return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=c.data.cache, margin=margin,
+                                    lead=self.lead)
+        return D.ServantDataset(paths, self.task, self.model.history, cache=c.data.cache, margin=margin,
+                                lead=self.lead)
 
     def _make_data(self):
         t = self.cfg.trainer
