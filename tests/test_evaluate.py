@@ -310,3 +310,39 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
     (ckpts / "handover.json").unlink()
     with pytest.raises(ConfigError, match="no fitted handover here"):
         load_pilot(ckpts, handover="auto")
+
+
+def test_handover_fit_scores_against_the_servants_label_lead(evaluated, tmp_path):
+    """Servants trained with ``trainer.label_lead=k`` (recorded in their checkpoints' config): evaluate
+    reports k, says in the report that the offline figures are against each frame's own steering, and
+    ``handover=auto`` is fitted against the steering k frames later, the target they learned."""
+    from hmt_core.data.datasets import lead_steering
+
+    root, _, _ = evaluated
+    ckpts = tmp_path / "checkpoints"
+    ckpts.mkdir()
+    for p in (root / "checkpoints").iterdir():
+        (ckpts / p.name).write_bytes(p.read_bytes())
+    servants = get_tasks().servants()
+    for n in servants:
+        model, _ = load_checkpoint(ckpts / f"{n}.safetensors")
+        save_checkpoint(model, ckpts / f"{n}.safetensors", cfg={"trainer": {"label_lead": 2}})
+    cfg = compose("evaluate", [f"checkpoints={ckpts}", f"paths.data_dir={root / 'data'}", f"paths.output_dir={tmp_path}",
+                               "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
+                               "data.test_laps_per_direction=1", "data.val_laps_per_direction=1",
+                               "closed_loop.enabled=false", "tracking.enabled=false", "handover=auto",
+                               f"out_dir={tmp_path / 'report'}"])
+    res = evaluate(cfg)
+    assert res["label_lead"] == {**{n: 2 for n in servants}, "pilotnet": 0}
+    assert res["handover_fit"]["label_lead"] == 2
+    models = load_models(ckpts, ["mcn", *servants])
+    laps = []
+    for p in val_laps(cfg):
+        with FramesFile(p) as f:
+            laps.append((f.x[:], np.asarray(f.steering[:], dtype=np.float32)))
+    d = Dispatcher.from_registry(models)
+    _, led = d.fit_handover([(x, lead_steering(y, 2)) for x, y in laps])
+    _, same = d.fit_handover(laps)
+    assert res["handover_fit"]["mse"] == pytest.approx(led) and led != pytest.approx(same)
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "Trained with a label lead (`trainer.label_lead`, frames): " + ", ".join(f"{n} 2" for n in servants) in report

@@ -63,7 +63,9 @@ def evaluate(cfg: DictConfig) -> dict:
     out = Path(str(cfg.out_dir)) if cfg.out_dir else ckpts.parent / "report"
     out.mkdir(parents=True, exist_ok=True)
     dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
-    handover_fit = set_handover(dispatcher, cfg.get("handover"), cfg, ckpts, hierarchy)
+    leads = label_leads(ckpts, [n for n in names if models[n].role == "servant"])
+    handover_fit = set_handover(dispatcher, cfg.get("handover"), cfg, ckpts, hierarchy,
+                                lead=common_lead({n: leads[n] for n in tasks.servants()}))
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
     laps = test_laps(cfg)
     log.info("evaluating on %d held-out laps", len(laps))
@@ -72,7 +74,8 @@ def evaluate(cfg: DictConfig) -> dict:
     res = offline_metrics(scores, tasks)
     res.update(checkpoints=str(cfg.checkpoints), base_laps=base_laps_of(ckpts, names),
                servants={t.name: t.servant for t in tasks},
-               smoothing={n: m.smoothing for n, m in models.items() if m.role == "servant"}, handover=dispatcher.handover)
+               smoothing={n: m.smoothing for n, m in models.items() if m.role == "servant"}, handover=dispatcher.handover,
+               label_lead=leads)
     if handover_fit:
         res["handover_fit"] = handover_fit
     res["options"] = option_report(dispatcher, val_laps(cfg), laps, ckpts)
@@ -100,6 +103,23 @@ def _check_tested_laps(ckpts: Path, classifier: str, laps: list[Path]) -> None:
     if tested is not None and sorted(tested) != sorted(p.name for p in laps):
         log.warning("the held-out laps differ from those %s was tested on in training (%s ...): give evaluate the "
                     "data.* lap counts (or the experiment) that training used", classifier, ", ".join(sorted(tested)[:2]))
+
+
+def label_leads(folder, names) -> dict[str, int]:
+    """{servant: the ``trainer.label_lead`` it was trained with} (0 for a checkpoint that predates it)."""
+    return {n: int(((read_checkpoint_meta(Path(str(folder)) / f"{n}.safetensors").get("config") or {})
+                    .get("trainer") or {}).get("label_lead") or 0) for n in names}
+
+
+def common_lead(leads: dict[str, int]) -> int:
+    """The hierarchy's servants' common label lead, which the handover fit scores against; servants trained
+    with different leads are fitted against the recorded steering itself (0), with a warning."""
+    values = set(leads.values())
+    if len(values) > 1:
+        log.warning("the servants were trained with different trainer.label_lead (%s): the handover is fitted "
+                    "against the recorded steering", ", ".join(f"{n} {k}" for n, k in leads.items()))
+        return 0
+    return values.pop() if values else 0
 
 
 def base_laps_of(folder, names) -> dict[str, int]:

@@ -217,6 +217,12 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     if res.get("smoothing"):
         lines += ["Steering low-pass of each servant (`smoothing`, applied by the dispatcher): "
                   + ", ".join(f"{n} {v:g}" for n, v in res["smoothing"].items()) + ".", ""]
+    led = {n: k for n, k in (res.get("label_lead") or {}).items() if k}
+    if led:
+        lines += ["Trained with a label lead (`trainer.label_lead`, frames): " + ", ".join(f"{n} {k}" for n, k in
+                  led.items()) + ". The offline figures below compare each frame with its own recorded steering "
+                  "(the paper's figure), not with the later steering these servants learned; the closed loop "
+                  "compares with the noise-free expert.", ""]
     fit = res.get("handover_fit")
     if res.get("handover") or fit:
         lines += [f"Handover (`handover`): for {res['handover']} frames from each task switch on, the outgoing and "
