@@ -101,7 +101,7 @@ def run(cfg: DictConfig) -> dict:
             if still_improving(meta.get("history") or []):
                 improving.append(name)
         disp = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
-        fit = set_handover(disp, cfg.get("handover"), ecfg)
+        fit = set_handover(disp, cfg.get("handover"), ecfg, lead=int((cfg.get("trainer") or {}).get("label_lead") or 0))
         base = SingleServant(models[cfg.baseline], throttle=0.5)
         scores = score_laps(disp, base, laps)
         res = offline_metrics(scores, tasks)
