@@ -50,7 +50,8 @@ def make_checkpoints(folder: Path, names, smoothing=(0.0, 0.3, 0.5), configs=Non
                 y = m.decode_windows(m.encode(x)) / m.output_scale
                 head.weight.mul_(0.3 / (y.abs().mean() + 1e-6))
                 head.bias.fill_(0.05)
-        save_checkpoint(m, folder / f"{n}.safetensors")
+        # every other servant as trained with trainer.label_lead=1 (the checkpoint's stored config)
+        save_checkpoint(m, folder / f"{n}.safetensors", cfg={"trainer": {"label_lead": i % 2}})
     return folder
 
 
@@ -93,6 +94,8 @@ def test_zoo_bundle_steers_as_the_torch_step(zoo):
     assert s2["history"] == 20 and s2["encode"] and s2["decode"] and s2["handoff"][0]["key"].endswith(":in")
     assert "model" in doc["servants"]["srn_zone1"] and doc["servants"]["srn_zone1"]["history"] == 1
     assert {s["smoothing"] for s in doc["servants"].values()} > {0.0}
+    names = ["mcn", *get_tasks().servants()]
+    assert {n: s["label_lead"] for n, s in doc["servants"].items()} == {n: names.index(n) % 2 for n in doc["servants"]}
     assert set(doc["files"]) == {p.name for p in bundle.iterdir()} - {BUNDLE_FILE}
     assert json.loads((bundle / writer.REPORT_FILE).read_text()) == report
 
