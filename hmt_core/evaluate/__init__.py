@@ -34,7 +34,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig
 
-from hmt_core.models.checkpoint import load_models, read_checkpoint_meta
+from hmt_core.models.checkpoint import load_models, read_checkpoint_meta, trained_label_lead
 from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 from hmt_core.tasks import get_tasks
 from hmt_core.train.tracking import Tracker
@@ -107,8 +107,7 @@ def _check_tested_laps(ckpts: Path, classifier: str, laps: list[Path]) -> None:
 
 def label_leads(folder, names) -> dict[str, int]:
     """{servant: the ``trainer.label_lead`` it was trained with} (0 for a checkpoint that predates it)."""
-    return {n: int(((read_checkpoint_meta(Path(str(folder)) / f"{n}.safetensors").get("config") or {})
-                    .get("trainer") or {}).get("label_lead") or 0) for n in names}
+    return {n: trained_label_lead(Path(str(folder)) / f"{n}.safetensors") for n in names}
 
 
 def common_lead(leads: dict[str, int]) -> int:

@@ -42,7 +42,7 @@ from hmt_core.decision import OPTIONS_FILE
 from hmt_core.errors import ConfigError
 from hmt_core.models.builder import GraphModel
 from hmt_core.models.ops import RNN_GATES, WindowRNN
-from hmt_core.models.checkpoint import HANDOVER_FILE, load_handover_fit, load_models, read_checkpoint_meta
+from hmt_core.models.checkpoint import HANDOVER_FILE, load_handover_fit, load_models, trained_label_lead
 from hmt_core.models.dispatcher import Dispatcher, SingleServant
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
@@ -165,13 +165,6 @@ def _git_commit() -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return (r.stdout.strip() or None) if r.returncode == 0 else None
-
-
-def _label_lead(path: Path) -> int:
-    """The ``trainer.label_lead`` a servant was trained with (0 before it existed), for the record: a car's
-    user sees whether the servants learned the recorded steering or the steering frames later."""
-    cfg = read_checkpoint_meta(path).get("config") or {}
-    return int((cfg.get("trainer") or {}).get("label_lead") or 0)
 
 
 def _export_servant(m: GraphModel, tmp: Path, example: torch.Tensor) -> dict:
@@ -342,7 +335,7 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
         for t in registry:
             if t.servant not in doc["servants"]:
                 doc["servants"][t.servant] = _export_servant(models[t.servant], tmp, example)
-                doc["servants"][t.servant]["label_lead"] = _label_lead(src / f"{t.servant}.safetensors")
+                doc["servants"][t.servant]["label_lead"] = trained_label_lead(src / f"{t.servant}.safetensors")
         for s in doc["servants"].values():
             s["tasks"] = [t.id for t in registry if doc["servants"].get(t.servant) is s]
         inputs = {}

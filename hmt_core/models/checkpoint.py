@@ -154,6 +154,13 @@ def read_checkpoint_meta(path: str | Path) -> dict:
     return _meta_json(path, _sniff(path), FORMAT)
 
 
+def trained_label_lead(path: str | Path) -> int:
+    """The ``trainer.label_lead`` a checkpoint's model was trained with, from its stored config (0 for a
+    checkpoint saved without one, or before the key existed)."""
+    cfg = read_checkpoint_meta(path).get("config") or {}
+    return int((cfg.get("trainer") or {}).get("label_lead") or 0)
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
     """(model, meta) from an hmt checkpoint: the GraphModel is rebuilt from the stored model config
     and its weights loaded (strict). Refuses pickles and non-safetensors files (CheckpointError)."""
