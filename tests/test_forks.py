@@ -118,6 +118,36 @@ def test_the_expert_drives_the_route_it_is_given_and_the_world_logs_it(direction
     assert (STRAIGHT, SWERVE) in seen and (SWERVE,) in seen  # both routes are options before the split
 
 
+def _labels_by_passage(setup, follow_plan: bool):
+    """Drive the expert ccw (the fork 2 m past the start line) on swerve, straight, swerve; per lap: the
+    metres from the split to the first swerve label (None: none) and the number of swerve-labelled frames."""
+    run = setup.run("ccw", routes=["swerve", "straight", "swerve"], follow_plan=follow_plan)
+    w, ex = run.world, run.expert
+    split = next(a for name, a, _ in w.track.fork_spans)
+    first, count = {}, {}
+    for _ in range(int(2.4 * setup.expected_lap_seconds() * 15)):
+        t = w.telemetry()
+        if w.zone_ahead == SWERVE and 0 <= w.lap <= 2:
+            first.setdefault(w.lap, round(w.s - split, 2))
+            count[w.lap] = count.get(w.lap, 0) + 1
+        w.step(*ex.command(t["x"], t["y"], t["heading"], t["speed"], t["s"], time=t["time"]), 1 / 15)
+    return [first.get(k) for k in range(3)], [count.get(k, 0) for k in range(3)], [p.route for p in w.passages]
+
+
+def test_recorded_zones_at_a_fork_are_the_route_the_expert_drives():
+    """Recording (`follow_plan`): the frames are labelled with the route the expert chose, from just before
+    the split; without it (a network driving) the world goes by the nearer centreline, which for the first
+    metre past the split is still the previous passage's route."""
+    setup = SimSetup.create("fork", "xmaxx", "zed")
+    first, count, routes = _labels_by_passage(setup, follow_plan=True)
+    assert routes[:2] == ["swerve", "straight"]
+    assert count[1] == 0  # the straight passage: not one swerve label
+    assert all(-0.6 <= first[k] <= 0.0 for k in (0, 2)) and min(count[0], count[2]) > 60
+    near, near_count, _ = _labels_by_passage(setup, follow_plan=False)
+    assert near_count[1] > 0  # by position: swerve labels on the straight passage (what v4 recorded)
+    assert near[2] > 0.3  # and the swerve after a straight passage named late
+
+
 def test_recorded_laps_carry_the_option_sets_into_the_frames_files(tmp_path):
     laps = record_laps(tmp_path / "laps", 1, track="fork", seed=3, frame_rate=5, progress=False)
     for lap in laps:

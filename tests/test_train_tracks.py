@@ -10,6 +10,7 @@ import pytest
 from hmt_core.config import compose
 from hmt_core.config.schema import validate
 from hmt_core.data.datasets import base_laps
+from hmt_core.drive.record import FORKLESS_DATA_VERSION, SIM_DATA_VERSION
 from hmt_core.errors import ConfigError
 from hmt_core.sim.generate import GenParams, generate_tracks, generated_set, resolve_tracks
 from hmt_core.train import laps as train_data
@@ -72,7 +73,10 @@ def test_laps_across_tracks_split_by_track_and_by_lap(tmp_path):
 def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):
     cfg = _cfg(tmp_path)
     root = train_data.sim_dataset_dir(cfg.data, tmp_path)
-    assert root.name == f"five_zone-seed0-v{train_data.SIM_DATA_VERSION}-" + root.name.split("-")[-1]
+    # v5 changed only what a track with forks records: the five-zone track's laps keep v4's folder
+    assert root.name == f"five_zone-seed0-v{FORKLESS_DATA_VERSION}-" + root.name.split("-")[-1]
+    fork = train_data.sim_dataset_dir(cfg.data, tmp_path, track="fork")
+    assert fork.name.startswith(f"fork-seed0-v{SIM_DATA_VERSION}-") and SIM_DATA_VERSION > FORKLESS_DATA_VERSION
     assert train_data._sim_options(cfg.data, tmp_path, False) == {"frame_rate": 5}  # randomize=auto, one track: off
     assert train_data._sim_options(_cfg(tmp_path, "data.randomize=true").data, tmp_path, False)["randomize"] is True
     assert "randomize" not in train_data._sim_options(cfg.data, tmp_path, True)  # test tracks: test_randomize=false

@@ -14,10 +14,11 @@ schedule:
   models:
     mcn_options: {base_laps: 12, epochs: 10}
     srn_zone1: {base_laps: 8, epochs: 12}
-    srn_zone2: {base_laps: 12, epochs: 40, trainer: {zone_margin: 15}}
-    # the swerve is on every other lap: all 12 training laps; and the 15 frames before its runs, where the
-    # expert already turns in (up to -32 on a validation lap while the frames are still the approach's
-    # straightaway): at the fork the intent hands SRN 2 the car from the approach on, so it must steer there
+    srn_zone2: {base_laps: 12, epochs: 40, trainer: {zone_margin: 32}}
+    # the swerve is on every other lap: all 12 training laps; and the 32 frames either side of its runs: at
+    # the fork the intent hands SRN 2 the car as soon as the MCN names both routes, which the option labels
+    # place 3.5 m before the split (OPTION_LOOKAHEAD + LABEL_LOOKAHEAD; ~31 frames at the straightaway's
+    # 1.7 m/s and 15 fps), so it must drive the approach, and turn in where the expert does
     srn_zone3: {base_laps: 12, epochs: 30}   # one short tight turn a lap (30 frames): 8 laps x 10 epochs underfit
     srn_zone4: {base_laps: 8, epochs: 12, trainer: {scheduler: {warmup_epochs: 1}}}
     # SRN 4 without the warm-up stalled here (train and validation MSE 600-700 over 8 epochs: a constant
@@ -34,6 +35,8 @@ closed_loop:
   laps: 10
   intents: random
 trainer:
+  label_lead: 1     # the servants steer as the expert does a frame later, without its hands' lag
+                    # (docs/training.md "Label lead"): this experiment is judged closed loop, at the fork
   segment_len: 48
   smoothing: auto
   grad_clip: 5

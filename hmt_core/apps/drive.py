@@ -47,7 +47,7 @@ def build_sim(cfg: DictConfig, monitor: Monitor | None = None):
     intents, destination = cfg.get("intents"), cfg.get("destination")
     intents = list(intents) if isinstance(intents, ListConfig) else intents
     routes = expert_routes(intents, destination, setup.track.oriented(direction))
-    run = setup.run(direction, routes=routes)
+    run = setup.run(direction, routes=routes, follow_plan=cfg.mode == "recording")  # the expert drives
     rate = float(setup.camera.frame_rate) if s.frame_rate is None else check_frame_rate(s.frame_rate, key="sim.frame_rate")
     laps, max_s = int(s.laps), float(cfg.max_seconds)
 

@@ -15,6 +15,7 @@ from hmt_core.errors import HmtError
 from hmt_core.sim.camera import check_frame_rate
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.sim.setup import SimSetup
+from hmt_core.sim.track import track_has_forks
 from hmt_core.tasks import DIRECTIONS
 
 from .parts import CommandMap, LapRecorderPart
@@ -46,9 +47,17 @@ class _Progress:
 
 # Bumped whenever what the simulator records changes (v2: Slip disturbances instead of expert drift,
 # quieter hands; v3: zone labels 0.5 m ahead of the car; v4: the expert's look-ahead no longer grows with
-# speed, so its steering is a function of the pose the camera sees), so cached datasets of an older
-# simulator are not reused for training.
-SIM_DATA_VERSION = 4
+# speed, so its steering is a function of the pose the camera sees; v5: at a fork, the zones and option sets
+# are those of the route the expert drives from the split on, where v4 named the nearer centreline's, the
+# route of the passage before, for the first metre), so cached datasets of an older simulator are not
+# reused for training. v5 changed nothing on a track without forks: its laps keep v4's (`sim_data_version`).
+SIM_DATA_VERSION = 5
+FORKLESS_DATA_VERSION = 4
+
+
+def sim_data_version(track) -> int:
+    """The data version a track's recorded laps are filed under (a bundled name or a track file)."""
+    return SIM_DATA_VERSION if track_has_forks(track) else FORKLESS_DATA_VERSION
 
 
 def alternate_routes(track, offset: int = 0):
@@ -94,7 +103,7 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
             continue
         last = max(missing)
         run = setup.run(direction, slip=True, routes=alternate_routes(setup.track, d_index)
-                        if routes == "alternate" else routes)
+                        if routes == "alternate" else routes, follow_plan=True)
         world = run.world
 
         def wanted(lap: int, missing=missing, last=last) -> bool:

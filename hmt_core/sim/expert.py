@@ -158,6 +158,13 @@ class Expert:
         self._decided = fork.name
         return True
 
+    def planned_route(self, fork: str) -> str | None:
+        """The route this expert has chosen for the passage of `fork` under way (None: not chosen yet, or
+        no route plan): a `World.route_plan`."""
+        if self.routes is None or self._decided != fork:
+            return None
+        return self.track.route[fork]
+
     # --- the command ---------------------------------------------------------------------------
     def command(self, x: float, y: float, heading: float, speed: float, s: float, time: float | None = None,
                 dt: float | None = None) -> tuple[float, float]:

@@ -76,11 +76,13 @@ class SimSetup:
         return self.seed * 2 + (0 if direction == "cw" else 1)
 
     def run(self, direction: str, run_up: float = RUN_UP, expert_noise: bool = True, slip: bool = False,
-            routes=None) -> SimRun:
+            routes=None, follow_plan: bool = False) -> SimRun:
         """One direction's world, renderer and expert. `slip=True` (recording) disturbs the car with
         `Slip` episodes instead of having the expert drift on purpose, so recorded steering is always
         the expert's correction at the pose the camera sees. `routes`: the expert's route at each fork
-        (`Expert`; a track without forks ignores it)."""
+        (`Expert`; a track without forks ignores it). `follow_plan=True` (the expert drives: recording): at a
+        fork the world is on the route the expert chose (`World.route_plan`), so the recorded zones and option
+        sets are that route's from the split on."""
         t = self.track.oriented(direction)
         seed = self.direction_seed(direction)
         expert = Expert(t, self.vehicle, self.tasks, seed=seed, noise=expert_noise,
@@ -89,6 +91,8 @@ class SimSetup:
         world = World.at(t, self.vehicle, s=-run_up, speed=speed)
         if slip:
             world.slip = Slip(seed)
+        if follow_plan and routes is not None and t.forks:
+            world.route_plan = expert.planned_route
         renderer = StereoRenderer(self.camera, t, seed=seed, randomize=self.randomize)
         return SimRun(t, world, renderer, expert)
 

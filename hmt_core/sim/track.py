@@ -249,6 +249,13 @@ def track_name(name_or_path: str | Path) -> str:
     return str(name) if name else path.stem
 
 
+def track_has_forks(name_or_path: str | Path) -> bool:
+    """Whether a track file has a fork among its segments, read from the file without building the track."""
+    data = configs.read_yaml(find_track_file(name_or_path))
+    segs = data.get("segments") if isinstance(data, dict) else None
+    return any(isinstance(seg, dict) and "fork" in seg for seg in (segs if isinstance(segs, list) else []))
+
+
 def _num(d: dict, key: str, err, where: str = "", positive: bool = True, low: float | None = None,
          high: float | None = None) -> float:
     if key not in d:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -95,6 +96,11 @@ class World:
     time: float = 0.0
     progress: float = 0.0  # unwrapped arc length driven since the start line (m)
     slip: Slip | None = None  # a disturbance of the car (recording: see Slip); None in closed-loop runs
+    # fork name -> the route the driver has chosen there (None: not chosen), when the driver's plan is known
+    # (the expert recording laps): the world then takes that route from `LABEL_LOOKAHEAD` before the split
+    # on, so the recorded zones and option sets are those of the route driven; None (a network driving):
+    # the nearest centreline decides (`_route`)
+    route_plan: Callable[[str], str | None] | None = None
 
     def __post_init__(self):
         self.cones = self.track.cones.copy()
@@ -177,9 +183,20 @@ class World:
         """On a track with forks: from a fork's split until it is committed (`COMMIT_MARGIN` past where its routes
         part) the car is on whichever route's centreline is nearest (the track switches to that combination of
         routes, progress kept); then its route holds until the rejoin (near the merge the routes are close
-        again); leaving a fork logs the passage."""
+        again); leaving a fork logs the passage. With a `route_plan` that has chosen this fork's route, the car
+        is on that route from `LABEL_LOOKAHEAD` before the split (the driver's choice, not its position,
+        labels the frames: before it, a nearer centreline would name the other route's task)."""
+        planned = False
+        if self.route_plan is not None:
+            ahead = self.track.fork_ahead(self.s, LABEL_LOOKAHEAD)
+            want = self.route_plan(ahead[0]) if ahead is not None else None
+            if want is not None:
+                planned = True
+                if want != self.track.route[ahead[0]]:
+                    sib = self.track.variant({ahead[0]: want})
+                    self._switch(sib, *sib.project(self.state.x, self.state.y, s_hint=self.s))
         inside = next((sp for sp in self.track.fork_spans if sp[1] <= self.s <= sp[2]), None)
-        if inside is not None and self.s - inside[1] <= self.track.parting(inside[0]) + COMMIT_MARGIN:
+        if not planned and inside is not None and self.s - inside[1] <= self.track.parting(inside[0]) + COMMIT_MARGIN:
             best, s_b, off_b = self.track, self.s, self.offset
             for sib in self.track.siblings(inside[0]):
                 if sib.route == self.track.route:
@@ -188,13 +205,17 @@ class World:
                 if abs(off2) + SWITCH_MARGIN < abs(off_b):
                     best, s_b, off_b = sib, s2, off2
             if best is not self.track:
-                laps = math.floor(self.progress / self.track.length)
-                self.track, self.s, self.offset = best, s_b, off_b
-                self.progress = laps * best.length + s_b
+                self._switch(best, s_b, off_b)
         now = inside[0] if inside is not None else None
         if self._inside is not None and now != self._inside:
             self.passages.append(ForkPassage(self._inside, self.lap, self.track.route[self._inside], self.time))
         self._inside = now
+
+    def _switch(self, track: Track, s: float, offset: float) -> None:
+        """Onto another combination of routes (a sibling of the track), the laps driven kept."""
+        laps = math.floor(self.progress / self.track.length)
+        self.track, self.s, self.offset = track, float(s), float(offset)
+        self.progress = laps * track.length + self.s
 
     @property
     def options(self) -> list[int]:

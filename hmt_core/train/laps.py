@@ -29,7 +29,7 @@ from hmt_core.config.schema import sim_seeds
 from hmt_core.data.datasets import base_laps
 from hmt_core.data.splits import Splits, laps_per_direction, split_data
 from hmt_core.data.editor import output_name, process_folder
-from hmt_core.drive.record import SIM_DATA_VERSION, lap_file_name, record_laps
+from hmt_core.drive.record import lap_file_name, record_laps, sim_data_version
 from hmt_core.errors import ConfigError
 from hmt_core.sim.generate import resolve_tracks
 from hmt_core.sim.track import find_track_file, track_name
@@ -96,7 +96,7 @@ def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None, track: 
     track = str(dcfg.track if track is None else track)
     is_file = track.endswith((".yaml", ".yml"))
     stem = Path(track).stem if is_file else track
-    name = f"{stem}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{SIM_DATA_VERSION}"
+    name = f"{stem}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{sim_data_version(track)}"
     extra = _sim_options(dcfg, data_dir, test_only)
     if is_file:
         extra["track_sha256"] = hashlib.sha256(find_track_file(track).read_bytes()).hexdigest()
