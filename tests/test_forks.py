@@ -119,13 +119,13 @@ def test_the_expert_drives_the_route_it_is_given_and_the_world_logs_it(direction
 
 
 def _labels_by_passage(setup, follow_plan: bool):
-    """Drive the expert ccw (the fork 2 m past the start line) on swerve, straight, swerve; per lap: the
+    """Drive the expert ccw (the fork half a lap past the start line) on swerve, straight, swerve; per lap: the
     metres from the split to the first swerve label (None: none) and the number of swerve-labelled frames."""
     run = setup.run("ccw", routes=["swerve", "straight", "swerve"], follow_plan=follow_plan)
     w, ex = run.world, run.expert
     split = next(a for name, a, _ in w.track.fork_spans)
     first, count = {}, {}
-    for _ in range(int(2.4 * setup.expected_lap_seconds() * 15)):
+    for _ in range(int(3.0 * setup.expected_lap_seconds() * 15)):
         t = w.telemetry()
         if w.zone_ahead == SWERVE and 0 <= w.lap <= 2:
             first.setdefault(w.lap, round(w.s - split, 2))
@@ -336,7 +336,8 @@ def test_the_live_page_gets_a_next_intent_row_that_queues_for_the_next_fork(fork
 
 def test_a_passage_the_car_never_completed_counts_as_not_followed():
     """The engine decided a passage (intent swerve) but the run ended there (the car left the lane before it
-    committed): the passage is reported with no route taken and is not followed."""
+    committed): the passage is reported with no route taken and is not followed, once; what the engine
+    decided after that, the lost car's options flickering off the track, is no passage."""
     from types import SimpleNamespace
 
     from hmt_core.evaluate.closed_loop import fork_passages
@@ -344,7 +345,8 @@ def test_a_passage_the_car_never_completed_counts_as_not_followed():
 
     world = SimpleNamespace(lap=3, passages=[SimpleNamespace(fork="island", lap=k, route="straight") for k in range(3)])
     engine = SimpleNamespace(log=[{"passage": k, "fork": "island", "intended": i}
-                                  for k, i in enumerate(["straight", "straight", "straight", "swerve"])])
+                                  for k, i in enumerate(["straight", "straight", "straight", "swerve", "swerve",
+                                                         "straight"])])
     assert fork_passages(world, engine)["with_intent"] == 3  # all laps driven: the last is the next lap's
     fp = fork_passages(world, engine, ended_early=True)
     assert fp["with_intent"] == 4 and fp["followed"] == 3 and fp["followed_share"] == 0.75

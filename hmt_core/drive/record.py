@@ -49,9 +49,11 @@ class _Progress:
 # quieter hands; v3: zone labels 0.5 m ahead of the car; v4: the expert's look-ahead no longer grows with
 # speed, so its steering is a function of the pose the camera sees; v5: at a fork, the zones and option sets
 # are those of the route the expert drives from the split on, where v4 named the nearer centreline's, the
-# route of the passage before, for the first metre), so cached datasets of an older simulator are not
-# reused for training. v5 changed nothing on a track without forks: its laps keep v4's (`sim_data_version`).
-SIM_DATA_VERSION = 5
+# route of the passage before, for the first metre; v6: the bundled fork track's start line moved half a lap
+# from the fork, a bundled track's laps being filed by this version where a track file's are by its contents),
+# so cached datasets of an older simulator are not reused for training. v5 and v6 changed nothing on a track
+# without forks: its laps keep v4's (`sim_data_version`).
+SIM_DATA_VERSION = 6
 FORKLESS_DATA_VERSION = 4
 
 

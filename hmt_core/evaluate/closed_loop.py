@@ -299,9 +299,9 @@ def fork_passages(world, engine=None, ended_early: bool = False) -> dict:
     intended = {e["passage"]: e["intended"] for e in log}
     rows = [{"fork": p.fork, "lap": p.lap, "taken": p.route, "intended": intended.get(k)}
             for k, p in enumerate(world.passages)]
-    if ended_early:
+    if ended_early:  # the passage under way when the run ended; a lost car's later decisions are not passages
         rows += [{"fork": e["fork"], "lap": world.lap, "taken": None, "intended": e["intended"]}
-                 for e in log if e["passage"] >= len(world.passages)]
+                 for e in log if e["passage"] >= len(world.passages)][:1]
     with_intent = [r for r in rows if r["intended"]]
     return {"passages": rows, "with_intent": len(with_intent),
             "followed": sum(r["taken"] == r["intended"] for r in with_intent),
