@@ -12,10 +12,13 @@ core's plugin and registers the two built-in ones through that same hook:
 - ``argmax`` (the default): the most probable task, whatever the options (the paper's MCN; `ArgmaxEngine`).
 - ``intent``: `IntentEngine`, with an intent queue: one entry per fork passage, in driving order (a route
   name, ``left``, ``right``, or ``any``), or ``random`` (a seeded draw per passage), or a destination (a
-  route or a named segment) that `plan` turns into such a queue. At a fork, once the MCN's options hold
-  two or more of the fork's routes' tasks, it hands over the intended route's task until the options
-  have held at most one of them for `RELEASE` frames (the car has committed); then the passage's intent
-  is consumed. With nothing queued it is `argmax`, bit for bit.
+  route or a named segment) that `plan` turns into such a queue. At a fork, once the MCN's options have
+  held two or more of the fork's routes' tasks for `ENGAGE` frames in a row, it hands over the intended
+  route's task until the options have held at most one of them for `RELEASE` frames (the car has
+  committed); then the passage's intent is consumed. Where one route task gives way to another (the end of
+  a swerve, merging into the straightaway after it), both are options for a frame or two: that is a zone
+  boundary, not a fork, and `ENGAGE` keeps it from taking an intent. With nothing queued it is `argmax`,
+  bit for bit.
 
 A factory is called as ``factory(task_ids, route_map, **options)`` with ``task_ids`` the MCN's outputs'
 task ids in order, ``route_map`` the forks in driving order (`route_map` of ``hmt_core.sim.track.Track``:
@@ -36,6 +39,7 @@ from .plugins import get_manager
 
 DEFAULT_THRESHOLD = 0.2  # an output at or above this probability is an option (before a fit)
 OPTIONS_FILE = "options.json"  # the fitted thresholds, beside the checkpoints (hmt evaluate) and in a bundle
+ENGAGE = 3  # frames in a row with two or more of a fork's route tasks among the options: the fork is here
 RELEASE = 5  # frames with at most one of the fork's route tasks among the options: the passage is over
 SIDES = ("left", "right")
 ANY = "any"
@@ -148,6 +152,7 @@ class IntentEngine:
         self.rng = np.random.default_rng([self.seed, 31])
         self.k = 0  # fork passages decided so far
         self.engaged: str | None = None  # the route handed over at the fork under way
+        self.ahead = 0  # frames in a row, not engaged, with two or more of the fork's route tasks as options
         self.quiet = 0
         self.log: list[dict] = []
 
@@ -183,8 +188,10 @@ class IntentEngine:
         route_idx = {r: self._index(info["task"]) for r, info in fork["routes"].items()}
         seen = [r for r, i in route_idx.items() if i is not None and i in self.options(probs)]
         if self.engaged is None:
-            if len(seen) < 2:
+            self.ahead = self.ahead + 1 if len(seen) >= 2 else 0
+            if self.ahead < ENGAGE:
                 return int(np.argmax(probs))
+            self.ahead = 0
             route = self._intent(fork)
             self.engaged = route or ""
             self.quiet = 0

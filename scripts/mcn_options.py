@@ -1,7 +1,9 @@
 """A trained MCN alone (no servants needed) on an experiment's test laps: its task accuracy per direction,
 split into the laps of test-only tracks (`data.test_tracks`: tracks no training saw) and those of the
 training tracks; and its option sets: thresholds fitted on the validation laps, precision and recall at
-forks and away (`hmt_core.evaluate.options`, what `hmt evaluate` reports for a whole hierarchy).
+forks and away (`hmt_core.evaluate.options`, what `hmt evaluate` reports for a whole hierarchy); and, on the
+validation laps, how many frames in a row the options name two or more of a fork's route tasks, at the fork
+and elsewhere (a zone boundary's overlap: what the intent engine's `ENGAGE` must outlast, `hmt_core.decision`).
 docs/results.md, "the fork track" and "tracks never seen".
 
     python scripts/mcn_options.py runs/fork/checkpoints experiment=fork
@@ -19,6 +21,7 @@ from hmt_core.config import compose
 from hmt_core.config.schema import validate
 from hmt_core.evaluate.options import fit_thresholds, lap_options, option_metrics
 from hmt_core.models.checkpoint import load_models
+from hmt_core.sim.track import Track
 from hmt_core.tasks import get_tasks
 from hmt_core.data.frames import FramesFile
 from hmt_core.train.laps import data_splits, held_out_dirs
@@ -63,6 +66,16 @@ def main(folder: str, *overrides: str) -> None:
     thr = fit_thresholds(v)
     print(json.dumps({"thresholds": dict(zip([x.name for x in tasks], thr)), "validation_laps": len(v),
                       "test_laps": len(t), "fitted": option_metrics(t, thr)}, indent=1))
+    forks = Track.load(str(cfg.data.track)).route_map() if cfg.data.source == "sim" else []
+    cols = [[int(np.flatnonzero(ids == r["task"])[0]) for r in f["routes"].values()] for f in forks]
+    runs: dict = {"at forks": [], "elsewhere": []}
+    for d, c in ((d, c) for d in v for c in cols):
+        several = (d["probs"][:, c] >= np.asarray(thr)[c]).sum(1) >= 2
+        edges = np.diff(np.r_[0, several.astype(int), 0])
+        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+            runs["at forks" if (d["truth"][a:b].sum(1) >= 2).any() else "elsewhere"].append(int(b - a))
+    print("validation laps, runs of frames whose options hold two or more of a fork's route tasks: "
+          + "; ".join(f"{k}: {len(r)} runs, {min(r, default=0)}-{max(r, default=0)} frames" for k, r in runs.items()))
     for th in (0.2, 0.1, 0.05):
         m = option_metrics(t, [th] * len(tasks))
         if any(m[d]["fork_frames"] for d in m):

@@ -21,7 +21,7 @@ from hmt_core.data.calibration import PwmCalibration
 from hmt_core.data.laplog import LapReader
 from hmt_core.drive import ArduinoSerial, CommandMap, ModeSwitch, SimActuator, SimCamera, ZedCamera, build_vehicle
 from hmt_core.drive import protocol as P
-from hmt_core.decision import IntentEngine
+from hmt_core.decision import ENGAGE, IntentEngine
 from hmt_core.drive.hardware import FixedRequest, IntentSwitch, KeyRequest, SwitchRequest
 from hmt_core.drive.parts import DriveFault
 from hmt_core.errors import ConfigError, HmtError
@@ -633,7 +633,7 @@ def test_an_intent_from_the_transmitter_reaches_the_decision_engine(capsys):
     finally:
         b.close()
     assert engine.queue == ["left", "right", "left"]
-    assert engine(np.array([0.6, 0.4])) == 1  # the first fork: left is the swerve (task 2)
+    assert [engine(np.array([0.6, 0.4])) for _ in range(ENGAGE)][-1] == 1  # the first fork: left is the swerve (task 2)
 
     def refuse(intent):  # an engine that does not take it: one warning line, nothing queued, no fault
         raise ConfigError(f"intent: {intent!r} is not a route of this track")

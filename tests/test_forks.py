@@ -15,7 +15,7 @@ from hmt_core.apps.drive import intent_engine
 from hmt_core.data.editor import process_folder
 from hmt_core.data.frames import FramesFile
 from hmt_core.data.laplog import LapReader, mask_tasks
-from hmt_core.decision import ArgmaxEngine, IntentEngine, check_intents, engine_names, make_engine, plan
+from hmt_core.decision import ENGAGE, ArgmaxEngine, IntentEngine, check_intents, engine_names, make_engine, plan
 from hmt_core.drive.hardware import KeyRequest
 from hmt_core.drive.monitor import Monitor
 from hmt_core.drive.record import record_laps
@@ -176,10 +176,25 @@ def test_an_intent_is_handed_over_at_the_fork_and_consumed_when_the_car_commits(
     at_fork = np.array([0.55, 0.40, 0.0, 0.0, 0.05])  # both routes' tasks are options; argmax says straight
     on_straight = np.array([0.9, 0.05, 0.0, 0.0, 0.05])
     assert e(np.array([0.1, 0.0, 0.0, 0.0, 0.9])) == 4  # away from the fork: argmax
-    assert [e(at_fork) for _ in range(4)] == [1] * 4  # left (ccw) is the swerve: task 2, index 1
+    # both routes' tasks for ENGAGE frames in a row: the fork; argmax until then; left (ccw) is the swerve
+    assert [e(at_fork) for _ in range(ENGAGE + 3)] == [0] * (ENGAGE - 1) + [1] * 4
     assert [e(on_straight) for _ in range(5)] == [1] * 4 + [0]  # released after RELEASE quiet frames
     assert e.log == [{"passage": 0, "fork": "island", "intended": "swerve"}] and e.queue == ["straight"]
-    assert e(at_fork) == 0 and e.log[-1]["intended"] == "straight"
+    assert [e(at_fork) for _ in range(ENGAGE)][-1] == 0 and e.log[-1]["intended"] == "straight"
+
+
+def test_a_zone_boundary_between_two_route_tasks_takes_no_intent(fork):
+    """Leaving the swerve for the straightaway after the merge, both are options for a frame or two: no fork
+    passage, the queue untouched, argmax throughout; the fork itself then takes the first intent."""
+    e = IntentEngine([1, 2, 3, 4, 5], fork.route_map(), intents=["straight", "swerve"])
+    on_swerve, on_straight = np.array([0.1, 0.85, 0.0, 0.0, 0.05]), np.array([0.9, 0.05, 0.0, 0.0, 0.05])
+    merge = np.array([0.5, 0.45, 0.0, 0.0, 0.05])
+    frames = [on_swerve] * 3 + [merge] * (ENGAGE - 1) + [on_straight] * 3 + [merge] + [on_straight] * 3
+    assert [e(p) for p in frames] == [int(np.argmax(p)) for p in frames]
+    assert e.log == [] and e.queue == ["straight", "swerve"]
+    at_fork = np.array([0.40, 0.55, 0.0, 0.0, 0.05])  # argmax the swerve; the intent is the straight
+    assert [e(at_fork) for _ in range(ENGAGE)] == [1] * (ENGAGE - 1) + [0]
+    assert e.log == [{"passage": 0, "fork": "island", "intended": "straight"}]
 
 
 def test_bad_intents_and_destinations_are_one_line(fork):
@@ -317,7 +332,7 @@ def test_keyboard_intents_queue_for_the_next_fork_and_leave_the_mode(fork, capsy
     assert engine.queue == ["left", "straight"]
     out = capsys.readouterr().out
     assert "intent queued: left" in out and "warning: intent: 'tunnel' is not a route of this track" in out
-    assert engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) == 1  # ccw: left is the swerve
+    assert [engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) for _ in range(ENGAGE)][-1] == 1  # ccw: left is the swerve
 
 
 def test_the_live_page_gets_a_next_intent_row_that_queues_for_the_next_fork(fork):
@@ -330,7 +345,7 @@ def test_the_live_page_gets_a_next_intent_row_that_queues_for_the_next_fork(fork
     assert set(row.choices) == {"straight", "swerve", "left", "right"}
     row.handler("left")
     assert engine.queue == ["left"] and row.current() == "left"
-    assert engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) == 1  # ccw: left is the swerve
+    assert [engine(np.array([0.55, 0.40, 0.0, 0.0, 0.05])) for _ in range(ENGAGE)][-1] == 1  # ccw: left is the swerve
     assert intent_engine(OmegaConf.create({"pilot": "expert"}), pilot, Track.load("five_zone"), None, None, monitor) is None
 
 
