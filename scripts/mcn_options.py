@@ -69,11 +69,12 @@ def main(folder: str, *overrides: str) -> None:
     forks = Track.load(str(cfg.data.track)).route_map() if cfg.data.source == "sim" else []
     cols = [[int(np.flatnonzero(ids == r["task"])[0]) for r in f["routes"].values()] for f in forks]
     runs: dict = {"at forks": [], "elsewhere": []}
-    for d, c in ((d, c) for d in v for c in cols):
-        several = (d["probs"][:, c] >= np.asarray(thr)[c]).sum(1) >= 2
-        edges = np.diff(np.r_[0, several.astype(int), 0])
-        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
-            runs["at forks" if (d["truth"][a:b].sum(1) >= 2).any() else "elsewhere"].append(int(b - a))
+    for d in v:
+        for c in cols:
+            several = (d["probs"][:, c] >= np.asarray(thr)[c]).sum(1) >= 2
+            edges = np.diff(np.r_[0, several.astype(int), 0])
+            for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+                runs["at forks" if (d["truth"][a:b].sum(1) >= 2).any() else "elsewhere"].append(int(b - a))
     print("validation laps, runs of frames whose options hold two or more of a fork's route tasks: "
           + "; ".join(f"{k}: {len(r)} runs, {min(r, default=0)}-{max(r, default=0)} frames" for k, r in runs.items()))
     for th in (0.2, 0.1, 0.05):
