@@ -132,6 +132,27 @@ def test_attribution_finds_a_pilot_that_steers_a_frame_late():
     assert attribution(rows, np.zeros((0, 1)), [], laps=2)["lag_frames"] == 0
 
 
+def test_attribution_measures_each_zones_phase_against_the_expert():
+    from hmt_core.evaluate.closed_loop import attribution
+
+    n = 90
+    t = np.arange(n, dtype=float)
+    rows = np.zeros((n, 13))
+    rows[:, 0] = np.arange(n) // 45  # two laps: the expert's change per frame is taken within each
+    rows[:, 3] = rows[:, 7] = np.repeat([1, 2, 3], 30)
+    rows[:, 5] = 20.0 * np.sin(t / 4.0)  # the expert
+    rows[:, 4] = rows[:, 5]  # zone 1: exactly the expert
+    rows[30:60, 4] = 20.0 * np.sin((t[30:60] + 0.5) / 4.0)  # zone 2: what the expert steers half a frame later
+    rows[60:, 4] = rows[60:, 5] + 2.0  # zone 3: 2 units off, in phase
+    p = attribution(rows, np.zeros((0, 1)), [], laps=2)["phase_by_zone"]
+    assert sorted(p) == ["1", "2", "3"] and p["2"]["frames"] == 30
+    assert p["1"]["mse"] == 0.0 and p["1"]["lead_frames"] == 0.0
+    assert p["2"]["lead_frames"] == pytest.approx(0.5, abs=0.03)
+    assert p["2"]["mse"] > 1.0 and p["2"]["mse_without_lead"] < 0.02 * p["2"]["mse"]
+    assert p["3"]["bias"] == pytest.approx(2.0) and abs(p["3"]["lead_frames"]) < 0.05
+    assert p["3"]["mse_without_lead"] == pytest.approx(4.0, rel=0.02)
+
+
 def test_shadow_pilots_see_the_driving_pilots_frames(tmp_path):
     """A shadow identical to the driving pilot steers what it steers, frame for frame; a hierarchy routed
     by the ground-truth zone (untrained lean zoo) names the zone's task on every frame."""

@@ -380,6 +380,33 @@ def attribution(rows: np.ndarray, more: np.ndarray, shadows: list[str], laps: in
     out["shadows"] = {name: _mse(more[:, 1 + k] - exp) for k, name in enumerate(shadows)} if len(more) else {}
     out["mse_by_lag"] = lag_mse(rows[:, 0], steer, exp)
     out["lag_frames"] = min(out["mse_by_lag"], key=out["mse_by_lag"].get) if out["mse_by_lag"] else None
+    out["phase_by_zone"] = phase_by_zone(rows[:, 0], zone, steer, exp)
+    return out
+
+
+def phase_by_zone(lap: np.ndarray, zone: np.ndarray, steer: np.ndarray, exp: np.ndarray) -> dict[str, dict]:
+    """Per zone: how far ahead of the expert the pilot steers, in fractions of a frame, and what is left.
+
+    With d the expert's change per frame (central differences within each lap), the error against the
+    expert is fitted as ``lead * d + c`` (least squares): a pilot that steers what the expert steers a
+    fraction f of a frame later has lead = f (f < 0: late). ``mse`` is the zone's MSE, ``mse_without_lead``
+    what remains once that phase is taken out (the error that no low-pass or label lead can remove:
+    the servant's shape of the steering), ``bias`` the mean error. Integer lags over the whole lap are
+    `lag_mse`'s; this one is per zone, where each servant steers."""
+    d = np.zeros(len(exp))
+    for v in np.unique(lap):
+        m = np.flatnonzero(lap == v)
+        if len(m) > 1:
+            d[m] = np.gradient(exp[m])
+    out = {}
+    for z in np.unique(zone):
+        m = zone == z
+        e, g = steer[m] - exp[m], d[m]
+        gc = g - g.mean()
+        gg = float(gc @ gc)
+        lead = float((e - e.mean()) @ gc) / gg if gg > 0 else 0.0  # with an intercept: a bias is not a phase
+        out[str(int(z))] = {"frames": int(m.sum()), "mse": _mse(e), "lead_frames": lead,
+                            "mse_without_lead": _mse(e - lead * g), "bias": float(e.mean())}
     return out
 
 

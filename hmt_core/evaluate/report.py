@@ -172,6 +172,9 @@ def attribution_lines(name: str, r: dict) -> list[str]:
             parts.append(f"against the expert 0-{max(map(int, a['mse_by_lag']))} frames earlier "
                          + " / ".join(_f(v) for v in a["mse_by_lag"].values())
                          + f" (best fit: {a['lag_frames']} frame{'' if a['lag_frames'] == 1 else 's'} late)")
+        if a.get("phase_by_zone"):
+            parts.append("per zone, ahead of the expert by (frames) -> MSE without that phase: " + ", ".join(
+                f"{z} {v['lead_frames']:+.2f} -> {_f(v['mse_without_lead'])}" for z, v in a["phase_by_zone"].items()))
         out.append(f"  closed loop {name} {d}: " + "; ".join(parts))
     return out
 
