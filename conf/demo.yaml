@@ -30,6 +30,9 @@ closed_loop:
   baseline: true           # drive PilotNet closed loop too
   intents: null            # a track with forks: the routes to take (evaluate.yaml), e.g. random
   destination: null
+expert_reference:          # offline against the noise-free expert on fresh laps (evaluate.yaml); 0: off
+  laps: 0
+  seed: 101
 hydra:
   output_subdir: null
   run:

@@ -79,7 +79,8 @@ def evaluate_config(cfg: DictConfig, out: Path) -> DictConfig:
                         classifier=cfg.classifier, servants=cfg.get("servants") or {}, baseline=cfg.baseline,
                         paths=study_paths(cfg), tracking={"enabled": cfg.tracking.enabled},
                         handover=handover_value(cfg.get("handover"), allow_auto=True),
-                        data=cfg.data, closed_loop=cfg.closed_loop)
+                        data=cfg.data, closed_loop=cfg.closed_loop,
+                        expert_reference=cfg.get("expert_reference") or {"laps": 0})
 
 
 def run_demo(cfg: DictConfig) -> dict:

@@ -363,6 +363,12 @@ class EvalClosedLoopConf:
 
 
 @dataclass
+class EvalReferenceConf:
+    laps: int = 0  # fresh laps each way scored against the noise-free expert (hmt_core.evaluate.reference); 0: off
+    seed: int = 101  # their simulator seed (no recorded data uses it)
+
+
+@dataclass
 class EvaluateAppConf:
     checkpoints: str = ""
     classifier: str = "mcn"
@@ -373,6 +379,7 @@ class EvaluateAppConf:
     out_dir: str | None = None
     tracks: Any = None  # the held-out-track benchmark: a list of track names or files
     closed_loop: EvalClosedLoopConf = field(default_factory=EvalClosedLoopConf)
+    expert_reference: EvalReferenceConf = field(default_factory=EvalReferenceConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)
     paths: PathsConf = field(default_factory=PathsConf)
 
@@ -395,6 +402,7 @@ class DemoAppConf:
     handover: Any = 0
     reuse_models: bool = False
     closed_loop: StudyClosedLoopConf = field(default_factory=StudyClosedLoopConf)
+    expert_reference: EvalReferenceConf = field(default_factory=EvalReferenceConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)
     paths: PathsConf = field(default_factory=PathsConf)
 

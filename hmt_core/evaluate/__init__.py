@@ -34,6 +34,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, ListConfig
 
+from hmt_core.errors import ConfigError
 from hmt_core.models.checkpoint import load_models, read_checkpoint_meta, trained_label_lead
 from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 from hmt_core.tasks import get_tasks
@@ -43,6 +44,7 @@ from .closed_loop import ZoneRouted, run_closed_loop, twin
 from .handover import set_handover, test_laps, val_laps
 from .offline import near_boundary, offline_metrics, pooled_mse, score_laps
 from .options import option_report
+from .reference import fresh_laps, reference_report
 from .report import format_summary, quality_bar, write_figures, write_report
 
 __all__ = ["evaluate", "format_summary", "metrics_for_tracking", "offline_metrics", "pooled_mse", "quality_bar",
@@ -54,6 +56,9 @@ ARTIFACT_SUFFIXES = (".png", ".md", ".json", ".mp4")  # what of the report folde
 
 def evaluate(cfg: DictConfig) -> dict:
     """Run the evaluation of a folder of checkpoints; returns the metrics (also in metrics.json)."""
+    ref = cfg.get("expert_reference") or {}
+    if int(ref.get("laps") or 0) < 0:
+        raise ConfigError(f"expert_reference.laps: must be a number of laps >= 0 (0: off), got {ref.laps}")
     tasks = get_tasks().with_servants(cfg.get("servants"))
     ckpts = Path(str(cfg.checkpoints))
     hierarchy = [cfg.classifier, *tasks.servants()]
@@ -89,6 +94,11 @@ def evaluate(cfg: DictConfig) -> dict:
             if baseline is not None:
                 shadows["hierarchical"]["pilotnet"] = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle))
         res["closed_loop"] = closed_loop(pilots, cfg.closed_loop, out, res["options"]["thresholds"], shadows)
+    if int(ref.get("laps") or 0) > 0:
+        track_name = str(cfg.closed_loop.track)
+        fresh = fresh_laps(track_name, seed=int(ref.seed), laps=int(ref.laps), tasks=tasks)
+        res["expert_reference"] = {"track": track_name, "seed": int(ref.seed), "laps": int(ref.laps),
+                                   **reference_report(models, tasks, fresh, cfg.baseline)}
     write_figures(out, scores, res, tasks)
     res["report"] = str(write_report(out, res, tasks))
     (out / "metrics.json").write_text(json.dumps(res, indent=1, default=str))

@@ -16,6 +16,7 @@ from hmt_core.tasks import TaskRegistry
 from hmt_core.train.plots import pyplot, plot_confusion, plot_predictions, save_figure
 
 from .offline import NEAR_BOUNDARY, LapScore, near_boundary
+from .reference import reference_lines
 
 # the SRNs that the paper (Table 1) trains on 8 base laps; the quality bar asks the same of them
 PAPER_8_LAP_TASKS = ("straightaway", "gradual_turn", "chicane")  # the paper trains their servants on 8 base laps
@@ -259,6 +260,12 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     lines += [f"![whole lap {d}](whole_lap_{d}.png)" for d in res["directions"]]
     if res.get("closed_loop"):
         lines += _closed_loop_lines(out, res["closed_loop"])
+    if res.get("expert_reference"):
+        er = res["expert_reference"]
+        lines += ["", "## Offline against the noise-free expert (`expert_reference`)", "",
+                  f"{er['laps']} fresh laps each way on {er['track']} at simulator seed {er['seed']}, driven as a "
+                  "recording is (no model trained on them); each servant on its zone's frames with its own low-pass "
+                  "(`hmt_core.evaluate.reference`).", ""] + reference_lines(er)
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -354,6 +361,12 @@ def format_summary(res: dict) -> str:
         rows.append(f"closed loop {name}: {per} -> {'PASS' if r['passed'] else 'FAIL'}")
         rows += fork_lines(name, r)
         rows += attribution_lines(name, r)
+    if res.get("expert_reference"):
+        er = res["expert_reference"]
+        rows.append(f"against the noise-free expert, {er['laps']} fresh laps each way (seed {er['seed']}): " + ", ".join(
+            f"{n} {r['mse']:.2f}" + (f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
+            for n, r in er["servants"].items()) + "; the recorded steering " + ", ".join(
+            f"{d} {r['mse']:.2f}" for d, r in er["recorded"].items()))
     rows.append("quality bar:")
     rows += [f"  [{'x' if ok else ' '}] {name}: {figs}" for name, ok, figs in quality_bar(res)]
     rows.append(f"report: {res['report']}")
