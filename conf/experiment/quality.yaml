@@ -19,9 +19,10 @@ schedule:
     pilotnet:  {base_laps: 20, epochs: 20, trainer: {scheduler: {warmup_epochs: 1}}}
     # PilotNet as many epochs as the MCN (the same data, as experiment=paper_schedule); its first epoch
     # runs at a tenth of the learning rate (warmup_epochs: from lr/10 towards lr, set per epoch), then the cosine.
-expert_reference:     # the report's offline figure against the noise-free expert: each servant and PilotNet on 2 fresh
-  laps: 2             # laps each way (simulator seed 101, no recorded data's), which the recorded steering's own noise
-                      # does not swamp (hmt_core.evaluate.reference; docs/results.md, "why closed loop is worse")
+expert_reference:     # the report's offline figure against the noise-free expert: each servant and PilotNet on 6 fresh
+  laps: 6             # laps each way (simulator seed 101, no recorded data's), which the recorded steering's own noise
+                      # does not swamp (hmt_core.evaluate.reference; docs/results.md, "why closed loop is worse");
+                      # 6, not 2: on 2 laps a chicane's figure moves by 2x from one seed to the next
 handover: auto        # the dispatcher's handover at a task switch (Dispatcher), fitted on the validation laps by
                       # evaluate (and the data-efficiency study, per point); handover=0 is the paper's hard switch
 data:
