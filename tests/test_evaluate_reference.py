@@ -68,6 +68,23 @@ def test_each_servant_is_scored_on_its_zone_against_the_command(laps, models):
     assert sum(line.startswith("| srn_zone") for line in lines) == 5 and "frames late" in lines[0]
 
 
+def test_the_whole_lap_scores_the_hierarchy_and_pilotnet_on_every_frame(laps, models):
+    tasks = get_tasks()
+    assert "whole_lap" not in reference_report(models, tasks, laps)
+    disp = Dispatcher.from_registry(models, classifier="mcn", tasks=tasks)
+    res = reference_report(models, tasks, laps, dispatcher=disp)
+    assert sorted(res["whole_lap"]) == ["ccw", "cw"]
+    for d, r in res["whole_lap"].items():
+        v = laps[d]
+        steer = disp.run_lap(v["x"])["steering"]
+        assert r["hierarchical_mse"] == pytest.approx(float(np.mean((steer - v["expert"]) ** 2)), rel=1e-6)
+    # PilotNet's whole lap, per direction, is its every-frame row of the table, frame-weighted
+    n = {d: len(v["zone"]) for d, v in laps.items()}
+    pooled = sum(r["pilotnet_mse"] * n[d] for d, r in res["whole_lap"].items()) / sum(n.values())
+    assert pooled == pytest.approx(res["servants"]["pilotnet"]["mse"], rel=1e-5)
+    assert any(line.startswith("Whole lap against the noise-free command") for line in reference_lines(res))
+
+
 def test_a_negative_lap_count_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "hmt_core.evaluate", f"checkpoints={tmp_path}", "tracking.enabled=false",
                         "expert_reference.laps=-1"], capture_output=True, text=True, cwd=tmp_path)

@@ -98,7 +98,7 @@ def evaluate(cfg: DictConfig) -> dict:
         track_name = str(cfg.closed_loop.track)
         fresh = fresh_laps(track_name, seed=int(ref.seed), laps=int(ref.laps), tasks=tasks)
         res["expert_reference"] = {"track": track_name, "seed": int(ref.seed), "laps": int(ref.laps),
-                                   **reference_report(models, tasks, fresh, cfg.baseline)}
+                                   **reference_report(models, tasks, fresh, cfg.baseline, dispatcher)}
     write_figures(out, scores, res, tasks)
     res["report"] = str(write_report(out, res, tasks))
     (out / "metrics.json").write_text(json.dumps(res, indent=1, default=str))

@@ -110,11 +110,21 @@ def _score(model, laps: dict, rows_of, baseline=None) -> dict | None:
     return out
 
 
-def reference_report(models: dict, tasks, laps: dict, baseline: str | None = "pilotnet") -> dict:
+def reference_report(models: dict, tasks, laps: dict, baseline: str | None = "pilotnet", dispatcher=None) -> dict:
     """The figures of the module docstring for `models` ({name: model}, a servant per task of `tasks`,
-    `baseline` optional) on `fresh_laps`' output."""
+    `baseline` optional) on `fresh_laps`' output; with the hierarchy's `dispatcher` also ``whole_lap``: per
+    direction, the hierarchy's steering over every frame (`Dispatcher.run_lap`: the MCN's routing, the
+    handover, the low-pass) and the baseline's, against the noise-free command."""
     base = models.get(baseline) if baseline else None
     res: dict = {"directions": {d: {"frames": int(len(v["zone"]))} for d, v in laps.items()}, "recorded": {}, "servants": {}}
+    if dispatcher is not None:
+        res["whole_lap"] = {}
+        for d, v in laps.items():
+            row = {"hierarchical_mse": float(np.mean((dispatcher.run_lap(v["x"])["steering"] - v["expert"]) ** 2))}
+            if base is not None:
+                b = low_pass(servant_outputs(base, v["x"], np.arange(len(v["zone"]))), base.smoothing)
+                row["pilotnet_mse"] = float(np.mean((b - v["expert"]) ** 2))
+            res["whole_lap"][d] = row
     for d, v in laps.items():
         p = phase_by_zone(v["lap"], np.zeros(len(v["lap"]), np.int64), v["recorded"], v["expert"])["0"]
         res["recorded"][d] = {"mse": p["mse"], "late_frames": -p["lead_frames"]}
@@ -130,10 +140,14 @@ def reference_report(models: dict, tasks, laps: dict, baseline: str | None = "pi
 def reference_lines(res: dict) -> list[str]:
     """The report's lines for `reference_report`'s result."""
     rec = "; ".join(f"{d} MSE {r['mse']:.2f}, {r['late_frames']:.2f} frames late" for d, r in res["recorded"].items())
-    lines = [f"The steering the expert gave (what a recording keeps) against its noise-free command: {rec}.", "",
-             "| servant | frames | MSE vs the noise-free command | PilotNet on the same frames | ahead of it (frames) "
-             "| MSE without that phase | low-pass (checkpoint) | low-pass that fits the command best (its MSE) |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = [f"The steering the expert gave (what a recording keeps) against its noise-free command: {rec}.", ""]
+    if res.get("whole_lap"):
+        lines += ["Whole lap against the noise-free command (the MCN routing, the handover, the low-pass): " + "; ".join(
+            f"{d} hierarchical {r['hierarchical_mse']:.2f}" + (f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
+            for d, r in res["whole_lap"].items()) + ".", ""]
+    lines += ["| servant | frames | MSE vs the noise-free command | PilotNet on the same frames | ahead of it (frames) "
+              "| MSE without that phase | low-pass (checkpoint) | low-pass that fits the command best (its MSE) |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, r in res["servants"].items():
         pn = f"{r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "-"
         lines.append(f"| {name} ({r['task']}) | {r['frames']} | {r['mse']:.2f} | {pn} | {r['lead_frames']:+.2f} | "

@@ -363,6 +363,9 @@ def format_summary(res: dict) -> str:
         rows += attribution_lines(name, r)
     if res.get("expert_reference"):
         er = res["expert_reference"]
+        rows += [f"{d}: whole lap against the noise-free expert, fresh laps: hierarchical {r['hierarchical_mse']:.2f}"
+                 + (f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
+                 for d, r in (er.get("whole_lap") or {}).items()]
         rows.append(f"against the noise-free expert, {er['laps']} fresh laps each way (seed {er['seed']}): " + ", ".join(
             f"{n} {r['mse']:.2f}" + (f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
             for n, r in er["servants"].items()) + "; the recorded steering " + ", ".join(
