@@ -57,8 +57,9 @@ ARTIFACT_SUFFIXES = (".png", ".md", ".json", ".mp4")  # what of the report folde
 def evaluate(cfg: DictConfig) -> dict:
     """Run the evaluation of a folder of checkpoints; returns the metrics (also in metrics.json)."""
     ref = cfg.get("expert_reference") or {}
-    if int(ref.get("laps") or 0) < 0:
-        raise ConfigError(f"expert_reference.laps: must be a number of laps >= 0 (0: off), got {ref.laps}")
+    ref_laps = int(ref.get("laps") or 0)
+    if ref_laps < 0:
+        raise ConfigError(f"expert_reference.laps: must be a number of laps >= 0 (0: off), got {ref_laps}")
     tasks = get_tasks().with_servants(cfg.get("servants"))
     ckpts = Path(str(cfg.checkpoints))
     hierarchy = [cfg.classifier, *tasks.servants()]
@@ -94,10 +95,10 @@ def evaluate(cfg: DictConfig) -> dict:
             if baseline is not None:
                 shadows["hierarchical"]["pilotnet"] = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle))
         res["closed_loop"] = closed_loop(pilots, cfg.closed_loop, out, res["options"]["thresholds"], shadows)
-    if int(ref.get("laps") or 0) > 0:
+    if ref_laps > 0:
         track_name = str(cfg.closed_loop.track)
-        fresh = fresh_laps(track_name, seed=int(ref.seed), laps=int(ref.laps), tasks=tasks)
-        res["expert_reference"] = {"track": track_name, "seed": int(ref.seed), "laps": int(ref.laps),
+        fresh = fresh_laps(track_name, seed=int(ref.seed), laps=ref_laps, tasks=tasks)
+        res["expert_reference"] = {"track": track_name, "seed": int(ref.seed), "laps": ref_laps,
                                    **reference_report(models, tasks, fresh, cfg.baseline, dispatcher)}
     write_figures(out, scores, res, tasks)
     res["report"] = str(write_report(out, res, tasks))

@@ -29,7 +29,7 @@ from hmt_core.drive.parts import CommandMap
 from hmt_core.drive.record import alternate_routes
 from hmt_core.drive.simulator import SimActuator, SimCamera
 from hmt_core.drive.vehicle import build_vehicle
-from hmt_core.models.dispatcher import fit_smoothing, low_pass, servant_outputs
+from hmt_core.models.dispatcher import fit_smoothing, low_pass, run_starts, servant_outputs
 from hmt_core.sim.expert import Expert, ExpertPilot
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DIRECTIONS
@@ -77,26 +77,20 @@ def fresh_laps(track="five_zone", seed: int = 101, laps: int = 2, directions=DIR
     return out
 
 
-def _runs(rows: np.ndarray) -> list[np.ndarray]:
-    """Positions in `rows` (sorted frame indices) of each run of consecutive frames."""
-    return np.split(np.arange(len(rows)), np.flatnonzero(np.diff(rows) > 1) + 1) if len(rows) else []
-
-
 def _score(model, laps: dict, rows_of, baseline=None) -> dict | None:
     preds, targets, steer, base, run_id = [], [], [], [], []
     for v in laps.values():
         rows = rows_of(v)
         if not len(rows):
             continue
+        starts = run_starts(rows)  # each run of consecutive frames restarts the low-pass (as the dispatcher does)
         raw = servant_outputs(model, v["x"], rows)
-        b = servant_outputs(baseline, v["x"], rows) if baseline is not None else None
-        for r in _runs(rows):
-            preds.append(raw[r])
-            targets.append(v["expert"][rows[r]])
-            steer.append(low_pass(raw[r], model.smoothing))
-            if b is not None:
-                base.append(low_pass(b[r], baseline.smoothing))
-            run_id.append(np.full(len(r), len(run_id)))  # the phase fit's "laps": no difference across runs
+        preds += np.split(raw, np.flatnonzero(starts)[1:])
+        targets += np.split(v["expert"][rows], np.flatnonzero(starts)[1:])
+        steer.append(low_pass(raw, model.smoothing, starts))
+        if baseline is not None:
+            base.append(low_pass(servant_outputs(baseline, v["x"], rows), baseline.smoothing, starts))
+        run_id.append(np.cumsum(starts) + (run_id[-1][-1] if run_id else 0))  # the phase fit's "laps": the runs
     if not preds:
         return None
     s, e = np.concatenate(steer), np.concatenate(targets)
@@ -108,6 +102,12 @@ def _score(model, laps: dict, rows_of, baseline=None) -> dict | None:
     if base:
         out["pilotnet_mse"] = float(np.mean((np.concatenate(base) - e) ** 2))
     return out
+
+
+def whole_lap_text(d: str, r: dict) -> str:
+    """One direction of ``whole_lap``: "cw hierarchical 3.35 vs PilotNet 1.84"."""
+    return f"{d} hierarchical {r['hierarchical_mse']:.2f}" + (
+        f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
 
 
 def reference_report(models: dict, tasks, laps: dict, baseline: str | None = "pilotnet", dispatcher=None) -> dict:
@@ -142,9 +142,8 @@ def reference_lines(res: dict) -> list[str]:
     rec = "; ".join(f"{d} MSE {r['mse']:.2f}, {r['late_frames']:.2f} frames late" for d, r in res["recorded"].items())
     lines = [f"The steering the expert gave (what a recording keeps) against its noise-free command: {rec}.", ""]
     if res.get("whole_lap"):
-        lines += ["Whole lap against the noise-free command (the MCN routing, the handover, the low-pass): " + "; ".join(
-            f"{d} hierarchical {r['hierarchical_mse']:.2f}" + (f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
-            for d, r in res["whole_lap"].items()) + ".", ""]
+        lines += ["Whole lap against the noise-free command (the MCN routing, the handover, the low-pass): "
+                  + "; ".join(whole_lap_text(d, r) for d, r in res["whole_lap"].items()) + ".", ""]
     lines += ["| servant | frames | MSE vs the noise-free command | PilotNet on the same frames | ahead of it (frames) "
               "| MSE without that phase | low-pass (checkpoint) | low-pass that fits the command best (its MSE) |",
               "|---|---:|---:|---:|---:|---:|---:|---:|"]

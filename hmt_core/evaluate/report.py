@@ -16,7 +16,7 @@ from hmt_core.tasks import TaskRegistry
 from hmt_core.train.plots import pyplot, plot_confusion, plot_predictions, save_figure
 
 from .offline import NEAR_BOUNDARY, LapScore, near_boundary
-from .reference import reference_lines
+from .reference import reference_lines, whole_lap_text
 
 # the SRNs that the paper (Table 1) trains on 8 base laps; the quality bar asks the same of them
 PAPER_8_LAP_TASKS = ("straightaway", "gradual_turn", "chicane")  # the paper trains their servants on 8 base laps
@@ -363,8 +363,7 @@ def format_summary(res: dict) -> str:
         rows += attribution_lines(name, r)
     if res.get("expert_reference"):
         er = res["expert_reference"]
-        rows += [f"{d}: whole lap against the noise-free expert, fresh laps: hierarchical {r['hierarchical_mse']:.2f}"
-                 + (f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
+        rows += [f"whole lap against the noise-free expert, fresh laps: {whole_lap_text(d, r)}"
                  for d, r in (er.get("whole_lap") or {}).items()]
         rows.append(f"against the noise-free expert, {er['laps']} fresh laps each way (seed {er['seed']}): " + ", ".join(
             f"{n} {r['mse']:.2f}" + (f" vs PilotNet {r['pilotnet_mse']:.2f}" if "pilotnet_mse" in r else "")
