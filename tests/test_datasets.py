@@ -136,6 +136,9 @@ def test_zone_margin_widens_each_run(two_laps):
     seg = SegmentDataset(two_laps, task_id=2, history=3, segment_len=20, margin=2)
     assert len(seg) == 4 and seg.n_frames == len(srv)  # still two runs per lap, each one segment
     assert float(seg[0]["y"][0]) == steering_of(1, 8) and int(seg[0]["mask"].sum()) == 12
+    # a margin longer than the lap (N frames) takes every frame of it, and no more
+    wide = ServantDataset(two_laps, task_id=2, history=3, margin=10 * N)
+    assert len(wide) == 2 * N and [ids(wide[k][0])[-1] for k in range(N)] == [(1, i) for i in range(N)]
     with pytest.raises(ConfigError, match="margin"):
         ServantDataset(two_laps, task_id=2, history=3, margin=-1)
 

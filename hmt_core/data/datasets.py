@@ -261,7 +261,8 @@ def zone_mask(z: np.ndarray, task_id: int | None, margin: int = 0) -> np.ndarray
     run of them (training a servant on the transitions the classifier may hand it)."""
     inside = np.ones(len(z), bool) if task_id is None else (np.asarray(z) == int(task_id))
     if margin > 0 and inside.any():
-        inside = np.convolve(inside.astype(np.int32), np.ones(2 * int(margin) + 1, np.int32), "same") > 0
+        m = int(margin)  # "full", then centred: a margin longer than the lap still keeps the lap's length
+        inside = np.convolve(inside.astype(np.int32), np.ones(2 * m + 1, np.int32), "full")[m:m + len(inside)] > 0
     return inside
 
 
