@@ -4,16 +4,20 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from hmt_core.evaluate.reference import fresh_laps, reference_lines, reference_report
+from hmt_core.evaluate.reference import fresh_laps, reference_lines, reference_report, whole_lap_text
 from hmt_core.models.builder import build_model
+from hmt_core.models.checkpoint import save_checkpoint
 from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.tasks import get_tasks
 
 from conftest import randomize_head
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "expert_reference.py"
 
 
 @pytest.fixture(scope="module")
@@ -91,3 +95,27 @@ def test_a_negative_lap_count_is_one_line(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "expert_reference.laps" in lines[0] and ">= 0" in lines[0]
+
+
+def test_the_script_puts_a_variant_in_a_servants_place(tmp_path, laps, models):
+    # scripts/expert_reference.py: the folder's models, srn_zone3 from another file, the whole lap first
+    tasks = get_tasks()
+    folder = tmp_path / "checkpoints"
+    for n, m in models.items():
+        save_checkpoint(m, folder / f"{n}.safetensors")
+    variant = randomize_head(build_model("srn_zone3"), std=0.05, seed=99).eval()
+    save_checkpoint(variant, tmp_path / "variant.safetensors")
+    r = subprocess.run([sys.executable, str(SCRIPT), str(folder), "3", "1",
+                        f"srn_zone3={tmp_path / 'variant.safetensors'}"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    swapped = {**models, "srn_zone3": variant}
+    want = reference_report(swapped, tasks, laps, dispatcher=Dispatcher.from_registry(swapped, tasks=tasks))
+    row = next(line for line in r.stdout.splitlines() if line.startswith("| srn_zone3"))
+    assert row.split(" | ")[2] == f"{want['servants']['srn_zone3']['mse']:.2f}"
+    assert f"{want['servants']['srn_zone3']['mse']:.2f}" != f"{reference_report(models, tasks, laps)['servants']['srn_zone3']['mse']:.2f}"
+    assert whole_lap_text("cw", want["whole_lap"]["cw"]) in r.stdout
+    # a file that holds another model than the one it replaces: one line, exit 2, before any lap is driven
+    bad = subprocess.run([sys.executable, str(SCRIPT), str(folder), f"srn_zone4={tmp_path / 'variant.safetensors'}"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert "variant.safetensors" in bad.stderr and "'srn_zone3', not 'srn_zone4'" in bad.stderr
