@@ -12,7 +12,8 @@ mode: autonomous          # manual | recording | autonomous
 pilot: expert             # expert (simulator only) | deploy bundle (hmt export; onnxruntime, no torch) |
                           # folder of checkpoints (mcn + servants) | one servant's .safetensors
 pilot_throttle: 0.5       # throttle of a servant driving alone (PilotNet)
-smoothing: null           # steering low-pass of every servant: null keeps each checkpoint's (trainer.smoothing); 0 turns it off
+smoothing: null           # steering low-pass of every servant: null keeps each checkpoint's (trainer.smoothing); 0 turns it off;
+                          # {srn_zone5: 0.2, ...}: those servants' (the others keep theirs)
 handover: null            # frames from a task switch on in which the outgoing and the incoming servant share the steering
                           # (Dispatcher); auto: the value evaluate fitted (a checkpoint folder's handover.json, a
                           # bundle's own); null: a bundle's own, a hard switch (0) for checkpoints

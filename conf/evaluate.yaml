@@ -19,7 +19,8 @@ baseline: pilotnet          # null: no baseline
 baseline_throttle: 0.5
 handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering
                            # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best
-smoothing: null             # steering low-pass of every servant: null keeps each checkpoint's; 0 compares without it
+smoothing: null             # steering low-pass of every servant: null keeps each checkpoint's; 0 compares without it;
+                            # {srn_zone5: 0.2, ...}: those servants' (the others keep theirs)
 out_dir: null               # null: <checkpoints>/../report
 tracks: null                # the held-out-track benchmark: [name or file, ...] (bundled or `hmt sim generate`'s);
                            # drives the checkpoints closed loop on each (closed_loop.laps/directions/seed),

@@ -336,3 +336,23 @@ def test_live_encode_equals_plain_encode_and_shares_the_normalization(models):
             window = {k: v[idx][None] for k, v in plain.items()}
             assert torch.equal(m.decode(window, live=True), m.decode(window))
     assert list(shared) == [("normalize", -1.0, 1.0 / 127.5)]  # computed once for all six models
+
+
+def test_set_smoothing_takes_one_number_or_a_value_per_servant():
+    from omegaconf import OmegaConf
+
+    from hmt_core.models.dispatcher import set_smoothing
+
+    ms = {n: build_model(n) for n in ("mcn", "srn_zone1", "srn_zone5", "pilotnet")}
+    own = {n: m.smoothing for n, m in ms.items()}
+    set_smoothing(ms, None)
+    assert {n: m.smoothing for n, m in ms.items()} == own
+    set_smoothing(ms, 0.3)
+    assert [ms[n].smoothing for n in ("srn_zone1", "srn_zone5", "pilotnet")] == [0.3] * 3
+    # a mapping, as Hydra gives it (smoothing={srn_zone5: 0.2, pilotnet: 0}): those servants, the others kept
+    set_smoothing(ms, OmegaConf.create({"srn_zone5": 0.2, "pilotnet": 0}))
+    assert (ms["srn_zone1"].smoothing, ms["srn_zone5"].smoothing, ms["pilotnet"].smoothing) == (0.3, 0.2, 0.0)
+    with pytest.raises(ConfigError, match=r"smoothing: no servant 'mcn' among the models \(servants: pilotnet, srn_zone1"):
+        set_smoothing(ms, {"mcn": 0.1})
+    with pytest.raises(ConfigError, match=r"smoothing.srn_zone1 must be a number in \[0, 1\), got 1.5"):
+        set_smoothing(ms, {"srn_zone1": 1.5})

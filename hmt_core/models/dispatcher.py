@@ -41,7 +41,7 @@ option set against a queue of user intents (its Figure 2), plugs in; the default
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import numpy as np
 import torch
@@ -73,9 +73,17 @@ def low_pass(pred, smoothing, starts=None) -> np.ndarray:
 
 
 def set_smoothing(models: dict, value) -> None:
-    """Override the steering low-pass of every servant among `models` (a drive or evaluate option):
-    None leaves each checkpoint's own value; 0 turns the filter off."""
+    """Override the steering low-pass of the servants among `models` (a drive or evaluate option): None
+    leaves each checkpoint's own value; a number sets every servant's (0 turns the filter off); a mapping
+    {model name: number} sets those servants' and leaves the others' (``smoothing={srn_zone5: 0.2}``)."""
     if value is None:
+        return
+    if isinstance(value, Mapping):
+        servants = sorted(n for n, m in models.items() if m.role == "servant")
+        for name, v in value.items():
+            if str(name) not in servants:
+                raise ConfigError(f"smoothing: no servant {name!r} among the models (servants: {', '.join(servants)})")
+            models[str(name)].smoothing = smoothing_value(v, f"smoothing.{name}")
         return
     v = smoothing_value(value, "smoothing (null keeps the checkpoints')")
     for m in models.values():
