@@ -19,7 +19,7 @@ from hmt_core.errors import ConfigError
 from hmt_core.config.schema import handover_value
 from hmt_core.tasks import get_tasks
 from hmt_core.train.compose import compose_with, study_paths, train_config
-from hmt_core.train.laps import schedule_entry
+from hmt_core.train.laps import choose_base_laps, choose_epochs, schedule_entry
 
 
 @pytest.mark.parametrize("experiment,expect,laps,mirror", [
@@ -258,3 +258,22 @@ def test_train_config_is_the_config_the_override_strings_made(args, tmp_path, mo
                                     *[o for o in _old_forwarded(study) if o.startswith("++data.")]])
     assert _plain(compose_with("evaluate", paths=study_paths(study), data=study.data)) == _plain(old_eval)
     assert _plain(train_config(cfg, "mcn", Path("/x"))) != _plain(train_config(cfg, "mcn", Path("/y")))  # not vacuous
+
+
+def test_quality_lead_is_quality_with_the_settings_its_record_trained_each_model_with():
+    # docs/results.md (servant-variants-2026-12-22) trained each model with experiment=quality, trainer.label_lead=1
+    # and, per model, the settings below on the command line; the bundle must give every model the same config
+    lead = compose("demo", ["experiment=quality_lead"])
+    assert lead.schedule.name == "quality-lead"
+    given = {"srn_zone1": ["++data.base_laps=20"], "srn_zone3": ["++trainer.segment_len=16"],
+             "srn_zone5": ["++data.base_laps=20"]}
+    for model in ["mcn", *get_tasks().servants(), "pilotnet"]:
+        ran = compose("demo", ["experiment=quality", "++trainer.label_lead=1", *given.get(model, [])])
+        a, b = train_config(lead, model), train_config(ran, model)
+        assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer), model
+        m = {"name": model}
+        assert (choose_base_laps(a, m), choose_epochs(a, m)) == (choose_base_laps(b, m), choose_epochs(b, m)), model
+        assert a.trainer.label_lead == 1
+    assert choose_base_laps(train_config(lead, "srn_zone1"), {"name": "srn_zone1"}) == 20
+    assert train_config(lead, "srn_zone3").trainer.segment_len == 16
+    assert train_config(lead, "srn_zone2").trainer.segment_len == 48
