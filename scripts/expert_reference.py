@@ -41,7 +41,8 @@ def main(argv: list[str]) -> int:
         print(f"error: seed and laps must be whole numbers, got {' '.join(rest)}\n{USAGE}", file=sys.stderr)
         return 2
     tasks = get_tasks()
-    wanted = [*tasks.servants(), "pilotnet"]
+    # the MCN, where there is one, routes the whole lap
+    wanted = [*tasks.servants(), "pilotnet", *(["mcn"] if (ckpts / "mcn.safetensors").is_file() else [])]
     try:
         models = load_models(ckpts, [n for n in wanted if n not in swaps])
         for name, path in swaps.items():
@@ -49,10 +50,7 @@ def main(argv: list[str]) -> int:
             if model.name != name:
                 raise HmtError(f"holds model {model.name!r}, not {name!r}", path=path)
             models[name] = model
-        dispatcher = None
-        if (ckpts / "mcn.safetensors").is_file():
-            models["mcn"] = load_models(ckpts, ["mcn"])["mcn"]
-            dispatcher = Dispatcher.from_registry(models, classifier="mcn", tasks=tasks)
+        dispatcher = Dispatcher.from_registry(models, classifier="mcn", tasks=tasks) if "mcn" in models else None
     except HmtError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
