@@ -77,7 +77,7 @@ def test_round_trip(laps, tmp_path):
         assert f.throttle_pwm.tolist() == [1600] * N and np.all(f.frame_rate == 15.0)
         assert np.allclose(f.timestamp, 100.0 + np.arange(N) / 15.0)
         a = f.attrs
-        assert a["format"] == "hmt-frames" and a["version"] == 2 and f.direction == "cw"
+        assert a["format"] == "hmt-frames" and a["version"] == 3 and f.direction == "cw"
         assert np.array_equal(f.options, 1 << f.zone.astype(np.int64))  # the log's options: the zone alone
         assert a["source_format"] == "hmt-lap" and a["track"] == "five_zone" and a["vehicle"] == "xmaxx"
         assert a["pwm_calibration"] == CAL.to_json() and "created_utc" in a

@@ -346,3 +346,40 @@ def test_handover_fit_scores_against_the_servants_label_lead(evaluated, tmp_path
     assert res["handover_fit"]["mse"] == pytest.approx(led) and led != pytest.approx(same)
     report = (tmp_path / "report" / "report.md").read_text()
     assert "Trained with a label lead (`trainer.label_lead`, frames): " + ", ".join(f"{n} 2" for n in servants) in report
+
+
+def test_handover_fit_scores_against_the_expert_when_every_servant_was_validated_on_it(evaluated, tmp_path):
+    """Servants whose stored config says ``trainer.val_target=expert`` (or ``target=expert``): ``handover=auto``
+    is fitted against the laps' noise-free expert steering; one servant validated on the recorded steering
+    takes the fit back to it."""
+    root, _, _ = evaluated
+    ckpts = tmp_path / "checkpoints"
+    ckpts.mkdir()
+    for p in (root / "checkpoints").iterdir():
+        (ckpts / p.name).write_bytes(p.read_bytes())
+    servants = get_tasks().servants()
+    for i, n in enumerate(servants):
+        model, _ = load_checkpoint(ckpts / f"{n}.safetensors")
+        save_checkpoint(model, ckpts / f"{n}.safetensors",
+                        cfg={"trainer": {"target": "expert"} if i % 2 else {"val_target": "expert"}})
+    over = [f"checkpoints={ckpts}", f"paths.data_dir={root / 'data'}", f"paths.output_dir={tmp_path}",
+            "+data.sim.frame_rate=5", "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+            "data.val_laps_per_direction=1", "closed_loop.enabled=false", "tracking.enabled=false", "handover=auto",
+            "expert_reference.laps=0"]
+    cfg = compose("evaluate", [*over, f"out_dir={tmp_path / 'report'}"])
+    res = evaluate(cfg)
+    laps = []
+    for p in val_laps(cfg):
+        with FramesFile(p) as f:
+            laps.append((f.x[:], np.asarray(f.expert_steering, dtype=np.float32),
+                         np.asarray(f.steering, dtype=np.float32)))
+    d = Dispatcher.from_registry(load_models(ckpts, ["mcn", *servants]))
+    _, expert = d.fit_handover([(x, e) for x, e, _ in laps])
+    _, recorded = d.fit_handover([(x, s) for x, _, s in laps])
+    assert res["handover_fit"]["target"] == "expert" and res["handover_fit"]["mse"] == pytest.approx(expert)
+    assert expert != pytest.approx(recorded)
+    model, _ = load_checkpoint(ckpts / f"{servants[0]}.safetensors")
+    save_checkpoint(model, ckpts / f"{servants[0]}.safetensors", cfg={"trainer": {"val_target": "steering"}})
+    (ckpts / "handover.json").unlink()
+    res = evaluate(compose("evaluate", [*over, f"out_dir={tmp_path / 'report2'}"]))
+    assert res["handover_fit"]["target"] == "steering" and res["handover_fit"]["mse"] == pytest.approx(recorded)

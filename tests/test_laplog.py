@@ -55,7 +55,7 @@ def test_round_trip(tmp_path):
     p = record(tmp_path / "lap.h5", 20)
     with LapReader(p) as lap:
         assert len(lap) == 20 and lap.writer_state == "clean" and lap.frame_shape == SMALL
-        assert lap.attrs["format"] == "hmt-lap" and lap.attrs["version"] == 2
+        assert lap.attrs["format"] == "hmt-lap" and lap.attrs["version"] == 3
         assert {k: lap.attrs[k] for k in META} == META
         assert np.array_equal(lap.array("options"), 1 << lap.array("zone").astype(np.int64))  # no options given: the zone
         assert lap.calibration == CAL and "created_utc" in lap.attrs
@@ -86,6 +86,25 @@ def test_option_sets_round_trip_and_a_version_1_log_reads_as_single_option_frame
     with LapReader(p) as lap:
         assert lap.version == 1 and [mask_tasks(m) for m in lap.array("options")] == [[1]] * 6
     assert hashlib.sha256(p.read_bytes()).hexdigest() == before  # read-only
+
+
+def test_expert_steering_round_trips_and_an_older_log_reads_it_as_not_known(tmp_path):
+    p = tmp_path / "lap.h5"
+    with LapRecorder(p, **META, calibration=CAL, frame_shape=SMALL) as rec:
+        for i in range(5):
+            rec.append(frame(i, 0), frame(i, 1), 1500, 1500, 30.0, i / 30.0, zone=1,
+                       expert_steering=None if i == 0 else 25.0 * (i - 2))
+        with pytest.raises(LapLogError, match=r"frame 5: expert_steering must be within \[-100, 100\] or None, got 101"):
+            rec.append(frame(5, 0), frame(5, 1), 1500, 1500, 30.0, 0.2, zone=1, expert_steering=101)
+    with LapReader(p) as lap:
+        e = lap.array("expert_steering")
+        assert e.dtype == np.float32 and np.isnan(e[0]) and list(e[1:]) == [-25.0, 0.0, 25.0, 50.0]
+        assert lap[3]["expert_steering"] == 25.0
+    with h5py.File(p, "r+") as f:  # what a version 2 recorder wrote: no expert_steering dataset
+        del f["expert_steering"]
+        f.attrs["version"] = 2
+    with LapReader(p) as lap:
+        assert lap.version == 2 and len(lap) == 5 and np.isnan(lap.array("expert_steering")).all()
 
 
 def test_full_size_frames(tmp_path):
@@ -356,7 +375,7 @@ BAD = {
     "truncated": ("truncate", "truncated: "),
     "no format": (_set_attr("format", None), "missing root attribute 'format'"),
     "wrong format": (_set_attr("format", "hmt-frames"), "wrong format 'hmt-frames', expected 'hmt-lap'"),
-    "wrong version": (_set_attr("version", 3), "unsupported hmt-lap version 3"),
+    "wrong version": (_set_attr("version", 4), "unsupported hmt-lap version 4"),
     "no direction": (_set_attr("direction", None), "missing root attribute 'direction'"),
     "bad direction": (_set_attr("direction", "sideways"), "direction must be 'cw' or 'ccw'"),
     "bad calibration": (_set_attr("pwm_calibration", "{nope"), "root attribute 'pwm_calibration'"),

@@ -2,11 +2,16 @@
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from hmt_core.data.datasets import SegmentDataset, ServantDataset
+from hmt_core.data.editor import process_folder
+from hmt_core.data.frames import FramesFile, write_frames
 from hmt_core.data.laplog import LapReader
+from hmt_core.errors import HmtError
 from hmt_core.drive.record import lap_file_name, record_laps
 
 RATE = 5.0  # frames per second in these tests (the default is the camera's 15); fewer frames, same code
@@ -37,6 +42,11 @@ def test_both_directions_record_valid_lap_logs_with_every_zone(recorded):
             assert steer.min() < -30 and steer.max() > 30  # it turned both ways
             assert np.all(np.diff(lap.array("timestamp")) > 0)
             assert np.allclose(lap.array("frame_rate"), RATE)
+            # the noise-free expert at every frame's pose: what the driver steered, without noise, drift and lag
+            expert = lap.array("expert_steering")
+            assert np.all(np.isfinite(expert)) and np.all(np.abs(expert) <= 100)
+            gap = float(np.mean((steer - expert) ** 2))
+            assert 0.5 < gap < 0.25 * float(np.var(expert)), gap
             f = lap[n // 2]
             assert f["left"].shape == (376, 672, 3) and f["left"].dtype == np.uint8
             assert not np.array_equal(f["left"], f["right"])
@@ -44,6 +54,24 @@ def test_both_directions_record_valid_lap_logs_with_every_zone(recorded):
         r = rep["directions"][d]
         assert r["recorded"] == 1 and r["cones_moved"] == 0 and r["off_track_events"] == 0
     assert rep["frames_per_s"] > 0 and "p99" in rep["profile_report"]["cw"]
+
+
+def test_the_editor_keeps_the_expert_steering_and_a_dataset_trains_on_it(recorded, tmp_path):
+    _, paths, _ = recorded
+    frames = [Path(r["output"]) for r in process_folder(paths, tmp_path / "frames", progress=False)]
+    for lap, out in zip(paths, frames):
+        with LapReader(lap) as r, FramesFile(out) as f:
+            assert f.version == 3 and np.array_equal(f.expert_steering, r.array("expert_steering"))
+    ds = ServantDataset(frames, None, 1, target="expert")
+    with FramesFile(frames[0]) as f:
+        n0 = len(f)
+        assert float(ds[n0 // 2][1]) == float(f.expert_steering[n0 // 2]) != float(f.steering[n0 // 2])
+    # frames without it (a car's recording; hmt-frames before version 3): one error naming the file
+    car = write_frames(tmp_path / "car.frames.h5", x=np.zeros((3, 6, 8, 8), np.uint8), steering=np.zeros(3),
+                       zone=np.ones(3), attrs={"direction": "cw"})
+    with pytest.raises(HmtError, match=r"no expert_steering on 3 of 3 frames .*trainer.target=steering") as e:
+        SegmentDataset([car], 1, 2, 4, target="expert")
+    assert e.value.path == str(car)
 
 
 def test_rerun_reuses_existing_laps_and_fills_in_missing_ones(recorded, tmp_path):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import re
 
+import numpy as np
+
 import pytest
 from mlflow.tracking import MlflowClient
 
@@ -13,6 +15,12 @@ from hmt_core.data.splits import split_data
 from hmt_core.errors import ConfigError
 from hmt_core.train import train
 from hmt_core.config.schema import validate
+from hmt_core.data.datasets import lead_steering
+from hmt_core.data.frames import FramesFile
+from hmt_core.models.checkpoint import trained_val_target
+from hmt_core.models.dispatcher import fit_smoothing
+from hmt_core.train.finalize import choose_smoothing, lap_outputs
+from hmt_core.train.job import Job
 
 
 def test_simulated_laps_are_recorded_on_first_use_then_reused(tmp_path):
@@ -63,3 +71,36 @@ def test_a_list_of_seeds_is_one_dataset_per_seed_each_split_on_its_own(tmp_path)
         with pytest.raises(ConfigError, match=r"data.seed: must be an integer or a list of distinct integers, got "
                                               + re.escape(shown)):
             validate(compose("train", ["model=srn_zone1", f"data.seed={bad}", *common]))
+
+
+def test_a_servant_trains_on_the_expert_steering_and_is_tested_on_the_recorded(tmp_path):
+    """trainer.target=expert: the training label is each frame's noise-free expert steering; val_target picks
+    the validation figure's (the kept epoch, smoothing=auto's fit); the test figure stays the recorded one."""
+    data, out = tmp_path / "data", tmp_path / "runs"
+    common = ["model=srn_zone1", "model.input=[6,47,84]", f"paths.data_dir={data}", f"paths.output_dir={out}",
+              "+data.sim.frame_rate=5", "data.train_laps_per_direction=1", "data.val_laps_per_direction=1",
+              "data.test_laps_per_direction=1", "trainer.epochs=1", "trainer.progress=false",
+              "trainer.label_lead=1"]
+    job = Job(validate(compose("train", [*common, "trainer.target=expert", "trainer.val_target=steering"])))
+    by_name = {}
+    for p in job.train_laps + job.val_laps + job.test_laps:
+        with FramesFile(p) as f:
+            by_name[p] = (f.expert_steering.copy(), lead_steering(f.steering, 1))
+    assert all(np.array_equal(a, by_name[p][0]) for p, a in zip(job.train_ds.paths, job.train_ds.steering))
+    assert not np.array_equal(*by_name[job.train_laps[0]])  # the two labels differ
+    for sets in (job.val_sets, job.test_sets):  # validated (as asked) and tested on the recorded steering, led
+        assert all(np.array_equal(ds.steering[0], by_name[p][1]) for p, _, ds in sets)
+    job = Job(validate(compose("train", [*common, "trainer.val_target=expert"])))
+    assert all(np.array_equal(a, by_name[p][1]) for p, a in zip(job.train_ds.paths, job.train_ds.steering))
+    assert all(np.array_equal(ds.steering[0], by_name[p][0]) for p, _, ds in job.val_sets)
+
+    # smoothing=auto fits the low-pass against the validation target
+    job.smoothing_spec = "auto"
+    want = fit_smoothing(*zip(*[(r[1], r[2]) for r in lap_outputs(job, job.val_laps, "expert")]))[1]
+    other = fit_smoothing(*zip(*[(r[1], r[2]) for r in lap_outputs(job, job.val_laps, "steering")]))[1]
+    assert choose_smoothing(job)["val_mse_by_smoothing"] == want != other
+
+    res = train(compose("train", [*common, "trainer.val_target=expert"]))
+    assert trained_val_target(res["checkpoint"]) == "expert"  # what evaluate's handover fit scores against
+    with pytest.raises(ConfigError, match=r"trainer.target: must be steering or expert, got 'human'"):
+        validate(compose("train", [*common, "trainer.target=human"]))

@@ -76,7 +76,7 @@ def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):
     # v5 changed only what a track with forks records: the five-zone track's laps keep v4's folder
     assert root.name == f"five_zone-seed0-v{FORKLESS_DATA_VERSION}-" + root.name.split("-")[-1]
     fork = train_data.sim_dataset_dir(cfg.data, tmp_path, track="fork")
-    assert fork.name.startswith(f"fork-seed0-v{SIM_DATA_VERSION}-") and SIM_DATA_VERSION > FORKLESS_DATA_VERSION
+    assert fork.name.startswith(f"fork-seed0-v{SIM_DATA_VERSION}-") and SIM_DATA_VERSION >= FORKLESS_DATA_VERSION
     assert train_data._sim_options(cfg.data, tmp_path, False) == {"frame_rate": 5}  # randomize=auto, one track: off
     assert train_data._sim_options(_cfg(tmp_path, "data.randomize=true").data, tmp_path, False)["randomize"] is True
     assert "randomize" not in train_data._sim_options(cfg.data, tmp_path, True)  # test tracks: test_randomize=false

@@ -9,6 +9,11 @@ zone_margin: 0            # servants: also train on this many frames either side
 label_lead: 0             # servants: learn the steering recorded this many frames after the input frame (a driver
                           # steers a little late; with 0, the recorded lag is learned and driven); training,
                           # validation, the low-pass fit and the test MSE all use that target (docs/training.md)
+target: steering          # servants' label: steering (what the driver recorded, the paper's) | expert (the simulator's
+                          # noise-free expert at each frame's pose, hmt-frames `expert_steering`: no noise, drift or
+                          # lag, so label_lead does not shift it; sim laps only)
+val_target: null          # the label of the validation figure (the kept epoch, early stopping, smoothing=auto's fit):
+                          # null: target's; expert: choose against the noise-free expert whatever the training label
 ema_epochs: 0             # >0: validation, early stopping and the checkpoint use an exponential moving average of
                           # the weights over about this many epochs (hmt_core.train.optim.WeightAverage); 0: the raw weights
 optimizer:

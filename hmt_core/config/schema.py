@@ -81,6 +81,8 @@ class TrainerConf:
     eval_segment_len: int = 64
     zone_margin: int = 0  # servants: also train on this many frames either side of each run of their zone
     label_lead: int = 0  # servants: the target is the steering recorded this many frames later (the driver's lag)
+    target: str = "steering"  # servants' training label: steering (recorded) | expert (the sim's noise-free expert)
+    val_target: str | None = None  # the validation figure's (kept epoch, early stopping, low-pass fit); null: target
     ema_epochs: float = 0.0  # validate, keep and save a moving average of the weights over ~this many epochs; 0: off
     optimizer: OptimizerConf = field(default_factory=OptimizerConf)
     scheduler: SchedulerConf = field(default_factory=SchedulerConf)
@@ -684,6 +686,10 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"trainer.zone_margin: must be >= 0 frames, got {t.zone_margin}")
     if t.label_lead < 0:
         raise ConfigError(f"trainer.label_lead: must be >= 0 frames, got {t.label_lead}")
+    for key in ("target", "val_target"):
+        if t[key] not in ("steering", "expert") and not (key == "val_target" and t[key] is None):
+            raise ConfigError(f"trainer.{key}: must be steering or expert{' (or null: trainer.target)' if key == 'val_target' else ''}, "
+                              f"got {t[key]!r}")
     if t.optimizer.lr <= 0 or not math.isfinite(t.optimizer.lr):
         raise ConfigError(f"trainer.optimizer.lr: must be > 0, got {t.optimizer.lr}")
     for key in ("train_laps_per_direction", "test_laps_per_direction"):

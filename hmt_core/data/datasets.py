@@ -11,7 +11,9 @@ list's order, so a smaller base set is a subset of a larger one.
   history may reach back across a zone boundary; before a lap's first frame, the first frame repeats.
   ``margin=m`` (training, ``trainer.zone_margin``) adds the m frames either side of each run of the zone.
   ``lead=k`` (``trainer.label_lead``): the target is the steering recorded k frames later in the same lap
-  (`lead_steering`), the driver's reaction lag taken out of the labels.
+  (`lead_steering`), the driver's reaction lag taken out of the labels. ``target="expert"``
+  (``trainer.target``): the target is the frame's ``expert_steering`` instead, the simulator's noise-free
+  expert at that pose (no lag, so never shifted); a file without it is one error naming the file.
 - `SegmentDataset`: runs of up to `segment_len` consecutive frames of one zone, with their history
   prepended once, for fast recurrent training: window j = x[j : j + history] has target y[j], exactly
   the `ServantDataset` item of that frame.
@@ -157,14 +159,34 @@ def lead_steering(steering: np.ndarray, lead: int) -> np.ndarray:
     return np.concatenate([s[lead:], np.repeat(s[-1:], min(lead, len(s)))])[:len(s)]
 
 
+TARGETS = ("steering", "expert")  # a servant's label: the recorded steering | the noise-free expert's (sim)
+
+
+def steering_target(f: FramesFile, target: str, lead: int = 0) -> np.ndarray:
+    """One lap's servant targets: ``steering``, the recorded steering `lead` frames ahead (`lead_steering`);
+    ``expert``, the simulator's noise-free expert at each frame's pose (``expert_steering``: no lag, never
+    shifted). A file without the expert's steering (a car's recording, or frames edited before hmt-frames
+    version 3) is one `HmtError` naming it."""
+    if target == "steering":
+        return lead_steering(np.asarray(f.steering, dtype=np.float32), lead)
+    if target != "expert":
+        raise ConfigError(f"trainer.target: one of {', '.join(TARGETS)}, got {target!r}")
+    e = np.asarray(f.expert_steering, dtype=np.float32)
+    if len(e) and np.isnan(e).any():
+        raise HmtError(f"no expert_steering on {int(np.isnan(e).sum())} of {len(e)} frames (only the simulator "
+                       f"records it, from hmt-frames version 3 on); train with trainer.target=steering", f.path)
+    return e
+
+
 class _Frames(Dataset):
     """Shared machinery: per-file metadata, lazy per-process handles, optional in-memory cache."""
 
-    def __init__(self, paths, cache: bool = False, lead: int = 0):
+    def __init__(self, paths, cache: bool = False, lead: int = 0, target: str = "steering"):
         self.paths = [Path(p) for p in paths]
         if not self.paths:
             raise ConfigError("a dataset needs at least one hmt-frames file")
         self.lead = int(lead)
+        self.target = str(target)
         self.zone: list[np.ndarray] = []
         self.steering: list[np.ndarray] = []
         self.direction: list[str] = []
@@ -172,7 +194,7 @@ class _Frames(Dataset):
         for p in self.paths:
             with FramesFile(p) as f:
                 self.zone.append(f.zone)
-                self.steering.append(lead_steering(f.steering, self.lead))
+                self.steering.append(steering_target(f, self.target, self.lead))
                 self.direction.append(f.direction)
                 if hw is not None and f.frame_hw != hw:
                     raise HmtError(f"frames are {f.frame_hw[0]}x{f.frame_hw[1]}, the dataset's first file has "
@@ -325,8 +347,8 @@ class ServantDataset(_Frames):
     same lap, oldest first; they may belong to other zones; at a lap's start the first frame repeats."""
 
     def __init__(self, paths, task_id: int | None, history: int, cache: bool = False, margin: int = 0,
-                 lead: int = 0):
-        super().__init__(paths, cache, lead)
+                 lead: int = 0, target: str = "steering"):
+        super().__init__(paths, cache, lead, target)
         if int(history) < 1 or int(margin) < 0:
             raise ConfigError(f"history must be >= 1 and margin >= 0, got {history} and {margin}")
         self.task_id, self.history = task_id, int(history)
@@ -363,8 +385,8 @@ class SegmentDataset(_Frames):
     (False on padding). Window j is ``x[j : j + history]`` with target ``y[j]``."""
 
     def __init__(self, paths, task_id: int | None, history: int, segment_len: int, cache: bool = False,
-                 margin: int = 0, lead: int = 0):
-        super().__init__(paths, cache, lead)
+                 margin: int = 0, lead: int = 0, target: str = "steering"):
+        super().__init__(paths, cache, lead, target)
         if int(history) < 1 or int(segment_len) < 1 or int(margin) < 0:
             raise ConfigError(f"history and segment_len must be >= 1 and margin >= 0, got {history}, "
                               f"{segment_len} and {margin}")

@@ -31,6 +31,7 @@ from .calibration import PwmCalibration
 from hmt_core.config import to_plain
 from hmt_core.errors import ConfigError, HmtError, LapLogError
 from .frames import COMPRESSION, FramesFile, FramesWriter
+from .frames import VERSION as FRAMES_VERSION
 from .laplog import CRASHED, LIVE, LapReader, option_mask, single_options, write_error
 from .preprocess import NET_HW, stereo_to_input
 
@@ -261,6 +262,9 @@ def _reusable(dst: Path, params: dict) -> tuple[FramesFile | None, str]:
         frames = FramesFile(dst)
     except LapLogError as e:
         return None, f"is not a valid hmt-frames file ({e.message})"
+    if frames.version < FRAMES_VERSION:  # made before the format gained a dataset: edit it again
+        frames.close()
+        return None, f"was made by an older editor (hmt-frames version {frames.version})"
     stored = frames.attrs.get("edit_params")
     try:
         same = stored is not None and json.loads(stored) == json.loads(json.dumps(params))
@@ -311,6 +315,7 @@ def process_lap(src, dst, calibration=None, zone_spec=None, allow_unlabelled: bo
             zone_source=zone_source, edit_params=json.dumps(params),
             edited_utc=datetime.now(timezone.utc).isoformat(timespec="seconds"))
         throttle, rate, ts = lap.array("throttle_pwm"), lap.array("frame_rate"), lap.array("timestamp")
+        expert = lap.array("expert_steering")
         with FramesWriter(dst, attrs=attrs, frame_hw=NET_HW, overwrite=overwrite,
                           compression=compression) as w:
             bar = tqdm(total=len(lap), unit="frame", desc=src.name, disable=not progress, leave=False)
@@ -320,7 +325,8 @@ def process_lap(src, dst, calibration=None, zone_spec=None, allow_unlabelled: bo
                 if len(buf) == BATCH or i == len(lap) - 1:
                     lo = i + 1 - len(buf)
                     sl = slice(lo, i + 1)
-                    w.append(np.stack(buf), steering[sl], zones[sl], throttle[sl], rate[sl], ts[sl], options[sl])
+                    w.append(np.stack(buf), steering[sl], zones[sl], throttle[sl], rate[sl], ts[sl], options[sl],
+                             expert[sl])
                     bar.update(len(buf))
                     buf = []
             bar.close()

@@ -1,10 +1,12 @@
-"""Edited frames (format ``hmt-frames``, version 2): what the editor writes and training reads.
+"""Edited frames (format ``hmt-frames``, version 3): what the editor writes and training reads.
 
 One HDF5 file per lap (spec: ``docs/lap-log.md``): ``x`` (N, 6, 94, 168) uint8 network input (left RGB
 then right RGB, one frame per chunk), ``steering`` (N,) float32 in [-100, 100], ``zone`` (N,) int8,
 ``throttle_pwm`` (N,) uint16, ``frame_rate`` (N,) float32, ``timestamp`` (N,) float64, ``options`` (N,)
-uint32 (version 2: the option set, a task bitmask; a version 1 file reads as one option per frame), and as root
-attributes the source lap's attributes plus what the editor did.
+uint32 (version 2: the option set, a task bitmask; a version 1 file reads as one option per frame),
+``expert_steering`` (N,) float32 (version 3: the simulator's noise-free expert at the frame's pose, NaN where
+not known, as on a car; an older file reads as all NaN), and as root attributes the source lap's attributes
+plus what the editor did.
 
 `FramesWriter` is atomic: it writes a hidden temporary file in the destination folder and renames it
 into place only when complete, so a crash never leaves a half-written file under the real name. It
@@ -30,13 +32,13 @@ import numpy as np
 from hmt_core.errors import LapLogBusy, LapLogError
 from hmt_core.tasks import DIRECTIONS
 from .laplog import (ADDED_IN, CLEAN, RESERVE_BYTES, NoSpace, SpaceGuard, _check_attrs, _close_healthy, _H5Reader, abandon,
-                     check_dataset, check_size_limit, flush_and_close, open_hdf5, os_fsync, remove_orphans,
-                     single_options, write_error)
+                     check_dataset, check_size_limit, derive_missing, flush_and_close, open_hdf5, os_fsync,
+                     remove_orphans, single_options, write_error)
 from .preprocess import NET_HW
 
 FORMAT = "hmt-frames"
-VERSION = 2  # 2 added `options`
-READS = (1, 2)
+VERSION = 3  # 2 added `options`, 3 `expert_steering`
+READS = (1, 2, 3)
 CHANNELS = 6
 SCALARS: dict[str, np.dtype] = {
     "steering": np.dtype(np.float32),
@@ -45,6 +47,7 @@ SCALARS: dict[str, np.dtype] = {
     "frame_rate": np.dtype(np.float32),
     "timestamp": np.dtype(np.float64),
     "options": np.dtype(np.uint32),
+    "expert_steering": np.dtype(np.float32),
 }
 COMPRESSION = "lzf"
 SCALAR_CHUNK = 1024
@@ -106,9 +109,10 @@ class FramesWriter:
     def __len__(self) -> int:
         return self._n
 
-    def append(self, x, steering, zone, throttle_pwm, frame_rate, timestamp, options=None) -> None:
+    def append(self, x, steering, zone, throttle_pwm, frame_rate, timestamp, options=None,
+               expert_steering=None) -> None:
         """One frame (x of shape (6, h, w), scalars) or a batch (x (B, 6, h, w), arrays of length B); `options`
-        None: each frame's zone alone."""
+        None: each frame's zone alone; `expert_steering` None: not known (NaN)."""
         if self._f is None:
             raise LapLogError("append() after commit() or abort()", self.path)
         x = np.asarray(x)
@@ -120,8 +124,10 @@ class FramesWriter:
         b = x.shape[0]
         if options is None:
             options = single_options(np.atleast_1d(np.asarray(zone)))
+        if expert_steering is None:
+            expert_steering = np.full(b, np.nan, dtype=np.float32)
         values = {"steering": steering, "zone": zone, "throttle_pwm": throttle_pwm, "frame_rate": frame_rate,
-                  "timestamp": timestamp, "options": options}
+                  "timestamp": timestamp, "options": options, "expert_steering": expert_steering}
         arrays = {}
         for name, v in values.items():
             a = np.atleast_1d(np.asarray(v))
@@ -131,6 +137,8 @@ class FramesWriter:
         s = arrays["steering"]
         if not np.all(np.isfinite(s)) or np.any(np.abs(s) > 100):
             raise LapLogError("steering must be finite and within [-100, 100]", self.path)
+        if np.any(np.abs(arrays["expert_steering"]) > 100) or np.any(np.isinf(arrays["expert_steering"])):
+            raise LapLogError("expert_steering must be within [-100, 100] (NaN: not known)", self.path)
         n = self._n
         try:
             self._guard.ensure(x.nbytes + x.nbytes // 8 + 65536)
@@ -213,9 +221,10 @@ class FramesWriter:
 
 
 def write_frames(path, *, x, steering, zone, throttle_pwm=None, frame_rate=None, timestamp=None,
-                 attrs: Mapping, overwrite: bool = False, compression: str | None = COMPRESSION, options=None) -> Path:
+                 attrs: Mapping, overwrite: bool = False, compression: str | None = COMPRESSION, options=None,
+                 expert_steering=None) -> Path:
     """Write a whole hmt-frames file from arrays (x (N, 6, h, w) uint8); missing scalars default to
-    throttle 1500 us, 30 fps and timestamps i / 30."""
+    throttle 1500 us, 30 fps, timestamps i / 30 and no expert steering (NaN)."""
     x = np.asarray(x)
     n = x.shape[0]
     throttle_pwm = np.full(n, 1500) if throttle_pwm is None else throttle_pwm
@@ -223,7 +232,7 @@ def write_frames(path, *, x, steering, zone, throttle_pwm=None, frame_rate=None,
     timestamp = np.arange(n) / 30.0 if timestamp is None else timestamp
     with FramesWriter(path, attrs=attrs, frame_hw=x.shape[2:], overwrite=overwrite, compression=compression) as w:
         if n:
-            w.append(x, steering, zone, throttle_pwm, frame_rate, timestamp, options)
+            w.append(x, steering, zone, throttle_pwm, frame_rate, timestamp, options, expert_steering)
     return Path(path)
 
 
@@ -259,10 +268,9 @@ class FramesFile(_H5Reader):
         lengths = {"x": self.x.shape[0], **{k: v.shape[0] for k, v in arrays.items()}}
         if len(set(lengths.values())) != 1:
             raise LapLogError("dataset lengths disagree: " + ", ".join(f"{k}={v}" for k, v in lengths.items()), path)
-        for name, ds in arrays.items():
-            setattr(self, name, ds[:])
-        if "options" not in arrays:
-            self.options = single_options(self.zone)
+        values = derive_missing({name: ds[:] for name, ds in arrays.items()}, self.x.shape[0])
+        for name, v in values.items():
+            setattr(self, name, v)
         if not np.all(np.isfinite(self.steering)) or np.any(np.abs(self.steering) > 100):
             raise LapLogError("dataset 'steering' has values outside [-100, 100]", path)
 

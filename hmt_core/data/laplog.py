@@ -1,4 +1,4 @@
-"""Lap logs (format ``hmt-lap``, version 1): the crash-safe recorder, the validating reader, and repair.
+"""Lap logs (format ``hmt-lap``, version 3): the crash-safe recorder, the validating reader, and repair.
 
 One HDF5 file per lap (spec: ``docs/lap-log.md``). The recorder appends one stereo frame at a time at
 camera rate; the reader gives random access and streaming iteration without loading the lap.
@@ -87,8 +87,8 @@ except (ImportError, AttributeError):  # pragma: no cover - not Linux
     fcntl = _OFD_SETLK = _OFD_GETLK = None
 
 FORMAT = "hmt-lap"
-VERSION = 2  # 2 added `options`; version 1 files read as single-option frames
-READS = (1, 2)
+VERSION = 3  # 2 added `options` (version 1 files read as single-option frames); 3 added `expert_steering`
+READS = (1, 2, 3)
 FRAME_DATASETS = ("left", "right")
 SCALAR_DATASETS: dict[str, np.dtype] = {
     "steering_pwm": np.dtype(np.uint16),
@@ -97,8 +97,26 @@ SCALAR_DATASETS: dict[str, np.dtype] = {
     "timestamp": np.dtype(np.float64),
     "zone": np.dtype(np.int8),
     "options": np.dtype(np.uint32),  # bit t set: task id t is an option (a route the car can take): `option_mask`
+    # the simulator's noise-free expert at the frame's pose, steering [-100, 100]; NaN where no such expert
+    # exists (a car's recording): what the recorded steering would have been without the driver's noise,
+    # drift and lag (`hmt_core.sim.expert`), the closed loop's reference
+    "expert_steering": np.dtype(np.float32),
 }
-ADDED_IN = {"options": 2}  # scalar datasets newer than version 1: derived from `zone` when a file lacks them
+# scalar datasets newer than version 1, derived when a file lacks them (`derive_missing`): options from
+# `zone`, expert_steering NaN (not known)
+ADDED_IN = {"options": 2, "expert_steering": 3}
+
+
+def derive_missing(scalars: dict, n: int | None = None) -> dict:
+    """Fill in the scalar datasets an older file lacks (in place; returns `scalars`): ``options`` from
+    ``zone`` (one option per frame), ``expert_steering`` NaN (not known)."""
+    if n is None:
+        n = len(scalars["zone"])
+    if "options" not in scalars:
+        scalars["options"] = single_options(scalars["zone"])
+    if "expert_steering" not in scalars:
+        scalars["expert_steering"] = np.full(n, np.nan, dtype=np.float32)
+    return scalars
 
 
 def option_mask(tasks) -> int:
@@ -665,10 +683,12 @@ class LapRecorder:
         return a
 
     def append(self, left, right, steering_pwm: int, throttle_pwm: int, frame_rate: float,
-               timestamp: float, zone: int = -1, options: int | None = None) -> None:
+               timestamp: float, zone: int = -1, options: int | None = None,
+               expert_steering: float | None = None) -> None:
         """Append one frame: left/right H x W x 3 uint8 RGB, pulse widths in microseconds, the
         recording frame rate, the capture time in seconds, the zone label (-1: not labelled), the option
-        set (`option_mask` of the tasks of every route the car could take; None: the zone alone)."""
+        set (`option_mask` of the tasks of every route the car could take; None: the zone alone), the
+        simulator's noise-free expert steering at this pose (None: not known, as on a car)."""
         if self._f is None:
             raise LapLogError("append() after close()", self.path)
         left, right = self._check_frame("left", left), self._check_frame("right", right)
@@ -676,8 +696,12 @@ class LapRecorder:
             options = (1 << int(zone)) if 0 <= int(zone) <= 31 else 0
         if int(options) != options or not 0 <= int(options) < 1 << 32:
             raise LapLogError(f"frame {self._n}: options must be a task bitmask in [0, 2**32), got {options!r}", self.path)
+        expert = np.nan if expert_steering is None else float(expert_steering)
+        if not (np.isnan(expert) or -100.0 <= expert <= 100.0):
+            raise LapLogError(f"frame {self._n}: expert_steering must be within [-100, 100] or None, "
+                              f"got {expert_steering!r}", self.path)
         values = {"steering_pwm": steering_pwm, "throttle_pwm": throttle_pwm, "frame_rate": frame_rate,
-                  "timestamp": timestamp, "zone": zone, "options": int(options)}
+                  "timestamp": timestamp, "zone": zone, "options": int(options), "expert_steering": expert}
         for name in ("steering_pwm", "throttle_pwm"):
             v = values[name]
             if int(v) != v or not 0 <= int(v) <= 65535:
@@ -935,9 +959,8 @@ class LapReader(_H5Reader):
                     raise LapLogError(f"dataset lengths disagree: {listing}, but {COMMITTED}={committed} "
                                       "(damaged: fewer frames than committed)", path)
             self._n = n
-            self._scalars = {name: ds[:n] for name, ds in self._ds.items() if name in SCALAR_DATASETS}
-            if "options" not in self._scalars:
-                self._scalars["options"] = single_options(self._scalars["zone"])
+            self._scalars = derive_missing({name: ds[:n] for name, ds in self._ds.items()
+                                            if name in SCALAR_DATASETS}, n)
         except LapLogError:
             raise
         except (OSError, RuntimeError, KeyError, ValueError) as e:
@@ -961,15 +984,16 @@ class LapReader(_H5Reader):
         return {"left": left, "right": right, "steering_pwm": int(s["steering_pwm"][i]),
                 "throttle_pwm": int(s["throttle_pwm"][i]), "frame_rate": float(s["frame_rate"][i]),
                 "timestamp": float(s["timestamp"][i]), "zone": int(s["zone"][i]),
-                "options": int(s["options"][i])}
+                "options": int(s["options"][i]), "expert_steering": float(s["expert_steering"][i])}
 
     def __iter__(self):
         for i in range(self._n):
             yield self[i]
 
     def array(self, name: str) -> np.ndarray:
-        """A whole scalar dataset (steering_pwm, throttle_pwm, frame_rate, timestamp, zone, options), committed
-        frames (a version 1 file's options: its zones, one option each)."""
+        """A whole scalar dataset (steering_pwm, throttle_pwm, frame_rate, timestamp, zone, options,
+        expert_steering), committed frames (an older file's options: its zones, one option each; its
+        expert_steering: NaN)."""
         if name not in self._scalars:
             raise KeyError(f"{name!r} is not a scalar dataset of a lap log (one of {list(SCALAR_DATASETS)})")
         return self._scalars[name].copy()
@@ -1008,7 +1032,7 @@ def _write_clean_copy(lap: LapReader, dst: Path) -> None:
         guard = SpaceGuard(dst, 0)
         guard.ensure(needed)  # reserve it all now: HDF5 then never meets a full disk
         out.attrs.update({k: v for k, v in lap._f.attrs.items()})
-        out.attrs["version"] = np.int64(VERSION)  # the copy holds every dataset of this version (options derived)
+        out.attrs["version"] = np.int64(VERSION)  # the copy holds every dataset of this version (derive_missing)
         for name in FRAME_DATASETS:
             src = lap._ds[name]
             ds = out.create_dataset(name, shape=(n, *src.shape[1:]), maxshape=(None, *src.shape[1:]),

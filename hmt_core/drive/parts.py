@@ -275,7 +275,8 @@ class LapRecorderPart:
         try:
             self._rec.append(record["cam/left"], record["cam/right"], int(record["act/steering_pwm"]),
                              int(record["act/throttle_pwm"]), float(record.get("cam/frame_rate", 0.0)),
-                             float(record.get("time", 0.0)), int(record.get("zone", -1)), record.get("options"))
+                             float(record.get("time", 0.0)), int(record.get("zone", -1)), record.get("options"),
+                             record.get("expert/steering"))
         except HmtError as e:
             if not getattr(self._rec, "failed", False):
                 raise

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from hmt_core.errors import HmtError
 from hmt_core.sim.camera import check_frame_rate
-from hmt_core.sim.expert import ExpertPilot
+from hmt_core.sim.expert import Expert, ExpertPilot
 from hmt_core.sim.setup import SimSetup
 from hmt_core.sim.track import track_has_forks
 from hmt_core.tasks import DIRECTIONS
@@ -50,11 +50,12 @@ class _Progress:
 # speed, so its steering is a function of the pose the camera sees; v5: at a fork, the zones and option sets
 # are those of the route the expert drives from the split on, where v4 named the nearer centreline's, the
 # route of the passage before, for the first metre; v6: the bundled fork track's start line moved half a lap
-# from the fork, a bundled track's laps being filed by this version where a track file's are by its contents),
+# from the fork, a bundled track's laps being filed by this version where a track file's are by its contents;
+# v7: every frame keeps the noise-free expert's steering at its pose, `expert_steering`, hmt-lap version 3),
 # so cached datasets of an older simulator are not reused for training. v5 and v6 changed nothing on a track
-# without forks: its laps keep v4's (`sim_data_version`).
-SIM_DATA_VERSION = 6
-FORKLESS_DATA_VERSION = 4
+# without forks: its laps kept v4's (`sim_data_version`) until v7, which changes both.
+SIM_DATA_VERSION = 7
+FORKLESS_DATA_VERSION = 7
 
 
 def sim_data_version(track) -> int:
@@ -112,7 +113,8 @@ def record_laps(out_dir, laps_per_direction: int = 2, track="five_zone", seed: i
             return 0 <= lap <= last and lap in missing
 
         cam = SimCamera(world, run.renderer, frame_rate=rate, skip_render=lambda tel: not wanted(tel["lap"]),
-                        network_input=False)
+                        network_input=False, reference=Expert(run.track, setup.vehicle, setup.tasks, noise=False,
+                                                              drift=False))
         recorder = LapRecorderPart(lambda lap, paths=paths: paths[lap] if wanted(lap) else None,
                                    direction=direction, track=name, vehicle=setup.vehicle.name,
                                    camera=setup.camera.name, calibration=setup.vehicle.calibration)

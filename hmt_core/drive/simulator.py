@@ -2,7 +2,9 @@
 
 `SimCamera` renders the stereo pair of the simulated car's current pose and puts the same keys in the
 record that `ZedCamera` does (``cam/left``, ``cam/right``, ``cam/frame``, ``cam/frame_rate``, ``time``),
-plus the simulator's privileged ``telemetry`` (and ``zone`` and ``lap`` from it). `SimActuator` applies
+plus the simulator's privileged ``telemetry`` (and ``zone`` and ``lap`` from it) and, given a `reference`
+expert, ``expert/steering``: what the noise-free expert would steer at the pose the frame shows (what a
+recording keeps as ``expert_steering`` and the closed loop scores against). `SimActuator` applies
 ``act/steering`` and ``act/throttle`` to the simulated car for one frame period (``cam/dt``), and ends
 the run (``stop``) once `stop_when(world)` holds. Nothing else in the
 loop is simulator-specific.
@@ -14,6 +16,7 @@ from collections.abc import Callable
 from hmt_core.data.laplog import option_mask
 from hmt_core.data.preprocess import stereo_to_input
 from hmt_core.sim.camera import StereoRenderer
+from hmt_core.sim.expert import Expert
 from hmt_core.sim.world import World
 
 
@@ -21,8 +24,11 @@ class SimCamera:
     name = "sim_camera"
 
     def __init__(self, world: World, renderer: StereoRenderer, frame_rate: float = 15.0,
-                 skip_render: Callable[[dict], bool] | None = None, network_input: bool = True):
+                 skip_render: Callable[[dict], bool] | None = None, network_input: bool = True,
+                 reference: Expert | None = None):
+        """`reference`: a noise-free `Expert` (``noise=False, drift=False``) on the world's track."""
         self.world = world
+        self.reference = reference
         self.renderer = renderer
         self.frame_rate = float(frame_rate)
         self.skip_render = skip_render
@@ -40,6 +46,11 @@ class SimCamera:
         record["cam/frame_rate"] = self.frame_rate
         record["cam/dt"] = 1.0 / self.frame_rate
         record["cam/ok"] = True  # a skipped render is on purpose, not a failed read: the pilot still runs
+        if self.reference is not None:
+            if w.track.forks:
+                self.reference.track = w.track  # at a fork: the expert on the route the car is on
+            record["expert/steering"] = self.reference.pursuit(tel["x"], tel["y"], tel["heading"], tel["speed"],
+                                                               tel["s"])
         if self.skip_render is not None and self.skip_render(tel):
             record["cam/left"] = record["cam/right"] = record["cam/frame"] = None
             return

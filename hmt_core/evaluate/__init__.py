@@ -35,7 +35,7 @@ from pathlib import Path
 from omegaconf import DictConfig, ListConfig
 
 from hmt_core.errors import ConfigError
-from hmt_core.models.checkpoint import load_models, read_checkpoint_meta, trained_label_lead
+from hmt_core.models.checkpoint import load_models, read_checkpoint_meta, trained_label_lead, trained_val_target
 from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 from hmt_core.tasks import get_tasks
 from hmt_core.train.tracking import Tracker
@@ -71,7 +71,8 @@ def evaluate(cfg: DictConfig) -> dict:
     dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
     leads = label_leads(ckpts, [n for n in names if models[n].role == "servant"])
     handover_fit = set_handover(dispatcher, cfg.get("handover"), cfg, ckpts, hierarchy,
-                                lead=common_lead({n: leads[n] for n in tasks.servants()}))
+                                lead=common_lead({n: leads[n] for n in tasks.servants()}),
+                                target=common_val_target(ckpts, tasks.servants()))
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
     laps = test_laps(cfg)
     log.info("evaluating on %d held-out laps", len(laps))
@@ -119,6 +120,13 @@ def _check_tested_laps(ckpts: Path, classifier: str, laps: list[Path]) -> None:
 def label_leads(folder, names) -> dict[str, int]:
     """{servant: the ``trainer.label_lead`` it was trained with} (0 for a checkpoint that predates it)."""
     return {n: trained_label_lead(Path(str(folder)) / f"{n}.safetensors") for n in names}
+
+
+def common_val_target(folder, names) -> str:
+    """What the handover fit scores against: ``expert`` when every servant of the hierarchy was validated
+    against the simulator's noise-free expert (``trainer.val_target``), else the recorded steering."""
+    targets = {trained_val_target(Path(str(folder)) / f"{n}.safetensors") for n in names}
+    return "expert" if targets == {"expert"} else "steering"
 
 
 def common_lead(leads: dict[str, int]) -> int:

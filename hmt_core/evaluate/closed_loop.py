@@ -29,7 +29,8 @@ per direction in ``directions[d]``: ``laps_completed``, ``cones_moved``, ``off_t
 ``passed``, ``closest_cone_m``, ``cone_events`` and ``laps`` (the same per lap).
 
 It is the very same loop (`hmt_core.drive.build_vehicle`) as recording and the car; the simulator
-is only its source and actuator, plus two observer parts (the shadow expert and the logger).
+is only its source (which also gives the noise-free expert's steering at each pose) and actuator, plus an
+observer part (the logger).
 """
 from __future__ import annotations
 
@@ -60,21 +61,6 @@ CRITERION_LAPS = 3
 LOST_OFFSET = 2.0  # x lane width: the car is lost beyond this lateral offset ...
 LOST_SECONDS = 2.0  # ... for this long
 STUCK_SECONDS = 8.0  # no 0.5 m of progress along the track for this long: the run is over
-
-
-class ShadowExpert:
-    """Observer part: the noise-free expert's steering at the car's current pose -> ``expert/steering``."""
-
-    name = "shadow_expert"
-
-    def __init__(self, expert, world=None):
-        self.expert, self.world = expert, world
-
-    def run(self, record: dict) -> None:
-        t = record["telemetry"]
-        if self.world is not None and self.world.track.forks:
-            self.expert.track = self.world.track  # at a fork: the expert on the route the car is on
-        record["expert/steering"] = self.expert.pursuit(t["x"], t["y"], t["heading"], t["speed"], t["s"])
 
 
 class _Logger:
@@ -460,8 +446,8 @@ def run_closed_loop(pilot, track="five_zone", laps: int = 3, directions=DIRECTIO
                          video_path if i == 0 else None, rate, setup.tasks)
         logger.shadows = None if shadows is None else list(shadows)
         watchers = [PilotPart(p, prefix=f"shadow/{n}", name=f"shadow:{n}") for n, p in (shadows or {}).items()]
-        loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=rate), SimActuator(world), mode="autonomous",
-                             pilot=pilot, extra=[ShadowExpert(shadow, world), *watchers, logger],
+        loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=rate, reference=shadow), SimActuator(world),
+                             mode="autonomous", pilot=pilot, extra=[*watchers, logger],
                              commands=CommandMap.of(setup.vehicle))
         t0 = time.perf_counter()
         decide = getattr(pilot, "decide", None)

@@ -5,10 +5,9 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import numpy as np
 from omegaconf import DictConfig
 
-from hmt_core.data.datasets import lead_steering
+from hmt_core.data.datasets import steering_target
 from hmt_core.data.frames import FramesFile
 from hmt_core.errors import ConfigError
 from hmt_core.models.checkpoint import load_handover_fit, save_handover_fit
@@ -36,14 +35,15 @@ def val_laps(cfg: DictConfig) -> list[Path]:
 
 
 def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Path | None = None,
-                 names: list[str] = (), lead: int = 0) -> dict | None:
+                 names: list[str] = (), lead: int = 0, target: str = "steering") -> dict | None:
     """Apply a config's ``handover`` to `dispatcher`: a number of frames, or ``auto``: the value of
     `HANDOVER_GRID` with the lowest whole-lap MSE on the data config's validation laps (the laps that
     chose each model's kept epoch and low-pass; never the test laps). With `checkpoints` (the folder of
     the hierarchy's models `names`) the fit is saved there (``handover.json``), and laps with no
     validation split (another simulator seed, all held out) use the saved fit. `lead`: the servants'
-    ``trainer.label_lead``; the fit scores against the target they were trained on (`lead_steering`).
-    Returns the fit, or None."""
+    ``trainer.label_lead``; the fit scores against the target they were trained on (`lead_steering`), or, with
+    ``target="expert"`` (servants validated against it: ``trainer.val_target``), against the simulator's
+    noise-free expert (`steering_target`). Returns the fit, or None."""
     w = handover_value(value, allow_auto=True)
     if w != "auto":
         dispatcher.handover = w
@@ -62,12 +62,13 @@ def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Pa
     def read():
         for lap in laps:
             with FramesFile(lap) as f:
-                yield f.x[:], lead_steering(np.asarray(f.steering[:], dtype=np.float32), lead)
+                yield f.x[:], steering_target(f, target, lead)
 
     dispatcher.handover, mse = dispatcher.fit_handover(read())
     log.info("handover=auto: %d frames (whole-lap MSE on %d validation laps: %s)", dispatcher.handover, len(laps),
              ", ".join(f"{k} {v:.3f}" for k, v in mse.items()))
-    fit = {"chosen": dispatcher.handover, "mse": mse, "laps": [p.name for p in laps], "label_lead": int(lead)}
+    fit = {"chosen": dispatcher.handover, "mse": mse, "laps": [p.name for p in laps], "label_lead": int(lead),
+           "target": target}
     if checkpoints is not None:
         save_handover_fit(checkpoints, list(names), fit)
     return fit

@@ -34,7 +34,7 @@ from hmt_core.sim.expert import Expert, ExpertPilot
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DIRECTIONS
 
-from .closed_loop import ShadowExpert, phase_by_zone
+from .closed_loop import phase_by_zone
 
 
 class _Keep:
@@ -68,8 +68,8 @@ def fresh_laps(track="five_zone", seed: int = 101, laps: int = 2, directions=DIR
         clean = Expert(run.track, setup.vehicle, setup.tasks, noise=False, drift=False)
         limit = (int(laps) + 1) * setup.expected_lap_seconds() * 4 + 10
         act = SimActuator(world, stop_when=lambda w, limit=limit: w.lap >= int(laps) or w.time > limit)
-        loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=float(setup.camera.frame_rate)), act,
-                             mode="recording", user=ExpertPilot(run.expert), extra=[ShadowExpert(clean, world), keep],
+        loop = build_vehicle(SimCamera(world, run.renderer, frame_rate=float(setup.camera.frame_rate), reference=clean),
+                             act, mode="recording", user=ExpertPilot(run.expert), extra=[keep],
                              commands=CommandMap.of(setup.vehicle))
         loop.run()
         out[direction] = {"x": np.stack(keep.x), "recorded": np.array(keep.recorded), "expert": np.array(keep.expert),

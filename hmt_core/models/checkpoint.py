@@ -161,6 +161,14 @@ def trained_label_lead(path: str | Path) -> int:
     return int((cfg.get("trainer") or {}).get("label_lead") or 0)
 
 
+def trained_val_target(path: str | Path) -> str:
+    """The label a checkpoint's servant was validated against (``trainer.val_target``, else
+    ``trainer.target``): ``steering`` (the recorded steering; also for a checkpoint that predates the keys)
+    or ``expert`` (the simulator's noise-free expert)."""
+    t = (read_checkpoint_meta(path).get("config") or {}).get("trainer") or {}
+    return str(t.get("val_target") or t.get("target") or "steering")
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
     """(model, meta) from an hmt checkpoint: the GraphModel is rebuilt from the stored model config
     and its weights loaded (strict). Refuses pickles and non-safetensors files (CheckpointError)."""

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from hmt_core.data.datasets import lead_steering
+from hmt_core.data.datasets import steering_target
 from hmt_core.data.frames import FramesFile
 from hmt_core.models.checkpoint import save_checkpoint
 from hmt_core.models.dispatcher import fit_smoothing, low_pass, run_starts, servant_outputs
@@ -105,16 +105,16 @@ def write_artifacts(job: Job, extra: dict) -> list[Path]:
 
 
 @torch.no_grad()
-def lap_outputs(job: Job, laps) -> list[tuple[str, np.ndarray, np.ndarray]]:
+def lap_outputs(job: Job, laps, target: str = "steering") -> list[tuple[str, np.ndarray, np.ndarray]]:
     """(direction, raw steering, ground truth) for every contiguous run of the servant's task frames in
     `laps` (every frame of a lap without a task), each output from its own window as the dispatcher
-    computes it on the car."""
+    computes it on the car; the ground truth is `target`'s (`hmt_core.data.datasets.steering_target`)."""
     model = job.model.eval()
     runs = []
     for p in laps:
         with FramesFile(p) as f:
             zones, direction = np.asarray(f.zone[:]), f.direction
-            gt = lead_steering(np.asarray(f.steering[:], dtype=np.float32), job.lead)
+            gt = steering_target(f, target, job.lead)
             rows = np.arange(len(zones)) if job.task is None else np.flatnonzero(zones == int(job.task))
             if not len(rows):
                 continue
@@ -138,7 +138,7 @@ def choose_smoothing(job: Job) -> dict[str, Any] | None:
         return None
     table = None
     if v == "auto":
-        runs = lap_outputs(job, job.val_laps or job.test_laps)
+        runs = lap_outputs(job, job.val_laps, job.val_target) if job.val_laps else lap_outputs(job, job.test_laps)
         value, table = fit_smoothing([r[1] for r in runs], [r[2] for r in runs])
     else:
         value = v

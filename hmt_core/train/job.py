@@ -120,6 +120,8 @@ class Job:
         self.recurrent = self.role == "servant" and self.model.history > 1
         self.task = model_task(self.model_cfg, self.role, self.tasks)
         self.lead = int(cfg.trainer.label_lead) if self.role == "servant" else 0
+        self.target = str(cfg.trainer.get("target") or "steering")  # the servant's training label
+        self.val_target = str(cfg.trainer.get("val_target") or self.target)  # its validation figure's
         self.epochs = choose_epochs(cfg, self.model_cfg, DEFAULT_EPOCHS)
         self.smoothing_spec = parse_smoothing(cfg.trainer.get("smoothing"))
         files = frames_files(cfg.data, cfg.paths.data_dir, progress=bool(cfg.trainer.progress))
@@ -151,10 +153,11 @@ class Job:
                 time.sleep(0.05 * (attempt + 1) * (1 + self.info.rank))
         raise AssertionError("unreachable")  # pragma: no cover
 
-    def _dataset(self, paths, train: bool):
-        return self._retry(lambda: self._make_dataset(paths, train))
+    def _dataset(self, paths, train: bool, target: str = "steering"):
+        return self._retry(lambda: self._make_dataset(paths, train, target))
 
-    def _make_dataset(self, paths, train: bool):
+    def _make_dataset(self, paths, train: bool, target: str = "steering"):
+        """`target`: the servant's label (`hmt_core.data.datasets.TARGETS`); a classifier's is the zone."""
         c = self.cfg
         if self.role == "classifier":
             return D.ClassifierDataset(paths, self.tasks, cache=c.data.cache,
@@ -163,13 +166,13 @@ class Job:
         if self.recurrent:
             seg = int(c.trainer.segment_len if train else c.trainer.eval_segment_len)
             return D.SegmentDataset(paths, self.task, self.model.history, seg, cache=c.data.cache, margin=margin,
-                                    lead=self.lead)
+                                    lead=self.lead, target=target)
         return D.ServantDataset(paths, self.task, self.model.history, cache=c.data.cache, margin=margin,
-                                lead=self.lead)
+                                lead=self.lead, target=target)
 
     def _make_data(self):
         t = self.cfg.trainer
-        self.train_ds = self._dataset(self.train_laps, train=True)
+        self.train_ds = self._dataset(self.train_laps, train=True, target=self.target)
         if len(self.train_ds) == 0:
             what = f"task {self.task}" if self.task is not None else "any task"
             raise ConfigError(f"no training frames of {what} in the {len(self.train_laps)} base laps")
@@ -186,14 +189,16 @@ class Job:
                                  num_workers=nw, persistent_workers=nw > 0,
                                  worker_init_fn=getattr(self.train_ds, "worker_init_fn", None),
                                  pin_memory=self.device.type == "cuda")
-        self.test_sets = self._held_out(self.test_laps, "test")  # (path, direction, dataset), one per lap
+        # the test figure is always against the recorded steering (the paper's); (path, direction, dataset)
+        self.test_sets = self._held_out(self.test_laps, "test")
         # per-epoch validation and early stopping: the validation laps, or the test laps without them
-        self.val_sets = self._held_out(self.val_laps, "validation") if self.val_laps else self.test_sets
+        self.val_sets = (self._held_out(self.val_laps, "validation", self.val_target) if self.val_laps else
+                         self.test_sets)
 
-    def _held_out(self, laps, what: str) -> list:
+    def _held_out(self, laps, what: str, target: str = "steering") -> list:
         sets = []
         for p in laps:
-            ds = self._dataset([p], train=False)
+            ds = self._dataset([p], train=False, target=target)
             if len(ds):
                 sets.append((p, ds.direction[0], ds))
         if not sets:
