@@ -168,7 +168,7 @@ def test_shadow_pilots_see_the_driving_pilots_frames(tmp_path):
 
     def spy(frame, **telemetry):
         d = step(frame, **telemetry)
-        seen.append((int(telemetry["zone"]), d.task_id))
+        seen.append((int(telemetry["zone_ahead"]), d.task_id))
         return d
 
     routed.step = spy

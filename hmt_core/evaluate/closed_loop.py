@@ -7,7 +7,8 @@ and reports:
   it was pushed), off-track events (the car's rear axle beyond a cone row), the closest cone;
 - per lap and per zone: the steering's mean squared error against what the noise-free expert would
   have commanded at the same pose (the paper's MSE scale: > 20 means "refine the model"), the mean
-  throttle, and how often the pilot's task matched the ground-truth zone;
+  throttle, and how often the pilot's task matched the ground-truth zone (the frame's label, as a recording
+  gives it: the zone `LABEL_LOOKAHEAD` ahead of the car, which the MCN learned to name);
 - the paper's criterion, three consecutive laps in each direction without moving a cone (here also
   without leaving the lane), as pass or fail;
 - an MP4 of one lap (left camera, zone, task and steering drawn on it), checked to read back;
@@ -94,7 +95,9 @@ class _Logger:
         d = rec.get("pilot/decision")
         if lap < self.laps:  # the run-up before the start line counts as part of the first lap
             k = max(lap, 0)
-            self.rows.append((k, t["progress"] / w.track.length - k, t["s"], t["zone"], rec["act/steering"],
+            # the zone of a row is the label a recording gives the frame (``zone_ahead``, the task the camera
+            # sees, which the MCN learned to name and each servant trained on), not the zone under the car
+            self.rows.append((k, t["progress"] / w.track.length - k, t["s"], t["zone_ahead"], rec["act/steering"],
                               rec["expert/steering"],
                               rec["act/throttle"], -1 if d is None else int(d.task_id), t["cones_moved"],
                               t["off_track_events"], t["time"], t["speed"], t["offset"]))
@@ -134,10 +137,10 @@ class _Logger:
             except (OSError, RuntimeError) as e:
                 raise HmtError(f"ffmpeg cannot start an H.264 video writer ({e})", path=self.video_path) from None
             self.writer = SimpleNamespace(write=gen.send, release=gen.close)
-        draw_overlay(img, zone=t["zone"], zone_name=self.names.get(t["zone"], "?"),
+        draw_overlay(img, zone=t["zone_ahead"], zone_name=self.names.get(t["zone_ahead"], "?"),
                      task=None if d is None else self.names.get(int(d.task_id), str(d.task_id)),
                      steering=rec["act/steering"], expert=rec.get("expert/steering"), throttle=rec["act/throttle"],
-                     lap=t["lap"], frac=t["lap_fraction"], cones=t["cones_moved"], color=self.colors.get(t["zone"]))
+                     lap=t["lap"], frac=t["lap_fraction"], cones=t["cones_moved"], color=self.colors.get(t["zone_ahead"]))
         self.writer.write(img)
         self.video_frames += 1
 
@@ -306,7 +309,8 @@ def twin(dispatcher, decide=None):
 
 
 class ZoneRouted:
-    """A hierarchy routed by the ground-truth zone (``telemetry["zone"]``) instead of its MCN's choice:
+    """A hierarchy routed by the ground-truth zone (``telemetry["zone_ahead"]``, the label a recording gives
+    the frame) instead of its MCN's choice:
     the steering a perfect MCN would give, with the same servants, handover and low-pass (a frame whose
     zone is not a task falls back to the MCN). A shadow of `attribution`; its own dispatcher state."""
 
@@ -322,7 +326,7 @@ class ZoneRouted:
         self.dispatcher.reset()
 
     def step(self, frame, **telemetry):
-        self.zone = int(telemetry.get("zone", -1))
+        self.zone = int(telemetry.get("zone_ahead", telemetry.get("zone", -1)))
         return self.dispatcher.step(frame, **telemetry)
 
 
@@ -392,7 +396,8 @@ def phase_by_zone(lap: np.ndarray, zone: np.ndarray, steer: np.ndarray, exp: np.
         gg = float(gc @ gc)
         lead = float((e - e.mean()) @ gc) / gg if gg > 0 else 0.0  # with an intercept: a bias is not a phase
         out[str(int(z))] = {"frames": int(m.sum()), "mse": _mse(e), "lead_frames": lead,
-                            "mse_without_lead": _mse(e - lead * g), "bias": float(e.mean())}
+                            # the phase taken out about its mean: the bias stays, so this is never above mse
+                            "mse_without_lead": _mse(e - lead * gc), "bias": float(e.mean())}
     return out
 
 

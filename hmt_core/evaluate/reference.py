@@ -52,7 +52,7 @@ class _Keep:
             self.x.append(rec["cam/frame"].copy())
             self.recorded.append(float(rec["user/steering"]))
             self.expert.append(float(rec["expert/steering"]))
-            self.zone.append(int(t["zone"]))
+            self.zone.append(int(t["zone_ahead"]))  # the frame's label, as a recording gives it
             self.lap.append(int(t["lap"]))
 
 

@@ -243,7 +243,8 @@ class ExpertPilot(Pilot):
                                "it can only drive the simulator") from None
         ex = self.expert_for(telemetry.get("direction"))
         steering, throttle = ex.command(x, y, h, v, s, time=telemetry.get("time"))
-        zone = int(telemetry.get("zone", ex.track.zone_at(s)))
+        # the task it names: the recorded label, the zone the camera looks at (``zone_ahead``)
+        zone = int(telemetry.get("zone_ahead", telemetry.get("zone", ex.track.zone_at(s))))
         ids = [t.id for t in self.tasks]
         probs = np.zeros(len(ids), np.float32)
         if zone in ids:
