@@ -125,6 +125,9 @@ def test_scrubbing_shows_the_recorded_frame(page, served, laps):
     name = sorted(p.name for p in laps.glob("*.h5"))[0]
     info = open_lap(page, served, name)
     with LapReader(laps / name) as lap:
+        # a simulated lap: the noise-free expert's steering beside the recorded, in the series and the page
+        assert info["expert_steering"] == pytest.approx(lap.array("expert_steering").tolist(), abs=1e-3)
+        assert "noise-free expert (simulator)" in page.locator("#legend").inner_text()
         for k in (0, 37, info["frames"] - 1):
             page.locator("#scrub").fill(str(k))
             page.wait_for_selector(f"#left[data-shown='{k}']")

@@ -143,9 +143,17 @@ def find_lap(folder, name: str) -> Path:
     raise LapLogError("no such lap in the data folder", path=Path(folder) / name)
 
 
+def _expert_series(e: np.ndarray) -> list | None:
+    """The simulator's noise-free expert steering for the page (None for a lap that has none: a car's)."""
+    if not len(e) or np.isnan(e).all():
+        return None
+    return [None if np.isnan(v) else round(float(v), 3) for v in e]
+
+
 def lap_series(path: Path, spec: ZoneSpec | None) -> dict:
-    """A lap's per-frame series for its page: steering in [-100, 100] (the lap's own calibration),
-    throttle pulse, timestamps, the log's zones and the zones after the spec (what the editor writes)."""
+    """A lap's per-frame series for its page: steering in [-100, 100] (the lap's own calibration), the
+    simulator's noise-free expert steering (None on a car's lap), throttle pulse, timestamps, the log's
+    zones and the zones after the spec (what the editor writes)."""
     with open_lap(path) as lap:
         steer = np.array([lap.calibration.to_steering(float(v)) for v in lap.array("steering_pwm")], np.float64)
         zones = lap.array("zone")
@@ -153,6 +161,7 @@ def lap_series(path: Path, spec: ZoneSpec | None) -> dict:
                 "writer_state": lap.writer_state, "frame_shape": list(lap.frame_shape),
                 "timestamp": lap.array("timestamp").tolist(), "steering": np.round(steer, 3).tolist(),
                 "throttle_pwm": lap.array("throttle_pwm").tolist(), "zone_log": zones.tolist(),
+                "expert_steering": _expert_series(lap.array("expert_steering")),
                 "duration_s": duration(lap.array("timestamp"), lap.array("frame_rate"))}
     ranges = spec.ranges_for(path) if spec is not None else None
     info["spec_ranges"] = None if ranges is None else [{"start": r.start, "end": r.end, "zone": r.zone} for r in ranges]

@@ -1,5 +1,6 @@
 "use strict";
-// A lap's page: scrub the frames (both eyes), the steering plot (recorded; with checkpoints the MCN's
+// A lap's page: scrub the frames (both eyes), the steering plot (recorded; on a simulated lap the noise-free
+// expert's too; with checkpoints the MCN's
 // pick, the hierarchy's and every servant's steering, the frames where the MCN is wrong shaded), the
 // zone ribbon (drag a boundary, split, set a range's zone, exclude ranges), play at recorded speed,
 // save the zone spec.
@@ -25,6 +26,7 @@ function showFrame(i) {
   }
   const z = zoneAt(cur);
   let now = "recorded steering " + lap.steering[cur].toFixed(1) + "   zone " + z + " " + (names[z] || "");
+  if (lap.expert_steering && lap.expert_steering[cur] != null) now += "   expert " + lap.expert_steering[cur].toFixed(1);
   if (overlay) {
     const t = overlay.task_id[cur];
     now += "   MCN: " + t + " " + (names[t] || "") + (overlay.wrong.includes(cur) ? " (wrong)" : "") +
@@ -58,7 +60,12 @@ function drawPlot() {
   g.strokeStyle = "#bbb"; g.beginPath(); g.moveTo(0, H / 2); g.lineTo(W, H / 2); g.stroke();
   const line = (vals, color, width) => {
     g.strokeStyle = color; g.lineWidth = width; g.beginPath();
-    vals.forEach((v, i) => (i ? g.lineTo(x(i), y(v)) : g.moveTo(x(i), y(v))));
+    let on = false;  // a null (not known) breaks the line
+    vals.forEach((v, i) => {
+      if (v == null) { on = false; return; }
+      if (on) g.lineTo(x(i), y(v)); else g.moveTo(x(i), y(v));
+      on = true;
+    });
     g.stroke(); g.lineWidth = 1;
   };
   if (overlay) {
@@ -66,11 +73,13 @@ function drawPlot() {
     line(overlay.steering, "#0050ff", 2);
   }
   line(lap.steering, "#000", 2);
+  if (lap.expert_steering) line(lap.expert_steering, "#00a050", 1);
   g.strokeStyle = "#d00"; g.beginPath(); g.moveTo(x(cur), 0); g.lineTo(x(cur), H); g.stroke();
 }
 
 function legend() {
   const items = [["recorded steering", "#000"]];
+  if (lap.expert_steering) items.push(["noise-free expert (simulator)", "#00a050"]);
   if (overlay) {
     items.push(["hierarchy (MCN + SRNs)", "#0050ff"]);
     for (const t of lap.tasks) items.push([t.name + " servant", t.color]);
