@@ -4,7 +4,7 @@ Drives the hierarchy (MCN + one SRN per task) and the baseline (PilotNet) closed
 (bundled names or YAML paths, e.g. `hmt sim generate`'s), `closed_loop.laps` laps in each of
 `closed_loop.directions`, with the very loop and figures of `run_closed_loop`, and reports per track,
 pilot and direction: clean laps (completed without moving a cone or leaving the lane), cones moved, the
-MCN's task accuracy against the track's zone labels (the zone under the car at each frame), and the
+MCN's task accuracy against the track's zone labels (the recorded label: the zone 0.5 m ahead), and the
 steering's MSE against the noise-free expert at the same pose. No offline scoring and no recorded laps:
 only the tracks. Every track is loaded and checked (validator, drivability) before anything drives.
 The table lands in ``<out>/tracks.md`` and ``tracks.json``; each run's own report (plot, JSON, the
