@@ -282,14 +282,21 @@ def test_quality_lead_is_quality_with_the_settings_its_record_trained_each_model
 def test_quality_expert_is_quality_lead_trained_and_validated_on_the_expert_without_a_lead():
     # docs/results.md (expert-target-2026-12-22) trained each servant and PilotNet with experiment=quality_lead
     # trainer.target=expert trainer.label_lead=0 on the command line; the bundle gives every model that config
+    # (SRN 4 also with data.base_laps=20 trainer.epochs=20, chosen on the seed-7 laps)
     bundle = compose("demo", ["experiment=quality_expert"])
-    ran = compose("demo", ["experiment=quality_lead", "++trainer.target=expert", "++trainer.label_lead=0"])
+    given = {"srn_zone4": ["++data.base_laps=20", "++trainer.epochs=20"]}
     assert bundle.schedule.name == "quality-expert"
     for model in ["mcn", *get_tasks().servants(), "pilotnet"]:
+        ran = compose("demo", ["experiment=quality_lead", "++trainer.target=expert", "++trainer.label_lead=0",
+                               *given.get(model, [])])
         a, b = train_config(bundle, model), train_config(ran, model)
-        assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer), model
+        ta, tb = OmegaConf.to_container(a.trainer), OmegaConf.to_container(b.trainer)
+        ta.pop("epochs"), tb.pop("epochs")  # the schedule's epochs against the command line's: compared below
+        assert ta == tb, model
         m = {"name": model}
         assert (choose_base_laps(a, m), choose_epochs(a, m)) == (choose_base_laps(b, m), choose_epochs(b, m)), model
         assert (a.trainer.target, a.trainer.val_target, a.trainer.label_lead) == ("expert", None, 0)
     assert train_config(bundle, "srn_zone3").trainer.segment_len == 16  # quality_lead's own settings stay
     assert choose_base_laps(train_config(bundle, "srn_zone5"), {"name": "srn_zone5"}) == 20
+    four = train_config(bundle, "srn_zone4")
+    assert (choose_base_laps(four, {"name": "srn_zone4"}), choose_epochs(four, {"name": "srn_zone4"})) == (20, 20)

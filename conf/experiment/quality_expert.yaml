@@ -11,6 +11,8 @@ defaults:
   - _self_
 schedule:
   name: quality-expert
+  models:
+    srn_zone4: {base_laps: 20, epochs: 20}        # 8 in Table 1: 20 laps took it from 1.00 to 0.75 on the seed-7 laps
 trainer:
   target: expert
   label_lead: 0
