@@ -312,6 +312,15 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
         load_pilot(ckpts, handover="auto")
 
 
+def _copy_checkpoints(root, tmp_path):
+    """A copy of the evaluated fixture's checkpoints folder, for a test to rewrite its models' configs."""
+    ckpts = tmp_path / "checkpoints"
+    ckpts.mkdir()
+    for p in (root / "checkpoints").iterdir():
+        (ckpts / p.name).write_bytes(p.read_bytes())
+    return ckpts
+
+
 def test_handover_fit_scores_against_the_servants_label_lead(evaluated, tmp_path):
     """Servants trained with ``trainer.label_lead=k`` (recorded in their checkpoints' config): evaluate
     reports k, says in the report that the offline figures are against each frame's own steering, and
@@ -319,10 +328,7 @@ def test_handover_fit_scores_against_the_servants_label_lead(evaluated, tmp_path
     from hmt_core.data.datasets import lead_steering
 
     root, _, _ = evaluated
-    ckpts = tmp_path / "checkpoints"
-    ckpts.mkdir()
-    for p in (root / "checkpoints").iterdir():
-        (ckpts / p.name).write_bytes(p.read_bytes())
+    ckpts = _copy_checkpoints(root, tmp_path)
     servants = get_tasks().servants()
     for n in servants:
         model, _ = load_checkpoint(ckpts / f"{n}.safetensors")
@@ -353,10 +359,7 @@ def test_handover_fit_scores_against_the_expert_when_every_servant_was_validated
     is fitted against the laps' noise-free expert steering; one servant validated on the recorded steering
     takes the fit back to it."""
     root, _, _ = evaluated
-    ckpts = tmp_path / "checkpoints"
-    ckpts.mkdir()
-    for p in (root / "checkpoints").iterdir():
-        (ckpts / p.name).write_bytes(p.read_bytes())
+    ckpts = _copy_checkpoints(root, tmp_path)
     servants = get_tasks().servants()
     for i, n in enumerate(servants):
         model, _ = load_checkpoint(ckpts / f"{n}.safetensors")

@@ -686,10 +686,10 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"trainer.zone_margin: must be >= 0 frames, got {t.zone_margin}")
     if t.label_lead < 0:
         raise ConfigError(f"trainer.label_lead: must be >= 0 frames, got {t.label_lead}")
-    for key in ("target", "val_target"):
-        if t[key] not in ("steering", "expert") and not (key == "val_target" and t[key] is None):
-            raise ConfigError(f"trainer.{key}: must be steering or expert{' (or null: trainer.target)' if key == 'val_target' else ''}, "
-                              f"got {t[key]!r}")
+    if t.target not in ("steering", "expert"):
+        raise ConfigError(f"trainer.target: must be steering or expert, got {t.target!r}")
+    if t.val_target not in (None, "steering", "expert"):
+        raise ConfigError(f"trainer.val_target: must be steering or expert (or null: trainer.target), got {t.val_target!r}")
     if t.optimizer.lr <= 0 or not math.isfinite(t.optimizer.lr):
         raise ConfigError(f"trainer.optimizer.lr: must be > 0, got {t.optimizer.lr}")
     for key in ("train_laps_per_direction", "test_laps_per_direction"):

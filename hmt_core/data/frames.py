@@ -137,7 +137,7 @@ class FramesWriter:
         s = arrays["steering"]
         if not np.all(np.isfinite(s)) or np.any(np.abs(s) > 100):
             raise LapLogError("steering must be finite and within [-100, 100]", self.path)
-        if np.any(np.abs(arrays["expert_steering"]) > 100) or np.any(np.isinf(arrays["expert_steering"])):
+        if np.any(np.abs(arrays["expert_steering"]) > 100):  # NaN compares False; an infinity is > 100
             raise LapLogError("expert_steering must be within [-100, 100] (NaN: not known)", self.path)
         n = self._n
         try:
