@@ -19,7 +19,8 @@ from hmt_core.errors import ConfigError
 from hmt_core.config.schema import handover_value
 from hmt_core.tasks import get_tasks
 from hmt_core.train.compose import compose_with, study_paths, train_config
-from hmt_core.train.laps import choose_base_laps, choose_epochs, schedule_entry
+from hmt_core.train.laps import choose_base_laps, choose_epochs, role_laps, schedule_entry
+from hmt_core.train.laps import sim_tracks as laps_tracks
 
 
 @pytest.mark.parametrize("experiment,expect,laps,mirror", [
@@ -300,3 +301,16 @@ def test_quality_expert_is_quality_lead_trained_and_validated_on_the_expert_with
     assert choose_base_laps(train_config(bundle, "srn_zone5"), {"name": "srn_zone5"}) == 20
     four = train_config(bundle, "srn_zone4")
     assert (choose_base_laps(four, {"name": "srn_zone4"}), choose_epochs(four, {"name": "srn_zone4"})) == (20, 20)
+
+
+def test_generalize_trains_every_model_on_every_training_track_and_validates_on_unseen_tracks(tmp_path):
+    cfg = validate(compose("train", ["experiment=generalize", "model=mcn", f"paths.data_dir={tmp_path}"]))
+    train, val, test = laps_tracks(cfg.data, tmp_path)
+    assert (len(train), len(val), len(test)) == (12, 3, 10)
+    assert not {str(t) for t in train} & {str(t) for t in val + test}  # three disjoint sets of roads
+    assert role_laps(cfg.data, "train") == (1, 0, 0)  # validation and test on tracks no model trained on
+    assert role_laps(cfg.data, "val") == (0, 1, 0) and role_laps(cfg.data, "test") == (0, 0, 1)
+    n_train = 2 * len(train)
+    for name in cfg.schedule.models:
+        assert schedule_entry(cfg, name)[0] == n_train, name  # every model on every training lap
+    assert cfg.trainer.target == "expert" and cfg.data.randomize == "auto"

@@ -35,11 +35,11 @@ def test_laps_across_tracks_split_by_track_and_by_lap(tmp_path):
     data = tmp_path / "data"
     tracks = [f"data.track=[{GEN_A}]", f"data.test_tracks=[{GEN_T}]", "data.keep_laps=false"]
     auto = _cfg(data, *tracks)  # randomize=auto: on for the training tracks (more than one), off for the test track
-    assert train_data._sim_options(auto.data, data, False)["randomize"] is True
-    assert "randomize" not in train_data._sim_options(auto.data, data, True)
+    assert train_data._sim_options(auto.data, data, "train")["randomize"] is True
+    assert "randomize" not in train_data._sim_options(auto.data, data, "test")
     cfg = _cfg(data, *tracks, "data.randomize=false", "data.test_randomize=true")  # plain laps record faster
-    train_tracks, test_tracks = train_data.sim_tracks(cfg.data, data)
-    assert len(train_tracks) == 2 and len(test_tracks) == 1
+    train_tracks, val_tracks, test_tracks = train_data.sim_tracks(cfg.data, data)
+    assert len(train_tracks) == 2 and val_tracks == [] and len(test_tracks) == 1
     files = train_data.frames_files(cfg.data, data, progress=False)
     assert len(files) == 2 * 4 + 2  # two training tracks: 1 train + 1 test lap per direction; the test track: 1 per direction
     by_track = {}
@@ -70,6 +70,27 @@ def test_laps_across_tracks_split_by_track_and_by_lap(tmp_path):
     assert set(tr) == set(train) and set(te) == set(test)
 
 
+def test_validation_tracks_hold_every_validation_lap_and_test_tracks_their_own_count(tmp_path):
+    data = tmp_path / "data"
+    gen_v = GEN_T.replace("seed: 4", "seed: 5")
+    cfg = _cfg(data, "data.track=[{generated: 1, seed: 3, tasks: " + FIVE + SMALL + "]", f"data.val_tracks=[{gen_v}]",
+               f"data.test_tracks=[{GEN_T}]", "data.val_laps_per_direction=1", "data.test_laps_per_direction=0",
+               "data.test_track_laps_per_direction=2", "data.randomize=false")
+    assert train_data.role_laps(cfg.data, "train") == (1, 0, 0)  # validation is on the validation track
+    assert train_data.role_laps(cfg.data, "val") == (0, 1, 0)
+    assert train_data.role_laps(cfg.data, "test") == (0, 0, 2)
+    files = train_data.frames_files(cfg.data, data, progress=False)
+    by_track = {}
+    for p in files:
+        by_track.setdefault(p.parent.parent.name.split("-seed")[0], []).append(p)
+    assert {t: len(v) for t, v in by_track.items()} == {"gen_s3_000": 2, "gen_s5_000": 2, "gen_s4_000": 4}
+    train, val, test = train_data.data_splits(cfg, files)
+    assert sorted(train) == sorted(by_track["gen_s3_000"])
+    assert sorted(val) == sorted(by_track["gen_s5_000"])
+    assert sorted(test) == sorted(by_track["gen_s4_000"])
+    assert train_data.role_dirs(cfg.data, data, "val") == {by_track["gen_s5_000"][0].parent}
+
+
 def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):
     cfg = _cfg(tmp_path)
     root = train_data.sim_dataset_dir(cfg.data, tmp_path)
@@ -77,9 +98,10 @@ def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):
     assert root.name == f"five_zone-seed0-v{FORKLESS_DATA_VERSION}-" + root.name.split("-")[-1]
     fork = train_data.sim_dataset_dir(cfg.data, tmp_path, track="fork")
     assert fork.name.startswith(f"fork-seed0-v{SIM_DATA_VERSION}-") and SIM_DATA_VERSION >= FORKLESS_DATA_VERSION
-    assert train_data._sim_options(cfg.data, tmp_path, False) == {"frame_rate": 5}  # randomize=auto, one track: off
-    assert train_data._sim_options(_cfg(tmp_path, "data.randomize=true").data, tmp_path, False)["randomize"] is True
-    assert "randomize" not in train_data._sim_options(cfg.data, tmp_path, True)  # test tracks: test_randomize=false
+    assert train_data._sim_options(cfg.data, tmp_path, "train") == {"frame_rate": 5}  # randomize=auto, one track: off
+    assert train_data._sim_options(_cfg(tmp_path, "data.randomize=true").data, tmp_path, "train")["randomize"] is True
+    assert train_data._sim_options(_cfg(tmp_path, "data.randomize=true").data, tmp_path, "val")["randomize"] is True
+    assert "randomize" not in train_data._sim_options(cfg.data, tmp_path, "test")  # test tracks: test_randomize=false
 
 
 def test_a_generated_set_is_written_once_and_is_the_generator_s_tracks(tmp_path):
@@ -99,6 +121,11 @@ def test_a_generated_set_is_written_once_and_is_the_generator_s_tracks(tmp_path)
 @pytest.mark.parametrize("extra, message", [
     (["data.track=[five_zone]", "data.test_tracks=[five_zone]"],
      r"data.test_tracks: .*five_zone.yaml is a training track too \(data.track\)"),
+    (["data.track=[five_zone]", "data.val_tracks=[five_zone]", "data.val_laps_per_direction=1"],
+     r"data.val_tracks: .*five_zone.yaml is a training track too \(data.track\)"),
+    (["data.val_tracks=[fork]", "data.test_tracks=[fork]", "data.val_laps_per_direction=1"],
+     r"data.test_tracks: .*fork.yaml is a validation track too \(data.val_tracks\)"),
+    (["data.val_tracks=[fork]"], r"data.val_tracks: needs data.val_laps_per_direction >= 1"),
     (["data.track=[{generated: 0}]"], r"data.track: generated must be a number of tracks >= 1, got 0"),
     (["data.track=[{generated: 1, colour: red}]"], r"data.track: unknown key\(s\) \['colour'\] in a generated set"),
     (["data.test_tracks=[{seed: 1}]"], r"data.test_tracks: an entry that is a mapping must be a generated set"),
@@ -116,3 +143,14 @@ def test_bad_randomize_is_one_line(tmp_path):
     cfg = _cfg(tmp_path, "data.randomize=sometimes")
     with pytest.raises(ConfigError, match=r"data.randomize: must be true, false or auto, got 'sometimes'"):
         train_data.sim_dataset_dir(cfg.data, tmp_path)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["data.test_laps_per_direction=0"], r"data.test_laps_per_direction: must be >= 1, got 0"),  # no test tracks
+    (["data.test_tracks=[fork]", "data.test_laps_per_direction=-1"], r"data.test_laps_per_direction: must be >= 0, got -1"),
+    (["data.test_track_laps_per_direction=0"], r"data.test_track_laps_per_direction: must be >= 1 \(or null\), got 0"),
+])
+def test_bad_lap_counts_are_one_line(tmp_path, extra, message):
+    with pytest.raises(ConfigError, match=message) as e:
+        _cfg(tmp_path, *extra)
+    assert "\n" not in str(e.value)

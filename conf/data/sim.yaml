@@ -4,6 +4,8 @@ source: sim
 track: five_zone             # a bundled name or a track file, or a list of them and of generated sets:
                               # [five_zone, my_track.yaml, {generated: 12, seed: 100}] (docs/tracks.md); one
                               # dataset per track, each split on its own
+val_tracks: null              # tracks whose laps are all validation laps (val_laps_per_direction each; the training
+                              # tracks then record none): epochs and fits chosen on roads no training saw (same forms)
 test_tracks: null             # tracks whose laps are all test laps, never trained or validated on (same forms)
 randomize: auto               # domain randomization (lighting, floor, cone shades, camera pose, noise) of the
                               # training tracks' laps; auto: on when they come from more than one track
@@ -15,7 +17,8 @@ seed: 0                       # or a list, [1, 2, 3]: one dataset per seed, each
 sim: {}                       # extra keyword arguments of hmt_core.drive.record_laps
 frames_dir: null
 train_laps_per_direction: 4
-test_laps_per_direction: 2
+test_laps_per_direction: 2    # (0 allowed with test_tracks: the training tracks then hold no test laps)
+test_track_laps_per_direction: null   # laps per direction of each test-only track; null: test_laps_per_direction
 val_laps_per_direction: 0     # laps for per-epoch validation and early stopping; 0: the test laps do it (as the paper)
 split_seed: 0
 base_laps: null               # null: the schedule's / the model's / every training lap

@@ -109,6 +109,8 @@ class DataConf:
 
     source: str = "sim"  # sim: simulated laps recorded on first use | frames: a folder of hmt-frames files
     track: Any = "five_zone"  # sim: a track name or YAML path, or a list of names, paths and {generated: n, seed: s}
+    val_tracks: Any = None  # sim: tracks whose laps are all validation laps (val_laps_per_direction each; the
+    # training tracks then give none): the kept epoch and every fit chosen on roads no training saw; same forms
     test_tracks: Any = None  # sim: tracks whose laps are all test laps (no training sees them); same forms as track
     randomize: Any = "auto"  # sim: domain randomization of the training tracks' laps; auto: on for more than one track
     test_randomize: bool = False  # sim: domain randomization of the test-only tracks' laps
@@ -119,6 +121,7 @@ class DataConf:
     frames_dir: str | None = None  # frames: folder of hmt-frames files
     train_laps_per_direction: int = 4
     test_laps_per_direction: int = 2
+    test_track_laps_per_direction: int | None = None  # sim: laps per direction of each test-only track (null: as above)
     val_laps_per_direction: int = 0  # per-epoch validation / early stopping laps; 0: the test laps (as the paper)
     split_seed: int = 0
     base_laps: int | None = None  # laps the model trains on (half cw, half ccw); null: schedule/model/all
@@ -692,9 +695,14 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"trainer.val_target: must be steering or expert (or null: trainer.target), got {t.val_target!r}")
     if t.optimizer.lr <= 0 or not math.isfinite(t.optimizer.lr):
         raise ConfigError(f"trainer.optimizer.lr: must be > 0, got {t.optimizer.lr}")
-    for key in ("train_laps_per_direction", "test_laps_per_direction"):
-        if d[key] < 1:
-            raise ConfigError(f"data.{key}: must be >= 1, got {d[key]}")
+    if d.train_laps_per_direction < 1:
+        raise ConfigError(f"data.train_laps_per_direction: must be >= 1, got {d.train_laps_per_direction}")
+    if d.test_laps_per_direction < (0 if d.test_tracks else 1):  # with test tracks, the training tracks may hold none
+        raise ConfigError(f"data.test_laps_per_direction: must be >= {0 if d.test_tracks else 1}, got "
+                          f"{d.test_laps_per_direction}")
+    if d.test_track_laps_per_direction is not None and d.test_track_laps_per_direction < 1:
+        raise ConfigError(f"data.test_track_laps_per_direction: must be >= 1 (or null), got "
+                          f"{d.test_track_laps_per_direction}")
     if d.val_laps_per_direction < 0:
         raise ConfigError(f"data.val_laps_per_direction: must be >= 0, got {d.val_laps_per_direction}")
     if d.base_laps is not None and (d.base_laps < 2 or d.base_laps % 2):

@@ -50,28 +50,40 @@ def _one_seed(dcfg) -> int:
     return seeds[0]
 
 
-def sim_tracks(dcfg, data_dir) -> tuple[list[str], list[str]]:
-    """(training tracks, test-only tracks) of a sim data config: ``data.track`` and ``data.test_tracks``,
-    each a name, a file or a list of names, files and generated sets (`resolve_tracks`). A track on both
-    lists is refused: a test track must be one that no training saw."""
+ROLES = ("train", "val", "test")  # a simulated dataset's part: a training track's, or all validation / all test laps
+
+
+def sim_tracks(dcfg, data_dir) -> tuple[list[str], list[str], list[str]]:
+    """(training, validation-only, test-only tracks) of a sim data config: ``data.track``, ``data.val_tracks``
+    and ``data.test_tracks``, each a name, a file or a list of names, files and generated sets
+    (`resolve_tracks`). A track on two lists is refused: a validation or test track is one no training saw."""
     train = resolve_tracks(dcfg.track, data_dir, "data.track")
+    val = resolve_tracks(dcfg.get("val_tracks"), data_dir, "data.val_tracks")
     test = resolve_tracks(dcfg.get("test_tracks"), data_dir, "data.test_tracks")
     if not train and not test:
         raise ConfigError("data.track: no tracks given")
-    both = sorted({str(find_track_file(t).resolve()) for t in train} & {str(find_track_file(t).resolve()) for t in test})
-    if both:
-        raise ConfigError(f"data.test_tracks: {both[0]} is a training track too (data.track); test tracks must "
-                          "be tracks no training saw")
-    return train, test
+    if val and int(dcfg.get("val_laps_per_direction") or 0) < 1:
+        raise ConfigError("data.val_tracks: needs data.val_laps_per_direction >= 1 (the laps recorded per direction "
+                          "on each validation track)")
+    files = [{str(find_track_file(t).resolve()) for t in ts} for ts in (train, val, test)]
+    for (a, b), key in (((0, 2), "data.test_tracks"), ((0, 1), "data.val_tracks"), ((1, 2), "data.test_tracks")):
+        both = sorted(files[a] & files[b])
+        if both:
+            other = "a training track too (data.track)" if a == 0 else "a validation track too (data.val_tracks)"
+            raise ConfigError(f"{key}: {both[0]} is {other}; validation and test tracks must be tracks no "
+                              "training saw, and not each other's")
+    return train, val, test
 
 
-def _randomize(dcfg, data_dir, test_only: bool) -> bool | None:
-    """Domain randomization of one dataset's laps. Training tracks: ``data.randomize``, true/false or auto
-    (the default): on when the training laps come from more than one track (data across tracks), off for one
-    track (the bundled track's laps as ever). Test-only tracks: ``data.test_randomize`` (default false: the
-    plain evaluation; true for the one under randomization). None when ``data.sim.randomize`` says it."""
+def _randomize(dcfg, data_dir, role: str = "train") -> bool | None:
+    """Domain randomization of one dataset's laps. Training and validation tracks: ``data.randomize``,
+    true/false or auto (the default): on when the training laps come from more than one track (data across
+    tracks), off for one track (the bundled track's laps as ever). Test-only tracks: ``data.test_randomize``
+    (default false: the plain evaluation; true for the one under randomization). None when
+    ``data.sim.randomize`` says it."""
     if "randomize" in (dcfg.get("sim") or {}):
         return None
+    test_only = role == "test"
     key = "data.test_randomize" if test_only else "data.randomize"
     r = dcfg.get("test_randomize", False) if test_only else dcfg.get("randomize", "auto")
     if r == "auto" and not test_only:
@@ -81,23 +93,40 @@ def _randomize(dcfg, data_dir, test_only: bool) -> bool | None:
     return r
 
 
-def _sim_options(dcfg, data_dir, test_only: bool) -> dict:
+def _sim_options(dcfg, data_dir, role: str = "train") -> dict:
     extra = dict(dcfg.get("sim") or {})
-    if _randomize(dcfg, data_dir, test_only):
+    if _randomize(dcfg, data_dir, role):
         extra["randomize"] = True
     return extra
 
 
+def role_laps(dcfg, role: str = "train") -> tuple[int, int, int]:
+    """(training, validation, test) laps per direction one dataset of this role records: a training track
+    the config's counts (no validation laps when ``data.val_tracks`` are given: validation is then on them),
+    a validation track ``val_laps_per_direction`` validation laps, a test track
+    ``test_track_laps_per_direction`` (null: ``test_laps_per_direction``) test laps."""
+    train, val, test = laps_per_direction(dcfg)
+    if role == "val":
+        return 0, val, 0
+    if role == "test":
+        own = dcfg.get("test_track_laps_per_direction")
+        return 0, 0, test if own is None else int(own)
+    if role != "train":
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+    return train, (0 if dcfg.get("val_tracks") else val), test
+
+
 def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None, track: str | None = None,
-                    test_only: bool = False) -> Path:
+                    role: str = "train") -> Path:
     """The folder of one simulated dataset (track, seed and record_laps options name it, a track file by its
     contents); `seed`: one of `sim_seeds` (None: the only one); `track`: one of `sim_tracks` (None:
-    ``data.track``, one track); `test_only`: a test-only track's (its randomization is ``data.test_randomize``)."""
+    ``data.track``, one track); `role`: train, val or test (a test-only track's randomization is
+    ``data.test_randomize``)."""
     track = str(dcfg.track if track is None else track)
     is_file = track.endswith((".yaml", ".yml"))
     stem = Path(track).stem if is_file else track
     name = f"{stem}-seed{_one_seed(dcfg) if seed is None else int(seed)}-v{sim_data_version(track)}"
-    extra = _sim_options(dcfg, data_dir, test_only)
+    extra = _sim_options(dcfg, data_dir, role)
     if is_file:
         extra["track_sha256"] = hashlib.sha256(find_track_file(track).read_bytes()).hexdigest()
     if extra:
@@ -106,20 +135,21 @@ def sim_dataset_dir(dcfg, data_dir: str | Path, seed: int | None = None, track: 
 
 
 def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int | None = None,
-                    track: str | None = None, test_only: bool = False) -> list[Path]:
+                    track: str | None = None, role: str = "train") -> list[Path]:
     """Record and edit the simulated laps the config asks for if they are not there yet; returns the
-    hmt-frames files of those laps (train + validation + test laps per direction; only the test laps of a
-    test-only track) of one seed and track (as `sim_dataset_dir`)."""
+    hmt-frames files of those laps (`role_laps` per direction: train + validation + test laps of a training
+    track, only the validation or test laps of a validation- or test-only track) of one seed and track (as
+    `sim_dataset_dir`)."""
     seed = _one_seed(dcfg) if seed is None else int(seed)
     track = str(dcfg.track if track is None else track)
-    root = sim_dataset_dir(dcfg, data_dir, seed, track, test_only)
+    root = sim_dataset_dir(dcfg, data_dir, seed, track, role)
     laps_dir, frames_dir = root / "laps", root / "frames"
-    n = laps_per_direction(dcfg)[2] if test_only else sum(laps_per_direction(dcfg))
+    n = sum(role_laps(dcfg, role))
     key = (str(root.resolve()), n)
     if key in _PREPARED and all(p.exists() for p in _PREPARED[key]):
         return list(_PREPARED[key])
     root.mkdir(parents=True, exist_ok=True)
-    kwargs = _sim_options(dcfg, data_dir, test_only)
+    kwargs = _sim_options(dcfg, data_dir, role)
     kwargs.setdefault("progress", progress)
     names = [lap_file_name(track_name(track), d, seed, bool(kwargs.get("randomize")), k)
              for d in DIRECTIONS for k in range(n)]
@@ -140,12 +170,11 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
     return frames
 
 
-def sim_datasets(dcfg, data_dir) -> list[tuple[str, int, bool]]:
-    """(track, seed, test only) of every simulated dataset of a data config: each training track with each
-    seed, then each test-only track with each seed."""
-    train, test = sim_tracks(dcfg, data_dir)
+def sim_datasets(dcfg, data_dir) -> list[tuple[str, int, str]]:
+    """(track, seed, role) of every simulated dataset of a data config: each training track with each seed,
+    then each validation-only track, then each test-only track, with each seed."""
     seeds = sim_seeds(dcfg)
-    return [(t, s, False) for t in train for s in seeds] + [(t, s, True) for t in test for s in seeds]
+    return [(t, s, role) for role, tracks in zip(ROLES, sim_tracks(dcfg, data_dir)) for t in tracks for s in seeds]
 
 
 def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path]:
@@ -153,8 +182,8 @@ def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path
     under `data_dir` (recorded and edited first if needed), or ``frames_dir``'s files."""
     d = dcfg
     if d.source == "sim":
-        return [p for t, s, test_only in sim_datasets(d, data_dir)
-                for p in ensure_sim_data(d, data_dir, progress=progress, seed=s, track=t, test_only=test_only)]
+        return [p for t, s, role in sim_datasets(d, data_dir)
+                for p in ensure_sim_data(d, data_dir, progress=progress, seed=s, track=t, role=role)]
     folder = Path(str(d.frames_dir))
     if not folder.is_dir():
         raise ConfigError("data.frames_dir: no such folder", path=folder)
@@ -164,20 +193,26 @@ def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path
     return files
 
 
+def role_dirs(dcfg, data_dir, role: str) -> set[Path]:
+    """The frames folders of the datasets of one role (`ROLES`); empty for a frames folder's data."""
+    if dcfg.source != "sim" or (role != "train" and not dcfg.get(f"{role}_tracks")):
+        return set()
+    return {sim_dataset_dir(dcfg, data_dir, s, t, r) / "frames" for t, s, r in sim_datasets(dcfg, data_dir)
+            if r == role}
+
+
 def held_out_dirs(dcfg, data_dir) -> set[Path]:
     """The frames folders whose laps are all test laps: those of ``data.test_tracks``."""
-    if dcfg.source != "sim" or not dcfg.get("test_tracks"):
-        return set()
-    return {sim_dataset_dir(dcfg, data_dir, s, t, True) / "frames" for t, s, test_only in sim_datasets(dcfg, data_dir)
-            if test_only}
+    return role_dirs(dcfg, data_dir, "test")
 
 
 def data_splits(cfg, files: list[Path] | None = None, progress: bool = True) -> Splits:
-    """The (training, validation, test) laps of ``cfg.data`` (`split_data`, with the test-only tracks'
-    laps all on the test side); `files`: `frames_files` if None."""
+    """The (training, validation, test) laps of ``cfg.data`` (`split_data`, with the validation- and
+    test-only tracks' laps all on their side); `files`: `frames_files` if None."""
     if files is None:
         files = frames_files(cfg.data, cfg.paths.data_dir, progress=progress)
-    return split_data(cfg.data, files, held_out=held_out_dirs(cfg.data, cfg.paths.data_dir))
+    return split_data(cfg.data, files, held_out=held_out_dirs(cfg.data, cfg.paths.data_dir),
+                      val_only=role_dirs(cfg.data, cfg.paths.data_dir, "val"))
 
 
 def model_task(model_cfg: dict, role: str, tasks) -> int | None:
