@@ -354,6 +354,32 @@ def test_handover_fit_scores_against_the_servants_label_lead(evaluated, tmp_path
     assert "Trained with a label lead (`trainer.label_lead`, frames): " + ", ".join(f"{n} 2" for n in servants) in report
 
 
+def test_held_out_laps_are_scored_against_the_noise_free_expert_too(evaluated):
+    """Simulated laps carry ``expert_steering``: each direction's figures are given against it as well, from
+    the same steering the recorded-steering figures use, in the report and the summary."""
+    root, cfg, res = evaluated
+    models = load_models(cfg.checkpoints, ["mcn", *get_tasks().servants(), "pilotnet"])
+    d, pn = Dispatcher.from_registry(models), SingleServant(models["pilotnet"])
+    summary = format_summary(res)
+    for direction, r in res["directions"].items():
+        (lap,) = [p for p in (root / "data").rglob("*.frames.h5") if p.name in r["laps"]]
+        f = FramesFile(lap)
+        x, gt, e, zones = f.x[:], f.steering[:], np.asarray(f.expert_steering, dtype=np.float32), f.zone[:]
+        assert np.isfinite(e).all() and not np.allclose(e, gt)  # the recording's noise is not in it
+        v = r["vs_expert"]
+        steer = d.run_lap(x)["steering"]
+        assert v["hierarchical_mse"] == pytest.approx(float(np.mean((steer - e) ** 2)), rel=1e-4)
+        assert v["pilotnet_mse"] == pytest.approx(float(np.mean((pn.run_lap(x)["steering"] - e) ** 2)), rel=1e-4)
+        for t in get_tasks():
+            own = np.flatnonzero(zones == t.id)
+            assert v["srn_mse"][t.servant] == pytest.approx(
+                float(np.mean((d.servant_lap(t.id, x, rows=own) - e[own]) ** 2)), rel=1e-4)
+        assert f"{direction}: the held-out laps against the noise-free expert: whole lap hierarchical " \
+               f"{v['hierarchical_mse']:.2f} vs PilotNet {v['pilotnet_mse']:.2f}" in summary
+        assert f"| {direction} | {v['srn_mse']['srn_zone1']:.2f} ({v['pilotnet_zone_mse']['srn_zone1']:.2f}) |" \
+            in (root / "report" / "report.md").read_text()
+
+
 def test_handover_fit_scores_against_the_expert_when_every_servant_was_validated_on_it(evaluated, tmp_path):
     """Servants whose stored config says ``trainer.val_target=expert`` (or ``target=expert``): ``handover=auto``
     is fitted against the laps' noise-free expert steering; one servant validated on the recorded steering

@@ -38,6 +38,7 @@ class LapScore:
     srn: dict[int, np.ndarray]  # task id -> its SRN on the frames of its zone (each run filtered from its start)
     labels: np.ndarray  # the MCN class of each frame with a registered zone ...
     predicted: np.ndarray  # ... and the dispatcher's decision there
+    expert: np.ndarray | None = None  # the simulator's noise-free steering at each frame (None: not on every frame)
 
     @property
     def frames(self) -> int:
@@ -72,6 +73,9 @@ def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path)
         direction = f.direction
         x, gt = f.x[:], np.asarray(f.steering[:], dtype=np.float32)
         zones = np.asarray(f.zone[:], dtype=np.int64)
+        expert = np.asarray(f.expert_steering, dtype=np.float32)
+    if not len(expert) or np.isnan(expert).any():  # a car's recording, or frames edited before version 3
+        expert = None
     run = dispatcher.run_lap(x)
     decided = np.array([dispatcher.decide(p) for p in run["probs"]])
     known = (zones >= 0) & (zones < len(lut)) & (lut[np.clip(zones, 0, len(lut) - 1)] >= 0)
@@ -83,7 +87,8 @@ def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path)
         if len(own):
             srn[t.id] = routed[own] = dispatcher.servant_lap(t.id, x, rows=own)
     return LapScore(lap=Path(lap).name, direction=direction, gt=gt, zones=zones, hierarchical=hier,
-                    zone_routed=routed, pilotnet=pn, srn=srn, labels=lut[zones[known]], predicted=decided[known])
+                    zone_routed=routed, pilotnet=pn, srn=srn, labels=lut[zones[known]], predicted=decided[known],
+                    expert=expert)
 
 
 def score_laps(dispatcher: Dispatcher, baseline: SingleServant | None, laps: Iterable[Path]) -> dict[str, list[LapScore]]:
@@ -110,6 +115,7 @@ class DirectionScore:
     pilotnet_mse: float | None = None  # the PilotNet figures: None without a baseline
     pilotnet_zone_mse: dict[str, float] | None = None
     lap_difference: dict | None = None
+    vs_expert: dict | None = None  # the same figures against the noise-free expert (`against_expert`), where known
 
     def as_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"laps": self.laps, "mcn_accuracy": self.mcn_accuracy, "confusion": self.confusion.tolist(),
@@ -120,7 +126,34 @@ class DirectionScore:
         if self.pilotnet_mse is not None:
             out.update(pilotnet_mse=self.pilotnet_mse, lap_difference=self.lap_difference)
         out.update(frames=self.frames, by_boundary=self.by_boundary)
+        if self.vs_expert is not None:
+            out["vs_expert"] = self.vs_expert
         return out
+
+
+def against_expert(laps: list[LapScore], tasks: TaskRegistry) -> dict | None:
+    """The whole-lap and per-zone MSE against the simulator's noise-free expert instead of the recorded
+    steering (which carries the driver's noise and lag; docs/training.md): ``hierarchical_mse``,
+    ``zone_routed_mse``, ``srn_mse`` and, with a baseline, ``pilotnet_mse`` and ``pilotnet_zone_mse``. None
+    unless every lap carries it (simulated laps from hmt-frames version 3 on)."""
+    if not laps or any(s.expert is None for s in laps):
+        return None
+    e = np.concatenate([s.expert for s in laps])
+    out: dict[str, Any] = {"hierarchical_mse": _mse(np.concatenate([s.hierarchical for s in laps]), e),
+                           "zone_routed_mse": _mse(np.concatenate([s.zone_routed for s in laps]), e), "srn_mse": {}}
+    has_pn = all(s.pilotnet is not None for s in laps)
+    if has_pn:
+        out["pilotnet_mse"] = _mse(np.concatenate([s.pilotnet for s in laps]), e)
+        out["pilotnet_zone_mse"] = {}
+    for t in tasks:
+        mine = [s for s in laps if t.id in s.srn]
+        if not mine:
+            continue
+        et = np.concatenate([s.expert[s.own(t.id)] for s in mine])
+        out["srn_mse"][t.servant] = _mse(np.concatenate([s.srn[t.id] for s in mine]), et)
+        if has_pn:
+            out["pilotnet_zone_mse"][t.servant] = _mse(np.concatenate([s.pilotnet[s.own(t.id)] for s in mine]), et)
+    return out
 
 
 def aggregate(laps: list[LapScore], tasks: TaskRegistry) -> DirectionScore:
@@ -150,7 +183,8 @@ def aggregate(laps: list[LapScore], tasks: TaskRegistry) -> DirectionScore:
         zone_routed_mse=_mse(series["zone_routed"], gt),
         by_boundary=mse_by_boundary(np.concatenate([boundary_distance(s.zones) for s in laps]), gt, series),
         per_lap=per_lap, pilotnet_mse=_mse(series["pilotnet"], gt) if has_pn else None,
-        pilotnet_zone_mse=pn_zone if has_pn else None, lap_difference=lap_difference(per_lap) if has_pn else None)
+        pilotnet_zone_mse=pn_zone if has_pn else None, lap_difference=lap_difference(per_lap) if has_pn else None,
+        vs_expert=against_expert(laps, tasks))
 
 
 def offline_metrics(scores: Mapping[str, list[LapScore]], tasks: TaskRegistry) -> dict[str, Any]:

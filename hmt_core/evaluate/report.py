@@ -150,6 +150,11 @@ def _f(v, fmt: str = ".1f") -> str:
     return "-" if v is None else format(v, fmt)
 
 
+def _m(v) -> str:
+    """An MSE against the noise-free expert: two decimals (closed loop it is often below 1)."""
+    return _f(v, ".2f")
+
+
 def attribution_lines(name: str, r: dict) -> list[str]:
     """One line per direction of a closed-loop run's `attribution` (closed_loop.attribution=true): where
     the steering error against the expert lies, and what the shadow pilots steer on the same frames."""
@@ -158,24 +163,24 @@ def attribution_lines(name: str, r: dict) -> list[str]:
         a = dr.get("attribution")
         if not a:
             continue
-        parts = [f"MSE {_f(a['steering_mse'])} (before the low-pass {_f(a['raw_mse'])})"]
+        parts = [f"MSE {_m(a['steering_mse'])} (before the low-pass {_m(a['raw_mse'])})"]
         if a["misrouted_share"] is not None:
-            parts.append(f"misrouted frames {_f(100 * a['misrouted_share'], '.0f')}% at {_f(a['misrouted_mse'])}, "
-                         f"routed {_f(a['routed_mse'])}")
+            parts.append(f"misrouted frames {_f(100 * a['misrouted_share'], '.0f')}% at {_m(a['misrouted_mse'])}, "
+                         f"routed {_m(a['routed_mse'])}")
         parts.append(f"near zone boundaries ({_f(100 * a['near_boundary_share'], '.0f')}% of frames) "
-                     f"{_f(a['near_boundary_mse'])}, elsewhere {_f(a['elsewhere_mse'])}")
+                     f"{_m(a['near_boundary_mse'])}, elsewhere {_m(a['elsewhere_mse'])}")
         if a["task_switches_per_lap"] is not None:
             parts.append(f"{_f(a['task_switches_per_lap'])} task switches per lap ({_f(a['flickers_per_lap'])} "
                          f"flickers; {_f(a['zone_changes_per_lap'])} zone changes)")
         if a["shadows"]:
-            parts.append("the same frames through " + ", ".join(f"{k} {_f(v)}" for k, v in a["shadows"].items()))
+            parts.append("the same frames through " + ", ".join(f"{k} {_m(v)}" for k, v in a["shadows"].items()))
         if a.get("mse_by_lag"):
             parts.append(f"against the expert 0-{max(map(int, a['mse_by_lag']))} frames earlier "
-                         + " / ".join(_f(v) for v in a["mse_by_lag"].values())
+                         + " / ".join(_m(v) for v in a["mse_by_lag"].values())
                          + f" (best fit: {a['lag_frames']} frame{'' if a['lag_frames'] == 1 else 's'} late)")
         if a.get("phase_by_zone"):
             parts.append("per zone, ahead of the expert by (frames) -> MSE without that phase: " + ", ".join(
-                f"{z} {v['lead_frames']:+.2f} -> {_f(v['mse_without_lead'])}" for z, v in a["phase_by_zone"].items()))
+                f"{z} {v['lead_frames']:+.2f} -> {_m(v['mse_without_lead'])}" for z, v in a["phase_by_zone"].items()))
         out.append(f"  closed loop {name} {d}: " + "; ".join(parts))
     return out
 
@@ -249,6 +254,7 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     if diffs:
         lines += ["", "Whole-lap MSE, hierarchical minus PilotNet (the standard error is that of the per-lap "
                   "differences' mean; the per-lap table is below): " + "; ".join(f"{d} {t}" for d, t in diffs) + "."]
+    lines += _vs_expert_table(res, tasks)
     lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
     lines += _zone_table(res, tasks)
     lines += _boundary_table(res)
@@ -269,6 +275,33 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def vs_expert_text(d: str, v: dict) -> str:
+    """One direction's held-out laps against the noise-free expert, as the summary prints it."""
+    return (f"{d}: the held-out laps against the noise-free expert: whole lap hierarchical {v['hierarchical_mse']:.2f}"
+            + (f" vs PilotNet {v['pilotnet_mse']:.2f}" if "pilotnet_mse" in v else "") + "; per zone " + ", ".join(
+                f"{k.replace('srn_', '')} {m:.2f}" + (f" vs {v['pilotnet_zone_mse'][k]:.2f}" if "pilotnet_zone_mse" in v else "")
+                for k, m in v["srn_mse"].items()))
+
+
+def _vs_expert_table(res: dict, tasks) -> list[str]:
+    """The held-out laps' figures against the simulator's noise-free expert (`offline.against_expert`)."""
+    dirs = {d: r["vs_expert"] for d, r in res["directions"].items() if r.get("vs_expert")}
+    if not dirs:
+        return []
+    lines = ["", "The same held-out laps against the noise-free expert (the simulator's steering at each frame's pose, "
+             "without the recording's noise and lag: what closed loop scores against); PilotNet in brackets:", "",
+             "| direction | " + " | ".join(f"SRN {t.id}" for t in tasks) + " | whole lap: hierarchical | whole lap: "
+             "PilotNet | whole lap: ground-truth routing |",
+             "|---|" + "---:|" * (len(tasks) + 3)]
+    for d, v in dirs.items():
+        zone = v.get("pilotnet_zone_mse") or {}
+        srn = " | ".join(f"{v['srn_mse'][t.servant]:.2f}" + (f" ({zone[t.servant]:.2f})" if t.servant in zone else "")
+                         if t.servant in v["srn_mse"] else "-" for t in tasks)
+        lines.append(f"| {d} | {srn} | {v['hierarchical_mse']:.2f} | {v.get('pilotnet_mse', float('nan')):.2f} | "
+                     f"{v['zone_routed_mse']:.2f} |")
+    return lines
 
 
 def quality_bar(res: dict) -> list[tuple[str, bool, str]]:
@@ -342,6 +375,8 @@ def format_summary(res: dict) -> str:
         if r.get("pilotnet_zone_mse"):
             rows.append(f"{d}: each SRN against PilotNet on its zone: " + ", ".join(
                 f"{k.replace('srn_', '')} {r['srn_mse'][k]:.1f} vs {v:.1f}" for k, v in r["pilotnet_zone_mse"].items()))
+        if r.get("vs_expert"):
+            rows.append(vs_expert_text(d, r["vs_expert"]))
         if "pilotnet_mse" in r and r.get("by_boundary"):
             (hn, hf), (pn, pf) = near_boundary(r, "hierarchical"), near_boundary(r, "pilotnet")
             if None not in (hn, hf, pn, pf):
