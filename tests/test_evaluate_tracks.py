@@ -80,6 +80,39 @@ def test_the_figures_are_finite_in_range_and_those_of_the_closed_loop_runs(bench
     assert any(by[(t, d, "hierarchical")] != by[(t, d, "pilotnet")] for t, d, _ in by)
 
 
+def test_the_overall_figures_pool_every_track_by_its_frames(bench):
+    root, ck, tracks, out, r = bench
+    assert r.returncode == 0, r.stderr[-3000:]
+    res = json.loads((out / "tracks.json").read_text())
+    for pilot, o in res["overall"].items():
+        mine = [x for x in res["rows"] if x["pilot"] == pilot]
+        clean = {t.stem for t in tracks if all(x["laps_clean"] == x["laps"] for x in mine if x["track"] == t.stem)}
+        assert o["tracks"] == 2 and o["tracks_clean"] == len(clean)
+        for d, v in o["directions"].items():
+            rd = [x for x in mine if x["direction"] == d]
+            assert v["frames"] == sum(x["frames"] for x in rd) > 0
+            assert v["laps_clean"] == sum(x["laps_clean"] for x in rd) and v["laps"] == 2
+            assert v["steering_mse"] == pytest.approx(sum(x["steering_mse"] * x["frames"] for x in rd) / v["frames"])
+            if pilot == "hierarchical":
+                assert v["task_accuracy"] == pytest.approx(sum(x["task_accuracy"] * x["frames"] for x in rd) / v["frames"])
+            else:
+                assert v["task_accuracy"] is None
+        line = f"over all 2 tracks, {pilot}: every lap clean on {o['tracks_clean']} of 2; cw: laps clean"
+        assert line in r.stdout and line in (out / "tracks.md").read_text()
+
+
+def test_two_workers_drive_the_same_runs(bench, tmp_path):
+    root, ck, tracks, out, r = bench
+    two = tmp_path / "two"
+    r2 = subprocess.run([HMT, "evaluate", f"checkpoints={ck}", f"tracks=[{tracks[0]},{tracks[1]}]",
+                         "closed_loop.laps=1", "closed_loop.video=false", "closed_loop.workers=2", f"out_dir={two}"],
+                        capture_output=True, text=True, cwd=root, env=ENV)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    one, both = (json.loads((o / "tracks.json").read_text()) for o in (out, two))
+    assert both["rows"] == one["rows"] and both["overall"] == one["overall"]  # every figure, to the last digit
+    assert all(Path(p).is_file() and Path(p).is_relative_to(two) for runs in both["runs"].values() for p in runs.values())
+
+
 def test_a_bad_track_is_one_line_before_anything_drives(bench, tmp_path):
     root, ck, tracks, out, r = bench
     r = subprocess.run([HMT, "evaluate", f"checkpoints={ck}", f"tracks=[{tracks[0]},no_such_track]",
@@ -87,3 +120,6 @@ def test_a_bad_track_is_one_line_before_anything_drives(bench, tmp_path):
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert r.stderr.startswith("error: no track named 'no_such_track'")
     assert not (tmp_path / "rep").exists()
+    r = subprocess.run([HMT, "evaluate", f"checkpoints={ck}", f"tracks=[{tracks[0]}]", "closed_loop.workers=0",
+                        f"out_dir={tmp_path / 'rep0'}"], capture_output=True, text=True, cwd=tmp_path, env=ENV)
+    assert r.returncode == 2 and r.stderr.strip() == "error: closed_loop.workers: must be a number of processes >= 1, got 0"

@@ -365,6 +365,7 @@ class EvalClosedLoopConf:
     destination: str | None = None  # or a route / named segment the decision engine's planner reaches
     randomize: bool = False  # the simulator's domain randomization while driving (lighting, floor, cones, camera)
     attribution: bool = False  # also run the other pilots on each run's frames: where the closed-loop error lies
+    workers: int = 1  # the held-out-track benchmark (tracks=[...]): tracks driven at once, one process each
 
 
 @dataclass

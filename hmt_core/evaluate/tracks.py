@@ -14,9 +14,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
-from omegaconf import DictConfig, ListConfig
+import torch
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hmt_core.config.schema import handover_value
 from hmt_core.errors import ConfigError
@@ -76,9 +80,35 @@ def _finite(v):
     return None if v is None or not math.isfinite(float(v)) else float(v)
 
 
+def _drive_track(cfg: DictConfig, tasks, pilots: dict, label: str, path, out: Path) -> dict:
+    """{pilot: run_closed_loop's result} of one track."""
+    c = cfg.closed_loop
+    return {pname: run_closed_loop(pilot, track=path, laps=int(c.laps), directions=tuple(str(d) for d in c.directions),
+                                   out_dir=out / label / pname, seed=int(c.seed),
+                                   video=bool(c.video) and pname == "hierarchical", tasks=tasks, name=pname,
+                                   randomize=bool(c.get("randomize", False)))
+            for pname, pilot in pilots.items()}
+
+
+_WORKER: dict = {}  # a worker process's config, tasks and pilots (loaded once per process)
+
+
+def _worker_init(cfg_yaml: str, threads: int) -> None:
+    torch.set_num_threads(threads)
+    cfg = OmegaConf.create(cfg_yaml)
+    tasks = get_tasks().with_servants(cfg.get("servants"))
+    _WORKER.update(cfg=cfg, tasks=tasks, pilots=_pilots(cfg, tasks))
+
+
+def _worker_track(label: str, path: str, out: str) -> dict:
+    w = _WORKER
+    return {p: r["json"] for p, r in _drive_track(w["cfg"], w["tasks"], w["pilots"], label, path, Path(out)).items()}
+
+
 def benchmark_tracks(cfg: DictConfig, out: Path, tasks=None) -> dict:
     """Drive the checkpoints of an evaluate config on ``cfg.tracks``; returns {rows, tracks, runs, json,
-    table} (also ``<out>/tracks.json`` and ``<out>/tracks.md``)."""
+    table, overall} (also ``<out>/tracks.json`` and ``<out>/tracks.md``). ``closed_loop.workers`` > 1 drives
+    that many tracks at once, each in its own process (the same runs: every run is seeded on its own)."""
     tasks = tasks if tasks is not None else get_tasks().with_servants(cfg.get("servants"))
     c = cfg.closed_loop
     laps = int(c.laps)
@@ -87,34 +117,83 @@ def benchmark_tracks(cfg: DictConfig, out: Path, tasks=None) -> dict:
     directions = tuple(str(d) for d in c.directions)
     if not directions or any(d not in DIRECTIONS for d in directions):
         raise ConfigError(f"closed_loop.directions: must be a list of cw / ccw, got {list(c.directions)}")
+    workers = c.get("workers", 1)
+    if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
+        raise ConfigError(f"closed_loop.workers: must be a number of processes >= 1, got {workers!r}")
     tracks = load_tracks(track_list(cfg.tracks, cfg.paths.data_dir), tasks=tasks)
-    pilots = _pilots(cfg, tasks)
     out.mkdir(parents=True, exist_ok=True)
-    rows, runs = [], {}
-    for label, path in tracks:
-        for pname, pilot in pilots.items():
-            res = run_closed_loop(pilot, track=path, laps=laps, directions=directions, out_dir=out / label / pname,
-                                  seed=int(c.seed), video=bool(c.video) and pname == "hierarchical", tasks=tasks,
-                                  name=pname, randomize=bool(c.get("randomize", False)))
-            runs.setdefault(label, {})[pname] = res["json"]
+    runs: dict[str, dict[str, str]] = {}
+    if workers == 1 or len(tracks) == 1:
+        pilots = _pilots(cfg, tasks)
+        for label, path in tracks:
+            runs[label] = {p: r["json"] for p, r in _drive_track(cfg, tasks, pilots, label, path, out).items()}
+    else:  # spawned processes, one torch thread each of the cores there are
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(max_workers=min(workers, len(tracks)), mp_context=get_context("spawn"),
+                                 initializer=_worker_init, initargs=(OmegaConf.to_yaml(cfg, resolve=True), threads)) as ex:
+            futures = [(label, ex.submit(_worker_track, label, str(path), str(out))) for label, path in tracks]
+            runs = {label: f.result() for label, f in futures}
+    rows = []
+    for label, _path in tracks:
+        for pname, run_json in runs[label].items():
+            run = json.loads(Path(run_json).read_text())
             for d in directions:
-                r = res["directions"][d]
+                r = run["directions"][d]
                 rows.append({"track": label, "pilot": pname, "direction": d,
                              "laps_clean": int(sum(lp["clean"] for lp in r["laps"] if lp["lap"] < laps)),
                              "laps": laps, "laps_completed": int(r["laps_completed"]),
                              "cones_moved": int(r["cones_moved"]),
-                             "off_track_events": int(r["off_track_events"]),
+                             "off_track_events": int(r["off_track_events"]), "frames": int(r["frames"]),
                              "task_accuracy": _finite(r["task_accuracy"]) if pname == "hierarchical" else None,
                              "steering_mse": _finite(r["steering_mse"]), "stopped": r["stopped"]})
     res = {"checkpoints": str(cfg.checkpoints), "laps": laps, "directions": list(directions), "seed": int(c.seed),
            "randomize": bool(c.get("randomize", False)),
            "tracks": {label: str(path) for label, path in tracks}, "rows": rows, "runs": runs}
-    res["table"] = format_tracks(res)
+    res["overall"] = overall(res)
+    res["table"] = format_tracks(res) + "\n\n" + "\n".join(overall_lines(res))
     res["json"] = str(out / "tracks.json")
     Path(res["json"]).write_text(json.dumps(_json_ready(res), indent=1))
     (out / "tracks.md").write_text(f"# Held-out-track benchmark\n\nCheckpoints `{cfg.checkpoints}`, {laps} lap(s) "
-                                   f"per direction, seed {int(c.seed)}{', domain randomization on' if res['randomize'] else ''}.\n\n{markdown_table(res)}\n")
+                                   f"per direction, seed {int(c.seed)}{', domain randomization on' if res['randomize'] else ''}.\n\n{markdown_table(res)}\n\n"
+                                   + "\n".join(f"- {line}" for line in overall_lines(res)) + "\n")
     return res
+
+
+def overall(res: dict) -> dict:
+    """Over every track, per pilot: ``tracks_clean`` (tracks with every lap clean in every direction) of
+    ``tracks``, and per direction the MCN accuracy and the steering MSE over all the frames driven (each
+    track weighted by its frames), ``frames``, and the laps clean of the laps driven."""
+    out: dict = {}
+    for pname in dict.fromkeys(r["pilot"] for r in res["rows"]):
+        mine = [r for r in res["rows"] if r["pilot"] == pname]
+        clean = {}
+        for r in mine:
+            clean[r["track"]] = clean.get(r["track"], True) and r["laps_clean"] == r["laps"]
+        per = {}
+        for d in res["directions"]:
+            rd = [r for r in mine if r["direction"] == d]
+            n = sum(r["frames"] for r in rd)
+            acc = [r for r in rd if r["task_accuracy"] is not None]
+            mse = [r for r in rd if r["steering_mse"] is not None]
+            per[d] = {"frames": n, "laps_clean": sum(r["laps_clean"] for r in rd), "laps": sum(r["laps"] for r in rd),
+                      "task_accuracy": (sum(r["task_accuracy"] * r["frames"] for r in acc) / sum(r["frames"] for r in acc)
+                                        if acc else None),
+                      "steering_mse": (sum(r["steering_mse"] * r["frames"] for r in mse) / sum(r["frames"] for r in mse)
+                                       if mse else None)}
+        out[pname] = {"tracks": len(clean), "tracks_clean": sum(clean.values()), "directions": per}
+    return out
+
+
+def overall_lines(res: dict) -> list[str]:
+    """`overall` as lines: one per pilot."""
+    lines = []
+    for pname, o in res["overall"].items():
+        per = "; ".join(f"{d}: laps clean {v['laps_clean']}/{v['laps']}"
+                        + (f", MCN accuracy {100 * v['task_accuracy']:.1f}%" if v["task_accuracy"] is not None else "")
+                        + f", steering MSE vs expert {_fmt(v['steering_mse'], '.2f')}" for d, v in o["directions"].items())
+        lines.append(f"over all {o['tracks']} tracks, {pname}: every lap clean on {o['tracks_clean']} of {o['tracks']}; "
+                     + per)
+    return lines
 
 
 def _fmt(v, spec: str, scale: float = 1.0) -> str:
