@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 import pytest
 import torch
 from mlflow.tracking import MlflowClient
@@ -14,6 +16,7 @@ from hmt_core.models.checkpoint import load_checkpoint, read_checkpoint_meta
 from hmt_core.config import compose
 from hmt_core.errors import ConfigError
 from hmt_core.train import LrSchedule, TrainState, WeightAverage, make_optimizer, objective_value, train
+from hmt_core.train.finalize import stalled
 from hmt_core.train.laps import choose_base_laps, choose_epochs, schedule_entry
 from hmt_core.config.schema import validate
 
@@ -403,3 +406,12 @@ def test_label_lead_trains_and_scores_against_the_later_steering(frames_dir, tmp
             errs[k].append((pred - lead_steering(gt, k)[rows]) ** 2)
     led, same = (float(np.concatenate(errs[k]).mean()) for k in (3, 0))
     assert math.isclose(res["metrics"]["test_mse"], led, rel_tol=1e-4) and not math.isclose(led, same, rel_tol=1e-3)
+
+
+def test_a_servant_steering_one_constant_is_called_stalled():
+    from_label = np.linspace(-60, 60, 500)
+    note = stalled(from_label, np.full(500, -0.7) + 0.01 * np.sin(np.arange(500)))
+    assert note is not None and "the training stalled" in note and "\n" not in note
+    assert f"~ the label's variance {from_label.var():.4g}" in note
+    assert stalled(from_label, from_label * 0.5) is None  # it steers: too timid, not stalled
+    assert stalled(np.zeros(500), np.zeros(500)) is None  # nothing to follow

@@ -17,7 +17,7 @@ schedule:
     srn_zone3: {base_laps: 24, epochs: 10}
     srn_zone4: {base_laps: 24, epochs: 10}
     srn_zone5: {base_laps: 24, epochs: 10}
-    pilotnet:  {base_laps: 24, epochs: 10}
+    pilotnet:  {base_laps: 24, epochs: 10, trainer: {scheduler: {warmup_epochs: 1}}}   # as quality: without it, it stalled at a constant (test MSE = the steering variance)
 data:
   track:        # training tracks: 1 lap per direction each (more roads, not more laps of one road)
     - {generated: 12, seed: 1000, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}

@@ -182,10 +182,28 @@ def final_metrics(job: Job) -> tuple[dict[str, Any], dict]:
     for d, (y, p) in res["by_direction"].items():
         metrics[f"test_mse_{d}"] = float(np.mean((y - p) ** 2)) if len(y) else float("nan")
     extra["series"] = res["by_direction"]
+    if res["by_direction"]:
+        y, p = (np.concatenate(v) for v in zip(*res["by_direction"].values()))
+        if note := stalled(y, p):
+            log.warning("%s: %s", job.model.name, note)
     if job.role == "servant" and job.model.smoothing:
         smoothed, extra["series"] = smoothed_metrics(job)
         metrics.update({"test_mse_raw": metrics["test_mse"], **smoothed})
     return metrics, extra
+
+
+STALLED_STD = 0.02  # a servant whose steering varies less than this share of its label's has stopped learning
+
+
+def stalled(target: np.ndarray, pred: np.ndarray) -> str | None:
+    """A line saying that a servant steers (nearly) one constant value over held-out frames whose label varies,
+    which is what a stalled training leaves (its MSE is then the label's variance); None otherwise."""
+    t, p = float(np.std(target)), float(np.std(pred))
+    if len(target) < 2 or t == 0 or p >= STALLED_STD * t:
+        return None
+    return (f"its steering is constant on the held-out frames (std {p:.3g} against the label's {t:.3g}, MSE "
+            f"{float(np.mean((target - pred) ** 2)):.4g} ~ the label's variance {t * t:.4g}): the training stalled; "
+            "try trainer.scheduler.warmup_epochs=1 or a lower trainer.optimizer.lr")
 
 
 def smoothed_metrics(job: Job) -> tuple[dict[str, float], dict[str, tuple[np.ndarray, np.ndarray]]]:
