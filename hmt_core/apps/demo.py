@@ -22,8 +22,7 @@ from hmt_core.config.schema import handover_value
 from hmt_core.tasks import get_tasks
 from hmt_core.train import headline_metric, train
 from hmt_core.train.compose import compose_with, study_paths, train_config
-from hmt_core.data.splits import laps_per_direction
-from hmt_core.train.laps import frames_files, schedule_entry
+from hmt_core.train.laps import frames_files, role_laps, schedule_entry
 from hmt_core.train.tracking import Tracker
 
 from ._common import say
@@ -88,9 +87,13 @@ def run_demo(cfg: DictConfig) -> dict:
     out = Path(str(cfg.out_dir))
     out.mkdir(parents=True, exist_ok=True)
     _say(f"output folder {out}; data folder {cfg.paths.data_dir}")
-    n_train, n_val, n_test = laps_per_direction(cfg.data)
+    n_train, n_val, n_test = role_laps(cfg.data, "train")
     _say(f"1/3 data: {n_train} training + {f'{n_val} validation + ' if n_val else ''}{n_test} held-out test laps "
          f"per direction on track {cfg.data.track} (recorded on first use, reused after)")
+    for key, what in (("val_tracks", "validation"), ("test_tracks", "test")):
+        if cfg.data.get(key):
+            n = role_laps(cfg.data, "val" if what == "validation" else "test")
+            _say(f"    and {sum(n)} {what} laps per direction on each of data.{key} {cfg.data[key]}")
     tcfg = train_config(cfg, cfg.classifier)
     files = frames_files(tcfg.data, tcfg.paths.data_dir, progress=bool(tcfg.trainer.progress))
     _say(f"    {len(files)} laps ready ({time.time() - t0:.0f} s)")
