@@ -9,6 +9,10 @@ process can train many models in a row, as the demo does).
   in the launching process before any job starts, and writes the parent's id to
   ``<sweep dir>/mlflow_parent.json``; every job (in-process, joblib worker or SLURM job via submitit)
   reads it there, so parallel jobs never race to create a fresh SQLite file.
+- A fresh SQLite database gets its schema once: MLflow builds it on first use, and two processes doing
+  so at once both fail (``duplicate column name``, ``table ... already exists``). `get_client` builds it
+  under a file lock beside the database (``mlflow.db.lock``), so trainings started together on a fresh
+  machine (two terminals, a joblib sweep) wait for each other instead.
 - Writes are retried a few times when SQLite reports that the database is locked (parallel jobs).
 """
 from __future__ import annotations
@@ -20,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from filelock import FileLock
 from hydra.core.hydra_config import HydraConfig
 from hydra.experimental.callback import Callback
 from hydra.types import RunMode
@@ -53,14 +58,19 @@ def _retry(fn, *args, tries: int = 6, **kwargs):
 
 
 def get_client(uri: str):
-    """An MlflowClient on `uri`, creating the SQLite database's folder first."""
+    """An MlflowClient on `uri`. For SQLite: the database's folder created first, and its schema built
+    (or checked) under a file lock, so that processes opening a fresh database at once do not race."""
     _quiet()
     from mlflow.tracking import MlflowClient
 
     db = sqlite_path(uri)
-    if db is not None:
-        db.parent.mkdir(parents=True, exist_ok=True)
-    return _retry(MlflowClient, tracking_uri=uri)
+    if db is None:
+        return _retry(MlflowClient, tracking_uri=uri)
+    db.parent.mkdir(parents=True, exist_ok=True)
+    with FileLock(str(db) + ".lock"):
+        client = _retry(MlflowClient, tracking_uri=uri)
+        _retry(client.search_experiments, max_results=1)  # the store's first use builds the schema
+    return client
 
 
 def get_experiment_id(client, name: str, artifact_dir: str | Path | None) -> str:
