@@ -3,7 +3,9 @@
 # model that reads the full 6x94x168 frame (the paper MCN's: 24 kernels 5x5 at stride 2, 13.3 M MACs), is
 # the zoo's shared stem: 12 kernels 4x4 at stride 4. The later widths, the pooling and the dropout are the
 # finalist of hparams_search=lean_mcn on validation laps (docs/results.md, "the lean zoo": trial #3; its
-# pooling came out at 1, none). Experiment schedules train it as the paper's `mcn`.
+# pooling came out at 1, none). A hidden layer of 64 before the output was added on 2026-12-22, chosen on the
+# validation laps of experiment=quality (val_loss 0.086 against 0.104: docs/results.md, lean-quality-2026-12-22).
+# Experiment schedules train it as the paper's `mcn`.
 name: lean_mcn
 role: classifier
 schedule_as: mcn
@@ -15,5 +17,7 @@ layers:
   - {op: conv2d, out: 24, kernel: 3, stride: 2}
   - {op: maxpool, kernel: 1}
   - {op: flatten}
+  - {op: dropout, p: 0.1}
+  - {op: linear, out: 64}
   - {op: dropout, p: 0.1}
   - {op: linear, out: tasks}

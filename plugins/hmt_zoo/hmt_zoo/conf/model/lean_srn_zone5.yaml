@@ -2,7 +2,9 @@
 # first convolution (one RNN on the near cones, one on a second convolution's wider view), each over the
 # 40 past frames, concatenated into a fully connected layer. The first convolution is the zoo's shared
 # stem (12 kernels 4x4, stride 4); the pooling, widths and cells are the finalist of
-# hparams_search=lean_srn_zone5 on validation laps (docs/results.md, "the lean zoo": trial #4).
+# hparams_search=lean_srn_zone5 on validation laps (docs/results.md, "the lean zoo": trial #4). The dropout
+# before the fully connected layer was added on 2026-12-22, chosen on the validation laps of experiment=quality
+# (val_loss 3.22 against 3.57; weight decay instead: 4.25; docs/results.md, lean-quality-2026-12-22).
 # Experiment schedules train it as the paper's `srn_zone5`.
 name: lean_srn_zone5
 role: servant
@@ -21,5 +23,6 @@ layers:
   - {op: flatten, name: flat_b}
   - {op: rnn, name: rnn_b, hidden: 16, frames: 40, cell: lstm}
   - {op: concat, name: memory, from: [rnn_a, rnn_b]}
+  - {op: dropout, name: drop, p: 0.3}
   - {op: linear, name: fc, out: 16}
   - {op: linear, name: out, out: 1}
