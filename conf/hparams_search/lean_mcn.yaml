@@ -43,3 +43,4 @@ hydra:
       model.layers.4.kernel: choice(1, 2)
       model.layers.3.kernel: choice(2, 3)
       model.layers.6.p: choice(0.1, 0.3)
+      model.layers.7.out: choice(32, 64, 128)

@@ -44,4 +44,5 @@ hydra:
       model.layers.8.hidden: choice(16, 32)
       model.layers.4.cell: choice(elman, lstm)
       model.layers.8.cell: choice(elman, lstm)
-      model.layers.10.out: choice(16, 32, 64)
+      model.layers.10.p: choice(0.0, 0.3)
+      model.layers.11.out: choice(16, 32, 64)
