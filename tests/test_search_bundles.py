@@ -15,6 +15,11 @@ from hmt_core.tasks import get_tasks
 
 BUNDLES = {"lean_mcn": "mcn", **{f"lean_{s}": s for s in get_tasks().servants() if s.startswith("srn_zone")}}
 # bundle -> the paper model its lean model stands in for (and trains as: `schedule_as`)
+SEARCHABLE = {"conv2d": {"out", "kernel", "stride"}, "maxpool": {"kernel"}, "dropout": {"p"},
+              "rnn": {"hidden", "cell"}, "linear": {"out"}}
+# op -> the keys a search may vary: a parameter is a list index, so a layer added to a lean model shifts the
+# indices after it, and a key that lands on a layer of another kind (a width on a dropout, a pooling's kernel
+# on a linear) means the bundle was not updated with the model
 
 
 def _choices(spec: str) -> list:
@@ -40,6 +45,10 @@ def test_a_lean_search_bundle_composes_and_its_whole_space_builds(name):
     assert cfg.data.val_laps_per_direction >= 1
     params = {k: _choices(v) for k, v in cfg.hydra.sweeper.params.items()}
     assert len(params) >= 5 and cfg.hydra.sweeper.n_trials >= 4
+    for key in params:
+        _model, _layers, index, field = key.split(".")
+        layer = cfg.model.layers[int(index)]
+        assert field in SEARCHABLE.get(layer.op, ()), f"{key} lands on a {layer.op} layer"
     base = build_model(to_plain(cfg.model))
     for pick in (min, max):
         m = OmegaConf.create(to_plain(cfg.model))
