@@ -90,10 +90,9 @@ def run_demo(cfg: DictConfig) -> dict:
     n_train, n_val, n_test = role_laps(cfg.data, "train")
     _say(f"1/3 data: {n_train} training + {f'{n_val} validation + ' if n_val else ''}{n_test} held-out test laps "
          f"per direction on track {cfg.data.track} (recorded on first use, reused after)")
-    for key, what in (("val_tracks", "validation"), ("test_tracks", "test")):
+    for key, role, what in (("val_tracks", "val", "validation"), ("test_tracks", "test", "test")):
         if cfg.data.get(key):
-            n = role_laps(cfg.data, "val" if what == "validation" else "test")
-            _say(f"    and {sum(n)} {what} laps per direction on each of data.{key} {cfg.data[key]}")
+            _say(f"    and {sum(role_laps(cfg.data, role))} {what} laps per direction on each of data.{key} {cfg.data[key]}")
     tcfg = train_config(cfg, cfg.classifier)
     files = frames_files(tcfg.data, tcfg.paths.data_dir, progress=bool(tcfg.trainer.progress))
     _say(f"    {len(files)} laps ready ({time.time() - t0:.0f} s)")
