@@ -14,6 +14,7 @@ out_dir: ${paths.output_dir}/${schedule.name}${zoo_suffix}   # runs/demo, runs/q
 seed: 0
 plugins: null
 baseline: pilotnet
+task_filter: 0             # the MCN's probabilities filtered over time (Dispatcher); auto: fitted on the validation laps
 handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering
                            # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best
 reuse_models: false        # true: keep checkpoints already in out_dir/checkpoints

@@ -17,6 +17,8 @@ smoothing: null           # steering low-pass of every servant: null keeps each 
 handover: null            # frames from a task switch on in which the outgoing and the incoming servant share the steering
                           # (Dispatcher); auto: the value evaluate fitted (a checkpoint folder's handover.json, a
                           # bundle's own); null: a bundle's own, a hard switch (0) for checkpoints
+task_filter: null         # the MCN's probabilities filtered over time (Dispatcher): the probability the task stays from one
+                          # frame to the next; auto: evaluate's fit (task_filter.json, a bundle's own); null: a bundle's own, 0 (off) for checkpoints
 threads: 1                # a bundle pilot: onnxruntime intra-op threads per network (docs/deploy.md: a 4-core ARM board)
 providers: null           # a bundle pilot: onnxruntime execution providers, preferred first (null: CPU; a Jetson:
                           # [TensorrtExecutionProvider, CUDAExecutionProvider, CPUExecutionProvider])

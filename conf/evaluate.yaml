@@ -19,6 +19,9 @@ baseline: pilotnet          # null: no baseline
 baseline_throttle: 0.5
 handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering
                            # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best
+task_filter: 0              # the MCN's probabilities filtered over time (Dispatcher): the probability that the task stays
+                            # from one frame to the next (0: off, the paper's per-frame choice); auto: the value whose
+                            # choices are right on the most validation frames (saved as task_filter.json beside the checkpoints)
 smoothing: null             # steering low-pass of every servant: null keeps each checkpoint's; 0 compares without it;
                             # {srn_zone5: 0.2, ...}: those servants' (the others keep theirs)
 out_dir: null               # null: <checkpoints>/../report

@@ -10,6 +10,10 @@ Both are `torch.nn.Module`s built from YAML by `hmt_core.models.builder`. Inputs
 shape (B, T, C, H, W) with T = history (1 for a classifier); normalization is a layer of the model.
 For live driving a model also exposes `encode(frames)` (the per-frame part, run once per frame) and
 `decode(features)` (the part over the window), see `hmt_core.models.builder.GraphModel`.
+
+What both live steps (`hmt_core.models.dispatcher.Dispatcher`, the bundle's `hmt_core.export.runtime.BundlePilot`)
+share without torch: which servants encode a frame (`live_servants`) and the task filter of the MCN's
+probabilities over time (`filter_step`, `task_belief`).
 """
 from __future__ import annotations
 
@@ -76,3 +80,28 @@ def live_servants(servants, task_ids: list[int], probs, task_id: int, outgoing: 
     if warm is not None:
         ids += [tid for tid, p in zip(task_ids, probs) if p >= warm]
     return list(dict.fromkeys(ids))
+
+
+def filter_step(belief: np.ndarray | None, probs: np.ndarray, stay: float) -> np.ndarray:
+    """One frame of the task filter: the belief over tasks after the MCN's probabilities `probs` at this frame,
+    from the previous frame's `belief` (None: the lap's first frame, a uniform prior) with the task staying
+    with probability `stay` and otherwise moving to any other task alike. ``stay=0`` returns `probs`."""
+    p = np.asarray(probs, dtype=np.float64)
+    k = len(p)
+    if stay <= 0.0 or k < 2:
+        return np.asarray(probs, dtype=np.float32)
+    prior = np.full(k, 1.0 / k) if belief is None else stay * belief + (1.0 - stay) * (1.0 - belief) / (k - 1)
+    b = prior * np.maximum(p, 1e-12)
+    return (b / b.sum()).astype(np.float32)
+
+
+def task_belief(probs: np.ndarray, stay: float) -> np.ndarray:
+    """The task filter over a lap's frames in order: (N, n_tasks) MCN probabilities -> (N, n_tasks) beliefs
+    (`filter_step` frame by frame, the same numbers as the live step)."""
+    probs = np.asarray(probs, dtype=np.float32)
+    if stay <= 0.0:
+        return probs
+    out, b = np.empty_like(probs), None
+    for i, p in enumerate(probs):
+        b = out[i] = filter_step(b, p, stay)
+    return out

@@ -4,7 +4,9 @@ import pytest
 import torch
 
 from hmt_core.models.builder import build_model
-from hmt_core.models.dispatcher import Dispatcher, SingleServant
+from hmt_core.config.schema import task_filter_value
+from hmt_core.interfaces import filter_step, task_belief
+from hmt_core.models.dispatcher import TASK_FILTER_GRID, Dispatcher, SingleServant
 from hmt_core.errors import ConfigError
 from hmt_core.tasks import get_tasks
 
@@ -356,3 +358,73 @@ def test_set_smoothing_takes_one_number_or_a_value_per_servant():
         set_smoothing(ms, {"mcn": 0.1})
     with pytest.raises(ConfigError, match=r"smoothing.srn_zone1 must be a number in \[0, 1\), got 1.5"):
         set_smoothing(ms, {"srn_zone1": 1.5})
+
+
+def test_task_filter_keeps_a_task_through_a_lone_frame_and_follows_a_lasting_change():
+    """The filter's arithmetic: off (0) it passes the MCN's probabilities through; at stay 0.9 a single frame
+    that favours another task does not switch, three in a row do; the lap path is the live step frame by frame."""
+    a, b = [0.7, 0.2, 0.1], [0.25, 0.65, 0.1]
+    probs = np.array([a] * 5 + [b] + [a] * 5 + [b] * 6, dtype=np.float32)
+    np.testing.assert_array_equal(task_belief(probs, 0.0), probs)
+    np.testing.assert_array_equal(filter_step(None, probs[0], 0.0), probs[0])
+    plain = task_belief(probs, 0.0).argmax(1)
+    kept = task_belief(probs, 0.9).argmax(1)
+    assert plain[5] == 1 and kept[5] == 0  # the lone frame: switched without the filter, kept with it
+    assert (kept[11:13] == 0).all() and (kept[14:] == 1).all()  # the lasting change wins after a few frames
+    live, b_ = [], None
+    for p in probs:
+        b_ = filter_step(b_, p, 0.9)
+        live.append(b_)
+    np.testing.assert_array_equal(np.stack(live), task_belief(probs, 0.9))
+    np.testing.assert_allclose(task_belief(probs, 0.9).sum(1), 1.0, rtol=1e-6)
+
+
+def test_task_filter_same_in_step_and_batched_and_fewer_switches(models):
+    """``task_filter``: the live step and `run_lap` choose the same task at every frame from the same filtered
+    probabilities; on frames whose MCN choice jumps about, the filter switches less often."""
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 256, (60, *SHAPE), dtype=np.uint8)
+    plain = Dispatcher.from_registry(models).run_lap(frames, chunk=16)
+    d = Dispatcher.from_registry(models, task_filter=0.95)
+    live = [d.step(f) for f in frames]
+    lap = d.run_lap(frames, chunk=16)
+    assert [x.task_id for x in live] == list(lap["task_id"])
+    np.testing.assert_allclose([x.steering for x in live], lap["steering"], atol=1e-3)
+    np.testing.assert_allclose(np.stack([x.probs for x in live]), task_belief(lap["probs"], 0.95), atol=1e-5)
+    switches = {k: int(np.sum(np.diff(r["task_id"]) != 0)) for k, r in (("plain", plain), ("filtered", lap))}
+    assert switches["plain"] >= 3 and switches["filtered"] < switches["plain"], switches
+    d.reset()  # a new run starts from the uniform prior again
+    assert d.step(frames[0]).task_id == live[0].task_id and d.belief is not None
+
+
+def test_fit_task_filter_chooses_on_the_labels_it_is_given(models):
+    """``task_filter=auto``'s fit: each candidate scores the share of labelled frames (-1: no task) its
+    choices name; labels that the unfiltered MCN names give 0 (ties go to the smaller value), labels that
+    a filter of 0.95 names give a filter."""
+    rng = np.random.default_rng(6)
+    frames = rng.integers(0, 256, (60, *SHAPE), dtype=np.uint8)
+    d = Dispatcher.from_registry(models)
+    probs = d.classify_lap(frames, chunk=16)
+    raw, filt = d.decisions(probs, 0.0), d.decisions(probs, 0.95)
+    assert (raw != filt).any()
+    best, acc = d.fit_task_filter([(frames, raw)], chunk=16)
+    assert best == 0.0 and acc[0.0] == 1.0 and set(acc) == set(TASK_FILTER_GRID)
+    labels = filt.copy()
+    labels[:5] = -1  # unlabelled frames count for no candidate
+    best, acc = d.fit_task_filter([(frames, labels)], chunk=16)
+    assert acc[0.95] == 1.0 and acc[best] == 1.0 and best > 0 and acc[0.0] < 1.0
+    assert d.task_filter == 0.0  # the fit does not set it; evaluate does
+    with pytest.raises(ConfigError, match="no labelled validation frames"):
+        d.fit_task_filter([(frames, np.full(len(frames), -1))], chunk=16)
+
+
+def test_task_filter_value_refuses_what_is_not_a_stay_probability(models):
+    assert task_filter_value(None) == 0.0 and task_filter_value(0.97) == 0.97 and task_filter_value("0.5") == 0.5
+    assert task_filter_value("auto", allow_auto=True) == "auto"
+    for bad in (1.0, -0.1, "often", True):
+        with pytest.raises(ConfigError, match=r"task_filter must be a probability in \[0, 1\)"):
+            task_filter_value(bad)
+    with pytest.raises(ConfigError, match="task_filter=auto is fitted on validation laps by evaluate"):
+        task_filter_value("auto")
+    with pytest.raises(ConfigError, match="task_filter must be"):
+        Dispatcher.from_registry(models, task_filter=2)

@@ -11,9 +11,11 @@ import torch
 from mlflow.tracking import MlflowClient
 
 from hmt_core.models.builder import build_model
-from hmt_core.models.checkpoint import load_checkpoint, save_checkpoint
+from hmt_core.models.checkpoint import TASK_FILTER_FILE, load_checkpoint, load_fit, save_checkpoint
 from hmt_core.config import compose
-from hmt_core.models.dispatcher import Dispatcher, SingleServant
+from hmt_core.drive import load_pilot
+from hmt_core.errors import ConfigError
+from hmt_core.models.dispatcher import TASK_FILTER_GRID, Dispatcher, SingleServant
 from hmt_core.models.checkpoint import load_models
 from hmt_core.evaluate import evaluate, format_summary, pooled_mse, quality_bar, val_laps
 from hmt_core.evaluate.offline import BOUNDARY_BINS, boundary_distance, lap_difference, near_boundary
@@ -252,11 +254,16 @@ def test_evaluating_other_laps_than_training_tested_is_warned(evaluated, tmp_pat
     over = [f"checkpoints={ckpts}", f"out_dir={tmp_path / 'report'}", f"paths.data_dir={root / 'data'}",
             f"paths.output_dir={tmp_path}", "+data.sim.frame_rate=5", "data.train_laps_per_direction=1",
             "data.test_laps_per_direction=1", "closed_loop.enabled=false", "tracking.enabled=false",
-            "smoothing=0", "handover=5"]  # without the checkpoints' steering low-pass, with a handover
+            "smoothing=0", "handover=5", "task_filter=0.9"]  # no steering low-pass, a handover, a task filter
     with caplog.at_level("WARNING", logger="hmt_core.evaluate"):
         res = evaluate(compose("evaluate", over))
     assert set(res["smoothing"].values()) == {0.0} and res["handover"] == 5 and evaluated[2]["handover"] == 0
-    assert "Handover (`handover`): for 5 frames" in (tmp_path / "report" / "report.md").read_text()
+    assert res["task_filter"] == 0.9 and evaluated[2]["task_filter"] == 0.0
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "Handover (`handover`): for 5 frames" in report
+    assert "Task filter (`task_filter`): the MCN's probabilities filtered over time, the task staying from one frame " \
+           "to the next with probability 0.9." in report
+    assert "task filter: the task stays with probability 0.9" in format_summary(res)
     srn1 = res["directions"]["cw"]["srn_mse"]["srn_zone1"]  # the same laps, unfiltered: another figure
     assert srn1 != pytest.approx(evaluated[2]["directions"]["cw"]["srn_mse"]["srn_zone1"])
     assert "held-out laps differ from those mcn was tested on" in caplog.text
@@ -310,6 +317,45 @@ def test_handover_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluat
     (ckpts / "handover.json").unlink()
     with pytest.raises(ConfigError, match="no fitted handover here"):
         load_pilot(ckpts, handover="auto")
+
+
+@pytest.mark.slow  # make test-slow (keeps make test under 15 minutes on 2 cores)
+def test_task_filter_auto_is_fitted_on_the_validation_laps_saved_and_reused(evaluated, tmp_path):
+    """``task_filter=auto``: the stay probability of the grid whose choices name the labelled task on the most
+    validation frames (never the test laps), saved beside the checkpoints (task_filter.json) for evaluations
+    without a validation split and for drive; a checkpoint retrained since makes the saved fit stale."""
+    root, _, _ = evaluated
+    ckpts = _copy_checkpoints(root, tmp_path)
+    base = [f"checkpoints={ckpts}", f"paths.data_dir={root / 'data'}", f"paths.output_dir={tmp_path}",
+            "+data.sim.frame_rate=5", "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+            "closed_loop.enabled=false", "tracking.enabled=false", "task_filter=auto"]
+    cfg = compose("evaluate", [*base, "data.val_laps_per_direction=1", f"out_dir={tmp_path / 'report'}"])
+    res = evaluate(cfg)
+    fit = res["task_filter_fit"]
+    assert res["task_filter"] == fit["chosen"] and set(fit["accuracy"]) == {f"{g:g}" for g in TASK_FILTER_GRID}
+    val = val_laps(cfg)
+    assert sorted(fit["laps"]) == sorted(p.name for p in val) and not set(fit["laps"]) & set(
+        n for r in res["directions"].values() for n in r["laps"])  # validation laps, not the test laps
+    models = load_models(ckpts, ["mcn", *[t.servant for t in get_tasks()]])
+    lut = get_tasks().label_map()
+    laps = []
+    for p in val:
+        with FramesFile(p) as f:
+            z = np.asarray(f.zone[:], dtype=np.int64)
+            laps.append((f.x[:], np.where((z >= 0) & (z < len(lut)), lut[np.clip(z, 0, len(lut) - 1)], -1)))
+    best, acc = Dispatcher.from_registry(models).fit_task_filter(laps)
+    assert best == fit["chosen"] and {f"{k:g}": v for k, v in acc.items()} == pytest.approx(fit["accuracy"])
+    assert load_fit(ckpts, ["mcn"], TASK_FILTER_FILE)["chosen"] == best
+    res2 = evaluate(compose("evaluate", [*base, "data.val_laps_per_direction=0", f"out_dir={tmp_path / 'r2'}"]))
+    assert res2["task_filter"] == best
+    assert load_pilot(ckpts, task_filter="auto").task_filter == best
+    model, _ = load_checkpoint(ckpts / "mcn.safetensors")  # retrained: the saved fit no longer holds
+    save_checkpoint(randomize_head(model, seed=99), ckpts / "mcn.safetensors")
+    with pytest.raises(ConfigError, match="task_filter=auto: fitted for other checkpoints of mcn"):
+        load_pilot(ckpts, task_filter="auto")
+    (ckpts / TASK_FILTER_FILE).unlink()
+    with pytest.raises(ConfigError, match="no fitted task_filter here"):
+        load_pilot(ckpts, task_filter="auto")
 
 
 def _copy_checkpoints(root, tmp_path):

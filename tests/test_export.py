@@ -391,3 +391,23 @@ def test_the_lean_zoo_exports_with_parity_and_its_servants_in_the_bundle(tmp_pat
     assert [t["servant"] for t in doc["tasks"]] == [f"lean_srn_zone{i}" for i in range(1, 6)]
     with pytest.raises(ConfigError, match="servants: no driving task named 'hairpin'"):
         writer.export_bundle(ck, tmp_path / "c", classifier=str(z.classifier), servants={"hairpin": "x"})
+
+
+def test_a_task_filter_goes_into_the_bundle_and_steers_as_the_torch_step(zoo, tmp_path):
+    """``task_filter``: the bundle records the stay probability it was exported with, and its step filters the
+    MCN's probabilities as `Dispatcher.step` does (the export's parity: the same task at every frame, the
+    steering within 1e-3); on the switching frames the filter changes the task the bundle picks."""
+    ck, plain_bundle, _ = zoo
+    report = writer.export_bundle(ck, tmp_path / "b", task_filter=0.9, parity_n=N, parity_sim=0)
+    h = report["parity"]["switching"]["hierarchy"]
+    assert h["task_filter"] == 0.9 and h["task_agreement_step"] == 1.0 and h["max_abs_steering_diff_step"] <= 1e-3
+    doc = load_bundle(tmp_path / "b", tasks=get_tasks())
+    assert doc["task_filter"]["stay"] == 0.9 and doc["task_filter"]["source"] == "export option"
+    assert load_bundle(plain_bundle)["task_filter"]["stay"] == 0.0
+    frames = writer.parity_frames(N, (6, 94, 168), seed=0)
+    filtered, plain = BundlePilot(tmp_path / "b"), BundlePilot(plain_bundle)
+    a = [filtered.step(f).task_id for f in frames]
+    b = [plain.step(f).task_id for f in frames]
+    assert a != b and BundlePilot(plain_bundle, task_filter=0.9).task_filter == 0.9
+    with pytest.raises(ConfigError, match="no fitted task_filter here"):
+        writer.export_bundle(ck, tmp_path / "c", task_filter="auto", parity_n=N, parity_sim=0)

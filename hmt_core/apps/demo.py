@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 
 from hmt_core.config import hydra_app
 from hmt_core.evaluate import evaluate, format_summary
-from hmt_core.config.schema import handover_value
+from hmt_core.config.schema import handover_value, task_filter_value
 from hmt_core.tasks import get_tasks
 from hmt_core.train import headline_metric, train
 from hmt_core.train.compose import compose_with, study_paths, train_config
@@ -73,11 +73,12 @@ def summary_table(results: dict[str, dict], evaluation: dict) -> str:
 
 def evaluate_config(cfg: DictConfig, out: Path) -> DictConfig:
     """The evaluate config of the demo's last step: its checkpoints and report folder under `out`, and
-    the demo's data, closed-loop, tracking and handover settings (an experiment bundle's included)."""
+    the demo's data, closed-loop, tracking, handover and task-filter settings (an experiment bundle's included)."""
     return compose_with("evaluate", checkpoints=str(out / "checkpoints"), out_dir=str(out / "report"),
                         classifier=cfg.classifier, servants=cfg.get("servants") or {}, baseline=cfg.baseline,
                         paths=study_paths(cfg), tracking={"enabled": cfg.tracking.enabled},
                         handover=handover_value(cfg.get("handover"), allow_auto=True),
+                        task_filter=task_filter_value(cfg.get("task_filter"), allow_auto=True),
                         data=cfg.data, closed_loop=cfg.closed_loop,
                         expert_reference=cfg.get("expert_reference") or {"laps": 0})
 

@@ -60,7 +60,8 @@ def build_sim(cfg: DictConfig, monitor: Monitor | None = None):
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            track=setup.track, vehicle=setup.vehicle, seed=int(s.seed), smoothing=cfg.get("smoothing"),
-                           handover=cfg.get("handover"), threads=int(cfg.get("threads", 1)),
+                           handover=cfg.get("handover"), task_filter=cfg.get("task_filter"),
+                           threads=int(cfg.get("threads", 1)),
                            providers=cfg.get("providers"), warm=cfg.get("warm"), routes=routes,
                            servants=cfg.get("servants"), fuse=bool(cfg.get("fuse", True)))
         intent_engine(cfg, pilot, run.track, intents, destination, monitor, seed=int(s.seed))
@@ -236,7 +237,8 @@ def _car_loop(cfg: DictConfig, cam: ZedCamera, link: BoardLink, cal: PwmCalibrat
     if cfg.mode == "autonomous":
         pilot = load_pilot(cfg.pilot, classifier=str(cfg.classifier), throttle=float(cfg.pilot_throttle),
                            eager=bool(cfg.get("eager", True)), smoothing=cfg.get("smoothing"),
-                           handover=cfg.get("handover"), threads=int(cfg.get("threads", 1)),
+                           handover=cfg.get("handover"), task_filter=cfg.get("task_filter"),
+                           threads=int(cfg.get("threads", 1)),
                            providers=cfg.get("providers"), warm=cfg.get("warm"), servants=cfg.get("servants"),
                            fuse=bool(cfg.get("fuse", True)))
         intents, destination = cfg.get("intents"), cfg.get("destination")

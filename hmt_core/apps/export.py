@@ -17,6 +17,7 @@ def main(cfg) -> None:
     cal = cfg.get("deploy", {}).get("calibration")
     report = export_bundle(str(cfg.checkpoints), out, classifier=str(cfg.classifier), servants=cfg.get("servants"),
                            throttle=float(cfg.pilot_throttle), handover=cfg.get("handover"),
+                           task_filter=cfg.get("task_filter"),
                            calibration=OmegaConf.to_container(cal, resolve=True) if cal is not None else None,
                            parity_n=int(cfg.parity_frames), parity_sim=int(cfg.parity_sim),
                            parity_track=str(cfg.parity_track), seed=int(cfg.seed), overwrite=bool(cfg.overwrite))

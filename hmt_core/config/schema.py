@@ -296,6 +296,7 @@ class DriveAppConf:
     pilot_throttle: float = 0.5
     smoothing: Any = None
     handover: Any = None
+    task_filter: Any = None  # the MCN's probabilities filtered over time: a stay probability, auto (the fit), null: off
     threads: int = 1
     providers: Any = None
     eager: bool = True
@@ -381,6 +382,7 @@ class EvaluateAppConf:
     baseline: str | None = "pilotnet"
     baseline_throttle: float = 0.5
     handover: Any = 0
+    task_filter: Any = 0
     smoothing: Any = None
     out_dir: str | None = None
     tracks: Any = None  # the held-out-track benchmark: a list of track names or files
@@ -406,6 +408,7 @@ class DemoAppConf:
     classifier: str = "mcn"
     baseline: str = "pilotnet"
     handover: Any = 0
+    task_filter: Any = 0
     reuse_models: bool = False
     closed_loop: StudyClosedLoopConf = field(default_factory=StudyClosedLoopConf)
     expert_reference: EvalReferenceConf = field(default_factory=EvalReferenceConf)
@@ -468,6 +471,28 @@ def warm_value(value) -> float | None:
         v = -1.0
     if not 0.0 < v <= 1.0:
         raise ConfigError(f"warm must be null or a probability in (0, 1], got {value!r}")
+    return v
+
+
+def task_filter_value(value, allow_auto: bool = False) -> float | str:
+    """A config's ``task_filter`` (the dispatcher's filter of the MCN's probabilities over time: the
+    probability that the driving task stays from one frame to the next): 0 or null (off: the paper's
+    per-frame choice), a number in [0, 1), or ``auto`` where `allow_auto` (evaluate fits it on the
+    validation laps: `Dispatcher.fit_task_filter`); anything else is a one-line ConfigError."""
+    if value is None:
+        return 0.0
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        if allow_auto:
+            return "auto"
+        raise ConfigError("task_filter=auto is fitted on validation laps by evaluate (its report names the value); "
+                          "give that number here")
+    try:
+        v = -1.0 if isinstance(value, bool) else float(value)
+    except (TypeError, ValueError):
+        v = -1.0
+    if not 0.0 <= v < 1.0:
+        raise ConfigError("task_filter must be a probability in [0, 1) (0: off)" + (" or auto" if allow_auto else "")
+                          + f", got {value!r}")
     return v
 
 

@@ -9,19 +9,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from hmt_core.config.schema import handover_value, smoothing_value
+from hmt_core.config.schema import handover_value, smoothing_value, task_filter_value
 from hmt_core.errors import ConfigError
 from hmt_core.export.runtime import BUNDLE_FILE, BundlePilot
 from hmt_core.sim.expert import ExpertPilot
 from hmt_core.tasks import get_tasks
 
 try:  # the torch side (training installs); a car install has only the bundle runtime
-    from hmt_core.models.checkpoint import load_checkpoint, load_handover_fit, load_models
+    from hmt_core.models.checkpoint import TASK_FILTER_FILE, load_checkpoint, load_fit, load_handover_fit, load_models
     from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 except ModuleNotFoundError as e:
     if e.name != "torch":
         raise
-    load_checkpoint = load_handover_fit = load_models = Dispatcher = SingleServant = set_smoothing = None
+    load_checkpoint = load_fit = load_handover_fit = load_models = Dispatcher = SingleServant = set_smoothing = None
+    TASK_FILTER_FILE = None
 
 __all__ = ["is_bundle", "load_models", "load_pilot"]
 
@@ -41,7 +42,7 @@ def _needs_torch(p: Path) -> None:
 def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5, track=None, vehicle=None,
                seed: int = 0, eager: bool = False, smoothing: float | None = None, handover: int | str | None = 0,
                threads: int = 1, providers=None, warm: float | None = None, routes=None, servants=None,
-               fuse: bool = False):
+               fuse: bool = False, task_filter: float | str | None = None):
     """``expert`` (needs the simulator's track and vehicle; `routes`: its route at each fork, `Expert`), a
     deploy bundle folder, a folder of
     checkpoints (the hierarchy if it holds the classifier, else its single servant), or one servant
@@ -51,7 +52,9 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
     `smoothing`: overrides every servant's steering low-pass (None: each model's own; 0: off);
     `handover`: frames from a task switch on in which the outgoing and the incoming servant share the
     steering (a number; ``auto``: the fitted value, a checkpoint folder's ``handover.json`` or the
-    bundle's own; None: the bundle's own, a hard switch for checkpoints);
+    bundle's own; None: the bundle's own, a hard switch for checkpoints); `task_filter`: the stay probability
+    of the dispatcher's filter of the MCN's probabilities over time (``auto``: the checkpoint folder's
+    ``task_filter.json`` or the bundle's own; None: the bundle's own, off for checkpoints);
     `threads`: onnxruntime's intra-op threads per network of a bundle; `providers`: its onnxruntime
     execution providers in order of preference (None: the CPU's); `servants`: a checkpoint folder's
     zoo, task name -> servant model (conf/zoo/; a bundle records its own); `fuse`: a checkpoint
@@ -68,8 +71,10 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
         sm = None if smoothing is None else smoothing_value(smoothing, "smoothing (null keeps the bundle's)")
         if int(threads) < 0:
             raise ConfigError(f"threads must be >= 0 (0: onnxruntime's default), got {threads}")
+        tf = None if task_filter is None else task_filter_value(task_filter, allow_auto=True)
         return BundlePilot(p, eager=eager, handover=None if h == "auto" else h, smoothing=sm, threads=int(threads),
-                           tasks=get_tasks(), providers=list(providers) if providers else None, warm=warm)
+                           tasks=get_tasks(), providers=list(providers) if providers else None, warm=warm,
+                           task_filter=None if tf == "auto" else tf)
     if p.is_dir():
         _needs_torch(p)
         models = load_models(p)
@@ -78,8 +83,10 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
             tasks = get_tasks().with_servants(servants)
             if handover_value(handover, allow_auto=True) == "auto":
                 handover = load_handover_fit(p, [classifier, *tasks.servants()])["chosen"]
+            if task_filter_value(task_filter, allow_auto=True) == "auto":
+                task_filter = load_fit(p, [classifier, *tasks.servants()], TASK_FILTER_FILE)["chosen"]
             return Dispatcher.from_registry(models, classifier=classifier, tasks=tasks, eager=eager, handover=handover,
-                                            warm=warm, fuse=fuse)
+                                            warm=warm, fuse=fuse, task_filter=task_filter)
         servants = [m for m in models.values() if m.role == "servant"]
         if len(servants) == 1:
             return SingleServant(servants[0], throttle=throttle)

@@ -19,10 +19,11 @@ of laps won (``lap_difference``); and the whole-lap MSEs by each frame's distanc
 (``by_boundary``): where a servant hands over to the next is where a hierarchy of zone specialists is
 weakest, and this table says how much of the gap to PilotNet lies there. The whole-lap figures are
 also pooled over both directions (``both_directions``, `pooled_mse`). ``handover=auto`` fits the
-dispatcher's handover on the validation laps first (`set_handover`). Everything lands in a report
+dispatcher's handover on the validation laps first (`set_handover`), ``task_filter=auto`` its filter of
+the MCN's probabilities over time (`set_task_filter`). Everything lands in a report
 folder (``report.md`` with the PNGs, the MP4, ``metrics.json``) and in an MLflow run.
 
-The modules: `offline` (scores and metrics, numpy only), `handover` (the laps and the handover fit),
+The modules: `offline` (scores and metrics, numpy only), `handover` (the laps, the handover and task-filter fits),
 `closed_loop` (driving on the simulator), `report` (figures, ``report.md``, the summary).
 `evaluate(cfg)` is the library entry the demo calls.
 """
@@ -41,14 +42,14 @@ from hmt_core.tasks import get_tasks
 from hmt_core.train.tracking import Tracker
 
 from .closed_loop import ZoneRouted, run_closed_loop, twin
-from .handover import set_handover, test_laps, val_laps
+from .handover import set_handover, set_task_filter, test_laps, val_laps
 from .offline import near_boundary, offline_metrics, pooled_mse, score_laps
 from .options import option_report
 from .reference import fresh_laps, reference_report
 from .report import format_summary, quality_bar, write_figures, write_report
 
 __all__ = ["evaluate", "format_summary", "metrics_for_tracking", "offline_metrics", "pooled_mse", "quality_bar",
-           "score_laps", "set_handover", "test_laps", "val_laps"]
+           "score_laps", "set_handover", "set_task_filter", "test_laps", "val_laps"]
 
 log = logging.getLogger("hmt_core.evaluate")
 ARTIFACT_SUFFIXES = (".png", ".md", ".json", ".mp4")  # what of the report folder goes to MLflow
@@ -73,6 +74,7 @@ def evaluate(cfg: DictConfig) -> dict:
     handover_fit = set_handover(dispatcher, cfg.get("handover"), cfg, ckpts, hierarchy,
                                 lead=common_lead({n: leads[n] for n in tasks.servants()}),
                                 target=common_val_target(ckpts, tasks.servants()))
+    filter_fit = set_task_filter(dispatcher, cfg.get("task_filter"), cfg, ckpts, hierarchy)
     baseline = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle)) if cfg.baseline else None
     laps = test_laps(cfg)
     log.info("evaluating on %d held-out laps", len(laps))
@@ -82,9 +84,11 @@ def evaluate(cfg: DictConfig) -> dict:
     res.update(checkpoints=str(cfg.checkpoints), base_laps=base_laps_of(ckpts, names),
                servants={t.name: t.servant for t in tasks},
                smoothing={n: m.smoothing for n, m in models.items() if m.role == "servant"}, handover=dispatcher.handover,
-               label_lead=leads)
+               task_filter=dispatcher.task_filter, label_lead=leads)
     if handover_fit:
         res["handover_fit"] = handover_fit
+    if filter_fit:
+        res["task_filter_fit"] = filter_fit
     res["options"] = option_report(dispatcher, val_laps(cfg), laps, ckpts)
     if cfg.closed_loop.enabled:
         pilots = {"hierarchical": dispatcher}

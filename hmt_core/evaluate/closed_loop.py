@@ -305,7 +305,7 @@ def twin(dispatcher, decide=None):
     `decide`: its decision hook (None: the original's)."""
     d = dispatcher
     return type(d)(d.classifier, d.servants, d.tasks, device=str(d.device), decide=decide or d.decide,
-                   eager=d.eager, handover=d.handover, warm=d.warm, fuse=d.stem is not None)
+                   eager=d.eager, handover=d.handover, warm=d.warm, fuse=d.stem is not None, task_filter=d.task_filter)
 
 
 class ZoneRouted:

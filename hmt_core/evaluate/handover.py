@@ -1,17 +1,20 @@
 """The laps an evaluation reads (the training split's test and validation laps) and the dispatcher's
-handover at a task switch, fitted on the validation laps for ``handover=auto``."""
+settings fitted on the validation laps: the handover at a task switch (``handover=auto``) and the task
+filter of the MCN's probabilities (``task_filter=auto``)."""
 from __future__ import annotations
 
 import logging
 from pathlib import Path
+
+import numpy as np
 
 from omegaconf import DictConfig
 
 from hmt_core.data.datasets import steering_target
 from hmt_core.data.frames import FramesFile
 from hmt_core.errors import ConfigError
-from hmt_core.models.checkpoint import load_handover_fit, save_handover_fit
-from hmt_core.config.schema import handover_value
+from hmt_core.models.checkpoint import TASK_FILTER_FILE, load_fit, load_handover_fit, save_fit, save_handover_fit
+from hmt_core.config.schema import handover_value, task_filter_value
 from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.data.splits import Splits
 from hmt_core.train.laps import data_splits
@@ -71,4 +74,42 @@ def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Pa
            "target": target}
     if checkpoints is not None:
         save_handover_fit(checkpoints, list(names), fit)
+    return fit
+
+
+def set_task_filter(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Path | None = None,
+                    names: list[str] = ()) -> dict | None:
+    """Apply a config's ``task_filter`` to `dispatcher`: a stay probability (0: off), or ``auto``: the value of
+    `TASK_FILTER_GRID` whose decisions name the labelled task on the most validation frames (never the test
+    laps). With `checkpoints` (the folder of the hierarchy's models `names`) the fit is saved there
+    (``task_filter.json``); laps with no validation split use the saved fit. Returns the fit, or None."""
+    v = task_filter_value(value, allow_auto=True)
+    if v != "auto":
+        dispatcher.task_filter = v
+        return None
+    laps = val_laps(cfg)
+    if not laps:
+        if checkpoints is None:
+            raise ConfigError("task_filter=auto fits the filter on the validation laps, and the data config has none "
+                              "(data.val_laps_per_direction=0): give a stay probability")
+        fit = load_fit(checkpoints, list(names), TASK_FILTER_FILE)
+        dispatcher.task_filter = fit["chosen"]
+        log.info("task_filter=auto: %g, as fitted on %d validation laps (%s)", dispatcher.task_filter,
+                 len(fit.get("laps") or []), Path(checkpoints) / TASK_FILTER_FILE)
+        return fit
+    lut = dispatcher.tasks.label_map()
+
+    def read():
+        for lap in laps:
+            with FramesFile(lap) as f:
+                z = np.asarray(f.zone[:], dtype=np.int64)
+                yield f.x[:], np.where((z >= 0) & (z < len(lut)), lut[np.clip(z, 0, len(lut) - 1)], -1)
+
+    dispatcher.task_filter, acc = dispatcher.fit_task_filter(read())
+    log.info("task_filter=auto: %g (MCN accuracy on %d validation laps: %s)", dispatcher.task_filter, len(laps),
+             ", ".join(f"{k:g} {v:.4f}" for k, v in acc.items()))
+    fit = {"chosen": dispatcher.task_filter, "accuracy": {f"{k:g}": v for k, v in acc.items()},
+           "laps": [p.name for p in laps]}
+    if checkpoints is not None:
+        save_fit(checkpoints, list(names), fit, TASK_FILTER_FILE)
     return fit

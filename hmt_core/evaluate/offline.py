@@ -77,7 +77,7 @@ def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path)
     if not len(expert) or np.isnan(expert).any():  # a car's recording, or frames edited before version 3
         expert = None
     run = dispatcher.run_lap(x)
-    decided = np.array([dispatcher.decide(p) for p in run["probs"]])
+    decided = dispatcher.decisions(run["probs"])  # the class chosen at each frame (after the task filter)
     known = (zones >= 0) & (zones < len(lut)) & (lut[np.clip(zones, 0, len(lut) - 1)] >= 0)
     hier = run["steering"]
     pn = baseline.run_lap(x)["steering"] if baseline is not None else None

@@ -238,6 +238,12 @@ def write_report(out: Path, res: dict, tasks) -> Path:
                   "the incoming servant share the steering (their mean)" + ("." if not fit else
                   f"; `auto`: fitted on the {len(fit['laps'])} validation laps, whole-lap MSE by frames "
                   + ", ".join(f"{k}: {v:.3f}" for k, v in fit["mse"].items()) + "."), ""]
+    tf = res.get("task_filter_fit")
+    if res.get("task_filter") or tf:
+        lines += [f"Task filter (`task_filter`): the MCN's probabilities filtered over time, the task staying from one "
+                  f"frame to the next with probability {res['task_filter']:g}" + ("." if not tf or "accuracy" not in tf
+                  else f"; `auto`: fitted on the {len(tf['laps'])} validation laps, MCN accuracy by stay probability "
+                  + ", ".join(f"{k}: {100 * v:.2f}%" for k, v in tf["accuracy"].items()) + "."), ""]
     lines += ["## Summary", "", "| direction | MCN accuracy | " + " | ".join(t.servant + " MSE" for t in tasks)
               + " | hierarchical whole-lap MSE | PilotNet whole-lap MSE | whole lap, ground-truth routing |",
               "|---|---:|" + "---:|" * len(tasks) + "---:|---:|---:|"]
@@ -365,6 +371,10 @@ def format_summary(res: dict) -> str:
     if res.get("handover") or fit:
         rows.append(f"handover at a task switch: {res['handover']} frames" + (
             f" (auto: fitted on {len(fit.get('laps') or [])} validation laps)" if fit else ""))
+    tf = res.get("task_filter_fit")
+    if res.get("task_filter") or tf:
+        rows.append(f"task filter: the task stays with probability {res['task_filter']:g}" + (
+            f" (auto: fitted on {len(tf.get('laps') or [])} validation laps)" if tf else ""))
     for d, r in res["directions"].items():
         srn = ", ".join(f"{k.replace('srn_', '')} {v:.1f}" for k, v in r["srn_mse"].items())
         rows.append(f"{d}: MCN accuracy {100 * r['mcn_accuracy']:.1f}%; SRN MSE {srn}; whole-lap MSE hierarchical "

@@ -22,9 +22,9 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from hmt_core.config.schema import handover_value
+from hmt_core.config.schema import handover_value, task_filter_value
 from hmt_core.errors import ConfigError
-from hmt_core.models.checkpoint import load_handover_fit, load_models
+from hmt_core.models.checkpoint import TASK_FILTER_FILE, load_fit, load_handover_fit, load_models
 from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 from hmt_core.sim.generate import resolve_tracks
 from hmt_core.sim.setup import SimSetup
@@ -70,6 +70,8 @@ def _pilots(cfg: DictConfig, tasks) -> dict:
     dispatcher = Dispatcher.from_registry(models, classifier=cfg.classifier, tasks=tasks)
     w = handover_value(cfg.get("handover"), allow_auto=True)
     dispatcher.handover = load_handover_fit(ckpts, hierarchy)["chosen"] if w == "auto" else w
+    f = task_filter_value(cfg.get("task_filter"), allow_auto=True)
+    dispatcher.task_filter = load_fit(ckpts, hierarchy, TASK_FILTER_FILE)["chosen"] if f == "auto" else f
     pilots = {"hierarchical": dispatcher}
     if cfg.baseline and cfg.closed_loop.baseline:
         pilots["pilotnet"] = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle))

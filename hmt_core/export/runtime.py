@@ -5,7 +5,7 @@ another format or an unknown schema version, a file whose SHA-256 differs from t
 missing file, or (with `tasks`) a task registry other than the loaded plugins'. `BundlePilot` is
 `Dispatcher.step` over the bundle's ONNX graphs: the same per-frame cache (a recurrent servant's
 encoder output, its rnn input already projected, kept for as long as its window needs it; the first
-frame repeated before a run's start), the same task switch, handover and steering low-pass, in the same
+frame repeated before a run's start), the same task filter, task switch, handover and steering low-pass, in the same
 order of float operations, so that it steers within 1e-3 of the torch step (checked at export and in
 tests/test_export.py).
 """
@@ -20,8 +20,8 @@ import numpy as np
 
 from hmt_core.data.preprocess import NET_HW
 from hmt_core.errors import ConfigError
-from hmt_core.config.schema import warm_value
-from hmt_core.interfaces import Decision, Pilot, live_servants
+from hmt_core.config.schema import task_filter_value, warm_value
+from hmt_core.interfaces import Decision, Pilot, filter_step, live_servants
 from hmt_core.tasks import DrivingTask, TaskRegistry
 
 BUNDLE_FILE = "bundle.json"
@@ -179,11 +179,13 @@ class BundlePilot(Pilot):
     networks must take (None: no check); `decide`: probabilities -> task index, `Dispatcher`'s hook
     (None: argmax); `warm`: as `Dispatcher`'s (the servants of plausible tasks encode ahead of a
     switch); `providers`: onnxruntime execution providers in order of preference (None: the
-    CPU's; docs/deploy.md for TensorRT)."""
+    CPU's; docs/deploy.md for TensorRT); `task_filter`: the stay probability of `Dispatcher`'s task filter
+    (None keeps the bundle's; a bundle written before it has none: 0, off)."""
 
     def __init__(self, bundle: str | Path | dict, root: str | Path | None = None, eager: bool = True,
                  handover: int | None = None, smoothing: float | None = None, threads: int = 1, tasks=None,
-                 input_shape: tuple | None = CAMERA_INPUT, decide=None, providers=None, warm: float | None = None):
+                 input_shape: tuple | None = CAMERA_INPUT, decide=None, providers=None, warm: float | None = None,
+                 task_filter: float | None = None):
         if isinstance(bundle, dict):
             doc, self.root = bundle, Path(root)
         else:
@@ -210,6 +212,8 @@ class BundlePilot(Pilot):
         self.warm = warm_value(warm)
         self.decide = decide or (lambda p: int(np.argmax(p)))
         self.handover = int(doc["handover"]["frames"] if handover is None else handover)
+        own = (doc.get("task_filter") or {}).get("stay", 0.0)
+        self.task_filter = task_filter_value(own if task_filter is None else task_filter)
         self.max_history = max(s.history for s in self.servants.values())
         self.reset()
 
@@ -220,6 +224,7 @@ class BundlePilot(Pilot):
         for s in self.servants.values():
             s.cache.clear()
         self.steering: float | None = None
+        self.belief: np.ndarray | None = None
         self.current: int | None = None
         self.outgoing: int | None = None
         self.switched = 0
@@ -240,6 +245,8 @@ class BundlePilot(Pilot):
             probs = np.ones(1, dtype=np.float32)
         else:
             probs = self.classifier.run(None, {"frames": x[None]})[0][0]
+            if self.task_filter:
+                probs = self.belief = filter_step(self.belief, probs, self.task_filter)
         task = self.tasks[self.decide(probs)]
         tid = task["id"]
         if self.current is not None and tid != self.current:

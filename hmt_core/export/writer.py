@@ -37,12 +37,14 @@ import torch
 from torch import nn
 
 from hmt_core import __version__
+from hmt_core.config.schema import task_filter_value
 from hmt_core.data.preprocess import NET_HW
 from hmt_core.decision import OPTIONS_FILE
 from hmt_core.errors import ConfigError
 from hmt_core.models.builder import GraphModel
 from hmt_core.models.ops import RNN_GATES, WindowRNN
-from hmt_core.models.checkpoint import HANDOVER_FILE, load_handover_fit, load_models, trained_label_lead
+from hmt_core.models.checkpoint import (HANDOVER_FILE, TASK_FILTER_FILE, load_fit, load_handover_fit, load_models,
+                                       trained_label_lead)
 from hmt_core.models.dispatcher import Dispatcher, SingleServant
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
@@ -237,7 +239,8 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
     # the whole hierarchy, live step against live step and against the batched lap
     if classifier is not None:
         ref_pilot = Dispatcher.from_registry(models, classifier=classifier, tasks=tasks, eager=True,
-                                             handover=int(doc["handover"]["frames"]))
+                                             handover=int(doc["handover"]["frames"]),
+                                             task_filter=float((doc.get("task_filter") or {}).get("stay", 0.0)))
     else:
         ref_pilot = SingleServant(models[doc["tasks"][0]["servant"]], throttle=throttle)
     pilot.reset()
@@ -254,7 +257,8 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
     figures[key] = {"max_abs_steering_diff_step": float(diff.max()), "max_abs_steering_diff_run_lap": float(diff_lap.max()),
                     "task_agreement_step": float(agree.mean()), "task_agreement_run_lap": float(agree_lap.mean()),
                     "task_switches": int(np.sum(np.diff([d.task_id for d in ref]) != 0)),
-                    "handover": int(doc["handover"]["frames"]), "frames": len(frames)}
+                    "handover": int(doc["handover"]["frames"]),
+                    "task_filter": float((doc.get("task_filter") or {}).get("stay", 0.0)), "frames": len(frames)}
     if not (agree.all() and agree_lap.all()):
         _fail(f"the {key} step (the task differs)", (~(agree & agree_lap)).astype(float), root / BUNDLE_FILE, "task")
     if max(diff.max(), diff_lap.max()) > PARITY_TOL:
@@ -265,11 +269,12 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
 def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "mcn", throttle: float = 0.5,
                   handover: int | str | None = None, calibration: dict | None = None, parity_n: int = 96,
                   parity_sim: int = 600, parity_track: str = "five_zone", seed: int = 0,
-                  overwrite: bool = False, servants: dict | None = None) -> dict:
+                  overwrite: bool = False, servants: dict | None = None, task_filter: float | str | None = None) -> dict:
     """Write the bundle of a checkpoint folder (the hierarchy if it holds `classifier`, else its one
     servant, driven at `throttle`) to `out`; returns the report. `handover`: frames, ``auto`` (the
     folder's fitted handover.json, which must be there), or None (the fitted one if the folder has a
-    fresh one, else 0). Parity runs on `parity_sim` frames of a simulator lap of `parity_track` (0:
+    fresh one, else 0); `task_filter`: the same for the task filter's stay probability (task_filter.json;
+    None: the fitted one if there, else 0, off). Parity runs on `parity_sim` frames of a simulator lap of `parity_track` (0:
     none; about 600 are one lap of the five-zone track) and `parity_n` switching frames."""
     src, out = Path(checkpoints), Path(out)
     if out.exists() and any(out.iterdir()) and not overwrite:
@@ -290,6 +295,14 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
         frames_h = int(fit["chosen"]) if fit is not None else int(handover or 0)
         hand = {"frames": frames_h, "source": HANDOVER_FILE if fit is not None else "export option",
                 "fit": {k: v for k, v in fit.items() if k != "checkpoints"} if fit else None}
+        tfit = None
+        if task_filter in (None, "auto") and (src / TASK_FILTER_FILE).is_file():
+            tfit = load_fit(src, names, TASK_FILTER_FILE)
+        elif task_filter == "auto":
+            load_fit(src, names, TASK_FILTER_FILE)  # the one-line error for a missing file
+        stay = float(tfit["chosen"]) if tfit is not None else task_filter_value(task_filter)
+        tf = {"stay": stay, "source": TASK_FILTER_FILE if tfit is not None else "export option",
+              "fit": {k: v for k, v in tfit.items() if k != "checkpoints"} if tfit else None}
         registry = tasks
     else:
         servants = [m for m in models.values() if m.role == "servant"]
@@ -300,6 +313,7 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
         registry = TaskRegistry([DrivingTask(id=1, name=servants[0].name, throttle=throttle, color="black",
                                              servant=servants[0].name)])
         hand = {"frames": 0, "source": "single servant", "fit": None}
+        tf = {"stay": 0.0, "source": "single servant", "fit": None}
     shape = tuple(models[names[0]].input_shape)
     for n in names:
         if tuple(models[n].input_shape) != shape:
@@ -321,6 +335,7 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
                          "preprocess": "hmt_core.data.preprocess.stereo_to_input",
                          "normalization": "inside each graph: x * scale + offset", "per_model": norm},
                "tasks": task_rows(registry), "classifier": None, "servants": {}, "handover": hand,
+               "task_filter": tf,
                "calibration": dict(calibration) if calibration else None,
                "source": {"checkpoints": str(src.resolve()),
                           "sha256": {n: sha256(src / f"{n}.safetensors") for n in names

@@ -22,6 +22,7 @@ LR-schedule and early-stopping state, metric history) as JSON in the header.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import struct
@@ -303,13 +304,12 @@ def load_models(folder: str | Path, names: list[str] | None = None) -> dict:
     return models
 
 
-# --- the hierarchy's fitted handover ---------------------------------------------------------------
+# --- the hierarchy's fitted handover and task filter -------------------------------------------------
 HANDOVER_FILE = "handover.json"
+TASK_FILTER_FILE = "task_filter.json"  # the task filter fitted on validation laps (``task_filter=auto``)
 
 
 def _digest(path: Path) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -317,36 +317,50 @@ def _digest(path: Path) -> str:
     return h.hexdigest()
 
 
-def save_handover_fit(folder: str | Path, names: list[str], fit: dict) -> Path:
-    """Write ``<folder>/handover.json``: the handover ``handover=auto`` fitted on the validation laps
-    (``fit``: chosen, mse, laps) with the SHA-256 of each checkpoint of the hierarchy it was fitted for
-    (``names``), so that evaluate on laps with no validation split, and drive, use the same value."""
+def save_fit(folder: str | Path, names: list[str], fit: dict, file: str = HANDOVER_FILE) -> Path:
+    """Write ``<folder>/<file>``: a value evaluate fitted on the validation laps (``fit``: chosen, the score of
+    each candidate, laps; `HANDOVER_FILE` for ``handover=auto``, `TASK_FILTER_FILE` for ``task_filter=auto``)
+    with the SHA-256 of each checkpoint of the hierarchy it was fitted for (``names``), so that evaluate on laps
+    with no validation split, drive and export use the same value."""
     root = Path(folder)
     doc = {**fit, "checkpoints": {n: _digest(root / f"{n}.safetensors") for n in names}}
-    path = root / HANDOVER_FILE
+    path = root / file
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(doc, indent=1))
     os.replace(tmp, path)
     return path
 
 
-def load_handover_fit(folder: str | Path, names: list[str]) -> dict:
-    """The fit `save_handover_fit` wrote for exactly these checkpoints; a missing, unreadable or stale
-    file (a checkpoint retrained since) is a one-line `ConfigError` naming it."""
+_FITS = {HANDOVER_FILE: ("handover", "a number of frames", int),
+         TASK_FILTER_FILE: ("task_filter", "a stay probability (0: off)", float)}
 
-    path = Path(folder) / HANDOVER_FILE
+
+def load_fit(folder: str | Path, names: list[str], file: str = HANDOVER_FILE) -> dict:
+    """The fit `save_fit` wrote to `file` for exactly these checkpoints; a missing, unreadable or stale file
+    (a checkpoint retrained since) is a one-line `ConfigError` naming it."""
+    key, other, kind = _FITS[file]
+    path = Path(folder) / file
     if not path.is_file():
-        raise ConfigError("handover=auto: no fitted handover here; evaluate these checkpoints with handover=auto "
-                          "on laps that have a validation split (it writes this file), or give a number of frames",
-                          path=path)
+        raise ConfigError(f"{key}=auto: no fitted {key} here; evaluate these checkpoints with {key}=auto "
+                          f"on laps that have a validation split (it writes this file), or give {other}", path=path)
     try:
         doc = json.loads(path.read_text())
-        chosen, digests = int(doc["chosen"]), dict(doc["checkpoints"])
+        chosen, digests = kind(doc["chosen"]), dict(doc["checkpoints"])
     except (ValueError, KeyError, TypeError):
-        raise ConfigError("not a handover fit (JSON with 'chosen' and 'checkpoints')", path=path) from None
+        raise ConfigError(f"not a {key} fit (JSON with 'chosen' and 'checkpoints')", path=path) from None
     stale = [n for n in names if digests.get(n) != _digest(Path(folder) / f"{n}.safetensors")]
     if stale:
-        raise ConfigError(f"handover=auto: fitted for other checkpoints of {', '.join(stale)} (retrained since); "
-                          "evaluate again with handover=auto on laps with a validation split", path=path)
+        raise ConfigError(f"{key}=auto: fitted for other checkpoints of {', '.join(stale)} (retrained since); "
+                          f"evaluate again with {key}=auto on laps with a validation split", path=path)
     doc["chosen"] = chosen
     return doc
+
+
+def save_handover_fit(folder: str | Path, names: list[str], fit: dict) -> Path:
+    """`save_fit` of ``handover=auto``: ``<folder>/handover.json``."""
+    return save_fit(folder, names, fit, HANDOVER_FILE)
+
+
+def load_handover_fit(folder: str | Path, names: list[str]) -> dict:
+    """`load_fit` of ``handover=auto``: ``<folder>/handover.json``."""
+    return load_fit(folder, names, HANDOVER_FILE)

@@ -35,8 +35,17 @@ handover from the servant that was steering. The same in `step`, `run_lap` and c
 `fit_handover` scores each value of a grid on validation laps (``handover=auto`` in evaluate, which
 saves the fit beside the checkpoints: `hmt_core.models.checkpoint.save_handover_fit`).
 
+``task_filter=s`` (0, the paper's per-frame choice, by default): the MCN's probabilities are filtered over
+time before the decision, as a hidden Markov model in which the driving task stays from one frame to the
+next with probability s and otherwise changes to any other task alike: ``belief_t ~ probs_t * (T' belief_(t-1))``
+(`task_belief`). A task then changes only when the frames' evidence outweighs the road's persistence, which
+removes the one- and two-frame misroutings an MCN makes where two tasks look alike (a swerve and the first
+arcs of a chicane). `fit_task_filter` chooses s on validation laps (``task_filter=auto`` in evaluate, saved
+beside the checkpoints: `hmt_core.models.checkpoint.save_fit`). The same in `step`, `run_lap` and closed loop.
+
 A `decide` hook (probabilities -> class index) is where the paper's decision engine, weighing the MCN's
-option set against a queue of user intents (its Figure 2), plugs in; the default is argmax.
+option set against a queue of user intents (its Figure 2), plugs in; the default is argmax. With a task
+filter it is given the filtered probabilities.
 """
 from __future__ import annotations
 
@@ -46,9 +55,9 @@ from collections.abc import Callable, Mapping
 import numpy as np
 import torch
 
-from hmt_core.config.schema import handover_value, smoothing_value, warm_value
+from hmt_core.config.schema import handover_value, smoothing_value, task_filter_value, warm_value
 from hmt_core.errors import ConfigError
-from hmt_core.interfaces import Decision, Pilot, live_servants
+from hmt_core.interfaces import Decision, Pilot, filter_step, live_servants, task_belief
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
 from .builder import GraphModel
@@ -133,6 +142,7 @@ def servant_outputs(servant, frames, rows, device="cpu", chunk: int = 256) -> np
 
 
 HANDOVER_GRID = (0, 2, 4, 6, 8, 10, 12, 15, 20)  # the frames ``handover=auto`` chooses from
+TASK_FILTER_GRID = (0.0, 0.5, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99, 0.995)  # the stay probabilities ``task_filter=auto`` tries
 
 
 def handover_servants(task_ids: np.ndarray, frames: int) -> np.ndarray:
@@ -197,7 +207,7 @@ class _ServantState:
 class Dispatcher(Pilot):
     def __init__(self, classifier: GraphModel, servants: dict[int, GraphModel], tasks: TaskRegistry,
                  device: str = "cpu", decide: Callable[[np.ndarray], int] | None = None, eager: bool = False,
-                 handover: int = 0, warm: float | None = None, fuse: bool = False):
+                 handover: int = 0, warm: float | None = None, fuse: bool = False, task_filter: float = 0.0):
         if classifier.role != "classifier":
             raise ConfigError(f"model {classifier.name!r} is a {classifier.role}, not a classifier")
         if classifier.n_tasks != len(tasks):
@@ -217,6 +227,7 @@ class Dispatcher(Pilot):
         self.eager = eager
         self.warm = warm_value(warm)
         self.handover = handover_value(handover)
+        self.task_filter = task_filter_value(task_filter)
         self.max_history = max(s.history for s in self.servants.values())
         # fuse: the live step runs the first layers that models share (same kernels and strides) in one call
         # for all the models that encode a frame (models/fuse.py); the same steering to within float rounding
@@ -246,6 +257,7 @@ class Dispatcher(Pilot):
         self.raw: OrderedDict[int, torch.Tensor] = OrderedDict()
         self.states = {tid: _ServantState(s) for tid, s in self.servants.items()}
         self.steering: float | None = None  # the last steering command (the low-pass's state)
+        self.belief: np.ndarray | None = None  # the task filter's state (its belief over the tasks)
         self.current: int | None = None  # the task steering, the one it took over from, and when
         self.outgoing: int | None = None
         self.switched = 0
@@ -275,6 +287,8 @@ class Dispatcher(Pilot):
                                        given=fused.get(id(self.classifier)))
         logits = self.classifier.decode({k: v[:, None] for k, v in feats.items()}, live=True)
         probs = self.classifier.probabilities(logits)[0].cpu().numpy()
+        if self.task_filter:
+            probs = self.belief = filter_step(self.belief, probs, self.task_filter)
         task = self.tasks[self.decide(probs)]
         if self.current is not None and task.id != self.current:
             self.outgoing, self.switched = self.current, t
@@ -353,9 +367,16 @@ class Dispatcher(Pilot):
         throttle = np.array([self.tasks.by_id(int(t)).throttle for t in task_ids], dtype=np.float32)
         return {"task_id": task_ids, "probs": probs, "steering": steering, "raw_steering": raw, "throttle": throttle}
 
+    def decisions(self, probs: np.ndarray, stay: float | None = None) -> np.ndarray:
+        """The class index `decide` picks at each frame of a lap, in order, from the MCN's probabilities
+        (N, n_tasks), after the task filter (`stay`: None: the dispatcher's `task_filter`)."""
+        belief = task_belief(probs, self.task_filter if stay is None else stay)
+        return np.array([self.decide(p) for p in belief], dtype=np.int64)
+
     def task_ids(self, probs: np.ndarray) -> np.ndarray:
-        """The task id `decide` picks at each frame from the MCN's probabilities (N, n_tasks)."""
-        return np.array([self.tasks[self.decide(p)].id for p in probs], dtype=np.int64)
+        """The task id chosen at each frame of a lap from the MCN's probabilities (N, n_tasks) (`decisions`)."""
+        ids = np.asarray(self.tasks.ids, dtype=np.int64)
+        return ids[self.decisions(probs)] if len(probs) else np.zeros(0, dtype=np.int64)
 
     def blend(self, task_ids: np.ndarray, raw_of: Callable[[int, np.ndarray], np.ndarray],
               handover: int) -> tuple[np.ndarray, np.ndarray]:
@@ -392,6 +413,26 @@ class Dispatcher(Pilot):
             raise ConfigError("handover=auto: no validation frames to fit the handover on")
         mse = {w: e / n for w, e in err.items()}
         return min(mse, key=lambda w: (round(mse[w], 6), w)), mse
+
+
+    def fit_task_filter(self, laps, grid=TASK_FILTER_GRID, chunk: int = 256) -> tuple[float, dict[float, float]]:
+        """(the stay probability in `grid` whose decisions name the labelled task on the most frames, {stay:
+        accuracy}) over `laps`, pairs (frames (N, 6, H, W), class index per frame, -1 where the zone is no
+        task), the validation laps (``task_filter=auto`` in evaluate). The MCN runs once per lap; each
+        candidate only re-filters. Ties go to the smaller value, so no gain means no filter."""
+        right = {float(s): 0 for s in grid}
+        n = 0
+        for frames, labels in laps:
+            probs = self.classify_lap(frames, chunk)
+            labels = np.asarray(labels, dtype=np.int64)
+            known = labels >= 0
+            for s in right:
+                right[s] += int(np.sum(self.decisions(probs, s)[known] == labels[known]))
+            n += int(known.sum())
+        if not n:
+            raise ConfigError("task_filter=auto: no labelled validation frames to fit the task filter on")
+        acc = {s: r / n for s, r in right.items()}
+        return max(acc, key=lambda s: (round(acc[s], 6), -s)), acc
 
 
 class SingleServant(Pilot):
