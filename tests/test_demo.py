@@ -303,14 +303,20 @@ def test_quality_expert_is_quality_lead_trained_and_validated_on_the_expert_with
     assert (choose_base_laps(four, {"name": "srn_zone4"}), choose_epochs(four, {"name": "srn_zone4"})) == (20, 20)
 
 
-def test_generalize_trains_every_model_on_every_training_track_and_validates_on_unseen_tracks(tmp_path):
+def test_generalize_trains_the_mcn_on_every_training_track_and_validates_on_unseen_tracks(tmp_path):
     cfg = validate(compose("train", ["experiment=generalize", "model=mcn", f"paths.data_dir={tmp_path}"]))
     train, val, test = laps_tracks(cfg.data, tmp_path)
-    assert (len(train), len(val), len(test)) == (12, 3, 10)
+    assert (len(train), len(val), len(test)) == (48, 3, 10)
     assert not {str(t) for t in train} & {str(t) for t in val + test}  # three disjoint sets of roads
     assert role_laps(cfg.data, "train") == (1, 0, 0)  # validation and test on tracks no model trained on
     assert role_laps(cfg.data, "val") == (0, 1, 0) and role_laps(cfg.data, "test") == (0, 0, 1)
-    n_train = 2 * len(train)
+    assert schedule_entry(cfg, "mcn")[0] == 2 * len(train)  # the MCN on every training lap
     for name in cfg.schedule.models:
-        assert schedule_entry(cfg, name)[0] == n_train, name  # every model on every training lap
+        if name != "mcn":  # the servants and PilotNet on the 24 laps of the first 12 tracks (seed 1000)
+            assert schedule_entry(cfg, name)[0] == 24, name
+    alone = compose("train", ["experiment=generalize", f"paths.data_dir={tmp_path / 'alone'}", "data.track=[{generated: 12, "
+                              "seed: 1000, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}]"])
+    assert [Path(t).read_bytes() for t in train[:12]] == [Path(t).read_bytes() for t in laps_tracks(
+        alone.data, tmp_path / "alone")[0]]  # the first 12: the same roads as a run on those 12 alone
+    assert cfg.classifier == "lean_mcn" and cfg.task_filter == "auto"
     assert cfg.trainer.target == "expert" and cfg.data.randomize == "auto"

@@ -1,17 +1,21 @@
 # @package _global_
-# Tracks never seen (docs/tracks.md, docs/results.md "tracks never seen"): the hierarchy and PilotNet train
-# on 12 generated tracks, one lap each way on each (domain randomization on: data across tracks), on the
-# noise-free expert's steering; 3 other generated tracks are the validation laps (the kept epoch and the fits
-# chosen on roads no training saw); 10 more are the test laps; and the bundled five-zone track, which none of
-# them trained on either, is driven closed loop (offline with data.test_tracks=[five_zone]).
+# Tracks never seen (docs/tracks.md, docs/results.md "tracks never seen"): 48 generated training tracks, one
+# lap each way on each (domain randomization on: data across tracks), on the noise-free expert's steering.
+# The MCN (the lean one: the paper's at 5x the training time was no better on 12 tracks) reads all 96 laps:
+# which task a road is needs many roads (on 6, 12 tracks it named 62%, 72% of the validation frames right).
+# The servants and PilotNet read the first 24, the 12 tracks of seed 1000 (a servant's zone is the same task
+# on any road: their time grows with the laps). 3 other generated tracks are the validation laps (the kept
+# epoch and the fits chosen on roads no training saw); 10 more are the test laps; and the bundled five-zone
+# track, which none of them trained on either, is driven closed loop (offline with data.test_tracks=[five_zone]).
+# The MCN's choice is filtered over time (task_filter: auto, fitted on the validation laps; docs/deploy.md).
 #   hmt demo experiment=generalize                      # record, train the seven models, evaluate, drive
 #   hmt evaluate experiment=generalize checkpoints=runs/generalize/checkpoints 'tracks=${data.test_tracks}'
 schedule:
   name: generalize    # the demo writes runs/generalize
   scale: 1.0
   lap_scale: 1.0
-  models:           # every model on all 24 training laps (1 per direction on each of the 12 tracks)
-    mcn:       {base_laps: 24, epochs: 10}
+  models:           # the MCN on all 96 training laps, the others on the 24 of the first 12 tracks
+    mcn:       {base_laps: 96, epochs: 10}
     srn_zone1: {base_laps: 24, epochs: 10}
     srn_zone2: {base_laps: 24, epochs: 16}
     srn_zone3: {base_laps: 24, epochs: 10}
@@ -19,8 +23,10 @@ schedule:
     srn_zone5: {base_laps: 24, epochs: 10}
     pilotnet:  {base_laps: 24, epochs: 10, trainer: {scheduler: {warmup_epochs: 1}}}   # as quality: without it, it stalled at a constant (test MSE = the steering variance)
 data:
-  track:        # training tracks: 1 lap per direction each (more roads, not more laps of one road)
+  track:        # training tracks: 1 lap per direction each (more roads, not more laps of one road); a model's
+                # base laps take one lap of each track in turn, so the first 24 are the 12 tracks of seed 1000
     - {generated: 12, seed: 1000, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}
+    - {generated: 36, seed: 1100, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}
   val_tracks:   # every lap of these is a validation lap: the kept epoch and the fits chosen on roads no training saw
     - {generated: 3, seed: 1500, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}
   test_tracks:  # every lap of these is a test lap
@@ -32,6 +38,8 @@ data:
   val_laps_per_direction: 1
   test_laps_per_direction: 0    # the training tracks hold no test laps: the test is on tracks no model saw
   test_track_laps_per_direction: 1
+classifier: lean_mcn  # the MCN of zoo=lean, with the paper's servants
+task_filter: auto     # evaluate fits it on the validation tracks (task_filter.json beside the checkpoints)
 closed_loop:
   track: five_zone    # the bundled track, unseen in this training
 trainer:
