@@ -3,6 +3,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+import numpy as np
+
 from .errors import ConfigError
 from .plugins import HmtPluginManager, get_manager
 
@@ -75,12 +77,17 @@ class TaskRegistry:
 
     def label_map(self):
         """numpy lookup array: zone id -> class index (-1 for unknown ids)."""
-        import numpy as np
-
         lut = np.full(max(self.ids) + 2, -1, dtype=np.int64)
         for i, t in enumerate(self.tasks):
             lut[t.id] = i
         return lut
+
+    def labels(self, zones) -> np.ndarray:
+        """Each frame's class index from its zone id (`label_map`): -1 where the zone is no registered task
+        (negative, unlabelled, or beyond the registry's ids)."""
+        z = np.asarray(zones, dtype=np.int64)
+        lut = self.label_map()
+        return np.where((z >= 0) & (z < len(lut)), lut[np.clip(z, 0, len(lut) - 1)], -1)
 
 
 def get_tasks(select=None) -> TaskRegistry:

@@ -337,12 +337,10 @@ def test_task_filter_auto_is_fitted_on_the_validation_laps_saved_and_reused(eval
     assert sorted(fit["laps"]) == sorted(p.name for p in val) and not set(fit["laps"]) & set(
         n for r in res["directions"].values() for n in r["laps"])  # validation laps, not the test laps
     models = load_models(ckpts, ["mcn", *[t.servant for t in get_tasks()]])
-    lut = get_tasks().label_map()
     laps = []
     for p in val:
         with FramesFile(p) as f:
-            z = np.asarray(f.zone[:], dtype=np.int64)
-            laps.append((f.x[:], np.where((z >= 0) & (z < len(lut)), lut[np.clip(z, 0, len(lut) - 1)], -1)))
+            laps.append((f.x[:], get_tasks().labels(f.zone[:])))
     best, acc = Dispatcher.from_registry(models).fit_task_filter(laps)
     assert best == fit["chosen"] and {f"{k:g}": v for k, v in acc.items()} == pytest.approx(fit["accuracy"])
     assert load_fit(ckpts, ["mcn"], TASK_FILTER_FILE)["chosen"] == best

@@ -303,14 +303,10 @@ class ClassifierDataset(_Frames):
     def __init__(self, paths, tasks: TaskRegistry, cache: bool = False, options: bool = False):
         super().__init__(paths, cache)
         self.tasks = tasks
-        lut = tasks.label_map()
         fis, idx, labels, targets = [], [], [], []
         ids = np.asarray(tasks.ids, dtype=np.int64)
         for fi, z in enumerate(self.zone):
-            z = z.astype(np.int64)
-            ok = (z >= 0) & (z < len(lut))
-            lab = np.full(len(z), -1, np.int64)
-            lab[ok] = lut[z[ok]]
+            lab = tasks.labels(z)
             keep = np.flatnonzero(lab >= 0)
             fis.append(np.full(len(keep), fi, np.int64))
             idx.append(keep)

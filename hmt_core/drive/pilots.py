@@ -16,13 +16,13 @@ from hmt_core.sim.expert import ExpertPilot
 from hmt_core.tasks import get_tasks
 
 try:  # the torch side (training installs); a car install has only the bundle runtime
-    from hmt_core.models.checkpoint import TASK_FILTER_FILE, load_checkpoint, load_fit, load_handover_fit, load_models
+    from hmt_core.models.checkpoint import load_checkpoint, load_handover_fit, load_models, load_task_filter_fit
     from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 except ModuleNotFoundError as e:
     if e.name != "torch":
         raise
-    load_checkpoint = load_fit = load_handover_fit = load_models = Dispatcher = SingleServant = set_smoothing = None
-    TASK_FILTER_FILE = None
+    load_checkpoint = load_handover_fit = load_models = load_task_filter_fit = None
+    Dispatcher = SingleServant = set_smoothing = None
 
 __all__ = ["is_bundle", "load_models", "load_pilot"]
 
@@ -84,7 +84,7 @@ def load_pilot(spec: str | Path, classifier: str = "mcn", throttle: float = 0.5,
             if handover_value(handover, allow_auto=True) == "auto":
                 handover = load_handover_fit(p, [classifier, *tasks.servants()])["chosen"]
             if task_filter_value(task_filter, allow_auto=True) == "auto":
-                task_filter = load_fit(p, [classifier, *tasks.servants()], TASK_FILTER_FILE)["chosen"]
+                task_filter = load_task_filter_fit(p, [classifier, *tasks.servants()])["chosen"]
             return Dispatcher.from_registry(models, classifier=classifier, tasks=tasks, eager=eager, handover=handover,
                                             warm=warm, fuse=fuse, task_filter=task_filter)
         servants = [m for m in models.values() if m.role == "servant"]

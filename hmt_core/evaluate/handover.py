@@ -6,14 +6,13 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import numpy as np
-
 from omegaconf import DictConfig
 
 from hmt_core.data.datasets import steering_target
 from hmt_core.data.frames import FramesFile
 from hmt_core.errors import ConfigError
-from hmt_core.models.checkpoint import TASK_FILTER_FILE, load_fit, load_handover_fit, save_fit, save_handover_fit
+from hmt_core.models.checkpoint import (TASK_FILTER_FILE, load_handover_fit, load_task_filter_fit, save_handover_fit,
+                                       save_task_filter_fit)
 from hmt_core.config.schema import handover_value, task_filter_value
 from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.data.splits import Splits
@@ -92,18 +91,15 @@ def set_task_filter(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints:
         if checkpoints is None:
             raise ConfigError("task_filter=auto fits the filter on the validation laps, and the data config has none "
                               "(data.val_laps_per_direction=0): give a stay probability")
-        fit = load_fit(checkpoints, list(names), TASK_FILTER_FILE)
+        fit = load_task_filter_fit(checkpoints, list(names))
         dispatcher.task_filter = fit["chosen"]
         log.info("task_filter=auto: %g, as fitted on %d validation laps (%s)", dispatcher.task_filter,
                  len(fit.get("laps") or []), Path(checkpoints) / TASK_FILTER_FILE)
         return fit
-    lut = dispatcher.tasks.label_map()
-
     def read():
         for lap in laps:
             with FramesFile(lap) as f:
-                z = np.asarray(f.zone[:], dtype=np.int64)
-                yield f.x[:], np.where((z >= 0) & (z < len(lut)), lut[np.clip(z, 0, len(lut) - 1)], -1)
+                yield f.x[:], dispatcher.tasks.labels(f.zone[:])
 
     dispatcher.task_filter, acc = dispatcher.fit_task_filter(read())
     log.info("task_filter=auto: %g (MCN accuracy on %d validation laps: %s)", dispatcher.task_filter, len(laps),
@@ -111,5 +107,5 @@ def set_task_filter(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints:
     fit = {"chosen": dispatcher.task_filter, "accuracy": {f"{k:g}": v for k, v in acc.items()},
            "laps": [p.name for p in laps]}
     if checkpoints is not None:
-        save_fit(checkpoints, list(names), fit, TASK_FILTER_FILE)
+        save_task_filter_fit(checkpoints, list(names), fit)
     return fit

@@ -68,7 +68,6 @@ def _mse(pred: np.ndarray, gt: np.ndarray) -> float:
 def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path) -> LapScore:
     """Run the hierarchy (and the baseline) over one hmt-frames lap."""
     tasks = dispatcher.tasks
-    lut = tasks.label_map()
     with FramesFile(lap) as f:
         direction = f.direction
         x, gt = f.x[:], np.asarray(f.steering[:], dtype=np.float32)
@@ -78,7 +77,8 @@ def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path)
         expert = None
     run = dispatcher.run_lap(x)
     decided = dispatcher.decisions(run["probs"])  # the class chosen at each frame (after the task filter)
-    known = (zones >= 0) & (zones < len(lut)) & (lut[np.clip(zones, 0, len(lut) - 1)] >= 0)
+    labels = tasks.labels(zones)
+    known = labels >= 0
     hier = run["steering"]
     pn = baseline.run_lap(x)["steering"] if baseline is not None else None
     routed, srn = hier.copy(), {}
@@ -87,7 +87,7 @@ def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path)
         if len(own):
             srn[t.id] = routed[own] = dispatcher.servant_lap(t.id, x, rows=own)
     return LapScore(lap=Path(lap).name, direction=direction, gt=gt, zones=zones, hierarchical=hier,
-                    zone_routed=routed, pilotnet=pn, srn=srn, labels=lut[zones[known]], predicted=decided[known],
+                    zone_routed=routed, pilotnet=pn, srn=srn, labels=labels[known], predicted=decided[known],
                     expert=expert)
 
 

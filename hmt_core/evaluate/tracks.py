@@ -24,7 +24,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from hmt_core.config.schema import handover_value, task_filter_value
 from hmt_core.errors import ConfigError
-from hmt_core.models.checkpoint import TASK_FILTER_FILE, load_fit, load_handover_fit, load_models
+from hmt_core.models.checkpoint import load_handover_fit, load_models, load_task_filter_fit
 from hmt_core.models.dispatcher import Dispatcher, SingleServant, set_smoothing
 from hmt_core.sim.generate import resolve_tracks
 from hmt_core.sim.setup import SimSetup
@@ -71,7 +71,7 @@ def _pilots(cfg: DictConfig, tasks) -> dict:
     w = handover_value(cfg.get("handover"), allow_auto=True)
     dispatcher.handover = load_handover_fit(ckpts, hierarchy)["chosen"] if w == "auto" else w
     f = task_filter_value(cfg.get("task_filter"), allow_auto=True)
-    dispatcher.task_filter = load_fit(ckpts, hierarchy, TASK_FILTER_FILE)["chosen"] if f == "auto" else f
+    dispatcher.task_filter = load_task_filter_fit(ckpts, hierarchy)["chosen"] if f == "auto" else f
     pilots = {"hierarchical": dispatcher}
     if cfg.baseline and cfg.closed_loop.baseline:
         pilots["pilotnet"] = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle))

@@ -171,6 +171,11 @@ class _Servant:
         return float(np.clip(np.float32(y), np.float32(-100.0), np.float32(100.0)))
 
 
+def bundle_task_filter(doc: dict) -> float:
+    """A bundle's task filter (``task_filter.stay`` of bundle.json); a bundle written before it has none: 0, off."""
+    return float((doc.get("task_filter") or {}).get("stay", 0.0))
+
+
 class BundlePilot(Pilot):
     """The hierarchy (or a servant alone) of a bundle, stepped live as `Dispatcher.step` does.
     `eager`: every servant encodes every frame (the car's constant latency); `handover`: None keeps
@@ -212,8 +217,7 @@ class BundlePilot(Pilot):
         self.warm = warm_value(warm)
         self.decide = decide or (lambda p: int(np.argmax(p)))
         self.handover = int(doc["handover"]["frames"] if handover is None else handover)
-        own = (doc.get("task_filter") or {}).get("stay", 0.0)
-        self.task_filter = task_filter_value(own if task_filter is None else task_filter)
+        self.task_filter = task_filter_value(bundle_task_filter(doc) if task_filter is None else task_filter)
         self.max_history = max(s.history for s in self.servants.values())
         self.reset()
 

@@ -43,13 +43,12 @@ from hmt_core.decision import OPTIONS_FILE
 from hmt_core.errors import ConfigError
 from hmt_core.models.builder import GraphModel
 from hmt_core.models.ops import RNN_GATES, WindowRNN
-from hmt_core.models.checkpoint import (HANDOVER_FILE, TASK_FILTER_FILE, load_fit, load_handover_fit, load_models,
-                                       trained_label_lead)
+from hmt_core.models.checkpoint import HANDOVER_FILE, TASK_FILTER_FILE, load_fit, load_models, trained_label_lead
 from hmt_core.models.dispatcher import Dispatcher, SingleServant
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
-from .runtime import BUNDLE_FILE, FORMAT, SCHEMA_VERSION, BundlePilot, sha256, task_rows
+from .runtime import BUNDLE_FILE, FORMAT, SCHEMA_VERSION, BundlePilot, bundle_task_filter, sha256, task_rows
 
 OPSET = 17
 EXPORTER = "torch.onnx.export(dynamo=False), the TorchScript exporter"
@@ -237,10 +236,10 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
         if diff.max() > PARITY_TOL:
             _fail(f"model {name!r}", diff, root / (doc["servants"][name].get("model") or doc["servants"][name]["encode"]))
     # the whole hierarchy, live step against live step and against the batched lap
+    stay = bundle_task_filter(doc)
     if classifier is not None:
         ref_pilot = Dispatcher.from_registry(models, classifier=classifier, tasks=tasks, eager=True,
-                                             handover=int(doc["handover"]["frames"]),
-                                             task_filter=float((doc.get("task_filter") or {}).get("stay", 0.0)))
+                                             handover=int(doc["handover"]["frames"]), task_filter=stay)
     else:
         ref_pilot = SingleServant(models[doc["tasks"][0]["servant"]], throttle=throttle)
     pilot.reset()
@@ -258,12 +257,21 @@ def check_parity(models: dict, classifier: str | None, doc: dict, root: Path, ta
                     "task_agreement_step": float(agree.mean()), "task_agreement_run_lap": float(agree_lap.mean()),
                     "task_switches": int(np.sum(np.diff([d.task_id for d in ref]) != 0)),
                     "handover": int(doc["handover"]["frames"]),
-                    "task_filter": float((doc.get("task_filter") or {}).get("stay", 0.0)), "frames": len(frames)}
+                    "task_filter": stay, "frames": len(frames)}
     if not (agree.all() and agree_lap.all()):
         _fail(f"the {key} step (the task differs)", (~(agree & agree_lap)).astype(float), root / BUNDLE_FILE, "task")
     if max(diff.max(), diff_lap.max()) > PARITY_TOL:
         _fail(f"the {key} step", np.maximum(diff, diff_lap), root / BUNDLE_FILE)
     return figures
+
+
+def _folder_fit(src: Path, names: list[str], file: str, value) -> dict | None:
+    """The checkpoint folder's fit in `file` (`hmt_core.models.checkpoint.load_fit`) where the export option
+    `value` is None and the file is there, or ``auto`` (then the file must be there: its one-line error);
+    None where the option gives the value."""
+    if value == "auto" or (value is None and (src / file).is_file()):
+        return load_fit(src, names, file)
+    return None
 
 
 def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "mcn", throttle: float = 0.5,
@@ -287,19 +295,11 @@ def export_bundle(checkpoints: str | Path, out: str | Path, classifier: str = "m
         missing = [n for n in tasks.servants() if n not in models]
         if missing:
             raise ConfigError(f"no checkpoint for servant(s) {missing} of the registered tasks", path=src)
-        fit = None
-        if handover in (None, "auto") and (src / HANDOVER_FILE).is_file():
-            fit = load_handover_fit(src, names)
-        elif handover == "auto":
-            load_handover_fit(src, names)  # the one-line error for a missing file
+        fit = _folder_fit(src, names, HANDOVER_FILE, handover)
         frames_h = int(fit["chosen"]) if fit is not None else int(handover or 0)
         hand = {"frames": frames_h, "source": HANDOVER_FILE if fit is not None else "export option",
                 "fit": {k: v for k, v in fit.items() if k != "checkpoints"} if fit else None}
-        tfit = None
-        if task_filter in (None, "auto") and (src / TASK_FILTER_FILE).is_file():
-            tfit = load_fit(src, names, TASK_FILTER_FILE)
-        elif task_filter == "auto":
-            load_fit(src, names, TASK_FILTER_FILE)  # the one-line error for a missing file
+        tfit = _folder_fit(src, names, TASK_FILTER_FILE, task_filter)
         stay = float(tfit["chosen"]) if tfit is not None else task_filter_value(task_filter)
         tf = {"stay": stay, "source": TASK_FILTER_FILE if tfit is not None else "export option",
               "fit": {k: v for k, v in tfit.items() if k != "checkpoints"} if tfit else None}

@@ -364,3 +364,13 @@ def save_handover_fit(folder: str | Path, names: list[str], fit: dict) -> Path:
 def load_handover_fit(folder: str | Path, names: list[str]) -> dict:
     """`load_fit` of ``handover=auto``: ``<folder>/handover.json``."""
     return load_fit(folder, names, HANDOVER_FILE)
+
+
+def save_task_filter_fit(folder: str | Path, names: list[str], fit: dict) -> Path:
+    """`save_fit` of ``task_filter=auto``: ``<folder>/task_filter.json``."""
+    return save_fit(folder, names, fit, TASK_FILTER_FILE)
+
+
+def load_task_filter_fit(folder: str | Path, names: list[str]) -> dict:
+    """`load_fit` of ``task_filter=auto``: ``<folder>/task_filter.json``."""
+    return load_fit(folder, names, TASK_FILTER_FILE)

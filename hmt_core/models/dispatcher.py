@@ -375,8 +375,7 @@ class Dispatcher(Pilot):
 
     def task_ids(self, probs: np.ndarray) -> np.ndarray:
         """The task id chosen at each frame of a lap from the MCN's probabilities (N, n_tasks) (`decisions`)."""
-        ids = np.asarray(self.tasks.ids, dtype=np.int64)
-        return ids[self.decisions(probs)] if len(probs) else np.zeros(0, dtype=np.int64)
+        return np.asarray(self.tasks.ids, dtype=np.int64)[self.decisions(probs)]
 
     def blend(self, task_ids: np.ndarray, raw_of: Callable[[int, np.ndarray], np.ndarray],
               handover: int) -> tuple[np.ndarray, np.ndarray]:
