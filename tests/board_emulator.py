@@ -31,6 +31,7 @@ class Board:
         if streaming:
             self.streaming.set()
         self.stop, self.pulled = threading.Event(), threading.Event()
+        self.deaf = threading.Event()  # set: the board reads nothing (the host's writes fill the port)
         self.lock = threading.Lock()
         self.decoder = P.Decoder()
         self.packets: list[P.Packet] = []
@@ -85,7 +86,7 @@ class Board:
                 self._status()
                 next_status = now + 0.02
             r, _, _ = select.select([self.master], [], [], 0.005)
-            if r:
+            if r and not self.deaf.is_set():
                 try:
                     data = os.read(self.master, 4096)
                 except OSError:

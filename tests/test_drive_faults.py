@@ -201,6 +201,53 @@ def test_a_pulled_cable_ends_the_run_with_one_line_after_trying_neutral(tmp_path
     assert b.lines()[0] == "MODE autonomous" and set(b.lines()[1:]) == {DRIVE}
 
 
+def test_a_host_paused_in_the_middle_of_a_write_is_not_a_lost_port(monkeypatch):
+    """The host stops for 0.3 s inside the write of a command (a stall, SIGSTOP: the bytes are out, the process
+    is not running). pyserial's own write timeout counted that pause and reported the complete write as a
+    timeout, which stopped the car (seen in CI); the link only calls a port lost when it takes no byte."""
+    b = Board()
+    try:
+        link = ArduinoSerial(b.port, CM, stall_ms=0)
+        fd, real_write = link.ser.fileno(), os.write
+
+        def paused_write(f, data):
+            n = real_write(f, data)
+            if f == fd:
+                time.sleep(0.3)
+            return n
+
+        monkeypatch.setattr(os, "write", paused_write)
+        link.send(CM.steering_pwm(30.0), 1800, mode="autonomous")
+        monkeypatch.undo()
+        assert link.lost is None
+        assert b.wait(lambda: DRIVE in b.lines(), 5), b.lines()
+    finally:
+        b.close()
+
+
+def test_a_port_that_takes_nothing_is_lost_and_a_slow_one_is_not():
+    """A board that reads nothing for 0.05 s while the host writes more than the pty holds: the write waits and
+    completes. One that reads nothing at all: one line, serial port lost (Write timeout), after 0.1 s with
+    no byte taken."""
+    b = Board()
+    try:
+        link = ArduinoSerial(b.port, CM, stall_ms=0)
+        burst = P.encode(P.COMMAND, 0, mode=P.MODE_CODE["manual"], flags=0, steering_us=1520, throttle_us=1500) * 20000
+        b.deaf.set()
+        threading.Timer(0.05, b.deaf.clear).start()
+        link._write(burst)  # more than the pty's buffer: it had to wait for the board
+        assert link.lost is None
+        b.deaf.set()
+        with pytest.raises(DriveFault) as e:
+            for _ in range(len(burst)):  # fills the port, then one write waits 0.1 s for room and fails
+                link.send(1520, 1500)
+        msg = str(e.value)
+        assert msg.startswith(f"{b.port}: serial port lost (Write timeout)") and "\n" not in msg
+    finally:
+        b.deaf.clear()
+        b.close()
+
+
 def test_drive_cli_a_pulled_cable_while_recording_is_one_line_exit_2_and_the_frames_are_kept(tmp_path):
     video = write_video(tmp_path / "zed.avi", 300)
     b = Board(aux=2000)  # the transmitter's mode switch is at "engaged": the host requests recording

@@ -309,6 +309,9 @@ class _Receiver:
 # --- the link ---------------------------------------------------------------------------------------------
 
 
+WRITE_TIMEOUT_S = 0.1  # a port that takes no byte for this long is lost
+
+
 class BoardLink:
     """The board protocol over pyserial (see the module docstring and docs/protocol.md)."""
 
@@ -321,7 +324,7 @@ class BoardLink:
         if not max_age > 0:
             raise ConfigError(f"deploy.arduino.max_age_ms must be positive, got {max_age * 1e3:g}")
         try:
-            self.ser = serial.Serial(port, baudrate=baudrate, timeout=0, write_timeout=0.1, **(serial_kwargs or {}))
+            self.ser = serial.Serial(port, baudrate=baudrate, timeout=0, write_timeout=0, **(serial_kwargs or {}))
         except (serial.SerialException, OSError) as e:
             raise HmtError(f"cannot open the Arduino's serial port ({e})", path=port) from None
         self.port = port
@@ -382,11 +385,28 @@ class BoardLink:
             seq = self.seq
             self.seq = (self.seq + 1) & 0xFFFF
             try:
-                self.ser.write(P.encode(ptype, seq, **values))
+                self._write(P.encode(ptype, seq, **values))
             except OSError as e:  # a write error or a write timeout (serial.SerialTimeoutException)
                 raise self._lost(e) from None
             self.sent += 1
             return seq
+
+    def _write(self, data: bytes) -> None:
+        """All of `data` to the port, or a write timeout once the port has taken nothing for WRITE_TIMEOUT_S of
+        waiting. Not pyserial's own write timeout: that one is wall time from the call's start, checked even after
+        the last byte went out, so a host paused for a moment in the middle of a write (a stall, a page fault,
+        SIGSTOP) reported a complete write as a timeout and stopped the car."""
+        view = memoryview(data)
+        fd = self.ser.fileno()
+        while view:
+            try:
+                view = view[os.write(fd, view):]
+            except BlockingIOError:
+                pass
+            except InterruptedError:
+                continue
+            if view and not select.select([], [fd], [], WRITE_TIMEOUT_S)[1]:
+                raise serial.SerialTimeoutException("Write timeout")
 
     def _read(self) -> list[P.Packet]:
         data = b""
