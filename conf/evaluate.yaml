@@ -47,6 +47,9 @@ closed_loop:
                             # (the hierarchy routed by the true zone, PilotNet; the hierarchy on PilotNet's run),
                             # and the error is split by misrouted frames, zone boundaries and the low-pass (slower)
   workers: 1                # tracks=[...]: this many tracks driven at once, one process each (the same runs)
+  zone_routed: false        # tracks=[...]: also drive pilot `zone_routed`, the same servants, handover, filter and per-task
+                            # throttle routed by each frame's true zone (a perfect MCN): whether the MCN or the servants
+                            # lose a track
 expert_reference:           # offline against the noise-free expert (hmt_core.evaluate.reference): each servant on its
   laps: 0                   # zone's frames of this many fresh laps each way (closed_loop.track, driven as a recording
   seed: 101                 # is, at this simulator seed, which no recorded data uses); 0: off

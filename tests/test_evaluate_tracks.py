@@ -113,6 +113,30 @@ def test_two_workers_drive_the_same_runs(bench, tmp_path):
     assert all(Path(p).is_file() and Path(p).is_relative_to(two) for runs in both["runs"].values() for p in runs.values())
 
 
+def test_zone_routed_drives_the_servants_on_the_true_zone_at_its_tasks_throttle(bench, tmp_path):
+    """closed_loop.zone_routed=true: a third pilot, the hierarchy's servants routed by each frame's true zone
+    (a perfect MCN): its task is the zone on every frame, its throttle in each zone that task's."""
+    root, ck, tracks, out, r = bench
+    rep = tmp_path / "routed"
+    r2 = subprocess.run([HMT, "evaluate", f"checkpoints={ck}", f"tracks=[{tracks[0]}]", "closed_loop.laps=1",
+                         "closed_loop.video=false", "closed_loop.baseline=false", "closed_loop.zone_routed=true",
+                         f"out_dir={rep}"], capture_output=True, text=True, cwd=root, env=ENV)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    res = json.loads((rep / "tracks.json").read_text())
+    assert [(x["pilot"], x["direction"]) for x in res["rows"]] == [(p, d) for p in ("hierarchical", "zone_routed")
+                                                                   for d in ("cw", "ccw")]
+    throttle = {str(t.id): t.throttle for t in get_tasks()}
+    run = json.loads(Path(res["runs"][tracks[0].stem]["zone_routed"]).read_text())
+    for d, v in run["directions"].items():
+        assert v["task_accuracy"] == 1.0 and v["throttle_by_zone"]
+        assert all(v["throttle_by_zone"][z] == pytest.approx(throttle[z]) for z in v["throttle_by_zone"]), d
+    assert all(x["task_accuracy"] == 1.0 for x in res["rows"] if x["pilot"] == "zone_routed")
+    # the hierarchy's own run is the benchmark's: routed by its MCN, not by the zone
+    assert [x for x in res["rows"] if x["pilot"] == "hierarchical"] == \
+        [x for x in json.loads((out / "tracks.json").read_text())["rows"]
+         if x["pilot"] == "hierarchical" and x["track"] == tracks[0].stem]
+
+
 def test_a_bad_track_is_one_line_before_anything_drives(bench, tmp_path):
     root, ck, tracks, out, r = bench
     r = subprocess.run([HMT, "evaluate", f"checkpoints={ck}", f"tracks=[{tracks[0]},no_such_track]",

@@ -367,6 +367,7 @@ class EvalClosedLoopConf:
     randomize: bool = False  # the simulator's domain randomization while driving (lighting, floor, cones, camera)
     attribution: bool = False  # also run the other pilots on each run's frames: where the closed-loop error lies
     workers: int = 1  # the held-out-track benchmark (tracks=[...]): tracks driven at once, one process each
+    zone_routed: bool = False  # tracks=[...]: also drive the hierarchy routed by the true zone (a perfect MCN)
 
 
 @dataclass

@@ -9,6 +9,9 @@ steering's MSE against the noise-free expert at the same pose. No offline scorin
 only the tracks. Every track is loaded and checked (validator, drivability) before anything drives.
 The table lands in ``<out>/tracks.md`` and ``tracks.json``; each run's own report (plot, JSON, the
 hierarchy's video of its first lap when ``closed_loop.video``) in ``<out>/<track>/<pilot>/``.
+``closed_loop.zone_routed=true`` adds pilot ``zone_routed``: the hierarchy's servants (handover, filter,
+low-pass) routed by each frame's true zone, at that task's throttle, as a perfect MCN would route them. Where
+it drives a track clean that the hierarchy does not, the MCN lost it; where it fails too, the servants did.
 """
 from __future__ import annotations
 
@@ -31,8 +34,9 @@ from hmt_core.sim.setup import SimSetup
 from hmt_core.sim.track import find_track_file
 from hmt_core.tasks import DIRECTIONS, get_tasks
 
-from .closed_loop import _json_ready, run_closed_loop
+from .closed_loop import ZoneRouted, _json_ready, run_closed_loop
 
+ROUTED = ("hierarchical", "zone_routed")  # the pilots that name a task (PilotNet names none)
 COLUMNS = ("track", "pilot", "direction", "laps_clean", "laps", "cones_moved", "task_accuracy", "steering_mse")
 
 
@@ -73,6 +77,8 @@ def _pilots(cfg: DictConfig, tasks) -> dict:
     f = task_filter_value(cfg.get("task_filter"), allow_auto=True)
     dispatcher.task_filter = load_task_filter_fit(ckpts, hierarchy)["chosen"] if f == "auto" else f
     pilots = {"hierarchical": dispatcher}
+    if cfg.closed_loop.get("zone_routed"):  # a perfect MCN: the same servants on the true zone, its task's throttle
+        pilots["zone_routed"] = ZoneRouted(dispatcher)
     if cfg.baseline and cfg.closed_loop.baseline:
         pilots["pilotnet"] = SingleServant(models[cfg.baseline], throttle=float(cfg.baseline_throttle))
     return pilots
@@ -146,7 +152,7 @@ def benchmark_tracks(cfg: DictConfig, out: Path, tasks=None) -> dict:
                              "laps": laps, "laps_completed": int(r["laps_completed"]),
                              "cones_moved": int(r["cones_moved"]),
                              "off_track_events": int(r["off_track_events"]), "frames": int(r["frames"]),
-                             "task_accuracy": _finite(r["task_accuracy"]) if pname == "hierarchical" else None,
+                             "task_accuracy": _finite(r["task_accuracy"]) if pname in ROUTED else None,
                              "steering_mse": _finite(r["steering_mse"]), "stopped": r["stopped"]})
     res = {"checkpoints": str(cfg.checkpoints), "laps": laps, "directions": list(directions), "seed": int(c.seed),
            "randomize": bool(c.get("randomize", False)),
