@@ -24,3 +24,14 @@ split_seed: 0
 base_laps: null               # null: the schedule's / the model's / every training lap
 cache: auto                   # keep the frames in memory: true, false, or auto (when they fit in a
                               # quarter of the memory available); the same numbers, only faster
+pilot_laps:                   # DAgger (docs/training.md): laps a trained hierarchy drives on each training track, the
+                              # expert taking the wheel off the line; every frame labelled with the noise-free expert's
+                              # steering (trainer.target=expert), added to a model's base laps
+  checkpoints: null           # the driving hierarchy's folder (its handover.json / task_filter.json used); null: off
+  classifier: null            # its classifier (null: the config's `classifier`, else mcn)
+  laps_per_direction: 1       # per training track
+  tracks: null                # on the first this many training tracks (null: every one)
+  seed: 500                   # these laps' simulator seed
+  takeover: 0.5               # the expert drives beyond this fraction of the free half lane off the centreline ...
+  giveback: 0.2               # ... until the car is back within this fraction
+  models: null                # the models that also train on them (null: every model)

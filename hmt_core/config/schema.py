@@ -104,6 +104,21 @@ class TrainerConf:
 
 
 @dataclass
+class PilotLapsConf:
+    """DAgger's data (hmt_core.train.laps.pilot_laps): laps a trained hierarchy drives on every training track,
+    the expert taking over off the line, each frame labelled with the noise-free expert's steering."""
+
+    checkpoints: str | None = None  # the hierarchy that drives (its folder; handover.json, task_filter.json used); null: off
+    classifier: str | None = None  # its classifier (null: the config's `classifier`, else mcn)
+    laps_per_direction: int = 1  # per training track
+    tracks: int | None = None  # on the first this many training tracks (null: every one)
+    seed: int = 500  # the simulator seed of these laps (not the expert laps')
+    takeover: float = 0.5  # the expert takes the wheel beyond this fraction of the free half lane off the line
+    giveback: float = 0.2  # ... and gives it back within this fraction
+    models: list[str] | None = None  # the models that train on them besides their base laps (null: every model)
+
+
+@dataclass
 class DataConf:
     """Where the laps come from and how they are split. Laps are split by lap, never by frame."""
 
@@ -127,6 +142,7 @@ class DataConf:
     base_laps: int | None = None  # laps the model trains on (half cw, half ccw); null: schedule/model/all
     cache: Any = "auto"  # keep the frames in memory: true, false, or auto (when they fit in a quarter of the
     # memory available; hmt_core.data.datasets.cache_fits)
+    pilot_laps: PilotLapsConf = field(default_factory=PilotLapsConf)  # sim: DAgger's laps, added to the base laps
 
 
 @dataclass

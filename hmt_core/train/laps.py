@@ -11,6 +11,12 @@ of several seeds no training saw: ``data.seed=[1,2,3]`` with 0 training and vali
 
 ``data.source=frames`` uses a folder of hmt-frames files instead (for example the car's edited logs).
 
+``data.pilot_laps.checkpoints=<folder>`` adds DAgger's data (`pilot_laps`): on every training track the
+hierarchy of that folder drives ``laps_per_direction`` laps each way, the expert taking the wheel when
+the car is off the line (`hmt_core.drive.record.Takeover`); each frame keeps the noise-free expert's
+steering at its pose, the label of the poses the network drives into. They are recorded once per
+checkpoint set into their own dataset folders and added to the base laps of ``pilot_laps.models``.
+
 Laps are split by lap (`split_laps`, never frames of one lap on both sides); a model then trains on
 its base laps (`base_laps`: half clockwise, half counter-clockwise) of the training split, chosen by,
 in order: ``data.base_laps``, the schedule's entry for the model (``experiment=paper_schedule``), the
@@ -31,9 +37,11 @@ from hmt_core.data.splits import Splits, laps_per_direction, split_data
 from hmt_core.data.editor import output_name, process_folder
 from hmt_core.drive.record import lap_file_name, record_laps, sim_data_version
 from hmt_core.errors import ConfigError
+from hmt_core.models.checkpoint import HANDOVER_FILE, TASK_FILTER_FILE, load_handover_fit, load_models, load_task_filter_fit
+from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.sim.generate import resolve_tracks
 from hmt_core.sim.track import find_track_file, track_name
-from hmt_core.tasks import DIRECTIONS
+from hmt_core.tasks import DIRECTIONS, get_tasks
 
 FRAME_SUFFIXES = (".h5", ".hdf5")
 _PREPARED: dict[tuple[str, int], list[Path]] = {}  # datasets this process has already checked
@@ -143,13 +151,18 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
     seed = _one_seed(dcfg) if seed is None else int(seed)
     track = str(dcfg.track if track is None else track)
     root = sim_dataset_dir(dcfg, data_dir, seed, track, role)
+    return _prepare(dcfg, root, track, seed, sum(role_laps(dcfg, role)), _sim_options(dcfg, data_dir, role), progress)
+
+
+def _prepare(dcfg, root: Path, track: str, seed: int, n: int, kwargs: dict, progress: bool) -> list[Path]:
+    """`ensure_sim_data`'s work on one dataset folder: record `n` laps each way (`record_laps` with `kwargs`)
+    and edit them into frames files, whatever of it is not there yet."""
     laps_dir, frames_dir = root / "laps", root / "frames"
-    n = sum(role_laps(dcfg, role))
     key = (str(root.resolve()), n)
     if key in _PREPARED and all(p.exists() for p in _PREPARED[key]):
         return list(_PREPARED[key])
     root.mkdir(parents=True, exist_ok=True)
-    kwargs = _sim_options(dcfg, data_dir, role)
+    kwargs = {**kwargs}
     kwargs.setdefault("progress", progress)
     names = [lap_file_name(track_name(track), d, seed, bool(kwargs.get("randomize")), k)
              for d in DIRECTIONS for k in range(n)]
@@ -168,6 +181,79 @@ def ensure_sim_data(dcfg, data_dir: str | Path, progress: bool = True, seed: int
                           path=frames_dir)
     _PREPARED[key] = list(frames)
     return frames
+
+
+_DRIVERS: dict[str, Dispatcher] = {}  # checkpoint folder + classifier -> the hierarchy driving pilot laps
+
+
+def _driver(folder: Path, classifier: str, tasks) -> Dispatcher:
+    """The hierarchy of a checkpoint folder as it drives (`hmt evaluate tracks=` does the same): the folder's
+    fitted handover and task filter where it has them, else none."""
+    key = f"{folder.resolve()}|{classifier}"
+    if key not in _DRIVERS:
+        names = [classifier, *tasks.servants()]
+        d = Dispatcher.from_registry(load_models(folder, names), classifier=classifier, tasks=tasks)
+        d.handover = load_handover_fit(folder, names)["chosen"] if (folder / HANDOVER_FILE).is_file() else 0
+        d.task_filter = load_task_filter_fit(folder, names)["chosen"] if (folder / TASK_FILTER_FILE).is_file() else 0.0
+        _DRIVERS[key] = d
+    return _DRIVERS[key]
+
+
+def _folder_digest(folder: Path, names: list[str]) -> str:
+    h = hashlib.sha256()
+    for n in [*names, HANDOVER_FILE, TASK_FILTER_FILE]:
+        p = folder / (n if n.endswith(".json") else f"{n}.safetensors")
+        if p.is_file():
+            h.update(p.name.encode())
+            h.update(hashlib.sha256(p.read_bytes()).digest())
+    return h.hexdigest()
+
+
+def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> list[Path]:
+    """DAgger's data (``data.pilot_laps``): the frames files of the laps the hierarchy of
+    ``pilot_laps.checkpoints`` drives on every training track (the first ``pilot_laps.tracks``), recorded once per checkpoint set into
+    ``<training dataset folder>-pilot<hash>``; [] when off or when `model_cfg` is not among
+    ``pilot_laps.models``. Their label is the expert's, so a servant needs ``trainer.target=expert``."""
+    d, pl = cfg.data, cfg.data.get("pilot_laps") or {}
+    if not pl.get("checkpoints"):
+        return []
+    models = pl.get("models")
+    if model_cfg is not None and models is not None and str(model_cfg.get("name")) not in [str(m) for m in models]:
+        return []
+    if d.source != "sim":
+        raise ConfigError("data.pilot_laps: needs data.source=sim (a network drives the simulator)")
+    if model_cfg is not None and model_cfg.get("role") != "classifier" and str(cfg.trainer.get("target")) != "expert":
+        raise ConfigError("data.pilot_laps: their recorded steering is the network's own command; train on the "
+                          "expert's (trainer.target=expert)")
+    folder = Path(str(pl.checkpoints))
+    if not folder.is_dir():
+        raise ConfigError("data.pilot_laps.checkpoints: no such folder", path=folder)
+    tasks = get_tasks().with_servants(cfg.get("servants"))
+    classifier = str(pl.get("classifier") or cfg.get("classifier") or "mcn")
+    names = [classifier, *tasks.servants()]
+    n = int(pl.get("laps_per_direction", 1))
+    if n < 1:
+        raise ConfigError(f"data.pilot_laps.laps_per_direction: must be >= 1, got {n}")
+    takeover, giveback, seed = float(pl.get("takeover", 0.5)), float(pl.get("giveback", 0.2)), int(pl.get("seed", 500))
+    tag = hashlib.sha256(json.dumps([_folder_digest(folder, names), takeover, giveback], sort_keys=True)
+                         .encode()).hexdigest()[:8]
+    driver = None
+    out: list[Path] = []
+    tracks = list(dict.fromkeys(t for t, _s, role in sim_datasets(d, cfg.paths.data_dir) if role == "train"))
+    first = pl.get("tracks")
+    if first is not None:
+        if isinstance(first, bool) or not isinstance(first, int) or not 1 <= first <= len(tracks):
+            raise ConfigError(f"data.pilot_laps.tracks: must be a number of training tracks in 1..{len(tracks)} "
+                              f"(null: all), got {first!r}")
+        tracks = tracks[:first]
+    for track in tracks:
+        base = sim_dataset_dir(d, cfg.paths.data_dir, seed, track, "train")
+        if driver is None:
+            driver = _driver(folder, classifier, tasks)  # one that fails to load is one line before any recording
+        kwargs = {**_sim_options(d, cfg.paths.data_dir, "train"), "driver": driver, "takeover": takeover,
+                  "giveback": giveback}
+        out += _prepare(d, base.with_name(f"{base.name}-pilot{tag}"), track, seed, n, kwargs, progress)
+    return out
 
 
 def sim_datasets(dcfg, data_dir) -> list[tuple[str, int, str]]:
@@ -266,7 +352,7 @@ def choose_epochs(cfg, model_cfg: dict, default: int = 10) -> int:
 
 
 def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Path], list[Path]]:
-    """(training base laps, validation laps, held-out test laps) for a model."""
+    """(training base laps and its pilot laps, validation laps, held-out test laps) for a model."""
     train, val, test = data_splits(cfg, files)
     n = choose_base_laps(cfg, model_cfg)
     if n is not None:
@@ -274,4 +360,5 @@ def split(cfg, files: list[Path], model_cfg: dict) -> tuple[list[Path], list[Pat
             raise ConfigError(f"data.base_laps: model {model_cfg.get('name')} wants {n} base laps but the training "
                               f"split has {len(train)} (raise data.train_laps_per_direction)")
         train = base_laps(train, n)
+    train = [*train, *pilot_laps(cfg, model_cfg, progress=bool(cfg.trainer.get("progress", True)))]
     return [Path(p) for p in train], [Path(p) for p in val], [Path(p) for p in test]
