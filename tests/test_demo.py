@@ -320,3 +320,8 @@ def test_generalize_trains_the_mcn_on_every_training_track_and_validates_on_unse
         alone.data, tmp_path / "alone")[0]]  # the first 12: the same roads as a run on those 12 alone
     assert cfg.classifier == "lean_mcn" and cfg.task_filter == "auto"
     assert cfg.trainer.target == "expert" and cfg.data.randomize == "auto"
+    # the demo's DAgger round: the tight-turn servant again, with the laps the hierarchy drives on those 12 tracks
+    demo = compose("demo", ["experiment=generalize"])
+    assert demo.dagger is True and list(demo.data.pilot_laps.models) == ["srn_zone3"]
+    assert demo.data.pilot_laps.tracks == 12 and demo.data.pilot_laps.get("checkpoints") is None  # the demo: round 0
+    assert compose("demo", []).dagger is False

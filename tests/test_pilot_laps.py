@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from hmt_core.apps import demo as demo_app
 from hmt_core.config import compose
 from hmt_core.config.schema import validate
 from hmt_core.data.frames import FramesFile
@@ -130,3 +131,36 @@ def test_a_missing_checkpoint_folder_is_one_line(tmp_path):
     cfg = _cfg(tmp_path / "data", f"data.pilot_laps.checkpoints={tmp_path / 'nowhere'}")
     with pytest.raises(ConfigError, match="data.pilot_laps.checkpoints: no such folder"):
         train_data.pilot_laps(cfg, {"name": "srn_zone1", "role": "servant"})
+
+
+def _demo(tmp_path, *extra):
+    return compose("demo", [f"paths.data_dir={tmp_path / 'data'}", f"paths.output_dir={tmp_path / 'runs'}",
+                            f"out_dir={tmp_path / 'runs' / 'demo'}", "+data.sim.frame_rate=5", f"data.track=[{SMALL}]",
+                            "+data.randomize=false", "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
+                            "schedule.models.srn_zone1.base_laps=2", "schedule.models.srn_zone1.epochs=1",
+                            "+trainer.limit_batches=2", "+trainer.target=expert", "trainer.progress=false",
+                            "tracking.enabled=false", "dagger=true", *extra])
+
+
+def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_again(tmp_path, checkpoints):
+    cfg = _demo(tmp_path, "+data.pilot_laps.models=[srn_zone1]", "+data.pilot_laps.tracks=1")
+    out = tmp_path / "runs" / "demo"
+    (out / "checkpoints").mkdir(parents=True)
+    for p in checkpoints.glob("*.safetensors"):
+        (out / "checkpoints" / p.name).write_bytes(p.read_bytes())
+    before = {p.name: p.read_bytes() for p in (out / "checkpoints").iterdir()}
+    res = demo_app.dagger_round(cfg, out, None)
+    assert set(res) == {"srn_zone1"} and res["srn_zone1"]["model"] == "srn_zone1"
+    round0 = {p.name: p.read_bytes() for p in (out / "checkpoints-round0").iterdir()}
+    assert round0 == before  # the first round's checkpoints, every one, as they were
+    now = {p.name: p.read_bytes() for p in (out / "checkpoints").iterdir()}
+    assert now["srn_zone1.safetensors"] != before["srn_zone1.safetensors"]  # trained again
+    assert {k: v for k, v in now.items() if k != "srn_zone1.safetensors"} == \
+        {k: v for k, v in before.items() if k != "srn_zone1.safetensors"}
+    pilot = [p for p in res["srn_zone1"]["train_laps"] if "-pilot" in p]
+    assert len(pilot) == 2 and len(res["srn_zone1"]["train_laps"]) == 4  # its 2 base laps and 1 driven lap each way
+
+
+def test_the_demo_s_dagger_round_needs_the_models_to_train_again(tmp_path):
+    with pytest.raises(ConfigError, match="dagger: true needs data.pilot_laps.models"):
+        demo_app.dagger_round(_demo(tmp_path), tmp_path / "out", None)

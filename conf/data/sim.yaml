@@ -29,6 +29,7 @@ pilot_laps:                   # DAgger (docs/training.md): laps a trained hierar
                               # steering (trainer.target=expert), added to a model's base laps
   checkpoints: null           # the driving hierarchy's folder (its handover.json / task_filter.json used); null: off
   classifier: null            # its classifier (null: the config's `classifier`, else mcn)
+  servants: null              # its servant per task (a zoo's `servants`; null: the config's, else the registry's)
   laps_per_direction: 1       # per training track
   tracks: null                # on the first this many training tracks (null: every one)
   seed: 500                   # these laps' simulator seed

@@ -8,7 +8,10 @@
 # epoch and the fits chosen on roads no training saw); 10 more are the test laps; and the bundled five-zone
 # track, which none of them trained on either, is driven closed loop (offline with data.test_tracks=[five_zone]).
 # The MCN's choice is filtered over time (task_filter: auto, fitted on the validation laps; docs/deploy.md).
-#   hmt demo experiment=generalize                      # record, train the seven models, evaluate, drive
+# Then DAgger's round (dagger: true): the trained hierarchy drives the servants' 12 tracks, the expert taking the
+# wheel off the line, and SRN 3 (the tight-turn servant, where every closed-loop failure was) trains again on its
+# 24 base laps and those 24; the first round's checkpoints stay in checkpoints-round0.
+#   hmt demo experiment=generalize                      # record, train the seven models, DAgger, evaluate, drive
 #   hmt evaluate experiment=generalize checkpoints=runs/generalize/checkpoints 'tracks=${data.test_tracks}'
 schedule:
   name: generalize    # the demo writes runs/generalize
@@ -38,6 +41,11 @@ data:
   val_laps_per_direction: 1
   test_laps_per_direction: 0    # the training tracks hold no test laps: the test is on tracks no model saw
   test_track_laps_per_direction: 1
+  pilot_laps:                   # DAgger (docs/tracks.md): laps the trained hierarchy drives, the expert taking over off
+    tracks: 12                  # the line, on the 12 tracks the servants train on; checkpoints: the demo gives its first
+    models: [srn_zone3]         # round's (by hand: data.pilot_laps.checkpoints=runs/generalize/checkpoints-round0)
+dagger: true          # the demo's DAgger round: the trained hierarchy drives the 12 servant tracks (data.pilot_laps below),
+                      # the tight-turn servant trains again with those laps (docs/results.md "DAgger")
 classifier: lean_mcn  # the MCN of zoo=lean, with the paper's servants
 task_filter: auto     # evaluate fits it on the validation tracks (task_filter.json beside the checkpoints)
 closed_loop:

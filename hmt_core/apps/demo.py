@@ -4,6 +4,10 @@
    hmt-frames files (reused on later runs);
 2. trains the MCN, the five SRNs and PilotNet (`hmt_core.train.train`, each an MLflow run under one
    parent run "demo"), each on its base laps as in the paper's Table 1, scaled down;
+   with ``dagger: true`` (experiment=generalize), then DAgger's round: the trained hierarchy drives the
+   training tracks with the expert taking over off the line (``data.pilot_laps``), and the models of
+   ``data.pilot_laps.models`` train again with those laps; the first round's checkpoints stay in
+   ``checkpoints-round0``;
 3. evaluates on held-out laps and drives closed loop on the simulator (`hmt_core.evaluate`);
 4. prints a summary table and the report's path.
 """
@@ -14,11 +18,12 @@ import shutil
 import time
 from pathlib import Path
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from hmt_core.config import hydra_app
 from hmt_core.evaluate import evaluate, format_summary
 from hmt_core.config.schema import handover_value, task_filter_value
+from hmt_core.errors import ConfigError
 from hmt_core.tasks import get_tasks
 from hmt_core.train import headline_metric, train
 from hmt_core.train.compose import compose_with, study_paths, train_config
@@ -30,9 +35,12 @@ from ._common import say
 _say = functools.partial(say, "demo")
 
 
-def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str, dict]:
-    """Train every model of the hierarchy and the baseline; checkpoints land in out/checkpoints."""
-    names = [cfg.classifier, *get_tasks().with_servants(cfg.get("servants")).servants(), cfg.baseline]
+def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list[str] | None = None,
+              pilot_laps: dict | None = None, tag: str = "") -> dict[str, dict]:
+    """Train every model of the hierarchy and the baseline (or `names`); checkpoints land in out/checkpoints.
+    `pilot_laps`: ``data.pilot_laps`` keys for these trainings (DAgger's round), `tag` their runs' suffix."""
+    if names is None:
+        names = [cfg.classifier, *get_tasks().with_servants(cfg.get("servants")).servants(), cfg.baseline]
     ckpts = out / "checkpoints"
     ckpts.mkdir(parents=True, exist_ok=True)
     results = {}
@@ -42,8 +50,9 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str
             _say(f"({i}/{len(names)}) {name}: reusing {dst}")
             results[name] = {"model": name, "checkpoint": str(dst), "reused": True}
             continue
-        tcfg = train_config(cfg, name, out / "train" / name,
-                            tracking={"run_name": name, "parent_run_id": parent_run_id})
+        extra = {"data": {"pilot_laps": pilot_laps}} if pilot_laps else {}
+        tcfg = train_config(cfg, name, out / "train" / f"{name}{tag}",
+                            tracking={"run_name": f"{name}{tag}", "parent_run_id": parent_run_id}, **extra)
         laps, epochs = schedule_entry(tcfg, name, tcfg.model.get("schedule_as"))
         _say(f"({i}/{len(names)}) training {name}: {epochs or tcfg.trainer.epochs} epochs on "
              f"{laps or 'all'} base laps")
@@ -56,6 +65,25 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str
              f"{r['seconds']:.0f} s")
         results[name] = r
     return results
+
+
+def dagger_round(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str, dict]:
+    """DAgger's round (``dagger: true``): the first round's checkpoints are kept in ``out/checkpoints-round0``
+    (with ``reuse_models``, an existing round 0 is kept as it is); their hierarchy drives the laps of
+    ``data.pilot_laps`` (`hmt_core.train.laps.pilot_laps`), and each model of ``data.pilot_laps.models`` trains
+    again on its base laps and those, into ``out/checkpoints``."""
+    models = [str(m) for m in (cfg.data.get("pilot_laps") or {}).get("models") or []]
+    if not models:
+        raise ConfigError("dagger: true needs data.pilot_laps.models, the models to train again on the laps the "
+                          "hierarchy drives")
+    ckpts, round0 = out / "checkpoints", out / "checkpoints-round0"
+    if not (cfg.reuse_models and round0.is_dir()):
+        shutil.rmtree(round0, ignore_errors=True)
+        shutil.copytree(ckpts, round0)
+    _say(f"    DAgger: the hierarchy of {round0} drives the training tracks; training {', '.join(models)} again")
+    servants = OmegaConf.to_container(cfg.servants, resolve=True) if cfg.get("servants") else None
+    return train_all(cfg, out, parent_run_id, names=models, tag="-dagger",
+                     pilot_laps={"checkpoints": str(round0), "classifier": str(cfg.classifier), "servants": servants})
 
 
 def summary_table(results: dict[str, dict], evaluation: dict) -> str:
@@ -100,6 +128,8 @@ def run_demo(cfg: DictConfig) -> dict:
     parent = Tracker.start(cfg.tracking, run_name="demo", tags={"hmt.kind": "demo"}) if cfg.tracking.enabled else None
     _say("2/3 training the MCN, the SRNs and PilotNet")
     results = train_all(cfg, out, parent.run_id if parent else None)
+    if cfg.get("dagger"):
+        results.update({f"{k} (DAgger)": v for k, v in dagger_round(cfg, out, parent.run_id if parent else None).items()})
     _say("3/3 evaluating on held-out laps and driving closed loop")
     ecfg = evaluate_config(cfg, out)
     if parent:

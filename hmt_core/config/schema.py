@@ -110,6 +110,7 @@ class PilotLapsConf:
 
     checkpoints: str | None = None  # the hierarchy that drives (its folder; handover.json, task_filter.json used); null: off
     classifier: str | None = None  # its classifier (null: the config's `classifier`, else mcn)
+    servants: dict[str, str] | None = None  # its servant per task (a zoo's `servants`; null: the config's, else the registry's)
     laps_per_direction: int = 1  # per training track
     tracks: int | None = None  # on the first this many training tracks (null: every one)
     seed: int = 500  # the simulator seed of these laps (not the expert laps')
@@ -427,6 +428,7 @@ class DemoAppConf:
     handover: Any = 0
     task_filter: Any = 0
     reuse_models: bool = False
+    dagger: bool = False  # then DAgger's round: data.pilot_laps.models again on the laps the trained hierarchy drives
     closed_loop: StudyClosedLoopConf = field(default_factory=StudyClosedLoopConf)
     expert_reference: EvalReferenceConf = field(default_factory=EvalReferenceConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)

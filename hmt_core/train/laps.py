@@ -228,7 +228,7 @@ def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> lis
     folder = Path(str(pl.checkpoints))
     if not folder.is_dir():
         raise ConfigError("data.pilot_laps.checkpoints: no such folder", path=folder)
-    tasks = get_tasks().with_servants(cfg.get("servants"))
+    tasks = get_tasks().with_servants(pl.get("servants") or cfg.get("servants"))
     classifier = str(pl.get("classifier") or cfg.get("classifier") or "mcn")
     names = [classifier, *tasks.servants()]
     n = int(pl.get("laps_per_direction", 1))
