@@ -20,6 +20,8 @@ from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import get_tasks
 from hmt_core.train import laps as train_data
 
+from conftest import randomize_head
+
 RATE = 5.0
 SMALL = ("{generated: 2, seed: 3, tasks: [straightaway,swerve,tight_turn,gradual_turn,chicane], pieces: [5, 5], "
          "straight: [1.5, 2.5], max_radius: 3.0}")
@@ -164,3 +166,18 @@ def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_agai
 def test_the_demo_s_dagger_round_needs_the_models_to_train_again(tmp_path):
     with pytest.raises(ConfigError, match="dagger: true needs data.pilot_laps.models"):
         demo_app.dagger_round(_demo(tmp_path), tmp_path / "out", None)
+
+
+def test_a_list_of_checkpoint_folders_drives_one_set_of_laps_each(tmp_path, checkpoints):
+    """DAgger's rounds: each folder's hierarchy drives its own laps (its own dataset folder), and all join."""
+    other = tmp_path / "round1"
+    other.mkdir()
+    for p in checkpoints.glob("*.safetensors"):
+        (other / p.name).write_bytes(p.read_bytes())
+    save_checkpoint(randomize_head(build_model("srn_zone1"), seed=1), other / "srn_zone1.safetensors")  # round 1's
+    data = tmp_path / "data"
+    one = train_data.pilot_laps(_cfg(data, f"data.pilot_laps.checkpoints={checkpoints}", "data.pilot_laps.tracks=1"))
+    both = train_data.pilot_laps(_cfg(data, f"data.pilot_laps.checkpoints=[{checkpoints},{other}]",
+                                      "data.pilot_laps.tracks=1"))
+    assert both[:2] == one and len(both) == 4
+    assert len({p.parent.parent for p in both}) == 2  # one dataset folder per checkpoint set

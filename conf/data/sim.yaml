@@ -27,7 +27,8 @@ cache: auto                   # keep the frames in memory: true, false, or auto 
 pilot_laps:                   # DAgger (docs/training.md): laps a trained hierarchy drives on each training track, the
                               # expert taking the wheel off the line; every frame labelled with the noise-free expert's
                               # steering (trainer.target=expert), added to a model's base laps
-  checkpoints: null           # the driving hierarchy's folder (its handover.json / task_filter.json used); null: off
+  checkpoints: null           # the driving hierarchy's folder (its handover.json / task_filter.json used), or a list of
+                              # them (DAgger's rounds: each drives its own laps, all join); null: off
   classifier: null            # its classifier (null: the config's `classifier`, else mcn)
   servants: null              # its servant per task (a zoo's `servants`; null: the config's, else the registry's)
   laps_per_direction: 1       # per training track

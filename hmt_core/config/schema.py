@@ -108,7 +108,8 @@ class PilotLapsConf:
     """DAgger's data (hmt_core.train.laps.pilot_laps): laps a trained hierarchy drives on every training track,
     the expert taking over off the line, each frame labelled with the noise-free expert's steering."""
 
-    checkpoints: str | None = None  # the hierarchy that drives (its folder; handover.json, task_filter.json used); null: off
+    checkpoints: Any = None  # the hierarchy that drives (its folder; handover.json, task_filter.json used), or a list of
+    # folders (DAgger's rounds: each drives its own laps, all of them join); null: off
     classifier: str | None = None  # its classifier (null: the config's `classifier`, else mcn)
     servants: dict[str, str] | None = None  # its servant per task (a zoo's `servants`; null: the config's, else the registry's)
     laps_per_direction: int = 1  # per training track

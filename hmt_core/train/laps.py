@@ -30,6 +30,7 @@ import math
 from pathlib import Path
 
 from filelock import FileLock
+from omegaconf import ListConfig
 
 from hmt_core.config.schema import sim_seeds
 from hmt_core.data.datasets import base_laps
@@ -211,7 +212,7 @@ def _folder_digest(folder: Path, names: list[str]) -> str:
 
 def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> list[Path]:
     """DAgger's data (``data.pilot_laps``): the frames files of the laps the hierarchy of
-    ``pilot_laps.checkpoints`` drives on every training track (the first ``pilot_laps.tracks``), recorded once per checkpoint set into
+    ``pilot_laps.checkpoints`` (a folder, or a list of them: DAgger's rounds, each driving its own laps) drives on every training track (the first ``pilot_laps.tracks``), recorded once per checkpoint set into
     ``<training dataset folder>-pilot<hash>``; [] when off or when `model_cfg` is not among
     ``pilot_laps.models``. Their label is the expert's, so a servant needs ``trainer.target=expert``."""
     d, pl = cfg.data, cfg.data.get("pilot_laps") or {}
@@ -225,9 +226,11 @@ def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> lis
     if model_cfg is not None and model_cfg.get("role") != "classifier" and str(cfg.trainer.get("target")) != "expert":
         raise ConfigError("data.pilot_laps: their recorded steering is the network's own command; train on the "
                           "expert's (trainer.target=expert)")
-    folder = Path(str(pl.checkpoints))
-    if not folder.is_dir():
-        raise ConfigError("data.pilot_laps.checkpoints: no such folder", path=folder)
+    spec = pl.checkpoints
+    folders = [Path(str(f)) for f in (spec if isinstance(spec, (list, tuple, ListConfig)) else [spec])]
+    for folder in folders:
+        if not folder.is_dir():
+            raise ConfigError("data.pilot_laps.checkpoints: no such folder", path=folder)
     tasks = get_tasks().with_servants(pl.get("servants") or cfg.get("servants"))
     classifier = str(pl.get("classifier") or cfg.get("classifier") or "mcn")
     names = [classifier, *tasks.servants()]
@@ -235,10 +238,6 @@ def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> lis
     if n < 1:
         raise ConfigError(f"data.pilot_laps.laps_per_direction: must be >= 1, got {n}")
     takeover, giveback, seed = float(pl.get("takeover", 0.5)), float(pl.get("giveback", 0.2)), int(pl.get("seed", 500))
-    tag = hashlib.sha256(json.dumps([_folder_digest(folder, names), takeover, giveback], sort_keys=True)
-                         .encode()).hexdigest()[:8]
-    driver = None
-    out: list[Path] = []
     tracks = list(dict.fromkeys(t for t, _s, role in sim_datasets(d, cfg.paths.data_dir) if role == "train"))
     first = pl.get("tracks")
     if first is not None:
@@ -246,13 +245,18 @@ def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> lis
             raise ConfigError(f"data.pilot_laps.tracks: must be a number of training tracks in 1..{len(tracks)} "
                               f"(null: all), got {first!r}")
         tracks = tracks[:first]
-    for track in tracks:
-        base = sim_dataset_dir(d, cfg.paths.data_dir, seed, track, "train")
-        if driver is None:
-            driver = _driver(folder, classifier, tasks)  # one that fails to load is one line before any recording
-        kwargs = {**_sim_options(d, cfg.paths.data_dir, "train"), "driver": driver, "takeover": takeover,
-                  "giveback": giveback}
-        out += _prepare(d, base.with_name(f"{base.name}-pilot{tag}"), track, seed, n, kwargs, progress)
+    out: list[Path] = []
+    for folder in folders:  # DAgger's rounds: each hierarchy drives its own laps, all of them join
+        tag = hashlib.sha256(json.dumps([_folder_digest(folder, names), takeover, giveback], sort_keys=True)
+                             .encode()).hexdigest()[:8]
+        driver = None
+        for track in tracks:
+            base = sim_dataset_dir(d, cfg.paths.data_dir, seed, track, "train")
+            if driver is None:
+                driver = _driver(folder, classifier, tasks)  # one that fails to load is one line before any recording
+            kwargs = {**_sim_options(d, cfg.paths.data_dir, "train"), "driver": driver, "takeover": takeover,
+                      "giveback": giveback}
+            out += _prepare(d, base.with_name(f"{base.name}-pilot{tag}"), track, seed, n, kwargs, progress)
     return out
 
 
