@@ -145,7 +145,8 @@ def _demo(tmp_path, *extra):
 
 
 def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_again(tmp_path, checkpoints):
-    cfg = _demo(tmp_path, "+data.pilot_laps.models=[srn_zone1]", "+data.pilot_laps.tracks=1")
+    cfg = _demo(tmp_path, "+data.pilot_laps.models=[srn_zone1]", "+data.pilot_laps.tracks=1", "task_filter=auto",
+                "data.val_laps_per_direction=1")
     out = tmp_path / "runs" / "demo"
     (out / "checkpoints").mkdir(parents=True)
     for p in checkpoints.glob("*.safetensors"):
@@ -154,6 +155,8 @@ def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_agai
     res = demo_app.dagger_round(cfg, out, None)
     assert set(res) == {"srn_zone1"} and res["srn_zone1"]["model"] == "srn_zone1"
     round0 = {p.name: p.read_bytes() for p in (out / "checkpoints-round0").iterdir()}
+    fit = round0.pop("task_filter.json")  # round 0 drove with the filter fitted on the validation laps
+    assert b'"chosen"' in fit and b'"laps"' in fit
     assert round0 == before  # the first round's checkpoints, every one, as they were
     now = {p.name: p.read_bytes() for p in (out / "checkpoints").iterdir()}
     assert now["srn_zone1.safetensors"] != before["srn_zone1.safetensors"]  # trained again

@@ -22,6 +22,9 @@ from omegaconf import DictConfig, OmegaConf
 
 from hmt_core.config import hydra_app
 from hmt_core.evaluate import evaluate, format_summary
+from hmt_core.evaluate.handover import set_handover, set_task_filter
+from hmt_core.models.checkpoint import load_models
+from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.config.schema import handover_value, task_filter_value
 from hmt_core.errors import ConfigError
 from hmt_core.tasks import get_tasks
@@ -67,9 +70,23 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list
     return results
 
 
+def drive_settings(cfg: DictConfig, out: Path, folder: Path) -> None:
+    """The hierarchy of `folder` drives as the evaluation will: its ``task_filter`` and ``handover`` fitted on the
+    validation laps (``auto``) and saved beside its checkpoints, where the DAgger round's driver reads them."""
+    tasks = get_tasks().with_servants(cfg.get("servants"))
+    names = [str(cfg.classifier), *tasks.servants()]
+    ecfg = evaluate_config(cfg, out)
+    d = Dispatcher.from_registry(load_models(folder, names), classifier=str(cfg.classifier), tasks=tasks)
+    trainer = cfg.get("trainer") or {}
+    set_task_filter(d, cfg.get("task_filter", 0), ecfg, checkpoints=folder, names=names)
+    set_handover(d, cfg.get("handover", 0), ecfg, checkpoints=folder, names=names, lead=int(trainer.get("label_lead", 0)),
+                 target="expert" if str(trainer.get("val_target") or trainer.get("target")) == "expert" else "steering")
+
+
 def dagger_round(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str, dict]:
     """DAgger's round (``dagger: true``): the first round's checkpoints are kept in ``out/checkpoints-round0``
-    (with ``reuse_models``, an existing round 0 is kept as it is); their hierarchy drives the laps of
+    (with ``reuse_models``, an existing round 0 is kept as it is), with the task filter and handover it drives
+    with (`drive_settings`); their hierarchy drives the laps of
     ``data.pilot_laps`` (`hmt_core.train.laps.pilot_laps`), and each model of ``data.pilot_laps.models`` trains
     again on its base laps and those, into ``out/checkpoints``."""
     models = [str(m) for m in (cfg.data.get("pilot_laps") or {}).get("models") or []]
@@ -80,6 +97,7 @@ def dagger_round(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[
     if not (cfg.reuse_models and round0.is_dir()):
         shutil.rmtree(round0, ignore_errors=True)
         shutil.copytree(ckpts, round0)
+        drive_settings(cfg, out, round0)
     _say(f"    DAgger: the hierarchy of {round0} drives the training tracks; training {', '.join(models)} again")
     servants = OmegaConf.to_container(cfg.servants, resolve=True) if cfg.get("servants") else None
     return train_all(cfg, out, parent_run_id, names=models, tag="-dagger",
