@@ -18,9 +18,10 @@ task_filter: 0             # the MCN's probabilities filtered over time (Dispatc
 handover: 0                # frames from a task switch on in which the outgoing and the incoming servant share the steering
                            # (Dispatcher); 0: the paper's hard switch; auto: the value that steers the validation laps best
 reuse_models: false        # true: keep checkpoints already in out_dir/checkpoints
-dagger: false              # true: then DAgger's round: the trained hierarchy drives the training tracks (data.pilot_laps,
-                           # the expert taking over off the line) and data.pilot_laps.models train again with those laps;
-                           # the first round's checkpoints stay in out_dir/checkpoints-round0
+dagger: 0                  # N: then N rounds of DAgger: the trained hierarchy drives the training tracks (data.pilot_laps,
+                           # the expert taking over off the line) and data.pilot_laps.models train again with those laps
+                           # and the earlier rounds'; round k's starting checkpoints stay in out_dir/checkpoints-round<k>
+dagger_trainer: {}         # trainer keys of the DAgger rounds' trainings (experiment=generalize: ema_epochs)
 data:                      # simulated laps, recorded once into paths.data_dir and reused
   source: sim
   track: five_zone

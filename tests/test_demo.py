@@ -322,6 +322,6 @@ def test_generalize_trains_the_mcn_on_every_training_track_and_validates_on_unse
     assert cfg.trainer.target == "expert" and cfg.data.randomize == "auto"
     # the demo's DAgger round: the tight-turn servant again, with the laps the hierarchy drives on those 12 tracks
     demo = compose("demo", ["experiment=generalize"])
-    assert demo.dagger is True and list(demo.data.pilot_laps.models) == ["srn_zone3"]
+    assert demo.dagger == 1 and list(demo.data.pilot_laps.models) == ["srn_zone3"] and demo.dagger_trainer.ema_epochs == 2
     assert demo.data.pilot_laps.tracks == 12 and demo.data.pilot_laps.get("checkpoints") is None  # the demo: round 0
-    assert compose("demo", []).dagger is False
+    assert compose("demo", []).dagger == 0

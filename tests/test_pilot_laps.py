@@ -15,7 +15,7 @@ from hmt_core.drive.record import Takeover, record_laps
 from hmt_core.errors import ConfigError
 from hmt_core.interfaces import Decision, Pilot
 from hmt_core.models.builder import build_model
-from hmt_core.models.checkpoint import save_checkpoint
+from hmt_core.models.checkpoint import read_checkpoint_meta, save_checkpoint
 from hmt_core.sim.setup import SimSetup
 from hmt_core.tasks import get_tasks
 from hmt_core.train import laps as train_data
@@ -141,18 +141,18 @@ def _demo(tmp_path, *extra):
                             "+data.randomize=false", "data.train_laps_per_direction=1", "data.test_laps_per_direction=1",
                             "schedule.models.srn_zone1.base_laps=2", "schedule.models.srn_zone1.epochs=1",
                             "+trainer.limit_batches=2", "+trainer.target=expert", "trainer.progress=false",
-                            "tracking.enabled=false", "dagger=true", *extra])
+                            "tracking.enabled=false", "dagger=1", *extra])
 
 
 def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_again(tmp_path, checkpoints):
     cfg = _demo(tmp_path, "+data.pilot_laps.models=[srn_zone1]", "+data.pilot_laps.tracks=1", "task_filter=auto",
-                "data.val_laps_per_direction=1")
+                "data.val_laps_per_direction=1", "+dagger_trainer.ema_epochs=1")
     out = tmp_path / "runs" / "demo"
     (out / "checkpoints").mkdir(parents=True)
     for p in checkpoints.glob("*.safetensors"):
         (out / "checkpoints" / p.name).write_bytes(p.read_bytes())
     before = {p.name: p.read_bytes() for p in (out / "checkpoints").iterdir()}
-    res = demo_app.dagger_round(cfg, out, None)
+    res = demo_app.dagger_round(cfg, out, None, 1)
     assert set(res) == {"srn_zone1"} and res["srn_zone1"]["model"] == "srn_zone1"
     round0 = {p.name: p.read_bytes() for p in (out / "checkpoints-round0").iterdir()}
     fit = round0.pop("task_filter.json")  # round 0 drove with the filter fitted on the validation laps
@@ -164,11 +164,22 @@ def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_agai
         {k: v for k, v in before.items() if k != "srn_zone1.safetensors"}
     pilot = [p for p in res["srn_zone1"]["train_laps"] if "-pilot" in p]
     assert len(pilot) == 2 and len(res["srn_zone1"]["train_laps"]) == 4  # its 2 base laps and 1 driven lap each way
+    config = read_checkpoint_meta(out / "checkpoints" / "srn_zone1.safetensors")["config"]
+    assert config["trainer"]["ema_epochs"] == 1  # dagger_trainer's keys reach the round's training
+    # round 2: round 1's result drives its own laps; the model trains on both rounds' laps
+    first = now["srn_zone1.safetensors"]
+    res2 = demo_app.dagger_round(cfg, out, None, 2)
+    assert (out / "checkpoints-round1" / "srn_zone1.safetensors").read_bytes() == first
+    pilot2 = [p for p in res2["srn_zone1"]["train_laps"] if "-pilot" in p]
+    assert pilot2[:2] == pilot and len(pilot2) == 4 and len({str(p).split("/frames/")[0] for p in pilot2}) == 2
 
 
 def test_the_demo_s_dagger_round_needs_the_models_to_train_again(tmp_path):
-    with pytest.raises(ConfigError, match="dagger: true needs data.pilot_laps.models"):
+    with pytest.raises(ConfigError, match="dagger: needs data.pilot_laps.models"):
         demo_app.dagger_round(_demo(tmp_path), tmp_path / "out", None)
+    for bad in ("true", "-1"):
+        with pytest.raises(ConfigError, match="dagger: must be a number of DAgger rounds >= 0"):
+            demo_app.dagger_rounds(_demo(tmp_path, f"dagger={bad}"))
 
 
 def test_a_list_of_checkpoint_folders_drives_one_set_of_laps_each(tmp_path, checkpoints):

@@ -8,7 +8,7 @@
 # epoch and the fits chosen on roads no training saw); 10 more are the test laps; and the bundled five-zone
 # track, which none of them trained on either, is driven closed loop (offline with data.test_tracks=[five_zone]).
 # The MCN's choice is filtered over time (task_filter: auto, fitted on the validation laps; docs/deploy.md).
-# Then DAgger's round (dagger: true): the trained hierarchy drives the servants' 12 tracks, the expert taking the
+# Then DAgger's round (dagger: 1): the trained hierarchy drives the servants' 12 tracks, the expert taking the
 # wheel off the line, and SRN 3 (the tight-turn servant, where every closed-loop failure was) trains again on its
 # 24 base laps and those 24; the first round's checkpoints stay in checkpoints-round0.
 #   hmt demo experiment=generalize                      # record, train the seven models, DAgger, evaluate, drive
@@ -44,8 +44,10 @@ data:
   pilot_laps:                   # DAgger (docs/tracks.md): laps the trained hierarchy drives, the expert taking over off
     tracks: 12                  # the line, on the 12 tracks the servants train on; checkpoints: the demo gives its first
     models: [srn_zone3]         # round's (by hand: data.pilot_laps.checkpoints=runs/generalize/checkpoints-round0)
-dagger: true          # the demo's DAgger round: the trained hierarchy drives the 12 servant tracks (data.pilot_laps below),
+dagger: 1             # the demo's DAgger round: the trained hierarchy drives the 12 servant tracks (data.pilot_laps below),
                       # the tight-turn servant trains again with those laps (docs/results.md "DAgger")
+dagger_trainer:       # ... with the weights averaged over 2 epochs: its validation curve jumps from epoch to epoch; chosen
+  ema_epochs: 2       # on the 10 closed-loop validation tracks (seed 1600) against the raw weights
 classifier: lean_mcn  # the MCN of zoo=lean, with the paper's servants
 task_filter: auto     # evaluate fits it on the validation tracks (task_filter.json beside the checkpoints)
 closed_loop:

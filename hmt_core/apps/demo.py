@@ -4,10 +4,10 @@
    hmt-frames files (reused on later runs);
 2. trains the MCN, the five SRNs and PilotNet (`hmt_core.train.train`, each an MLflow run under one
    parent run "demo"), each on its base laps as in the paper's Table 1, scaled down;
-   with ``dagger: true`` (experiment=generalize), then DAgger's round: the trained hierarchy drives the
+   with ``dagger: N`` (experiment=generalize: 1), then N rounds of DAgger: the trained hierarchy drives the
    training tracks with the expert taking over off the line (``data.pilot_laps``), and the models of
-   ``data.pilot_laps.models`` train again with those laps; the first round's checkpoints stay in
-   ``checkpoints-round0``;
+   ``data.pilot_laps.models`` train again with those laps (and the earlier rounds'); each round's starting
+   checkpoints stay in ``checkpoints-round<k>``;
 3. evaluates on held-out laps and drives closed loop on the simulator (`hmt_core.evaluate`);
 4. prints a summary table and the report's path.
 """
@@ -39,9 +39,10 @@ _say = functools.partial(say, "demo")
 
 
 def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list[str] | None = None,
-              pilot_laps: dict | None = None, tag: str = "") -> dict[str, dict]:
+              pilot_laps: dict | None = None, tag: str = "", trainer: dict | None = None) -> dict[str, dict]:
     """Train every model of the hierarchy and the baseline (or `names`); checkpoints land in out/checkpoints.
-    `pilot_laps`: ``data.pilot_laps`` keys for these trainings (DAgger's round), `tag` their runs' suffix."""
+    `pilot_laps`: ``data.pilot_laps`` keys for these trainings and `trainer` trainer keys (a DAgger round), `tag`
+    their runs' suffix."""
     if names is None:
         names = [cfg.classifier, *get_tasks().with_servants(cfg.get("servants")).servants(), cfg.baseline]
     ckpts = out / "checkpoints"
@@ -54,6 +55,8 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list
             results[name] = {"model": name, "checkpoint": str(dst), "reused": True}
             continue
         extra = {"data": {"pilot_laps": pilot_laps}} if pilot_laps else {}
+        if trainer:
+            extra["trainer"] = trainer
         tcfg = train_config(cfg, name, out / "train" / f"{name}{tag}",
                             tracking={"run_name": f"{name}{tag}", "parent_run_id": parent_run_id}, **extra)
         laps, epochs = schedule_entry(tcfg, name, tcfg.model.get("schedule_as"))
@@ -83,25 +86,37 @@ def drive_settings(cfg: DictConfig, out: Path, folder: Path) -> None:
                  target="expert" if str(trainer.get("val_target") or trainer.get("target")) == "expert" else "steering")
 
 
-def dagger_round(cfg: DictConfig, out: Path, parent_run_id: str | None) -> dict[str, dict]:
-    """DAgger's round (``dagger: true``): the first round's checkpoints are kept in ``out/checkpoints-round0``
-    (with ``reuse_models``, an existing round 0 is kept as it is), with the task filter and handover it drives
-    with (`drive_settings`); their hierarchy drives the laps of
-    ``data.pilot_laps`` (`hmt_core.train.laps.pilot_laps`), and each model of ``data.pilot_laps.models`` trains
-    again on its base laps and those, into ``out/checkpoints``."""
+def dagger_rounds(cfg: DictConfig) -> int:
+    """``dagger``: DAgger's rounds after the first training (0: none); one line when it is not a count."""
+    n = cfg.get("dagger", 0)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ConfigError(f"dagger: must be a number of DAgger rounds >= 0, got {n!r}")
+    return n
+
+
+def dagger_round(cfg: DictConfig, out: Path, parent_run_id: str | None, k: int = 1) -> dict[str, dict]:
+    """DAgger's round `k` (``dagger: N`` runs rounds 1..N): the checkpoints trained so far are kept in
+    ``out/checkpoints-round<k-1>`` (with ``reuse_models``, an existing one is kept as it is), with the task filter
+    and handover they drive with (`drive_settings`); the hierarchy of each earlier round drives its laps of
+    ``data.pilot_laps`` (`hmt_core.train.laps.pilot_laps`: each round's laps are recorded once), and each model of
+    ``data.pilot_laps.models`` trains again on its base laps and all of those, with ``dagger_trainer``'s keys,
+    into ``out/checkpoints``."""
     models = [str(m) for m in (cfg.data.get("pilot_laps") or {}).get("models") or []]
     if not models:
-        raise ConfigError("dagger: true needs data.pilot_laps.models, the models to train again on the laps the "
+        raise ConfigError("dagger: needs data.pilot_laps.models, the models to train again on the laps the "
                           "hierarchy drives")
-    ckpts, round0 = out / "checkpoints", out / "checkpoints-round0"
-    if not (cfg.reuse_models and round0.is_dir()):
-        shutil.rmtree(round0, ignore_errors=True)
-        shutil.copytree(ckpts, round0)
-        drive_settings(cfg, out, round0)
-    _say(f"    DAgger: the hierarchy of {round0} drives the training tracks; training {', '.join(models)} again")
+    ckpts, last = out / "checkpoints", out / f"checkpoints-round{k - 1}"
+    if not (cfg.reuse_models and last.is_dir()):
+        shutil.rmtree(last, ignore_errors=True)
+        shutil.copytree(ckpts, last)
+        drive_settings(cfg, out, last)
+    rounds = [str(out / f"checkpoints-round{j}") for j in range(k)]
+    _say(f"    DAgger round {k}: the hierarchies of {', '.join(rounds)} drive the training tracks; training "
+         f"{', '.join(models)} again")
     servants = OmegaConf.to_container(cfg.servants, resolve=True) if cfg.get("servants") else None
-    return train_all(cfg, out, parent_run_id, names=models, tag="-dagger",
-                     pilot_laps={"checkpoints": str(round0), "classifier": str(cfg.classifier), "servants": servants})
+    trainer = OmegaConf.to_container(cfg.dagger_trainer, resolve=True) if cfg.get("dagger_trainer") else None
+    return train_all(cfg, out, parent_run_id, names=models, tag=f"-dagger{k}", trainer=trainer,
+                     pilot_laps={"checkpoints": rounds, "classifier": str(cfg.classifier), "servants": servants})
 
 
 def summary_table(results: dict[str, dict], evaluation: dict) -> str:
@@ -146,8 +161,9 @@ def run_demo(cfg: DictConfig) -> dict:
     parent = Tracker.start(cfg.tracking, run_name="demo", tags={"hmt.kind": "demo"}) if cfg.tracking.enabled else None
     _say("2/3 training the MCN, the SRNs and PilotNet")
     results = train_all(cfg, out, parent.run_id if parent else None)
-    if cfg.get("dagger"):
-        results.update({f"{k} (DAgger)": v for k, v in dagger_round(cfg, out, parent.run_id if parent else None).items()})
+    for k in range(1, dagger_rounds(cfg) + 1):
+        results.update({f"{name} (DAgger {k})": r for name, r in
+                        dagger_round(cfg, out, parent.run_id if parent else None, k).items()})
     _say("3/3 evaluating on held-out laps and driving closed loop")
     ecfg = evaluate_config(cfg, out)
     if parent:

@@ -429,7 +429,8 @@ class DemoAppConf:
     handover: Any = 0
     task_filter: Any = 0
     reuse_models: bool = False
-    dagger: bool = False  # then DAgger's round: data.pilot_laps.models again on the laps the trained hierarchy drives
+    dagger: int = 0  # rounds of DAgger after the first training: data.pilot_laps.models again on the laps the hierarchy drives
+    dagger_trainer: dict[str, Any] = field(default_factory=dict)  # trainer keys of the DAgger rounds' trainings
     closed_loop: StudyClosedLoopConf = field(default_factory=StudyClosedLoopConf)
     expert_reference: EvalReferenceConf = field(default_factory=EvalReferenceConf)
     tracking: TrackingConf = field(default_factory=TrackingConf)
