@@ -89,7 +89,8 @@ def _cfg(data, *extra):
                                       "trainer.progress=false", *extra]))
 
 
-def test_pilot_laps_are_recorded_once_per_checkpoint_set_and_join_the_base_laps(tmp_path, checkpoints):
+def test_pilot_laps_are_recorded_once_per_checkpoint_set_and_join_the_base_laps(tmp_path, checkpoints, caplog):
+    caplog.set_level("INFO", logger="hmt_core.train")
     data = tmp_path / "data"
     cfg = _cfg(data, f"data.pilot_laps.checkpoints={checkpoints}", "data.pilot_laps.tracks=1")
     files = train_data.frames_files(cfg.data, data, progress=False)
@@ -97,6 +98,8 @@ def test_pilot_laps_are_recorded_once_per_checkpoint_set_and_join_the_base_laps(
     plain = train_data.split(_cfg(data), files, model)[0]
     train, val, test = train_data.split(cfg, files, model)
     pilot = train[len(plain):]
+    said = [r.getMessage() for r in caplog.records if r.getMessage().startswith("pilot laps gen_s3_000 ")]
+    assert len(said) == 2 and all("the expert drove" in m and "takeovers)" in m for m in said), said
     assert train[:len(plain)] == plain and len(pilot) == 2  # the base laps, then 1 lap each way on the first track
     assert not set(pilot) & set(files)  # not the expert's laps: their own dataset folder, never a test lap
     assert {p.parent.parent.name for p in pilot} == {p.parent.parent.name for p in pilot[:1]}

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -44,6 +45,7 @@ from hmt_core.sim.generate import resolve_tracks
 from hmt_core.sim.track import find_track_file, track_name
 from hmt_core.tasks import DIRECTIONS, get_tasks
 
+log = logging.getLogger("hmt_core.train")
 FRAME_SUFFIXES = (".h5", ".hdf5")
 _PREPARED: dict[tuple[str, int], list[Path]] = {}  # datasets this process has already checked
 
@@ -170,7 +172,12 @@ def _prepare(dcfg, root: Path, track: str, seed: int, n: int, kwargs: dict, prog
     frames = [frames_dir / output_name(laps_dir / name) for name in names]
     with FileLock(str(root / ".prepare.lock")):  # parallel jobs: one records, the others wait and reuse
         if not all(p.is_file() for p in frames):  # every frames file there: the lap logs are not needed
-            laps = [Path(p) for p in record_laps(laps_dir, n, track=track, seed=seed, **kwargs)]
+            rep: dict = {}
+            laps = [Path(p) for p in record_laps(laps_dir, n, track=track, seed=seed, report=rep, **kwargs)]
+            for d, r in rep["directions"].items():
+                if "takeovers" in r:  # pilot laps: how much of them the network drove
+                    log.info("pilot laps %s %s: the expert drove %d of %d frames (%d takeovers)", track_name(track), d,
+                             r["expert_frames"], r["driven_frames"], r["takeovers"])
             process_folder(laps, frames_dir, progress=progress)
             frames = [frames_dir / output_name(p) for p in laps]
             if not dcfg.get("keep_laps", True):

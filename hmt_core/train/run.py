@@ -131,9 +131,10 @@ def _log_start(job: Job, tracker: Tracker) -> None:
                              "window_macs": model.window_macs()})
         tracker.log_text(summary_table(model), "summary.txt")
         tracker.log_text(OmegaConf.to_yaml(cfg), "config.yaml")
-    log.info("training %s (%s%s) on %d base laps, %d held-out laps (%s), %d items, %d epochs, device %s%s",
+    pilot = sum("-pilot" in p.parent.parent.name for p in job.train_laps)  # DAgger's laps (data.pilot_laps)
+    log.info("training %s (%s%s) on %d base laps%s, %d held-out laps (%s), %d items, %d epochs, device %s%s",
              model.name, job.role, "" if job.task is None else f", task {job.task}",
-             len(job.train_laps), len(job.test_laps),
+             len(job.train_laps) - pilot, f" and {pilot} laps the hierarchy drove" if pilot else "", len(job.test_laps),
              f"{len(job.val_laps)} validation laps" if job.val_laps else "they also validate",
              len(job.train_ds), job.epochs, job.device,
              f", {job.info.world} processes" if job.info.active else "")
