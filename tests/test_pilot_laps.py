@@ -149,7 +149,8 @@ def _demo(tmp_path, *extra):
 
 def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_again(tmp_path, checkpoints):
     cfg = _demo(tmp_path, "+data.pilot_laps.models=[srn_zone1]", "+data.pilot_laps.tracks=1", "task_filter=auto",
-                "data.val_laps_per_direction=1", "+dagger_trainer.ema_epochs=1")
+                "data.val_laps_per_direction=1", "+dagger_trainer.ema_epochs=1",
+                "reuse_models=true")  # reuse: not round 0's own checkpoint, which the round is to replace
     out = tmp_path / "runs" / "demo"
     (out / "checkpoints").mkdir(parents=True)
     for p in checkpoints.glob("*.safetensors"):
@@ -169,6 +170,9 @@ def test_the_demo_s_dagger_round_keeps_round_0_and_trains_the_listed_models_agai
     assert len(pilot) == 2 and len(res["srn_zone1"]["train_laps"]) == 4  # its 2 base laps and 1 driven lap each way
     config = read_checkpoint_meta(out / "checkpoints" / "srn_zone1.safetensors")["config"]
     assert config["trainer"]["ema_epochs"] == 1  # dagger_trainer's keys reach the round's training
+    # run again with reuse_models: round 0 and round 1's model are kept, nothing is trained
+    assert demo_app.dagger_round(cfg, out, None, 1)["srn_zone1"].get("reused") is True
+    assert (out / "checkpoints" / "srn_zone1.safetensors").read_bytes() == now["srn_zone1.safetensors"]
     # round 2: round 1's result drives its own laps; the model trains on both rounds' laps
     first = now["srn_zone1.safetensors"]
     res2 = demo_app.dagger_round(cfg, out, None, 2)

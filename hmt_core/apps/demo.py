@@ -39,10 +39,12 @@ _say = functools.partial(say, "demo")
 
 
 def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list[str] | None = None,
-              pilot_laps: dict | None = None, tag: str = "", trainer: dict | None = None) -> dict[str, dict]:
+              pilot_laps: dict | None = None, tag: str = "", trainer: dict | None = None,
+              start: Path | None = None) -> dict[str, dict]:
     """Train every model of the hierarchy and the baseline (or `names`); checkpoints land in out/checkpoints.
     `pilot_laps`: ``data.pilot_laps`` keys for these trainings and `trainer` trainer keys (a DAgger round), `tag`
-    their runs' suffix."""
+    their runs' suffix; `start`: the round's starting checkpoints (``reuse_models`` reuses only a checkpoint that
+    is not the same file as its start, i.e. one this round already trained)."""
     if names is None:
         names = [cfg.classifier, *get_tasks().with_servants(cfg.get("servants")).servants(), cfg.baseline]
     ckpts = out / "checkpoints"
@@ -50,7 +52,9 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list
     results = {}
     for i, name in enumerate(names, 1):
         dst = ckpts / f"{name}.safetensors"
-        if cfg.reuse_models and dst.is_file():
+        fresh = start is not None and dst.is_file() and (start / dst.name).is_file() and \
+            dst.read_bytes() == (start / dst.name).read_bytes()
+        if cfg.reuse_models and dst.is_file() and not fresh:
             _say(f"({i}/{len(names)}) {name}: reusing {dst}")
             results[name] = {"model": name, "checkpoint": str(dst), "reused": True}
             continue
@@ -115,7 +119,7 @@ def dagger_round(cfg: DictConfig, out: Path, parent_run_id: str | None, k: int =
          f"{', '.join(models)} again")
     servants = OmegaConf.to_container(cfg.servants, resolve=True) if cfg.get("servants") else None
     trainer = OmegaConf.to_container(cfg.dagger_trainer, resolve=True) if cfg.get("dagger_trainer") else None
-    return train_all(cfg, out, parent_run_id, names=models, tag=f"-dagger{k}", trainer=trainer,
+    return train_all(cfg, out, parent_run_id, names=models, tag=f"-dagger{k}", trainer=trainer, start=last,
                      pilot_laps={"checkpoints": rounds, "classifier": str(cfg.classifier), "servants": servants})
 
 
