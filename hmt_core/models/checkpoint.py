@@ -309,7 +309,8 @@ HANDOVER_FILE = "handover.json"
 TASK_FILTER_FILE = "task_filter.json"  # the task filter fitted on validation laps (``task_filter=auto``)
 
 
-def _digest(path: Path) -> str:
+def file_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes (hex), read in blocks: what the fits and the pilot laps name checkpoints by."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -323,7 +324,7 @@ def save_fit(folder: str | Path, names: list[str], fit: dict, file: str = HANDOV
     with the SHA-256 of each checkpoint of the hierarchy it was fitted for (``names``), so that evaluate on laps
     with no validation split, drive and export use the same value."""
     root = Path(folder)
-    doc = {**fit, "checkpoints": {n: _digest(root / f"{n}.safetensors") for n in names}}
+    doc = {**fit, "checkpoints": {n: file_digest(root / f"{n}.safetensors") for n in names}}
     path = root / file
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(doc, indent=1))
@@ -348,7 +349,7 @@ def load_fit(folder: str | Path, names: list[str], file: str = HANDOVER_FILE) ->
         chosen, digests = kind(doc["chosen"]), dict(doc["checkpoints"])
     except (ValueError, KeyError, TypeError):
         raise ConfigError(f"not a {key} fit (JSON with 'chosen' and 'checkpoints')", path=path) from None
-    stale = [n for n in names if digests.get(n) != _digest(Path(folder) / f"{n}.safetensors")]
+    stale = [n for n in names if digests.get(n) != file_digest(Path(folder) / f"{n}.safetensors")]
     if stale:
         raise ConfigError(f"{key}=auto: fitted for other checkpoints of {', '.join(stale)} (retrained since); "
                           f"evaluate again with {key}=auto on laps with a validation split", path=path)

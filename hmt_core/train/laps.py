@@ -39,7 +39,8 @@ from hmt_core.data.splits import Splits, laps_per_direction, split_data
 from hmt_core.data.editor import output_name, process_folder
 from hmt_core.drive.record import lap_file_name, record_laps, sim_data_version
 from hmt_core.errors import ConfigError
-from hmt_core.models.checkpoint import HANDOVER_FILE, TASK_FILTER_FILE, load_handover_fit, load_models, load_task_filter_fit
+from hmt_core.models.checkpoint import (HANDOVER_FILE, TASK_FILTER_FILE, file_digest, load_handover_fit, load_models,
+                                       load_task_filter_fit)
 from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.sim.generate import resolve_tracks
 from hmt_core.sim.track import find_track_file, track_name
@@ -207,19 +208,10 @@ def _driver(folder: Path, classifier: str, tasks) -> Dispatcher:
     return _DRIVERS[key]
 
 
-def _folder_digest(folder: Path, names: list[str]) -> str:
-    h = hashlib.sha256()
-    for n in [*names, HANDOVER_FILE, TASK_FILTER_FILE]:
-        p = folder / (n if n.endswith(".json") else f"{n}.safetensors")
-        if p.is_file():
-            h.update(p.name.encode())
-            h.update(hashlib.sha256(p.read_bytes()).digest())
-    return h.hexdigest()
-
-
 def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> list[Path]:
     """DAgger's data (``data.pilot_laps``): the frames files of the laps the hierarchy of
-    ``pilot_laps.checkpoints`` (a folder, or a list of them: DAgger's rounds, each driving its own laps) drives on every training track (the first ``pilot_laps.tracks``), recorded once per checkpoint set into
+    ``pilot_laps.checkpoints`` (a folder, or a list of them: DAgger's rounds, each driving its own laps)
+    drives on every training track (the first ``pilot_laps.tracks``), recorded once per checkpoint set into
     ``<training dataset folder>-pilot<hash>``; [] when off or when `model_cfg` is not among
     ``pilot_laps.models``. Their label is the expert's, so a servant needs ``trainer.target=expert``."""
     d, pl = cfg.data, cfg.data.get("pilot_laps") or {}
@@ -254,8 +246,9 @@ def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> lis
         tracks = tracks[:first]
     out: list[Path] = []
     for folder in folders:  # DAgger's rounds: each hierarchy drives its own laps, all of them join
-        tag = hashlib.sha256(json.dumps([_folder_digest(folder, names), takeover, giveback], sort_keys=True)
-                             .encode()).hexdigest()[:8]
+        files = [folder / f"{n}.safetensors" for n in names] + [folder / HANDOVER_FILE, folder / TASK_FILTER_FILE]
+        drives = {p.name: file_digest(p) for p in files if p.is_file()}  # what the driver is: weights and fits
+        tag = hashlib.sha256(json.dumps([drives, takeover, giveback], sort_keys=True).encode()).hexdigest()[:8]
         driver = None
         for track in tracks:
             base = sim_dataset_dir(d, cfg.paths.data_dir, seed, track, "train")
