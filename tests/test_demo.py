@@ -303,8 +303,8 @@ def test_quality_expert_is_quality_lead_trained_and_validated_on_the_expert_with
     assert (choose_base_laps(four, {"name": "srn_zone4"}), choose_epochs(four, {"name": "srn_zone4"})) == (20, 20)
 
 
-def test_quality_dagger_is_quality_expert_then_a_dagger_round_for_the_swerve_servant(tmp_path):
-    # docs/results.md (dagger-quality-2026-12-22) trained quality_expert's seven models, then SRN 2 with
+def test_quality_dagger_is_quality_expert_then_a_dagger_round_for_srns_2_and_5(tmp_path):
+    # docs/results.md (dagger-quality-2026-12-22) trained quality_expert's seven models, then SRNs 2 and 5 with
     # data.pilot_laps.checkpoints=<round 0> data.pilot_laps.laps_per_direction=10 trainer.ema_epochs=2 on the
     # command line; the bundle's round 0 is quality_expert's and its DAgger round trains that config
     bundle, expert = compose("demo", ["experiment=quality_dagger"]), compose("demo", ["experiment=quality_expert"])
@@ -314,20 +314,21 @@ def test_quality_dagger_is_quality_expert_then_a_dagger_round_for_the_swerve_ser
         assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer), model
         m = {"name": model}
         assert (choose_base_laps(a, m), choose_epochs(a, m)) == (choose_base_laps(b, m), choose_epochs(b, m)), model
-    assert bundle.dagger == 1 and list(bundle.data.pilot_laps.models) == ["srn_zone2"]
+    assert bundle.dagger == 1 and list(bundle.data.pilot_laps.models) == ["srn_zone2", "srn_zone5"]
     round0 = tmp_path / "checkpoints-round0"
-    rnd = train_config(bundle, "srn_zone2", trainer=OmegaConf.to_container(bundle.dagger_trainer),
-                       data={"pilot_laps": {"checkpoints": [str(round0)]}})
-    ran = validate(compose("train", ["experiment=quality_expert", "model=srn_zone2",
-                                     f"data.pilot_laps.checkpoints={round0}", "data.pilot_laps.laps_per_direction=10",
-                                     "data.pilot_laps.models=[srn_zone2,srn_zone5]", "trainer.ema_epochs=2"]))
-    assert rnd.trainer.ema_epochs == ran.trainer.ema_epochs == 2
-    assert OmegaConf.to_container(rnd.trainer) == OmegaConf.to_container(ran.trainer)
-    pa, pb = rnd.data.pilot_laps, ran.data.pilot_laps
-    assert [str(c) for c in pa.checkpoints] == [str(round0)] and str(pb.checkpoints) == str(round0)
-    assert pa.laps_per_direction == 10
-    for key in ["laps_per_direction", "tracks", "seed", "takeover", "giveback", "classifier", "servants"]:
-        assert pa[key] == pb[key], key  # the recorded laps are the same (their folder's tag: driver + takeover)
+    for model in ["srn_zone2", "srn_zone5"]:
+        rnd = train_config(bundle, model, trainer=OmegaConf.to_container(bundle.dagger_trainer),
+                           data={"pilot_laps": {"checkpoints": [str(round0)]}})
+        ran = validate(compose("train", ["experiment=quality_expert", f"model={model}",
+                                         f"data.pilot_laps.checkpoints={round0}", "data.pilot_laps.laps_per_direction=10",
+                                         "data.pilot_laps.models=[srn_zone2,srn_zone5]", "trainer.ema_epochs=2"]))
+        assert rnd.trainer.ema_epochs == ran.trainer.ema_epochs == 2
+        assert OmegaConf.to_container(rnd.trainer) == OmegaConf.to_container(ran.trainer), model
+        pa, pb = rnd.data.pilot_laps, ran.data.pilot_laps
+        assert [str(c) for c in pa.checkpoints] == [str(round0)] and str(pb.checkpoints) == str(round0)
+        assert pa.laps_per_direction == 10 and list(pa.models) == list(pb.models)
+        for key in ["laps_per_direction", "tracks", "seed", "takeover", "giveback", "classifier", "servants"]:
+            assert pa[key] == pb[key], key  # the recorded laps are the same (their folder's tag: driver + takeover)
 
 
 def test_generalize_trains_the_mcn_on_every_training_track_and_validates_on_unseen_tracks(tmp_path):
