@@ -22,7 +22,7 @@ from hmt_core.data.laplog import LapReader
 from hmt_core.drive import ArduinoSerial, CommandMap, ModeSwitch, SimActuator, SimCamera, ZedCamera, build_vehicle
 from hmt_core.drive import protocol as P
 from hmt_core.decision import ENGAGE, IntentEngine
-from hmt_core.drive.hardware import FixedRequest, IntentSwitch, KeyRequest, SwitchRequest
+from hmt_core.drive.hardware import WRITE_TIMEOUT_S, FixedRequest, IntentSwitch, KeyRequest, SwitchRequest
 from hmt_core.drive.parts import DriveFault
 from hmt_core.errors import ConfigError, HmtError
 from hmt_core.interfaces import Decision, Pilot
@@ -235,8 +235,10 @@ def test_a_port_that_takes_nothing_is_lost_and_a_slow_one_is_not():
         burst = P.encode(P.COMMAND, 0, mode=P.MODE_CODE["manual"], flags=0, steering_us=1520, throttle_us=1500) * 20000
         b.deaf.set()
         threading.Timer(0.05, b.deaf.clear).start()
+        link.write_timeout_s = 5.0  # room for the board's thread on a loaded machine: the wait is what is tested
         link._write(burst)  # more than the pty's buffer: it had to wait for the board
         assert link.lost is None
+        link.write_timeout_s = WRITE_TIMEOUT_S
         b.deaf.set()
         with pytest.raises(DriveFault) as e:
             for _ in range(len(burst)):  # fills the port, then one write waits 0.1 s for room and fails

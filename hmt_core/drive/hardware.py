@@ -328,6 +328,7 @@ class BoardLink:
         except (serial.SerialException, OSError) as e:
             raise HmtError(f"cannot open the Arduino's serial port ({e})", path=port) from None
         self.port = port
+        self.write_timeout_s = WRITE_TIMEOUT_S  # `_write`: no byte taken for this long is a lost port
         self.commands = commands
         self.max_age = float(max_age)
         self.request = request
@@ -392,7 +393,7 @@ class BoardLink:
             return seq
 
     def _write(self, data: bytes) -> None:
-        """All of `data` to the port, or a write timeout once the port has taken nothing for WRITE_TIMEOUT_S of
+        """All of `data` to the port, or a write timeout once the port has taken nothing for `write_timeout_s` of
         waiting. Not pyserial's own write timeout: that one is wall time from the call's start, checked even after
         the last byte went out, so a host paused for a moment in the middle of a write (a stall, a page fault,
         SIGSTOP) reported a complete write as a timeout and stopped the car."""
@@ -405,7 +406,7 @@ class BoardLink:
                 pass
             except InterruptedError:
                 continue
-            if view and not select.select([], [fd], [], WRITE_TIMEOUT_S)[1]:
+            if view and not select.select([], [fd], [], self.write_timeout_s)[1]:
                 raise serial.SerialTimeoutException("Write timeout")
 
     def _read(self) -> list[P.Packet]:
