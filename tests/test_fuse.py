@@ -123,3 +123,45 @@ def test_the_normalization_folds_into_the_first_convolution_unless_it_pads(paddi
             want, got = m.encode(x), m.encode(x, live=True, given=g)
             for k in want:
                 torch.testing.assert_close(got[k], want[k], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("name", ["lean", "paper"])
+def test_staggered_folds_give_every_servants_window_fold_at_every_frame(name):
+    """Eager and fused, each rnn takes one batched cell step per frame (models/folds.py): at every frame of
+    two laps (a reset between them: the folds start again from the lap's first frame) every rnn's last
+    hidden state from its folds is the fold of its window, and the steering is the plain step's and
+    `run_lap`'s. The hidden weights are scaled up so that a window's state remembers its first frames
+    (untrained, the cells forget within a window: a fold started from the wrong state would not show)."""
+    models, tasks, classifier = zoo(name)
+    with torch.no_grad():
+        for m in models.values():
+            for rnn in m.projected:
+                m.mods[rnn].rnn.weight_hh_l0.mul_(2.0 if m.mods[rnn].cell == "elman" else 6.0)
+    seq = ([0] * 9 + [1] * 9 + [4] * 9 + [2] * 9 + [3] * 9) * 2  # 90 frames: switches after every window filled
+    kw = dict(classifier=classifier, tasks=tasks, eager=True, handover=2)
+    plain = Dispatcher.from_registry(models, decide=Schedule(seq), **kw)
+    fused = Dispatcher.from_registry(models, decide=Schedule(seq), fuse=True, **kw)
+    cells = sorted((g.cell, g.T, len(g.members)) for g in fused.folds.groups)
+    # the lean zoo's three LSTMs (SRN 4, SRN 5's two) are one group; every servant with an rnn folds
+    assert cells == ([("elman", 30, 1), ("gru", 20, 1), ("lstm", 40, 3)] if name == "lean" else
+                     [("elman", 30, 1), ("gru", 20, 1), ("gru", 40, 3)])
+    assert sum(s in fused.folds for s in fused.servants.values()) == 4
+    for lap, n in enumerate((len(seq), 47)):
+        frames = np.random.default_rng(lap).integers(0, 256, (n, *SHAPE), dtype=np.uint8)
+        plain.reset(), fused.reset()
+        plain.decide, fused.decide = Schedule(seq), Schedule(seq)
+        a, b = [], []
+        for t, f in enumerate(frames):
+            a.append(plain.step(f).steering)
+            b.append(fused.step(f).steering)
+            for tid, s in fused.servants.items():
+                if s not in fused.folds:
+                    continue
+                got, window = fused.folds.final(s, t), fused.states[tid].window(t)
+                with torch.inference_mode():
+                    for rnn, (key, _) in s.projected.items():
+                        torch.testing.assert_close(got[rnn], s.mods[rnn].recur(window[key]), rtol=2e-3, atol=1e-4)
+        np.testing.assert_allclose(b, a, atol=1e-3)
+        assert np.ptp(a) > 1.0  # the servants steer (random heads): the check can fail
+        plain.decide = Schedule(seq)
+        np.testing.assert_allclose(b, plain.run_lap(frames, chunk=16)["steering"], atol=1e-3)

@@ -146,6 +146,7 @@ class GraphModel(nn.Module):
         if n_tasks is None:
             n_tasks = len(get_tasks())
         self.n_tasks = n_tasks
+        self._plans: dict[int, list] = {}  # id(a layer list) -> its live plan (`_run_live`), built on first use
         self._build(cfg["layers"])
 
     # --- construction --------------------------------------------------------------------------
@@ -237,25 +238,52 @@ class GraphModel(nn.Module):
 
     def _run_live(self, layers, values, shared):
         """`_run` for the live step (eval mode, no autograd): the same torch ops on the same tensors in
-        the same order, so the same numbers bit for bit, minus the per-layer module-call overhead (each
-        layer's forward is called directly, the ReLU after a conv or linear is applied in place on its
-        fresh output), and with a layer that reads the model's input and depends on nothing learned
-        (`normalize`) taken from `shared` when another model already computed it on the same frames."""
-        for lay in layers:
-            if lay.name in values:  # given by the caller (the dispatcher's fused stem, models/fuse.py)
+        the same order, so the same numbers bit for bit, minus the per-layer module-call overhead: each
+        layer runs from a plan built once (`_live_plan`: its torch function with its weights bound, the
+        ReLU after a conv or linear applied in place on its fresh output, dropout and the identity passing
+        their input on), and a layer that reads the model's input and depends on nothing learned
+        (`normalize`) is taken from `shared` when another model already computed it on the same frames."""
+        plan = self._plans.get(id(layers))
+        if plan is None:
+            plan = self._plans[id(layers)] = [self._live_step(lay) for lay in layers]
+        for name, kind, fn, ins in plan:
+            if name in values:  # given by the caller (the dispatcher's fused stem, models/fuse.py)
                 continue
-            mod = self.mods[lay.name]
-            if lay.name in self.projected:
-                values[lay.name] = mod.recur(values[self.projected[lay.name][0]])
-            elif shared is not None and isinstance(mod, Normalize) and lay.inputs == ["input"]:
-                key = ("normalize", mod.offset, mod.scale)
-                out = shared.get(key)
+            if kind == _CALL:
+                values[name] = fn(values[ins[0]]) if len(ins) == 1 else fn(*[values[s] for s in ins])
+            elif kind == _PASS:
+                values[name] = values[ins[0]]
+            elif kind == _RECUR:
+                values[name] = fn(values[ins[0]])
+            else:  # _NORMALIZE: once per batch of frames for every model that reads them (`shared`)
+                key = fn
+                out = None if shared is None else shared.get(key)
                 if out is None:
-                    out = shared[key] = mod.forward(values["input"])
-                values[lay.name] = out
-            else:
-                values[lay.name] = _live_forward(mod, *[values[s] for s in lay.inputs])
+                    out = self.mods[name].forward(values["input"])
+                    if shared is not None:
+                        shared[key] = out
+                values[name] = out
         return values
+
+    def _live_step(self, lay: Layer) -> tuple:
+        """One layer of the live plan: (name, kind, function, input names)."""
+        mod = self.mods[lay.name]
+        if lay.name in self.projected:  # an rnn of the window stage: it folds its projected frames
+            return lay.name, _RECUR, mod.recur, [self.projected[lay.name][0]]
+        if isinstance(mod, Normalize) and lay.inputs == ["input"]:
+            return lay.name, _NORMALIZE, ("normalize", mod.offset, mod.scale), lay.inputs
+        if isinstance(mod, (nn.Dropout, nn.Identity)):  # eval mode: its input, unchanged
+            return lay.name, _PASS, None, lay.inputs
+        return lay.name, _CALL, _live_function(mod), lay.inputs
+
+    def _apply(self, fn, *args, **kwargs):
+        self._plans = {}  # the live plan binds weight tensors: built again after a move or a cast
+        return super()._apply(fn, *args, **kwargs)
+
+    def __getstate__(self):  # a copy (deepcopy, pickle) builds its own plan, bound to its own weights
+        state = dict(self.__dict__)
+        state["_plans"] = {}
+        return state
 
     def encode(self, frames: torch.Tensor, shared: dict | None = None, live: bool = False,
                given: dict | None = None) -> dict[str, torch.Tensor]:
@@ -313,17 +341,34 @@ class GraphModel(nn.Module):
         return sum(lay.op.macs_from_scratch(lay.macs, self.history, lay.info.seq) for lay in self.layers)
 
 
-def _live_forward(module: nn.Module, *xs):
-    """`module`'s eval-mode forward with the same torch ops, for `GraphModel._run_live`: its forward
-    called directly (no module-call machinery), and a conv or linear followed by a ReLU (the ops'
-    ``act: relu``) applying the ReLU in place on the conv's fresh output; dropout (eval mode) and the
-    identity pass their input on without a call."""
-    if isinstance(module, (nn.Dropout, nn.Identity)):
-        return xs[0]
-    if (isinstance(module, nn.Sequential) and len(module) == 2 and isinstance(module[1], nn.ReLU)
-            and isinstance(module[0], (nn.Conv2d, nn.Linear))):
-        return torch.relu_(module[0].forward(*xs))
-    return module.forward(*xs)
+_CALL, _PASS, _RECUR, _NORMALIZE = range(4)  # the kinds of a live plan's layers (`GraphModel._live_step`)
+
+
+def _live_function(module: nn.Module):
+    """`module`'s eval-mode forward as one function of its input(s), for `GraphModel._run_live`: the
+    same torch ops as its forward, called directly with its weights bound (no module-call machinery, no
+    attribute lookups per call); a conv or linear followed by a ReLU (the ops' ``act: relu``) applies
+    the ReLU in place on its fresh output."""
+    relu = (isinstance(module, nn.Sequential) and len(module) == 2 and isinstance(module[1], nn.ReLU)
+            and isinstance(module[0], (nn.Conv2d, nn.Linear)))
+    core = module[0] if relu else module
+    if isinstance(core, nn.Conv2d) and core.padding_mode == "zeros" and not isinstance(core.padding, str):
+        w, b, st, pad, dil, g = core.weight, core.bias, core.stride, core.padding, core.dilation, core.groups
+        if relu:
+            return lambda x: torch.relu_(torch.conv2d(x, w, b, st, pad, dil, g))
+        return lambda x: torch.conv2d(x, w, b, st, pad, dil, g)
+    if type(core) is nn.Linear:
+        w, b = core.weight, core.bias
+        if relu:
+            return lambda x: torch.relu_(nn.functional.linear(x, w, b))
+        return lambda x: nn.functional.linear(x, w, b)
+    if type(core) is nn.Flatten:
+        start, end = core.start_dim, core.end_dim
+        return lambda x: x.flatten(start, end)
+    if relu:
+        f = core.forward
+        return lambda x: torch.relu_(f(x))
+    return module.forward
 
 
 class ClassifierNet(GraphModel, Classifier):

@@ -9,7 +9,9 @@ Two paths that give the same steering on the same lap (tests/test_dispatcher.py)
   frames are kept raw until then, so when the MCN switches task the new servant encodes only the
   frames of its window it has not seen yet, never the whole window again. With ``eager=True`` every
   servant encodes every new frame at once instead: more work per frame, but a constant latency with
-  no catch-up spike at a task switch (what the car wants; see conf/deploy/car.yaml). Between the two,
+  no catch-up spike at a task switch (what the car wants; see conf/deploy/car.yaml); with ``fuse=True``
+  the first layers the models share then run in one call (models/fuse.py) and each servant's rnns take
+  one batched cell step per frame instead of folding the window again (models/folds.py). Between the two,
   ``warm=p``: the steering servant and every servant whose task the MCN gives a probability of at
   least p encode the new frame, so that a servant is usually warm before the MCN switches to it
   (a switch rarely comes without its task's probability rising first) while the servants of
@@ -61,6 +63,7 @@ from hmt_core.interfaces import Decision, Pilot, filter_step, live_servants, tas
 from hmt_core.tasks import DrivingTask, TaskRegistry, get_tasks
 
 from .builder import GraphModel
+from .folds import StaggeredFolds
 from .fuse import FusedStem
 
 
@@ -170,11 +173,19 @@ class _ServantState:
     def __init__(self, model: GraphModel):
         self.h = int(model.history)
         self.held = [-1] * self.h  # the frame index in each slot (-1: none yet)
+        self.last = -1  # the step whose whole window was stored last (`todo`); -1: none yet
         self.buf: dict[str, torch.Tensor] | None = None
         self._phase: dict[int, torch.Tensor] = {}  # t % h -> the slots of a full window at t, oldest first
 
     def __contains__(self, i: int) -> bool:
         return self.held[i % self.h] == i
+
+    def todo(self, t: int) -> list[int]:
+        """The frames of the window at step t (t - history + 1 .. t, from 0) not stored yet. The dispatcher
+        stores every missing frame of a window at once (`Dispatcher._update_cache`), so what is held is the
+        window of the last step stored (`last`): what is missing is the frames after it, as far back as
+        the window reaches."""
+        return list(range(max(self.last + 1, t - self.h + 1, 0), t + 1))
 
     def store(self, frames: list[int], feats: dict[str, torch.Tensor]) -> None:
         """Keep the features of `frames` (row j of each tensor of `feats` is frame frames[j]'s)."""
@@ -190,6 +201,7 @@ class _ServantState:
                 self.buf[k].index_copy_(0, idx, v)
         for i, slot in zip(frames, slots, strict=True):
             self.held[slot] = i
+        self.last = max(self.last, frames[-1])
 
     def window(self, t: int) -> dict[str, torch.Tensor]:
         """{handoff name: (1, history, ...)}: frames t - history + 1 .. t, oldest first, frame 0 repeated
@@ -233,6 +245,9 @@ class Dispatcher(Pilot):
         # for all the models that encode a frame (models/fuse.py); the same steering to within float rounding
         unique = list({id(m): m for m in [self.classifier, *self.servants.values()]}.values())
         self.stem = FusedStem(unique) if fuse else None
+        # ... and, eager, each servant's rnns take one batched cell step per frame instead of folding the
+        # window again at every step (models/folds.py): the same steering to within float rounding
+        self.folds = StaggeredFolds(list(self.servants.values())) if fuse and eager else None
         self.reset()
 
     @classmethod
@@ -256,6 +271,9 @@ class Dispatcher(Pilot):
         self.first: torch.Tensor | None = None
         self.raw: OrderedDict[int, torch.Tensor] = OrderedDict()
         self.states = {tid: _ServantState(s) for tid, s in self.servants.items()}
+        self._state_of = {id(self.servants[tid]): st for tid, st in self.states.items()}
+        if self.folds is not None:
+            self.folds.reset()
         self.steering: float | None = None  # the last steering command (the low-pass's state)
         self.belief: np.ndarray | None = None  # the task filter's state (its belief over the tasks)
         self.current: int | None = None  # the task steering, the one it took over from, and when
@@ -302,6 +320,8 @@ class Dispatcher(Pilot):
             fused = self.stem(x[None], fresh, shared.setdefault((t,), {})) if len(fresh) > 1 else {}
         for tid in live:
             encoded += self._update_cache(tid, t, shared, fused)
+        if self.folds is not None:  # eager: every servant stored frame t
+            self.folds.advance(t, self._state_of)
         raw, sm = self._decode(task.id, t), self.servants[task.id].smoothing
         if sharing:  # the handover: the outgoing servant's output and low-pass averaged in
             raw = 0.5 * (raw + self._decode(self.outgoing, t))
@@ -312,13 +332,14 @@ class Dispatcher(Pilot):
 
     def _decode(self, tid: int, t: int) -> float:
         """Servant `tid`'s steering at step t from its cached window."""
-        servant, st = self.servants[tid], self.states[tid]
-        return float(servant.decode(st.window(t), live=True)[0].clamp(-100.0, 100.0))
+        servant = self.servants[tid]
+        if self.folds is not None and servant in self.folds:  # its rnns' last hidden states, already folded
+            return float(servant.decode(self.folds.final(servant, t), live=True)[0].clamp(-100.0, 100.0))
+        return float(servant.decode(self.states[tid].window(t), live=True)[0].clamp(-100.0, 100.0))
 
     def _todo(self, tid: int, t: int) -> list[int]:
         """The frames of servant `tid`'s window at step t that it has not encoded yet."""
-        st = self.states[tid]
-        return [i for i in range(max(t - st.h + 1, 0), t + 1) if i not in st]
+        return self.states[tid].todo(t)
 
     def _update_cache(self, tid: int, t: int, shared: dict[tuple, dict] | None = None,
                       fused: dict[int, dict] | None = None) -> int:
