@@ -24,16 +24,16 @@ gate's block of every member in turn), so that all the lean zoo's LSTMs step in 
 The equations are torch's (nn.RNN with ReLU, nn.GRU, nn.LSTM), evaluated in another order than torch's
 fused kernels, so the steering agrees to float rounding: tests/test_fuse.py checks the step against
 `Dispatcher.run_lap` to the parity tests' tolerance. The dispatcher uses it with ``fuse=True`` in the
-eager step (the car's default), where a fused step already agrees to rounding, not bit for bit.
+eager step (the car's default), where a fused step already agrees to rounding, not bit for bit. As the
+fused stem's, the grouped hidden weights are copies taken when the folds are built (by the dispatcher,
+from the loaded models).
 """
 from __future__ import annotations
 
 import torch
 
 from .builder import GraphModel
-from .ops import WindowRNN
-
-GATES = {"elman": 1, "gru": 3, "lstm": 4}
+from .ops import RNN_GATES, WindowRNN
 
 
 def foldable(model: GraphModel) -> bool:
@@ -48,7 +48,7 @@ class _Group:
 
     def __init__(self, cell: str, frames: int, members: list[tuple[GraphModel, str, str, int]]):
         self.cell, self.T, self.members = cell, frames, members
-        k = GATES[cell]
+        k = RNN_GATES[cell]
         sizes = [h for *_, h in members]
         self.H = H = sum(sizes)
         self.offsets = [sum(sizes[:i]) for i in range(len(sizes))]
