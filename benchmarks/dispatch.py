@@ -12,6 +12,12 @@ a task switch); "recompute" runs the chosen servant's full forward on its whole 
 MCN's choice is forced through a fixed schedule that switches task every 25 frames into every servant
 in turn. Untrained models (the same cost as trained ones), one torch thread by default. Ratios are each
 path's p50 and p99 over PilotNet's p50; the last column is a path's p99 over its own p50.
+
+The live paths of a zoo are interleaved in blocks of 25 frames (`--block`): PilotNet's first 25 frames,
+then each path's, then PilotNet's next 25, and so on, each path stepping through the same frames in order
+with its own state. A shared machine's speed drifts within a run (another tenant, the host's clock), and
+run one after the other each path would meet a different part of that drift; interleaved, all of them
+meet all of it, and within a block each path's weights stay in the caches as on a car that runs one pilot.
 """
 from __future__ import annotations
 
@@ -64,6 +70,7 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--zoo", default="paper,lean", help="comma-separated zoos (conf/zoo/)")
+    ap.add_argument("--block", type=int, default=25, help="frames per turn when the live paths are interleaved")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
     from benchmarks.common import machine
@@ -76,15 +83,18 @@ def main(argv=None) -> int:
     frames = np.random.default_rng(0).integers(0, 256, (a.frames, 6, 94, 168), dtype=np.uint8)
     seq = schedule(a.frames, len(tasks))
 
-    def timed(rows, name, fn):
-        lat = []
-        t0 = time.perf_counter()
-        for f in frames:
-            s = time.perf_counter()
-            fn(f)
-            lat.append(time.perf_counter() - s)
-        total = time.perf_counter() - t0
-        rows.append((name, a.frames / total, 1e3 * np.percentile(lat, 50), 1e3 * np.percentile(lat, 99)))
+    def interleaved(rows, paths):
+        """Each (name, step) of `paths` over all frames in order, the paths taking turns block by block."""
+        lat: dict[str, list] = {name: [] for name, _ in paths}
+        for start in range(0, a.frames, a.block):
+            for name, fn in paths:
+                for f in frames[start:start + a.block]:
+                    s = time.perf_counter()
+                    fn(f)
+                    lat[name].append(time.perf_counter() - s)
+        for name, _ in paths:
+            rows.append((name, a.frames / sum(lat[name]), 1e3 * np.percentile(lat[name], 50),
+                         1e3 * np.percentile(lat[name], 99)))
 
     print(f"dispatcher, {a.frames} frames, forced task switch every 25 frames into every servant, "
           f"{a.threads} torch thread(s), untrained models; {machine()}, {time.strftime('%Y-%m-%d')}\n")
@@ -95,13 +105,9 @@ def main(argv=None) -> int:
         macs = sum(m.step_macs() for m in models.values())
         weights = sum(m.n_params for m in models.values())
         rows: list = []  # (name, frames/s, p50 ms, p99 ms)
-        timed(rows, "PilotNet alone, `SingleServant.step` (baseline)", SingleServant(pilotnet).step)
         eager = Dispatcher.from_registry(models, decide=Forced(seq), eager=True)
-        timed(rows, "`Dispatcher.step`, eager", eager.step)
         fused = Dispatcher.from_registry(models, decide=Forced(seq), eager=True, fuse=True)
-        timed(rows, "`Dispatcher.step`, eager + fused stem (the car's default)", fused.step)
         lazy = Dispatcher.from_registry(models, decide=Forced(seq))
-        timed(rows, "`Dispatcher.step`, lazy", lazy.step)
         d = Dispatcher.from_registry(models, decide=Forced(seq))
         hist: list = []
 
@@ -116,7 +122,11 @@ def main(argv=None) -> int:
             win = [win[0]] * (s.history - len(win)) + win
             return s(torch.stack(win)[None])
 
-        timed(rows, "recompute the chosen servant's whole window every step", naive)
+        interleaved(rows, [("PilotNet alone, `SingleServant.step` (baseline)", SingleServant(pilotnet).step),
+                           ("`Dispatcher.step`, eager", eager.step),
+                           ("`Dispatcher.step`, eager + fused stem (the car's default)", fused.step),
+                           ("`Dispatcher.step`, lazy", lazy.step),
+                           ("recompute the chosen servant's whole window every step", naive)])
         batched = Dispatcher.from_registry(models, decide=Forced(seq))
         t0 = time.perf_counter()
         batched.run_lap(frames)

@@ -280,6 +280,24 @@ def test_quality_lead_is_quality_with_the_settings_its_record_trained_each_model
     assert train_config(lead, "srn_zone2").trainer.segment_len == 48
 
 
+def test_quality_trains_the_lean_zoo_as_its_record_did_and_the_paper_zoo_as_before():
+    # docs/results.md (lean-epochs-2026-12-24) trained each lean servant with experiment=quality and its paper
+    # counterpart's epochs on the command line (schedule.models.<counterpart>.epochs=N); the schedule's lean
+    # entries give each the same config, keep Table 1's base laps, and leave the paper zoo's schedule as it was
+    bundle = compose("demo", ["experiment=quality", "zoo=lean"])
+    ran = {1: 120, 2: 60, 3: 30, 4: 80, 5: 80}
+    for k, epochs in ran.items():
+        lean, paper = {"name": f"lean_srn_zone{k}", "schedule_as": f"srn_zone{k}"}, {"name": f"srn_zone{k}"}
+        cli = compose("demo", ["experiment=quality", "zoo=lean", f"++schedule.models.srn_zone{k}.epochs={epochs}"])
+        a, b = train_config(bundle, lean["name"]), train_config(cli, lean["name"])
+        assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer), k
+        assert (choose_base_laps(a, lean), choose_epochs(a, lean)) == (choose_base_laps(b, lean), epochs), k
+        assert choose_base_laps(a, lean) == choose_base_laps(a, paper)  # Table 1's laps: 8 for SRNs 1, 4, 5
+        assert choose_epochs(a, paper) != epochs  # the paper servant keeps its own epochs
+    assert choose_epochs(train_config(bundle, "lean_mcn"), {"name": "lean_mcn", "schedule_as": "mcn"}) == 20
+    assert [choose_base_laps(train_config(bundle, f"srn_zone{k}"), {"name": f"srn_zone{k}"}) for k in ran] == [8, 20, 20, 8, 8]
+
+
 def test_quality_expert_is_quality_lead_trained_and_validated_on_the_expert_without_a_lead():
     # docs/results.md (expert-target-2026-12-22) trained each servant and PilotNet with experiment=quality_lead
     # trainer.target=expert trainer.label_lead=0 on the command line; the bundle gives every model that config
