@@ -41,15 +41,19 @@ def test_the_lean_hierarchy_is_leaner_than_pilotnet_in_weights_and_every_model_t
     assert sum(m.n_params for m in models.values()) <= 2 * build_model("pilotnet").n_params  # the bound
 
 
-def test_a_lean_model_trains_on_its_paper_twins_schedule():
-    study = compose("demo", ["experiment=quality", "zoo=lean"])
-    assert Path(str(study.out_dir)).name == "quality-lean"  # beside runs/quality, never over it
+def test_a_lean_model_trains_on_its_paper_twins_schedule_unless_the_schedule_names_it():
+    assert Path(str(compose("demo", ["experiment=quality", "zoo=lean"]).out_dir)).name == "quality-lean"  # beside
+    study = compose("demo", ["experiment=demo", "zoo=lean"])  # runs/quality, never over it; demo names no lean model
     for lean, paper in [("lean_mcn", "mcn"), ("lean_srn_zone4", "srn_zone4"), ("lean_srn_zone1", "srn_zone1")]:
         a, b = train_config(study, lean), train_config(study, paper)
         assert schedule_entry(a, lean, a.model.schedule_as) == schedule_entry(b, paper)
         assert choose_base_laps(a, a.model) == choose_base_laps(b, b.model) is not None
         assert choose_epochs(a, a.model) == choose_epochs(b, b.model)
     assert schedule_entry(train_config(study, "lean_mcn"), "lean_mcn") == (None, None)  # without schedule_as
+    quality = compose("demo", ["experiment=quality", "zoo=lean"])  # names the lean servants (their own epochs)
+    a, b = train_config(quality, "lean_srn_zone4"), train_config(quality, "srn_zone4")
+    assert schedule_entry(a, "lean_srn_zone4", "srn_zone4") == (8, 80) and schedule_entry(b, "srn_zone4") == (8, 50)
+    assert schedule_entry(train_config(quality, "lean_mcn"), "lean_mcn", "mcn") == schedule_entry(quality, "mcn")
 
 
 def test_an_unknown_task_in_a_zoo_is_one_line():
