@@ -239,7 +239,7 @@ class GraphModel(nn.Module):
     def _run_live(self, layers, values, shared):
         """`_run` for the live step (eval mode, no autograd): the same torch ops on the same tensors in
         the same order, so the same numbers bit for bit, minus the per-layer module-call overhead: each
-        layer runs from a plan built once (`_live_plan`: its torch function with its weights bound, the
+        layer runs from a plan built once (`_live_step`: its torch function with its weights bound, the
         ReLU after a conv or linear applied in place on its fresh output, dropout and the identity passing
         their input on), and a layer that reads the model's input and depends on nothing learned
         (`normalize`) is taken from `shared` when another model already computed it on the same frames."""
@@ -253,8 +253,6 @@ class GraphModel(nn.Module):
                 values[name] = fn(values[ins[0]]) if len(ins) == 1 else fn(*[values[s] for s in ins])
             elif kind == _PASS:
                 values[name] = values[ins[0]]
-            elif kind == _RECUR:
-                values[name] = fn(values[ins[0]])
             else:  # _NORMALIZE: once per batch of frames for every model that reads them (`shared`)
                 key = fn
                 out = None if shared is None else shared.get(key)
@@ -269,7 +267,7 @@ class GraphModel(nn.Module):
         """One layer of the live plan: (name, kind, function, input names)."""
         mod = self.mods[lay.name]
         if lay.name in self.projected:  # an rnn of the window stage: it folds its projected frames
-            return lay.name, _RECUR, mod.recur, [self.projected[lay.name][0]]
+            return lay.name, _CALL, mod.recur, [self.projected[lay.name][0]]
         if isinstance(mod, Normalize) and lay.inputs == ["input"]:
             return lay.name, _NORMALIZE, ("normalize", mod.offset, mod.scale), lay.inputs
         if isinstance(mod, (nn.Dropout, nn.Identity)):  # eval mode: its input, unchanged
@@ -341,7 +339,7 @@ class GraphModel(nn.Module):
         return sum(lay.op.macs_from_scratch(lay.macs, self.history, lay.info.seq) for lay in self.layers)
 
 
-_CALL, _PASS, _RECUR, _NORMALIZE = range(4)  # the kinds of a live plan's layers (`GraphModel._live_step`)
+_CALL, _PASS, _NORMALIZE = range(3)  # the kinds of a live plan's layers (`GraphModel._live_step`)
 
 
 def _live_function(module: nn.Module):
