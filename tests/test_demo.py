@@ -285,7 +285,7 @@ def test_quality_trains_the_lean_zoo_as_its_record_did_and_the_paper_zoo_as_befo
     # counterpart's epochs on the command line (schedule.models.<counterpart>.epochs=N); the schedule's lean
     # entries give each the same config, keep Table 1's base laps, and leave the paper zoo's schedule as it was
     bundle = compose("demo", ["experiment=quality", "zoo=lean"])
-    ran = {1: 120, 2: 60, 3: 30, 4: 80, 5: 80}
+    ran = {1: 120, 2: 60, 3: 30, 4: 120, 5: 80}
     for k, epochs in ran.items():
         lean, paper = {"name": f"lean_srn_zone{k}", "schedule_as": f"srn_zone{k}"}, {"name": f"srn_zone{k}"}
         cli = compose("demo", ["experiment=quality", "zoo=lean", f"++schedule.models.srn_zone{k}.epochs={epochs}"])
@@ -294,7 +294,14 @@ def test_quality_trains_the_lean_zoo_as_its_record_did_and_the_paper_zoo_as_befo
         assert (choose_base_laps(a, lean), choose_epochs(a, lean)) == (choose_base_laps(b, lean), epochs), k
         assert choose_base_laps(a, lean) == choose_base_laps(a, paper)  # Table 1's laps: 8 for SRNs 1, 4, 5
         assert choose_epochs(a, paper) != epochs  # the paper servant keeps its own epochs
-    assert choose_epochs(train_config(bundle, "lean_mcn"), {"name": "lean_mcn", "schedule_as": "mcn"}) == 20
+    # the lean MCN (lean-mcn-erase-2026-12-24) ran as the paper MCN's entry with random erasing at 0.35 on the
+    # command line: the schedule's own entry for it gives that config and nothing else
+    mcn, ran_mcn = train_config(bundle, "lean_mcn"), train_config(compose("demo", [
+        "experiment=quality", "zoo=lean", "~schedule.models.lean_mcn", "++trainer.augment.erase=0.35"]), "lean_mcn")
+    assert OmegaConf.to_container(mcn.trainer) == OmegaConf.to_container(ran_mcn.trainer)
+    lean_mcn = {"name": "lean_mcn", "schedule_as": "mcn"}
+    assert (choose_base_laps(mcn, lean_mcn), choose_epochs(mcn, lean_mcn)) == (20, 20)
+    assert mcn.trainer.augment.erase == 0.35 and train_config(bundle, "mcn").trainer.augment.erase == 0
     assert [choose_base_laps(train_config(bundle, f"srn_zone{k}"), {"name": f"srn_zone{k}"}) for k in ran] == [8, 20, 20, 8, 8]
 
 

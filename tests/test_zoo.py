@@ -50,10 +50,10 @@ def test_a_lean_model_trains_on_its_paper_twins_schedule_unless_the_schedule_nam
         assert choose_base_laps(a, a.model) == choose_base_laps(b, b.model) is not None
         assert choose_epochs(a, a.model) == choose_epochs(b, b.model)
     assert schedule_entry(train_config(study, "lean_mcn"), "lean_mcn") == (None, None)  # without schedule_as
-    quality = compose("demo", ["experiment=quality", "zoo=lean"])  # names the lean servants (their own epochs)
+    quality = compose("demo", ["experiment=quality", "zoo=lean"])  # names the lean models (the servants: their own epochs)
     a, b = train_config(quality, "lean_srn_zone4"), train_config(quality, "srn_zone4")
-    assert schedule_entry(a, "lean_srn_zone4", "srn_zone4") == (8, 80) and schedule_entry(b, "srn_zone4") == (8, 50)
-    assert schedule_entry(train_config(quality, "lean_mcn"), "lean_mcn", "mcn") == schedule_entry(quality, "mcn")
+    assert schedule_entry(a, "lean_srn_zone4", "srn_zone4") == (8, 120) and schedule_entry(b, "srn_zone4") == (8, 50)
+    assert schedule_entry(train_config(quality, "lean_mcn"), "lean_mcn", "mcn") == schedule_entry(quality, "mcn")  # laps, epochs
 
 
 def test_an_unknown_task_in_a_zoo_is_one_line():

@@ -19,10 +19,11 @@ schedule:
     pilotnet:  {base_laps: 20, epochs: 20, trainer: {scheduler: {warmup_epochs: 1}}}
     # zoo=lean: a lean model trains as its paper counterpart (its `schedule_as`) unless named here; these
     # epochs were chosen on the validation laps against the counterpart's (docs/results.md, lean-epochs-2026-12-24)
+    lean_mcn:       {base_laps: 20, epochs: 20, trainer: {augment: {erase: 0.35}}}  # random erasing: lean-mcn-erase-2026-12-24
     lean_srn_zone1: {base_laps: 8, epochs: 120}
     lean_srn_zone2: {base_laps: 20, epochs: 60}
     lean_srn_zone3: {base_laps: 20, epochs: 30}
-    lean_srn_zone4: {base_laps: 8, epochs: 80}
+    lean_srn_zone4: {base_laps: 8, epochs: 120}  # 80 on lean-epochs-2026-12-24; 120: lean-mcn-erase-2026-12-24
     lean_srn_zone5: {base_laps: 8, epochs: 80}
     # PilotNet as many epochs as the MCN (the same data, as experiment=paper_schedule); its first epoch
     # runs at a tenth of the learning rate (warmup_epochs: from lr/10 towards lr, set per epoch), then the cosine.

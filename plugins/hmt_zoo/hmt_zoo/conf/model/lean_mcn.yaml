@@ -6,7 +6,8 @@
 # pooling came out at 1, none). A hidden layer of 128 before the output was added on 2026-12-22, chosen on the
 # validation laps of experiment=quality (val_loss 0.085 against 0.104 without, 0.086 at 64: docs/results.md,
 # lean-quality-2026-12-22).
-# Experiment schedules train it as the paper's `mcn`.
+# Experiment schedules train it as the paper's `mcn`; experiment=quality adds random erasing (trainer.augment.erase=0.35,
+# chosen on its validation laps: docs/results.md, lean-mcn-erase-2026-12-24).
 name: lean_mcn
 role: classifier
 schedule_as: mcn
