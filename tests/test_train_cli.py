@@ -12,6 +12,8 @@ import yaml
 from mlflow.tracking import MlflowClient
 from train_synth import make_frames_folder
 
+from hmt_core.models.checkpoint import read_checkpoint_meta
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -42,6 +44,17 @@ def test_cli_config_errors_end_with_one_line(tmp_path):
     assert p.returncode == 2
     want = "error: trainer.epochs: Value 'many' of type 'str' could not be converted to int"
     assert p.stderr.strip().splitlines() == [want]
+
+
+def test_a_trainer_key_on_the_command_line_wins_over_the_schedule_entrys(frames_dir, tmp_path):
+    # the entry sets erasing and a learning rate for this model; the command line names erasing only
+    entry = "+schedule={name: cli, models: {srn_zone1: {trainer: {augment: {erase: 0.3}, optimizer: {lr: 0.002}}}}}"
+    p = run("hmt_core.train", "model=srn_zone1", entry, "trainer.augment.erase=0.1",
+            *small(frames_dir, tmp_path, "trainer.epochs=1", "tracking.enabled=false"))
+    assert p.returncode == 0, p.stderr[-3000:]
+    ckpt = p.stdout.split("checkpoint=")[1].split()[0]
+    trainer = read_checkpoint_meta(ckpt)["config"]["trainer"]
+    assert trainer["augment"]["erase"] == 0.1 and trainer["optimizer"]["lr"] == 0.002
 
 
 @pytest.mark.slow  # make test-slow (keeps make test under 15 minutes on 2 cores)

@@ -1,15 +1,18 @@
 """`hmt train model=<name> [key=value ...]`: train one network (conf/train.yaml); ``-m`` sweeps."""
 from __future__ import annotations
 
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from hmt_core.config import hydra_app
+from hmt_core.config.schema import command_line_wins
 from hmt_core.train import headline_metric, objective_value, train
 from hmt_core.train.tracking import get_client
 
 
 @hydra_app("train", check_schema=True)
 def main(cfg: DictConfig):
+    command_line_wins(cfg, HydraConfig.get().overrides.task)  # trainer.x=... wins over the schedule entry's
     result = train(cfg)
     if not result:  # a data-parallel rank other than 0
         return None

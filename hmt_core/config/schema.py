@@ -173,8 +173,8 @@ class PathsConf:
 class ScheduleEntry:
     base_laps: int | None = None
     epochs: int | None = None
-    # trainer keys for this model alone, merged over `trainer` (and over the command line's trainer.*:
-    # change them as schedule.models.<name>.trainer.<key>=...), e.g. {scheduler: {warmup_epochs: 1}}
+    # trainer keys for this model alone, merged over `trainer`, e.g. {scheduler: {warmup_epochs: 1}}; a
+    # trainer.* key on the command line still wins (`command_line_wins`)
     trainer: dict[str, Any] = field(default_factory=dict)
 
 
@@ -709,6 +709,21 @@ def _apply_schedule_trainer(cfg: DictConfig, model: str) -> None:
                                       OmegaConf.to_container(s.models[model].trainer))
     except OmegaConfBaseException as e:
         raise _plain_error(e, f"schedule.models.{model}.trainer.", TrainerConf) from None
+
+
+def command_line_wins(cfg: DictConfig, overrides) -> None:
+    """Let the command line's ``trainer.*`` keys win over the active schedule entry's ``trainer:`` keys for
+    the model (which `validate` merges over ``cfg.trainer``): each key an override names that the entry also
+    sets is written into the entry with the value the composed config holds. `overrides`: the run's
+    override strings (Hydra's ``overrides.task``: the command line's, a sweep job's parameters)."""
+    s, model = cfg.get("schedule"), str(OmegaConf.select(cfg, "model.name", default=None))
+    if s is None or model not in (s.get("models") or {}) or not s.models[model].get("trainer"):
+        return
+    entry = s.models[model].trainer
+    for o in overrides:
+        key = str(o).lstrip("+").split("=", 1)[0]
+        if key.startswith("trainer.") and OmegaConf.select(entry, key[len("trainer."):], default=None) is not None:
+            OmegaConf.update(entry, key[len("trainer."):], OmegaConf.select(cfg, key), merge=False)
 
 
 def _choice(value, allowed, key):
