@@ -282,7 +282,8 @@ def test_quality_lead_is_quality_with_the_settings_its_record_trained_each_model
 
 def test_quality_trains_the_lean_zoo_as_its_record_did_and_the_paper_zoo_as_before():
     # docs/results.md (lean-epochs-2026-12-24) trained each lean servant with experiment=quality and its paper
-    # counterpart's epochs on the command line (schedule.models.<counterpart>.epochs=N); the schedule's lean
+    # counterpart's epochs on the command line (schedule.models.<counterpart>.epochs=N; SRN 4's 120 epochs, from
+    # lean-mcn-erase-2026-12-24, as schedule.models.lean_srn_zone4.epochs=120); the schedule's lean
     # entries give each the same config, keep Table 1's base laps, and leave the paper zoo's schedule as it was
     bundle = compose("demo", ["experiment=quality", "zoo=lean"])
     ran = {1: 120, 2: 60, 3: 30, 4: 120, 5: 80}
