@@ -344,7 +344,10 @@ def test_transmitter_throttle_off_neutral_overrides_the_host_at_once(sim):
         wait_status(link, lambda st: st.out_throttle_us == 1700)
         t0 = sim.mark(before="RC 1400 1300 1000")  # the driver brakes and steers
         st = wait_status(link, lambda st: st.flags & P.FLAG_RC_OVERRIDE)
-        assert (st.out_steering_us, st.out_throttle_us) == (1400, 1300) and st.mode == P.MODE_CODE["autonomous"]
+        # the receiver's widths as the board measured them: an edge that comes while another interrupt (the
+        # host's bytes) runs is timed a microsecond or so late, as on the car
+        assert abs(st.out_steering_us - 1400) <= TOL and abs(st.out_throttle_us - 1300) <= TOL
+        assert st.mode == P.MODE_CODE["autonomous"]
         time.sleep(0.1)
         t1 = sim.mark()
         thr = [(s, w) for s, w in sim.pulses["thr"] if t0 <= s < t1]
@@ -383,7 +386,7 @@ def test_manual_passes_the_receiver_through_and_a_lost_receiver_is_neutral(sim):
         st = wait_status(link, lambda st: st.flags & P.FLAG_RC_LOST)
         t0 = sim.mark()
         time.sleep(0.06)
-        assert near(sim.widths("thr", t0, sim.mark()), 1500) and st.out_steering_us == 1520
+        assert near(sim.widths("thr", t0, sim.mark()), 1500) and abs(st.out_steering_us - 1520) <= TOL
     finally:
         link.shutdown()
 
