@@ -49,6 +49,10 @@ def test_a_lean_search_bundle_composes_and_its_whole_space_builds(name):
         _model, _layers, index, field = key.split(".")
         layer = cfg.model.layers[int(index)]
         assert field in SEARCHABLE.get(layer.op, ()), f"{key} lands on a {layer.op} layer"
+        # the model as committed is a point of its own search space: this catches a key that lands on a layer of
+        # the same kind in another place (a pooling's kernel on the convolution that took the pooling's index)
+        if field in layer:
+            assert layer[field] in params[key], f"{key}: the model's {layer[field]!r} is not a choice"
     base = build_model(to_plain(cfg.model))
     for pick in (min, max):
         m = OmegaConf.create(to_plain(cfg.model))

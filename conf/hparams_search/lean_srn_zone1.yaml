@@ -9,7 +9,8 @@
 # against the quality schedule's 30 (the finalists train on the full schedule). Budget and what it
 # chose: docs/results.md, "the lean zoo". History lengths stay the paper's (1, no rnn).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
-# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_srn_zone1.yaml.
+# Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_srn_zone1.yaml (the search of docs/results.md
+# ran on its two-convolution form, whose index 3 was the pooling).
 defaults:
   - override /model: lean_srn_zone1
   - override /experiment: quality
@@ -41,5 +42,5 @@ hydra:
       model.layers.1.stride: choice(3, 4)
       model.layers.2.out: choice(16, 24, 32)
       model.layers.2.stride: choice(2, 3)
-      model.layers.3.kernel: choice(1, 2)
+      model.layers.3.out: choice(16, 24, 32)  # the third convolution (2026-12-24; it took the place of a pooling)
       model.layers.5.out: choice(16, 32, 64)

@@ -10,7 +10,8 @@
 # chose: docs/results.md, "the lean zoo". History lengths stay the paper's (30).
 # objective=shallow: log10(MACs per live step) within the bound, + 10 * (1 + relative miss) outside it.
 # The first convolution (12 kernels, 4x4, stride 4) is the zoo's shared stem, not searched: models that share it
-# run it in one call at drive time (models/fuse.py). Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_srn_zone3.yaml.
+# run it in one call at drive time (models/fuse.py). Layer keys are list indices of plugins/hmt_zoo/hmt_zoo/conf/model/lean_srn_zone3.yaml
+# (the search of docs/results.md ran on its two-convolution form: the pooling at 3, the rnn at 5).
 defaults:
   - override /model: lean_srn_zone3
   - override /experiment: quality
@@ -39,7 +40,8 @@ hydra:
       n_startup_trials: 4
     params:
       model.layers.2.out: choice(16, 24, 32)
-      model.layers.3.kernel: choice(1, 2)
-      model.layers.5.hidden: choice(16, 32, 64)
-      model.layers.5.cell: choice(elman, gru, lstm)
+      model.layers.3.out: choice(8, 16, 24)  # the third convolution (2026-12-24)
+      model.layers.4.kernel: choice(1, 2)
+      model.layers.6.hidden: choice(16, 32, 64)
+      model.layers.6.cell: choice(elman, gru, lstm)
       model.layers.2.kernel: choice(2, 3)
