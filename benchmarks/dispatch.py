@@ -22,7 +22,8 @@ meet all of it, and within a block each path's weights stay in the caches as on 
 The whole interleaved pass runs `--repeats` times (5), each time with fresh dispatchers on the same frames and
 the same forced schedule, so each frame costs the same work in every repeat. A frame's latency is its best of
 the repeats: another tenant's interference is random and only adds, while the step's own cost (a task
-switch's catch-up included, which falls on the same frames every time) is in every repeat. p50 and p99 are
+switch's catch-up included, which falls on the same frames every time) is in every repeat (a first call's
+one-time warm-up is not). p50 and p99 are
 over those per-frame bests; the last column is the p99 over every repeat's every frame (what a noisy machine
 gave), over the same p50.
 """
