@@ -415,3 +415,40 @@ def test_a_servant_steering_one_constant_is_called_stalled():
     assert f"~ the label's variance {from_label.var():.4g}" in note
     assert stalled(from_label, from_label * 0.5) is None  # it steers: too timid, not stalled
     assert stalled(np.zeros(500), np.zeros(500)) is None  # nothing to follow
+
+
+def test_init_from_copies_and_freezes_a_trained_models_layers(frames_dir, tmp_path):
+    """trainer.init_from: the MCN's stem starts (and, frozen, stays) a servant's; a wrong layer is one line."""
+    mcn = train(compose("train", small(frames_dir, tmp_path / "mcn", "model=mcn", "trainer.epochs=1",
+                                       "tracking.enabled=false")))["checkpoint"]
+    src, _ = load_checkpoint(mcn)
+    stem = {k: v.clone() for k, v in src.mods["conv2d1"].state_dict().items()}
+    # srn_zone1's first convolution has the paper MCN's shape (24 kernels 5x5, stride 2)
+    frozen = train(compose("train", small(frames_dir, tmp_path / "frozen", "model=srn_zone1", "trainer.epochs=2",
+                                          "tracking.enabled=false", f"trainer.init_from.checkpoint={mcn}",
+                                          "trainer.init_from.layers={conv2d1: conv2d1}",
+                                          "trainer.init_from.freeze=[conv2d1]")))
+    model, meta = load_checkpoint(frozen["checkpoint"])
+    for k, v in model.mods["conv2d1"].state_dict().items():
+        assert torch.equal(v, stem[k]), k
+    assert meta["config"]["trainer"]["init_from"]["checkpoint"] == str(mcn)  # the checkpoint says where it began
+    # not frozen: it starts from the stem and trains on; the layers not copied train from random weights
+    free = train(compose("train", small(frames_dir, tmp_path / "free", "model=srn_zone1", "trainer.epochs=2",
+                                        "tracking.enabled=false", f"trainer.init_from.checkpoint={mcn}",
+                                        "trainer.init_from.layers={conv2d1: conv2d1}")))
+    moved, _ = load_checkpoint(free["checkpoint"])
+    assert not torch.equal(moved.mods["conv2d1"].state_dict()["0.weight"], stem["0.weight"])
+    assert not torch.equal(moved.mods["conv2d2"].state_dict()["0.weight"], model.mods["conv2d2"].state_dict()["0.weight"])
+
+    cases = [
+        (["trainer.init_from.layers={conv9: conv2d1}"], "init_from: the model has no layer 'conv9'"),
+        (["trainer.init_from.layers={conv2d1: conv7}"], "init_from: the checkpoint has no layer 'conv7'"),
+        (["trainer.init_from.layers={conv2d2: conv2d1}"], "init_from: layer 'conv2d2'"),
+        (["trainer.init_from.layers={conv2d1: conv2d1}", "trainer.init_from.freeze=[conv2d2]"],
+         "init_from: cannot freeze 'conv2d2'"),
+    ]
+    for extra, msg in cases:
+        with pytest.raises(ConfigError) as e:
+            train(compose("train", small(frames_dir, tmp_path / "bad", "model=srn_zone1", "tracking.enabled=false",
+                                         f"trainer.init_from.checkpoint={mcn}", *extra)))
+        assert msg in str(e.value) and str(mcn) in str(e.value) and "\n" not in str(e.value), (extra, str(e.value))

@@ -39,6 +39,12 @@ augment:                  # training batches only (hmt_core/train/augment.py)
   mirror: 0.0             # probability an item is mirrored: views flipped and swapped, steering negated
   brightness: 0.0         # relative brightness jitter per item
   erase: 0.0              # probability an item has one random rectangle painted its mean colour
+init_from:                # start from a trained checkpoint's layers, not random weights (fine-tune a model on
+                          # new laps, e.g. the car's own; or a stem learned by the MCN): null: random
+  checkpoint: null        # a model checkpoint (.safetensors)
+  layers: null            # {this model's layer: the checkpoint's} (a layer's `name`, else op and index: conv2d1);
+                          # null: every layer whose name and weight shapes match
+  freeze: []              # copied layers that stay fixed while the rest trains
 grad_clip: null           # max total gradient norm before each optimizer step; null: no clipping
 device: auto              # auto | cpu | cuda | cuda:N
 num_threads: null         # torch CPU threads; null: torch's default (OMP_NUM_THREADS), cores / processes with DDP

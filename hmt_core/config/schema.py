@@ -60,6 +60,15 @@ class AugmentConf:
 
 
 @dataclass
+class InitFromConf:
+    """Start from a trained checkpoint's layers instead of random weights (hmt_core.models.checkpoint.copy_layers)."""
+
+    checkpoint: str | None = None  # a model checkpoint (.safetensors); null: random initialisation
+    layers: dict[str, str] | None = None  # this model's layer -> the checkpoint's; null: every layer of the same name and shapes
+    freeze: list[str] = field(default_factory=list)  # this model's copied layers that stay fixed while it trains
+
+
+@dataclass
 class EarlyStoppingConf:
     """Stop when ``monitor`` (a per-epoch held-out metric) has not improved by ``min_delta`` for
     ``patience`` epochs; the best epoch's weights are kept. ``patience: null`` disables it."""
@@ -88,6 +97,7 @@ class TrainerConf:
     scheduler: SchedulerConf = field(default_factory=SchedulerConf)
     early_stopping: EarlyStoppingConf = field(default_factory=EarlyStoppingConf)
     augment: AugmentConf = field(default_factory=AugmentConf)
+    init_from: InitFromConf = field(default_factory=InitFromConf)
     grad_clip: float | None = None  # max gradient norm
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     num_threads: int | None = None  # torch CPU threads; null: torch's default (cores / processes if DDP)

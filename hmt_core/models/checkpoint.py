@@ -194,6 +194,56 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu"):
     return model, meta
 
 
+def copy_layers(model, path: str | Path, layers: dict | None = None, freeze=()) -> dict[str, str]:
+    """Start `model` from a trained checkpoint's layers instead of random weights (fine-tuning on new laps,
+    or a stem shared with another model). `layers` maps a layer of `model` to one of the checkpoint's model
+    (names as the builder gives them: a layer's ``name``, else its op and index, e.g. ``conv2d1``); None:
+    every layer whose name and weight shapes match. The layers named in `freeze` (of `model`) keep the
+    copied weights: their parameters stop requiring gradients. Returns {layer: checkpoint layer} copied.
+    Every problem (no such layer, other shapes, a frozen layer not copied) is one ConfigError line."""
+    path = Path(path)
+    src, _ = load_checkpoint(path)
+    have, given = dict(model.mods.named_children()), dict(src.mods.named_children())
+
+    def tensors(mod) -> dict[str, torch.Tensor]:
+        return {**dict(mod.named_parameters()), **dict(mod.named_buffers())}
+
+    def fits(a, b) -> bool:
+        ta, tb = tensors(a), tensors(b)
+        return bool(ta) and ta.keys() == tb.keys() and all(ta[k].shape == tb[k].shape for k in ta)
+
+    if layers is None:
+        pairs = {n: n for n, m in have.items() if n in given and fits(m, given[n])}
+        if not pairs:
+            raise ConfigError("init_from: no layer of the model has the same name and shapes as one of the "
+                              f"checkpoint's ({', '.join(given)})", path)
+    else:
+        pairs = {str(k): str(v) for k, v in dict(layers).items()}
+    for mine, theirs in pairs.items():
+        if mine not in have:
+            raise ConfigError(f"init_from: the model has no layer {mine!r} (it has: {', '.join(have)})", path)
+        if theirs not in given:
+            raise ConfigError(f"init_from: the checkpoint has no layer {theirs!r} (it has: {', '.join(given)})",
+                              path)
+        if not fits(have[mine], given[theirs]):
+            shapes = {k: tuple(v.shape) for k, v in tensors(given[theirs]).items()}
+            mine_shapes = {k: tuple(v.shape) for k, v in tensors(have[mine]).items()}
+            raise ConfigError(f"init_from: layer {mine!r} {mine_shapes} does not fit the checkpoint's "
+                              f"{theirs!r} {shapes}", path)
+    with torch.no_grad():
+        for mine, theirs in pairs.items():
+            theirs_t = tensors(given[theirs])
+            for k, t in tensors(have[mine]).items():
+                t.copy_(theirs_t[k].to(t.device, t.dtype))
+    for name in freeze or ():
+        if str(name) not in pairs:
+            raise ConfigError(f"init_from: cannot freeze {name!r}: it is not one of the layers copied "
+                              f"({', '.join(pairs)})", path)
+        for prm in have[str(name)].parameters():
+            prm.requires_grad_(False)
+    return pairs
+
+
 # --- training state (resume) -----------------------------------------------------------------------
 
 

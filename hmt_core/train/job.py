@@ -29,6 +29,7 @@ from hmt_core.data import datasets as D
 from hmt_core.errors import ConfigError, LapLogBusy
 from hmt_core.config.schema import smoothing_value
 from hmt_core.models.builder import build_model
+from hmt_core.models.checkpoint import copy_layers
 from hmt_core.tasks import get_tasks
 from . import distributed as ddp
 from .augment import augment_batch
@@ -114,6 +115,7 @@ class Job:
         self.tasks = get_tasks()
         self.model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
         self.model = build_model(self.model_cfg)
+        self.frozen = self._init_from(cfg.trainer.get("init_from"))
         self.model.to(self.device)
         ddp.broadcast_params(self.model)
         self.role = self.model.role
@@ -138,6 +140,20 @@ class Job:
         if float(t.ema_epochs) > 0:
             steps = len(self.loader) if t.limit_batches is None else min(len(self.loader), int(t.limit_batches))
             self.ema = WeightAverage(self.model, float(t.ema_epochs), steps)
+
+    def _init_from(self, ini) -> list[str]:
+        """``trainer.init_from``: copy a trained checkpoint's layers into the new model (and freeze those
+        named); returns the frozen layers, which stay in eval mode while the rest trains."""
+        if ini is None or not ini.get("checkpoint"):
+            return []
+        layers = ini.get("layers")
+        layers = None if layers is None else OmegaConf.to_container(layers) if not isinstance(layers, dict) else layers
+        freeze = [str(n) for n in (ini.get("freeze") or [])]
+        copied = copy_layers(self.model, str(ini.checkpoint), layers, freeze)
+        if self.info.is_main:
+            print(f"init_from {ini.checkpoint}: " + ", ".join(f"{a} <- {b}" + (" (frozen)" if a in freeze else "")
+                                                          for a, b in copied.items()), file=sys.stderr)
+        return freeze
 
     # data ----------------------------------------------------------------------------------------
     def _retry(self, fn):
@@ -254,6 +270,8 @@ class Job:
         for g in self.opt.param_groups:
             g["lr"] = lr
         self.model.train()
+        for name in self.frozen:  # a frozen layer's dropout and batch statistics stay as copied
+            self.model.mods[name].eval()
         self.sampler.set_epoch(epoch)
         params = [p for p in self.model.parameters() if p.requires_grad]
         tot, n, sq = 0.0, 0, 0.0
