@@ -452,3 +452,37 @@ def test_init_from_copies_and_freezes_a_trained_models_layers(frames_dir, tmp_pa
             train(compose("train", small(frames_dir, tmp_path / "bad", "model=srn_zone1", "tracking.enabled=false",
                                          f"trainer.init_from.checkpoint={mcn}", *extra)))
         assert msg in str(e.value) and str(mcn) in str(e.value) and "\n" not in str(e.value), (extra, str(e.value))
+
+
+def test_distill_a_classifier_from_a_teacher(frames_dir, tmp_path):
+    """trainer.distill: the lean MCN learns the MCN's softened probabilities; weight 0 is plain training;
+    a servant teacher, or a servant student, is one line."""
+    def run(name, *extra):
+        return train(compose("train", small(frames_dir, tmp_path / name, "trainer.epochs=2", "tracking.enabled=false",
+                                            *extra)))
+    teacher = run("teacher", "model=mcn")["checkpoint"]
+    plain = run("plain", "model=lean_mcn")
+    off = run("off", "model=lean_mcn", f"trainer.distill.teacher={teacher}", "trainer.distill.weight=0")
+    on = run("on", "model=lean_mcn", f"trainer.distill.teacher={teacher}", "trainer.distill.weight=1",
+             "trainer.distill.temperature=4")
+    # weight 0: the teacher runs but does not count, the same weights bit for bit as without it
+    a, _ = load_checkpoint(plain["checkpoint"])
+    b, _ = load_checkpoint(off["checkpoint"])
+    assert all(torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
+    # weight 1: the training loss is the KL divergence to the teacher alone (not cross-entropy), validation's stays CE
+    c, _ = load_checkpoint(on["checkpoint"])
+    assert not all(torch.equal(v, c.state_dict()[k]) for k, v in a.state_dict().items())
+    assert on["history"][0]["train_loss"] != pytest.approx(plain["history"][0]["train_loss"])
+    assert on["history"][0]["train_loss"] >= 0.0
+
+    servant = run("servant", "model=srn_zone1")["checkpoint"]
+    for extra, msg, where in [
+        (["model=lean_mcn", f"trainer.distill.teacher={servant}"], "trainer.distill.teacher: not a task classifier",
+         str(servant)),
+        (["model=srn_zone1", f"trainer.distill.teacher={teacher}"], "trainer.distill: only a classifier", "srn_zone1"),
+        (["model=lean_mcn", f"trainer.distill.teacher={teacher}", "trainer.distill.weight=1.5"],
+         "trainer.distill.weight: must be in [0, 1]", "1.5"),
+    ]:
+        with pytest.raises(ConfigError) as e:
+            run("bad", *extra)
+        assert msg in str(e.value) and where in str(e.value) and "\n" not in str(e.value), (extra, str(e.value))

@@ -45,6 +45,10 @@ init_from:                # start from a trained checkpoint's layers, not random
   layers: null            # {this model's layer: the checkpoint's} (a layer's `name`, else op and index: conv2d1);
                           # null: every layer whose name and weight shapes match
   freeze: []              # copied layers that stay fixed while the rest trains
+distill:                  # classifiers: also learn a trained teacher's softened probabilities (knowledge distillation)
+  teacher: null           # a classifier checkpoint with the same tasks (e.g. the paper MCN for the lean one); null: off
+  weight: 0.5             # loss = (1 - weight) * cross-entropy + weight * T^2 * KL(teacher || student), both at T
+  temperature: 2.0        # T
 grad_clip: null           # max total gradient norm before each optimizer step; null: no clipping
 device: auto              # auto | cpu | cuda | cuda:N
 num_threads: null         # torch CPU threads; null: torch's default (OMP_NUM_THREADS), cores / processes with DDP

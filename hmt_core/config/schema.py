@@ -69,6 +69,15 @@ class InitFromConf:
 
 
 @dataclass
+class DistillConf:
+    """A classifier also learns a trained teacher's softened probabilities (knowledge distillation)."""
+
+    teacher: str | None = None  # a classifier checkpoint (.safetensors) with the same tasks; null: off
+    weight: float = 0.5  # the loss: (1 - weight) * cross-entropy + weight * T^2 * KL(teacher || student) at T
+    temperature: float = 2.0  # T: both models' logits divided by it before the softmax
+
+
+@dataclass
 class EarlyStoppingConf:
     """Stop when ``monitor`` (a per-epoch held-out metric) has not improved by ``min_delta`` for
     ``patience`` epochs; the best epoch's weights are kept. ``patience: null`` disables it."""
@@ -98,6 +107,7 @@ class TrainerConf:
     early_stopping: EarlyStoppingConf = field(default_factory=EarlyStoppingConf)
     augment: AugmentConf = field(default_factory=AugmentConf)
     init_from: InitFromConf = field(default_factory=InitFromConf)
+    distill: DistillConf = field(default_factory=DistillConf)
     grad_clip: float | None = None  # max gradient norm
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     num_threads: int | None = None  # torch CPU threads; null: torch's default (cores / processes if DDP)
@@ -757,6 +767,10 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"trainer.epochs: must be >= 1, got {t.epochs}")
     if not (t.ema_epochs >= 0 and math.isfinite(t.ema_epochs)):
         raise ConfigError(f"trainer.ema_epochs: must be a number of epochs >= 0 (0: off), got {t.ema_epochs}")
+    if not 0.0 <= t.distill.weight <= 1.0:
+        raise ConfigError(f"trainer.distill.weight: must be in [0, 1], got {t.distill.weight}")
+    if not (t.distill.temperature > 0 and math.isfinite(t.distill.temperature)):
+        raise ConfigError(f"trainer.distill.temperature: must be > 0, got {t.distill.temperature}")
     if t.zone_margin < 0:
         raise ConfigError(f"trainer.zone_margin: must be >= 0 frames, got {t.zone_margin}")
     if t.label_lead < 0:

@@ -29,7 +29,7 @@ from hmt_core.data import datasets as D
 from hmt_core.errors import ConfigError, LapLogBusy
 from hmt_core.config.schema import smoothing_value
 from hmt_core.models.builder import build_model
-from hmt_core.models.checkpoint import copy_layers
+from hmt_core.models.checkpoint import copy_layers, load_checkpoint, task_dicts
 from hmt_core.tasks import get_tasks
 from . import distributed as ddp
 from .augment import augment_batch
@@ -117,6 +117,8 @@ class Job:
         self.model = build_model(self.model_cfg)
         self.frozen = self._init_from(cfg.trainer.get("init_from"))
         self.model.to(self.device)
+        self.teacher = self._teacher(cfg.trainer.get("distill"))
+        self._soft: torch.Tensor | None = None  # the teacher's logits for the batch in hand
         ddp.broadcast_params(self.model)
         self.role = self.model.role
         self.recurrent = self.role == "servant" and self.model.history > 1
@@ -154,6 +156,30 @@ class Job:
             print(f"init_from {ini.checkpoint}: " + ", ".join(f"{a} <- {b}" + (" (frozen)" if a in freeze else "")
                                                           for a, b in copied.items()), file=sys.stderr)
         return freeze
+
+    def _teacher(self, dcfg):
+        """``trainer.distill.teacher``: the trained classifier whose softened probabilities the model also
+        learns (in eval mode, on the same augmented batches); None when off."""
+        if dcfg is None or not dcfg.get("teacher"):
+            return None
+        path = str(dcfg.teacher)
+        if self.model.role != "classifier" or self.model.head == "options":
+            raise ConfigError(f"trainer.distill: only a classifier with the task head learns from a teacher "
+                              f"({self.model.name} is a {self.model.role}"
+                              f"{' with head: options' if self.model.role == 'classifier' else ''})")
+        with torch.random.fork_rng(devices=[]):  # building it draws random weights: keep the run's RNG as it was
+            teacher, meta = load_checkpoint(path, map_location=self.device)
+        mine = [t["name"] for t in task_dicts()]
+        theirs = [t["name"] for t in meta.get("tasks") or []]
+        if teacher.role != "classifier" or getattr(teacher, "head", None) == "options" or theirs != mine:
+            raise ConfigError(f"trainer.distill.teacher: not a task classifier over this run's tasks "
+                              f"({', '.join(mine)}): {teacher.role} over {', '.join(theirs) or 'no tasks'}", path)
+        for prm in teacher.parameters():
+            prm.requires_grad_(False)
+        if self.info.is_main:
+            print(f"distill from {path} (weight {float(dcfg.weight)}, temperature {float(dcfg.temperature)})",
+                  file=sys.stderr)
+        return teacher.eval()
 
     # data ----------------------------------------------------------------------------------------
     def _retry(self, fn):
@@ -247,7 +273,11 @@ class Job:
         x, y, *opts = batch  # a classifier with head: options also has its option targets
         if train:
             x, y = augment_batch(x, y, acfg, servant=self.role == "servant")  # a mirror keeps the tasks
-        x = fit_input(x.to(dev, non_blocking=True), self.model.input_shape)
+        x = x.to(dev, non_blocking=True)
+        if train and self.teacher is not None:  # the teacher's logits on the same (augmented) frames
+            with torch.no_grad():
+                self._soft = self.teacher(fit_input(x, self.teacher.input_shape))
+        x = fit_input(x, self.model.input_shape)
         return self.model(x), y.to(dev), None, (opts[0].to(dev) if opts else None)
 
     def _loss_sum(self, pred, y, mask, opts=None) -> tuple[torch.Tensor, int]:
@@ -256,7 +286,14 @@ class Job:
         if self.role == "classifier":
             if opts is not None:
                 return F.binary_cross_entropy_with_logits(pred, opts, reduction="sum"), int(y.numel())
-            return F.cross_entropy(pred, y.long(), reduction="sum"), int(y.numel())
+            ce = F.cross_entropy(pred, y.long(), reduction="sum")
+            soft, self._soft = self._soft, None
+            if soft is None:
+                return ce, int(y.numel())
+            w, temp = float(self.cfg.trainer.distill.weight), float(self.cfg.trainer.distill.temperature)
+            kd = F.kl_div(F.log_softmax(pred / temp, dim=1), F.log_softmax(soft / temp, dim=1), log_target=True,
+                          reduction="sum") * temp * temp
+            return (1.0 - w) * ce + w * kd, int(y.numel())
         err = (pred - y) ** 2
         if mask is not None:
             err = err * mask.to(err.dtype)
