@@ -379,3 +379,30 @@ def test_generalize_trains_the_mcn_on_every_training_track_and_validates_on_unse
     assert demo.dagger == 1 and list(demo.data.pilot_laps.models) == ["srn_zone3"] and demo.dagger_trainer.ema_epochs == 2
     assert demo.data.pilot_laps.tracks == 12 and demo.data.pilot_laps.get("checkpoints") is None  # the demo: round 0
     assert compose("demo", []).dagger == 0
+
+
+def test_a_teacher_named_by_its_model_is_trained_first_and_handed_to_the_student(tmp_path):
+    """`schedule.models.<student>.trainer.distill.teacher: <model>`: the demo trains the teacher into its
+    checkpoints once and the student learns from that file; hmt train with a bare name is one line."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from train_synth import make_frames_folder
+
+    frames = make_frames_folder(tmp_path / "frames", laps_per_direction=7, n_frames=112)  # experiment=demo's 4 + 1 + 2
+    cfg = compose("demo", ["data.source=frames", f"+data.frames_dir={frames}",
+                           f"paths.output_dir={tmp_path / 'runs'}",
+                           "tracking.enabled=false", "trainer.progress=false", "++trainer.epochs=1",
+                           "+schedule.models.lean_mcn.trainer={distill: {teacher: mcn}}"])
+    out = tmp_path / "runs" / "demo"
+    res = demo_app.train_all(cfg, out, None, names=["lean_mcn"])
+    assert list(res) == ["mcn", "lean_mcn"]  # the teacher first
+    teacher = out / "checkpoints" / "mcn.safetensors"
+    assert teacher.is_file()
+    from hmt_core.models.checkpoint import read_checkpoint_meta
+
+    meta = read_checkpoint_meta(out / "checkpoints" / "lean_mcn.safetensors")
+    assert meta["config"]["trainer"]["distill"]["teacher"] == str(teacher)
+    with pytest.raises(ConfigError, match="'mcn' is a model's name: hmt demo trains that model first"):
+        demo_app.train(train_config(compose("demo", ["data.source=frames", f"+data.frames_dir={frames}",
+                                                     f"paths.output_dir={tmp_path / 'runs2'}", "tracking.enabled=false",
+                                                     "trainer.progress=false", "++trainer.epochs=1",
+                                                     "++trainer.distill.teacher=mcn"]), "lean_mcn"))

@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from hmt_core.config import hydra_app
 from hmt_core.evaluate import evaluate, format_summary
 from hmt_core.evaluate.handover import set_handover, set_task_filter
+from hmt_core.models.builder import find_model_file
 from hmt_core.models.checkpoint import load_models
 from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.config.schema import handover_value, task_filter_value
@@ -63,6 +64,16 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list
             extra["trainer"] = trainer
         tcfg = train_config(cfg, name, out / "train" / f"{name}{tag}",
                             tracking={"run_name": f"{name}{tag}", "parent_run_id": parent_run_id}, **extra)
+        teacher = str(tcfg.trainer.distill.teacher or "")
+        if teacher and not Path(teacher).is_file() and find_model_file(teacher) is not None:
+            # a teacher named by its model (`trainer.distill.teacher: mcn`): trained here first, once
+            if teacher not in results:
+                results.update(train_all(cfg, out, parent_run_id, names=[teacher], pilot_laps=pilot_laps, tag=tag,
+                                         trainer=trainer, start=start))
+            path = str(ckpts / f"{teacher}.safetensors")
+            tcfg.trainer.distill.teacher = path
+            if OmegaConf.select(tcfg, f"schedule.models.{name}.trainer.distill.teacher", default=None) is not None:
+                OmegaConf.update(tcfg, f"schedule.models.{name}.trainer.distill.teacher", path)
         laps, epochs = schedule_entry(tcfg, name, tcfg.model.get("schedule_as"))
         _say(f"({i}/{len(names)}) training {name}: {epochs or tcfg.trainer.epochs} epochs on "
              f"{laps or 'all'} base laps")

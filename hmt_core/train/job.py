@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, DistributedSampler, Subset
 from hmt_core.data import datasets as D
 from hmt_core.errors import ConfigError, LapLogBusy
 from hmt_core.config.schema import smoothing_value
-from hmt_core.models.builder import build_model
+from hmt_core.models.builder import build_model, find_model_file
 from hmt_core.models.checkpoint import copy_layers, load_checkpoint, task_dicts
 from hmt_core.tasks import get_tasks
 from . import distributed as ddp
@@ -163,6 +163,10 @@ class Job:
         if dcfg is None or not dcfg.get("teacher"):
             return None
         path = str(dcfg.teacher)
+        if not Path(path).is_file():
+            hint = (" is a model's name: hmt demo trains that model first and hands its checkpoint on; hmt train "
+                    "needs the checkpoint file") if find_model_file(path) is not None else ": no such file"
+            raise ConfigError(f"trainer.distill.teacher: {path!r}{hint}")
         if self.model.role != "classifier" or self.model.head == "options":
             raise ConfigError(f"trainer.distill: only a classifier with the task head learns from a teacher "
                               f"({self.model.name} is a {self.model.role}"
