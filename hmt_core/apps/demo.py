@@ -52,6 +52,8 @@ def train_all(cfg: DictConfig, out: Path, parent_run_id: str | None, names: list
     ckpts.mkdir(parents=True, exist_ok=True)
     results = {}
     for i, name in enumerate(names, 1):
+        if name in results:  # trained already, as another model's distillation teacher
+            continue
         dst = ckpts / f"{name}.safetensors"
         fresh = start is not None and dst.is_file() and (start / dst.name).is_file() and \
             dst.read_bytes() == (start / dst.name).read_bytes()

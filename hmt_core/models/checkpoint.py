@@ -202,7 +202,8 @@ def copy_layers(model, path: str | Path, layers: dict | None = None, freeze=()) 
     copied weights: their parameters stop requiring gradients. Returns {layer: checkpoint layer} copied.
     Every problem (no such layer, other shapes, a frozen layer not copied) is one ConfigError line."""
     path = Path(path)
-    src, _ = load_checkpoint(path)
+    with torch.random.fork_rng(devices=[]):  # rebuilding it draws random weights: leave the caller's RNG as it was
+        src, _ = load_checkpoint(path)
     have, given = dict(model.mods.named_children()), dict(src.mods.named_children())
 
     def tensors(mod) -> dict[str, torch.Tensor]:

@@ -149,7 +149,7 @@ class Job:
         if ini is None or not ini.get("checkpoint"):
             return []
         layers = ini.get("layers")
-        layers = None if layers is None else OmegaConf.to_container(layers) if not isinstance(layers, dict) else layers
+        layers = OmegaConf.to_container(layers) if isinstance(layers, DictConfig) else layers
         freeze = [str(n) for n in (ini.get("freeze") or [])]
         copied = copy_layers(self.model, str(ini.checkpoint), layers, freeze)
         if self.info.is_main:
