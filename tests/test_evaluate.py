@@ -396,6 +396,21 @@ def test_handover_fit_scores_against_the_servants_label_lead(evaluated, tmp_path
     assert res["handover_fit"]["mse"] == pytest.approx(led) and led != pytest.approx(same)
     report = (tmp_path / "report" / "report.md").read_text()
     assert "Trained with a label lead (`trainer.label_lead`, frames): " + ", ".join(f"{n} 2" for n in servants) in report
+    # beside the fit, the same validation laps routed by their ground-truth zone, against the same (led) target
+    d.handover = res["handover"]
+    err, n = 0.0, 0
+    for p, (x, y) in zip(val_laps(cfg), laps):
+        with FramesFile(p) as f:
+            zones = np.asarray(f.zone[:])
+        routed = d.run_lap(x)["steering"].copy()
+        for t in get_tasks():
+            own = np.flatnonzero(zones == t.id)
+            routed[own] = d.servant_lap(t.id, x, rows=own)
+        err, n = err + float(np.sum((routed - lead_steering(y, 2)) ** 2)), n + len(y)
+    assert res["handover_fit"]["zone_routed_mse"] == pytest.approx(err / n, rel=1e-5)
+    assert res["handover_fit"]["zone_routed_mse"] != pytest.approx(res["handover_fit"]["mse"][res["handover"]])
+    assert (f"every frame routed by its ground-truth zone (each servant on its own zone): "
+            f"{res['handover_fit']['zone_routed_mse']:.3f}.") in report
 
 
 def test_held_out_laps_are_scored_against_the_noise_free_expert_too(evaluated):

@@ -6,6 +6,8 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+import numpy as np
+
 from omegaconf import DictConfig
 
 from hmt_core.data.datasets import steering_target
@@ -17,6 +19,8 @@ from hmt_core.config.schema import handover_value, task_filter_value
 from hmt_core.models.dispatcher import Dispatcher
 from hmt_core.data.splits import Splits
 from hmt_core.train.laps import data_splits
+
+from .offline import zone_routed
 
 log = logging.getLogger("hmt_core.evaluate")
 
@@ -67,13 +71,28 @@ def set_handover(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Pa
                 yield f.x[:], steering_target(f, target, lead)
 
     dispatcher.handover, mse = dispatcher.fit_handover(read())
-    log.info("handover=auto: %d frames (whole-lap MSE on %d validation laps: %s)", dispatcher.handover, len(laps),
-             ", ".join(f"{k} {v:.3f}" for k, v in mse.items()))
-    fit = {"chosen": dispatcher.handover, "mse": mse, "laps": [p.name for p in laps], "label_lead": int(lead),
-           "target": target}
+    routed = zone_routed_mse(dispatcher, laps, target, lead)
+    log.info("handover=auto: %d frames (whole-lap MSE on %d validation laps: %s; routed by the ground-truth zone: %.3f)",
+             dispatcher.handover, len(laps), ", ".join(f"{k} {v:.3f}" for k, v in mse.items()), routed)
+    fit = {"chosen": dispatcher.handover, "mse": mse, "zone_routed_mse": routed, "laps": [p.name for p in laps],
+           "label_lead": int(lead), "target": target}
     if checkpoints is not None:
         save_handover_fit(checkpoints, list(names), fit)
     return fit
+
+
+def zone_routed_mse(dispatcher: Dispatcher, laps: list[Path], target: str = "steering", lead: int = 0) -> float:
+    """The whole-lap MSE over `laps` with every frame routed by its ground-truth zone (`offline.zone_routed`, the
+    report's ground-truth routing) against the same target as the handover fit: set beside the fit's figures, it
+    says whether the MCN's routing costs or gains on the laps that chose it."""
+    err, n = 0.0, 0
+    for lap in laps:
+        with FramesFile(lap) as f:
+            x, gt, zones = f.x[:], steering_target(f, target, lead), np.asarray(f.zone[:], dtype=np.int64)
+        routed, _ = zone_routed(dispatcher, x, zones, dispatcher.run_lap(x)["steering"])
+        err += float(np.sum((routed - np.asarray(gt, dtype=np.float32)) ** 2))
+        n += len(gt)
+    return err / max(1, n)
 
 
 def set_task_filter(dispatcher: Dispatcher, value, cfg: DictConfig, checkpoints: Path | None = None,

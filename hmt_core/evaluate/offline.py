@@ -65,6 +65,18 @@ def _mse(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.mean((pred - gt) ** 2))
 
 
+def zone_routed(dispatcher: Dispatcher, x, zones: np.ndarray, steering: np.ndarray) -> tuple[np.ndarray, dict]:
+    """A lap's steering routed by the ground-truth zone: each task's servant on its own zone's frames (its low-pass
+    restarting at each run), `steering` (the hierarchy's) on the frames of no task. Returns (that steering, {task
+    id: its servant's steering on its zone's frames})."""
+    routed, srn = np.array(steering, dtype=np.float32, copy=True), {}
+    for t in dispatcher.tasks:
+        own = np.flatnonzero(zones == t.id)
+        if len(own):
+            srn[t.id] = routed[own] = dispatcher.servant_lap(t.id, x, rows=own)
+    return routed, srn
+
+
 def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path) -> LapScore:
     """Run the hierarchy (and the baseline) over one hmt-frames lap."""
     tasks = dispatcher.tasks
@@ -81,11 +93,7 @@ def score_lap(dispatcher: Dispatcher, baseline: SingleServant | None, lap: Path)
     known = labels >= 0
     hier = run["steering"]
     pn = baseline.run_lap(x)["steering"] if baseline is not None else None
-    routed, srn = hier.copy(), {}
-    for t in tasks:
-        own = np.flatnonzero(zones == t.id)
-        if len(own):
-            srn[t.id] = routed[own] = dispatcher.servant_lap(t.id, x, rows=own)
+    routed, srn = zone_routed(dispatcher, x, zones, hier)
     return LapScore(lap=Path(lap).name, direction=direction, gt=gt, zones=zones, hierarchical=hier,
                     zone_routed=routed, pilotnet=pn, srn=srn, labels=labels[known], predicted=decided[known],
                     expert=expert)

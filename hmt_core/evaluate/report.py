@@ -237,7 +237,9 @@ def write_report(out: Path, res: dict, tasks) -> Path:
         lines += [f"Handover (`handover`): for {res['handover']} frames from each task switch on, the outgoing and "
                   "the incoming servant share the steering (their mean)" + ("." if not fit else
                   f"; `auto`: fitted on the {len(fit['laps'])} validation laps, whole-lap MSE by frames "
-                  + ", ".join(f"{k}: {v:.3f}" for k, v in fit["mse"].items()) + "."), ""]
+                  + ", ".join(f"{k}: {v:.3f}" for k, v in fit["mse"].items()) + "."
+                  + (f" On the same laps, every frame routed by its ground-truth zone (each servant on its own zone): "
+                     f"{fit['zone_routed_mse']:.3f}." if fit and fit.get("zone_routed_mse") is not None else "")), ""]
     tf = res.get("task_filter_fit")
     if res.get("task_filter") or tf:
         lines += [f"Task filter (`task_filter`): the MCN's probabilities filtered over time, the task staying from one "
