@@ -89,7 +89,10 @@ def zone_routed_mse(dispatcher: Dispatcher, laps: list[Path], target: str = "ste
     for lap in laps:
         with FramesFile(lap) as f:
             x, gt, zones = f.x[:], steering_target(f, target, lead), np.asarray(f.zone[:], dtype=np.int64)
-        routed, _ = zone_routed(dispatcher, x, zones, dispatcher.run_lap(x)["steering"])
+        # the hierarchy's own steering only fills the frames of no task's zone: run it only where there are any
+        rest = (dispatcher.run_lap(x)["steering"] if (dispatcher.tasks.labels(zones) < 0).any()
+                else np.zeros(len(zones), dtype=np.float32))
+        routed, _ = zone_routed(dispatcher, x, zones, rest)
         err += float(np.sum((routed - np.asarray(gt, dtype=np.float32)) ** 2))
         n += len(gt)
     return err / max(1, n)

@@ -231,15 +231,16 @@ def copy_layers(model, path: str | Path, layers: dict | None = None, freeze=()) 
             mine_shapes = {k: tuple(v.shape) for k, v in tensors(have[mine]).items()}
             raise ConfigError(f"init_from: layer {mine!r} {mine_shapes} does not fit the checkpoint's "
                               f"{theirs!r} {shapes}", path)
+    for name in freeze or ():
+        if str(name) not in pairs:
+            raise ConfigError(f"init_from: cannot freeze {name!r}: it is not one of the layers copied "
+                              f"({', '.join(pairs)})", path)
     with torch.no_grad():
         for mine, theirs in pairs.items():
             theirs_t = tensors(given[theirs])
             for k, t in tensors(have[mine]).items():
                 t.copy_(theirs_t[k].to(t.device, t.dtype))
     for name in freeze or ():
-        if str(name) not in pairs:
-            raise ConfigError(f"init_from: cannot freeze {name!r}: it is not one of the layers copied "
-                              f"({', '.join(pairs)})", path)
         for prm in have[str(name)].parameters():
             prm.requires_grad_(False)
     return pairs

@@ -13,6 +13,7 @@ from their features, about ``history`` times less work than encoding every windo
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import sys
 import time
@@ -39,6 +40,7 @@ from .laps import choose_epochs, frames_files, model_task, split
 from .optim import WeightAverage, make_optimizer, pick_device, seed_everything
 
 DEFAULT_EPOCHS = 10
+log = logging.getLogger("hmt_core.train")
 DIR_ORDER = {"cw": 0, "ccw": 1}  # per-direction results: clockwise first
 
 
@@ -118,7 +120,6 @@ class Job:
         self.frozen = self._init_from(cfg.trainer.get("init_from"))
         self.model.to(self.device)
         self.teacher = self._teacher(cfg.trainer.get("distill"))
-        self._soft: torch.Tensor | None = None  # the teacher's logits for the batch in hand
         ddp.broadcast_params(self.model)
         self.role = self.model.role
         self.recurrent = self.role == "servant" and self.model.history > 1
@@ -153,8 +154,8 @@ class Job:
         freeze = [str(n) for n in (ini.get("freeze") or [])]
         copied = copy_layers(self.model, str(ini.checkpoint), layers, freeze)
         if self.info.is_main:
-            print(f"init_from {ini.checkpoint}: " + ", ".join(f"{a} <- {b}" + (" (frozen)" if a in freeze else "")
-                                                          for a, b in copied.items()), file=sys.stderr)
+            log.info("init_from %s: %s", ini.checkpoint,
+                     ", ".join(f"{a} <- {b}" + (" (frozen)" if a in freeze else "") for a, b in copied.items()))
         return freeze
 
     def _teacher(self, dcfg):
@@ -181,8 +182,7 @@ class Job:
         for prm in teacher.parameters():
             prm.requires_grad_(False)
         if self.info.is_main:
-            print(f"distill from {path} (weight {float(dcfg.weight)}, temperature {float(dcfg.temperature)})",
-                  file=sys.stderr)
+            log.info("distill from %s (weight %g, temperature %g)", path, float(dcfg.weight), float(dcfg.temperature))
         return teacher.eval()
 
     # data ----------------------------------------------------------------------------------------
@@ -265,33 +265,34 @@ class Job:
 
     # steps ---------------------------------------------------------------------------------------
     def _batch(self, batch, train: bool = False):
-        """(prediction, target, weight mask, option targets or None) for one batch, on the device;
-        `train`: augmented as ``trainer.augment`` says."""
+        """(prediction, target, weight mask, option targets or None, the distillation teacher's logits or None)
+        for one batch, on the device; `train`: augmented as ``trainer.augment`` says (and the teacher asked)."""
         dev, acfg = self.device, self.cfg.trainer.augment
         if isinstance(batch, dict):
             x, y = batch["x"], batch["y"].float()
             if train:
                 x, y = augment_batch(x, y, acfg, servant=True)
             x = fit_input(x.to(dev, non_blocking=True), self.model.input_shape)
-            return segment_predict(self.model, x), y.to(dev), batch["mask"].to(dev), None
+            return segment_predict(self.model, x), y.to(dev), batch["mask"].to(dev), None, None
         x, y, *opts = batch  # a classifier with head: options also has its option targets
         if train:
             x, y = augment_batch(x, y, acfg, servant=self.role == "servant")  # a mirror keeps the tasks
         x = x.to(dev, non_blocking=True)
+        soft = None
         if train and self.teacher is not None:  # the teacher's logits on the same (augmented) frames
             with torch.no_grad():
-                self._soft = self.teacher(fit_input(x, self.teacher.input_shape))
+                soft = self.teacher(fit_input(x, self.teacher.input_shape))
         x = fit_input(x, self.model.input_shape)
-        return self.model(x), y.to(dev), None, (opts[0].to(dev) if opts else None)
+        return self.model(x), y.to(dev), None, (opts[0].to(dev) if opts else None), soft
 
-    def _loss_sum(self, pred, y, mask, opts=None) -> tuple[torch.Tensor, int]:
+    def _loss_sum(self, pred, y, mask, opts=None, soft=None) -> tuple[torch.Tensor, int]:
         """(summed loss, count): cross-entropy for classifiers (with option targets `opts`: each output's
-        binary cross-entropy, summed per frame), l2_loss = 0.5 * sum of squares for servants."""
+        binary cross-entropy, summed per frame; with the teacher's logits `soft`: trainer.distill's mix),
+        l2_loss = 0.5 * sum of squares for servants."""
         if self.role == "classifier":
             if opts is not None:
                 return F.binary_cross_entropy_with_logits(pred, opts, reduction="sum"), int(y.numel())
             ce = F.cross_entropy(pred, y.long(), reduction="sum")
-            soft, self._soft = self._soft, None
             if soft is None:
                 return ce, int(y.numel())
             w, temp = float(self.cfg.trainer.distill.weight), float(self.cfg.trainer.distill.temperature)
@@ -321,8 +322,8 @@ class Job:
         for i, batch in enumerate(it):
             if t.limit_batches is not None and i >= t.limit_batches:
                 break
-            pred, y, mask, opts = self._batch(batch, train=True)
-            loss, count = self._loss_sum(pred, y, mask, opts)
+            pred, y, mask, opts, soft = self._batch(batch, train=True)
+            loss, count = self._loss_sum(pred, y, mask, opts, soft)
             # classifiers: mean cross-entropy per batch; servants: TF l2_loss summed over the batch. With
             # data parallelism, gradients are averaged over ranks: scale the sum so the average is the sum.
             obj = loss / max(1, count) if self.role == "classifier" else loss * self.info.world
@@ -361,7 +362,7 @@ class Job:
             d = per_dir.setdefault(direction, {"y": [], "p": []})
             seg = int(self.cfg.trainer.eval_segment_len)
             for batch in DataLoader(sub, batch_size=max(1, bs // seg) if self.recurrent else bs, collate_fn=collate):
-                pred, y, mask, opts = self._batch(batch)
+                pred, y, mask, opts, _ = self._batch(batch)
                 loss, count = self._loss_sum(pred, y, mask, opts)
                 sums["loss"] += float(loss)
                 sums["n"] += count
