@@ -4,6 +4,7 @@ at half resolution (model.input=[6,47,84]) to keep every run to a few seconds on
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -486,3 +487,17 @@ def test_distill_a_classifier_from_a_teacher(frames_dir, tmp_path):
         with pytest.raises(ConfigError) as e:
             run("bad", *extra)
         assert msg in str(e.value) and where in str(e.value) and "\n" not in str(e.value), (extra, str(e.value))
+
+
+def test_two_trainings_in_the_same_second_get_two_run_folders(frames_dir, tmp_path, monkeypatch):
+    """Without paths.run_dir or Hydra, each training gets a folder of its own (the clock's second and the pid
+    alone named the same folder twice, and the second run overwrote the first one's checkpoint)."""
+    import hmt_core.train.run as run_mod
+
+    monkeypatch.setattr(run_mod.time, "strftime", lambda fmt, *a: "2026-12-25/00-00-00")
+    base = small(frames_dir, tmp_path, "model=srn_zone1", "trainer.epochs=1", "tracking.enabled=false")
+    a = train(compose("train", base + ["seed=1"]))
+    b = train(compose("train", base + ["seed=2"]))
+    assert a["run_dir"] != b["run_dir"] and Path(a["checkpoint"]).is_file() and Path(b["checkpoint"]).is_file()
+    wa, wb = load_checkpoint(a["checkpoint"])[0].state_dict(), load_checkpoint(b["checkpoint"])[0].state_dict()
+    assert not all(torch.equal(wa[k], wb[k]) for k in wa)  # each folder keeps its own run's weights

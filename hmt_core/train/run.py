@@ -145,8 +145,18 @@ def _run_dir(cfg: DictConfig) -> Path:
         return Path(str(cfg.paths.run_dir))
     if HydraConfig.initialized():
         return Path(HydraConfig.get().runtime.output_dir)
-    stamp = time.strftime("%Y-%m-%d/%H-%M-%S")
-    return Path(str(cfg.paths.output_dir)) / "train" / f"{stamp}_{cfg.model.name}_{os.getpid()}"
+    # a run of its own: two trainings started in the same second by one process (the API, a test) get two
+    # folders, so that the second never overwrites the first one's checkpoint
+    base = Path(str(cfg.paths.output_dir)) / "train" / f"{time.strftime('%Y-%m-%d/%H-%M-%S')}_{cfg.model.name}_{os.getpid()}"
+    base.parent.mkdir(parents=True, exist_ok=True)
+    k = 1
+    while True:
+        run = base if k == 1 else base.with_name(f"{base.name}-{k}")
+        try:
+            run.mkdir()
+            return run
+        except FileExistsError:
+            k += 1
 
 
 def _default_run_name(cfg: DictConfig) -> str:
