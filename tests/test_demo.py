@@ -306,6 +306,30 @@ def test_quality_trains_the_lean_zoo_as_its_record_did_and_the_paper_zoo_as_befo
     assert [choose_base_laps(train_config(bundle, f"srn_zone{k}"), {"name": f"srn_zone{k}"}) for k in ran] == [8, 20, 20, 8, 8]
 
 
+def test_quality_laps_is_quality_with_the_lean_servants_on_every_training_lap_as_their_runs_were():
+    # docs/results.md (lean-laps-2026-12-25) trained lean SRNs 1, 4 and 5 with experiment=quality and
+    # schedule.models.lean_srn_zoneK.base_laps=20 schedule.models.lean_srn_zoneK.epochs=N on the command line;
+    # the bundle gives them that config, and every other model the config of experiment=quality
+    bundle, quality = compose("demo", ["experiment=quality_laps", "zoo=lean"]), compose("demo", ["experiment=quality", "zoo=lean"])
+    assert bundle.schedule.name == "quality-laps"
+    ran = {1: 48, 4: 36, 5: 48}
+    for k in range(1, 6):
+        lean = {"name": f"lean_srn_zone{k}", "schedule_as": f"srn_zone{k}"}
+        cli = compose("demo", ["experiment=quality", "zoo=lean"] + ([
+            f"schedule.models.lean_srn_zone{k}.base_laps=20", f"schedule.models.lean_srn_zone{k}.epochs={ran[k]}"]
+            if k in ran else []))
+        a, b = train_config(bundle, lean["name"]), train_config(cli, lean["name"])
+        assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer), k
+        got = (choose_base_laps(a, lean), choose_epochs(a, lean))
+        assert got == (choose_base_laps(b, lean), choose_epochs(b, lean)), k
+        q = train_config(quality, lean["name"])
+        assert (got == (20, ran[k])) if k in ran else (got == (choose_base_laps(q, lean), choose_epochs(q, lean))), k
+    for model, spec in [("lean_mcn", {"name": "lean_mcn", "schedule_as": "mcn"}), ("pilotnet", {"name": "pilotnet"})]:
+        a, q = train_config(bundle, model), train_config(quality, model)
+        assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(q.trainer), model
+        assert (choose_base_laps(a, spec), choose_epochs(a, spec)) == (choose_base_laps(q, spec), choose_epochs(q, spec))
+
+
 def test_quality_expert_is_quality_lead_trained_and_validated_on_the_expert_without_a_lead():
     # docs/results.md (expert-target-2026-12-22) trained each servant and PilotNet with experiment=quality_lead
     # trainer.target=expert trainer.label_lead=0 on the command line; the bundle gives every model that config
