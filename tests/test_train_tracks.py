@@ -91,6 +91,43 @@ def test_validation_tracks_hold_every_validation_lap_and_test_tracks_their_own_c
     assert train_data.role_dirs(cfg.data, data, "val") == {by_track["gen_s5_000"][0].parent}
 
 
+def test_validation_seeds_add_validation_laps_and_move_no_other_lap(tmp_path):
+    # data.val_seeds: a training track's laps at another recording seed, all validation laps, beside the track's
+    # own validation laps; the training and test laps are those of the config without them
+    data = tmp_path / "data"
+    base = ["data.track=[{generated: 1, seed: 3, tasks: " + FIVE + SMALL + "]", "data.val_laps_per_direction=1",
+            "data.randomize=false"]
+    plain, more = _cfg(data, *base), _cfg(data, *base, "data.val_seeds=[7]", "data.val_seed_laps_per_direction=2")
+    assert train_data.role_laps(more.data, train_data.VAL_SEED) == (0, 2, 0)
+    assert train_data.role_laps(more.data, "train") == train_data.role_laps(plain.data, "train") == (1, 1, 1)
+    before = train_data.data_splits(plain, progress=False)
+    after = train_data.data_splits(more, progress=False)
+    assert after.train == before.train and after.test == before.test
+    extra = [p for p in after.val if p not in before.val]
+    assert set(before.val) < set(after.val) and len(before.val) == 2 and len(extra) == 4
+    assert {p.parent.parent.name.split("-")[1] for p in extra} == {"seed7"}
+    assert {p.parent for p in extra} == train_data.role_dirs(more.data, data, train_data.VAL_SEED)
+    assert train_data.role_dirs(plain.data, data, train_data.VAL_SEED) == set()
+    # without their own count, each seed records data.val_laps_per_direction laps
+    assert train_data.role_laps(_cfg(data, *base, "data.val_seeds=7").data, train_data.VAL_SEED) == (0, 1, 0)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["data.seed=[0,7]", "data.val_seeds=[7]", "data.val_laps_per_direction=1"],
+     r"data.val_seeds: seed 7 is a training seed too \(data.seed\)"),
+    (["data.val_seeds=[7]"], r"data.val_seeds: needs data.val_seed_laps_per_direction \(or data.val_laps_per_direction\) >= 1"),
+    (["data.val_seeds=[7,7]", "data.val_laps_per_direction=1"], r"data.val_seeds: must be an integer or a list of distinct"),
+    (["data.val_seeds=[seven]", "data.val_laps_per_direction=1"], r"data.val_seeds: must be an integer or a list of distinct"),
+    (["data.source=frames", "data.frames_dir=x", "data.val_seeds=[7]", "data.val_laps_per_direction=1"],
+     r"data.val_seeds: simulated laps only \(data.source=sim\)"),
+])
+def test_bad_validation_seeds_are_one_line(tmp_path, extra, message):
+    with pytest.raises(ConfigError, match=message) as e:
+        _cfg(tmp_path, *extra)
+    assert "\n" not in str(e.value)
+    assert not (tmp_path / "sim").exists()  # nothing recorded
+
+
 def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):
     cfg = _cfg(tmp_path)
     root = train_data.sim_dataset_dir(cfg.data, tmp_path)

@@ -14,6 +14,9 @@ keep_laps: true               # false: delete the raw lap logs once the editor h
                               # randomized lap's log is ~0.8 GB; its seed records it again, the same, if needed)
 seed: 0                       # or a list, [1, 2, 3]: one dataset per seed, each recorded with the counts below and
                               # split on its own; each split is the union of the seeds'
+val_seeds: null               # more validation laps without moving the split: each of these seeds (e.g. [11]) records
+val_seed_laps_per_direction: null   # this many laps each way (null: val_laps_per_direction) on every training
+                              # track, all validation laps beside the training datasets' own
 sim: {}                       # extra keyword arguments of hmt_core.drive.record_laps
 frames_dir: null
 train_laps_per_direction: 4

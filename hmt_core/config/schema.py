@@ -154,6 +154,10 @@ class DataConf:
     keep_laps: bool = True  # sim: keep the raw lap logs after the editor (false: only the frames files; a randomized
     # lap's log is ~0.8 GB, its noise does not compress; the same seed records it again, the same, if ever needed)
     seed: Any = 0  # sim: recording seed, or a list of seeds (one dataset each, split on its own, splits joined)
+    val_seeds: Any = None  # sim: more validation laps: each of these recording seeds records
+    # val_seed_laps_per_direction laps each way on every training track, all validation laps, joining the training
+    # datasets' own (which, and so the training and test laps, do not move); a seed of data.seed is refused
+    val_seed_laps_per_direction: int | None = None  # null: val_laps_per_direction
     sim: dict[str, Any] = field(default_factory=dict)  # sim: extra keyword arguments of record_laps
     frames_dir: str | None = None  # frames: folder of hmt-frames files
     train_laps_per_direction: int = 4
@@ -566,6 +570,28 @@ def sim_seeds(dcfg) -> list[int]:
     return [int(s) for s in seeds]
 
 
+def val_seed_list(dcfg) -> list[int]:
+    """The recording seeds of a sim data config's extra validation laps (``data.val_seeds``: null, one integer or
+    a list of distinct ones, none of them a training seed of ``data.seed``)."""
+    value = dcfg.get("val_seeds")
+    if value is None:
+        return []
+    seeds = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
+    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
+        raise ConfigError(f"data.val_seeds: must be an integer or a list of distinct integers (or null), got {value!r}")
+    both = sorted(set(seeds) & set(sim_seeds(dcfg)))
+    if both:
+        raise ConfigError(f"data.val_seeds: seed {both[0]} is a training seed too (data.seed): its laps would be "
+                          "trained on and validated on")
+    return [int(s) for s in seeds]
+
+
+def val_seed_laps(dcfg) -> int:
+    """Laps per direction each seed of ``data.val_seeds`` records on each training track."""
+    own = dcfg.get("val_seed_laps_per_direction")
+    return int(dcfg.get("val_laps_per_direction") or 0) if own is None else int(own)
+
+
 # --- validation ------------------------------------------------------------------------------------
 
 
@@ -795,6 +821,13 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"data.base_laps: must be an even number >= 2 (half cw, half ccw), got {d.base_laps}")
     if d.source == "sim":
         sim_seeds(d)
+    if d.val_seeds is not None:
+        if d.source != "sim":
+            raise ConfigError(f"data.val_seeds: simulated laps only (data.source=sim), got data.source={d.source}")
+        val_seed_list(d)
+        if val_seed_laps(d) < 1:
+            raise ConfigError("data.val_seeds: needs data.val_seed_laps_per_direction (or data.val_laps_per_direction) "
+                              f">= 1 (the validation laps each seed records per direction), got {val_seed_laps(d)}")
     if d.source == "frames" and not d.frames_dir:
         raise ConfigError("data.frames_dir: data.source=frames needs a folder of hmt-frames files")
     if not str(cfg.tracking.uri).strip():

@@ -33,12 +33,13 @@ def _round_robin(parts: list[list[Path]]) -> list[Path]:
     return out
 
 
-def split_data(dcfg, files: list[Path], held_out=(), val_only=()) -> Splits:
+def split_data(dcfg, files: list[Path], held_out=(), val_only=(), extra_val=()) -> Splits:
     """(training, validation, test) laps of a data config (``cfg.data``); validation laps are empty unless asked for.
     Each folder of `files` (one per simulator track and seed; a frames folder is one) is split on its own
     with the config's lap counts; the laps of a folder in `held_out` (a test-only track's) are all test laps,
     those of one in `val_only` (a validation-only track's) all validation laps, and with `val_only` given the
-    other folders give no validation laps.
+    other folders give no validation laps; those of one in `extra_val` (a validation seed's, ``data.val_seeds``)
+    are all validation laps too, beside the other folders' own (whose split they do not move).
     The test split is the union in the folders' order (the test laps of ``data.seed=[1,2]`` are those of
     ``data.seed=1`` followed by those of ``data.seed=2``); the training and validation splits take one lap
     from each folder in turn, so that a model's base laps (the first n of them, `base_laps`) span every track."""
@@ -47,9 +48,11 @@ def split_data(dcfg, files: list[Path], held_out=(), val_only=()) -> Splits:
         groups.setdefault(Path(p).parent, []).append(Path(p))
     held = {Path(h).resolve() for h in held_out}
     val = {Path(v).resolve() for v in val_only}
+    extra = {Path(v).resolve() for v in extra_val}
     train_n, val_n, test_n = laps_per_direction(dcfg)
     counts = (train_n, 0 if val else val_n, test_n)
-    parts = [([], [], list(g)) if folder.resolve() in held else ([], list(g), []) if folder.resolve() in val else
+    parts = [([], [], list(g)) if folder.resolve() in held else
+             ([], list(g), []) if folder.resolve() in val | extra else
              split_laps3(g, *counts, seed=int(dcfg.split_seed)) for folder, g in groups.items()]
     if not parts:
         return Splits([], [], [])

@@ -33,7 +33,7 @@ from pathlib import Path
 from filelock import FileLock
 from omegaconf import ListConfig
 
-from hmt_core.config.schema import sim_seeds
+from hmt_core.config.schema import sim_seeds, val_seed_laps, val_seed_list
 from hmt_core.data.datasets import base_laps
 from hmt_core.data.splits import Splits, laps_per_direction, split_data
 from hmt_core.data.editor import output_name, process_folder
@@ -63,6 +63,7 @@ def _one_seed(dcfg) -> int:
 
 
 ROLES = ("train", "val", "test")  # a simulated dataset's part: a training track's, or all validation / all test laps
+VAL_SEED = "val_seed"  # a training track's laps at a seed of data.val_seeds: all validation laps, beside the others
 
 
 def sim_tracks(dcfg, data_dir) -> tuple[list[str], list[str], list[str]]:
@@ -120,6 +121,8 @@ def role_laps(dcfg, role: str = "train") -> tuple[int, int, int]:
     train, val, test = laps_per_direction(dcfg)
     if role == "val":
         return 0, val, 0
+    if role == VAL_SEED:
+        return 0, val_seed_laps(dcfg), 0
     if role == "test":
         own = dcfg.get("test_track_laps_per_direction")
         return 0, 0, test if own is None else int(own)
@@ -262,9 +265,11 @@ def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> lis
 
 def sim_datasets(dcfg, data_dir) -> list[tuple[str, int, str]]:
     """(track, seed, role) of every simulated dataset of a data config: each training track with each seed,
-    then each validation-only track, then each test-only track, with each seed."""
-    seeds = sim_seeds(dcfg)
-    return [(t, s, role) for role, tracks in zip(ROLES, sim_tracks(dcfg, data_dir)) for t in tracks for s in seeds]
+    then each validation-only track, then each test-only track, with each seed, then each training track with
+    each seed of ``data.val_seeds`` (role `VAL_SEED`)."""
+    seeds, tracks = sim_seeds(dcfg), sim_tracks(dcfg, data_dir)
+    return ([(t, s, role) for role, ts in zip(ROLES, tracks) for t in ts for s in seeds]
+            + [(t, s, VAL_SEED) for t in tracks[0] for s in val_seed_list(dcfg)])
 
 
 def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path]:
@@ -284,8 +289,9 @@ def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path
 
 
 def role_dirs(dcfg, data_dir, role: str) -> set[Path]:
-    """The frames folders of the datasets of one role (`ROLES`); empty for a frames folder's data."""
-    if dcfg.source != "sim" or (role != "train" and not dcfg.get(f"{role}_tracks")):
+    """The frames folders of the datasets of one role (`ROLES` or `VAL_SEED`); empty for a frames folder's data."""
+    if dcfg.source != "sim" or (role in ("val", "test") and not dcfg.get(f"{role}_tracks")) or (
+            role == VAL_SEED and not val_seed_list(dcfg)):
         return set()
     return {sim_dataset_dir(dcfg, data_dir, s, t, r) / "frames" for t, s, r in sim_datasets(dcfg, data_dir)
             if r == role}
@@ -302,7 +308,8 @@ def data_splits(cfg, files: list[Path] | None = None, progress: bool = True) -> 
     if files is None:
         files = frames_files(cfg.data, cfg.paths.data_dir, progress=progress)
     return split_data(cfg.data, files, held_out=held_out_dirs(cfg.data, cfg.paths.data_dir),
-                      val_only=role_dirs(cfg.data, cfg.paths.data_dir, "val"))
+                      val_only=role_dirs(cfg.data, cfg.paths.data_dir, "val"),
+                      extra_val=role_dirs(cfg.data, cfg.paths.data_dir, VAL_SEED))
 
 
 def model_task(model_cfg: dict, role: str, tasks) -> int | None:
