@@ -18,7 +18,9 @@ from hmt_core.errors import ConfigError
 from hmt_core.models.dispatcher import TASK_FILTER_GRID, Dispatcher, SingleServant
 from hmt_core.models.checkpoint import load_models
 from hmt_core.evaluate import evaluate, format_summary, pooled_mse, quality_bar, val_laps
-from hmt_core.evaluate.offline import BOUNDARY_BINS, boundary_distance, lap_difference, near_boundary
+from hmt_core.evaluate.report import mcn_near_text
+from hmt_core.evaluate.offline import (BOUNDARY_BINS, MCN_BOUNDARY_BINS, across_boundary, boundary_distance,
+                                       lap_difference, mcn_by_boundary, near_boundary)
 from hmt_core.data.frames import FramesFile
 from hmt_core.tasks import get_tasks
 
@@ -115,6 +117,17 @@ def test_report_numbers_match_the_dispatcher(evaluated):
                     float(np.mean((lap_out["steering"][sel] - gt[sel]) ** 2)), rel=1e-4)
         for k in ("hierarchical", "pilotnet", "zone_routed"):  # the shares add up to the whole lap
             assert sum(b[f"{k}_share"] for b in bands) == pytest.approx(r[f"{k}_mse"], rel=1e-5)
+        # the MCN by distance to a zone boundary: its misses band by band, from the dispatcher's own decisions
+        mb = r["mcn_by_boundary"]
+        assert [b["from"] for b in mb] == list(MCN_BOUNDARY_BINS) and mb[-1]["to"] is None
+        assert sum(b["frames"] for b in mb) == len(gt)
+        wrong = pred != tasks.label_map()[zones]
+        assert sum(b["misses"] for b in mb) == int(wrong.sum())
+        for b in mb:
+            sel = (dist >= b["from"]) & (dist < (b["to"] or len(gt) + 1))
+            assert b["misses"] == int(wrong[sel].sum())
+            assert b["across"] == int((wrong & sel & (pred == tasks.label_map()[across_boundary(zones)])).sum())
+        assert f"| 0 | {mb[0]['frames']} | {mb[0]['misses']} |" in report
         near, far = near_boundary(r, "hierarchical")
         close = dist < 10
         assert near == pytest.approx(float(np.mean((lap_out["steering"][close] - gt[close]) ** 2)), rel=1e-4)
@@ -125,6 +138,28 @@ def test_boundary_distance():
     assert boundary_distance(np.array([1, 1, 1, 2, 2, 3, 3, 3, 3])).tolist() == [2, 1, 0, 0, 0, 0, 1, 2, 3]
     assert boundary_distance(np.array([4, 4, 4])).tolist() == [3, 3, 3]  # one zone: no boundary within the lap
     assert boundary_distance(np.array([5, 1])).tolist() == [0, 0]
+
+
+def test_across_boundary_is_the_zone_on_the_other_side_of_the_nearest_change():
+    z = np.array([1, 1, 1, 2, 2, 3, 3, 3, 3])
+    assert across_boundary(z).tolist() == [2, 2, 2, 1, 3, 2, 2, 2, 2]  # 3: after the first change, 4: before the second
+    assert across_boundary(np.array([4, 4, 4])).tolist() == [4, 4, 4]  # one zone: its own
+
+
+def test_mcn_by_boundary_counts_the_misses_of_each_band_and_those_naming_the_task_across():
+    z = np.array([0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1])
+    pred = z.copy()
+    pred[3] = 1   # a frame early: the task across the boundary
+    pred[4] = 0   # a frame late: the same
+    pred[15] = 2  # far from the boundary, another task
+    rows = mcn_by_boundary(boundary_distance(z), z, pred, across_boundary(z))
+    assert [(b["from"], b["to"]) for b in rows] == [(0, 1), (1, 2), (2, 5), (5, 10), (10, None)]
+    assert [b["frames"] for b in rows] == [2, 2, 5, 5, 2]
+    assert [b["misses"] for b in rows] == [2, 0, 0, 0, 1] and [b["across"] for b in rows] == [2, 0, 0, 0, 0]
+    assert rows[0]["accuracy"] == 0.0 and rows[0]["share"] == pytest.approx(2 / 3) and rows[-1]["accuracy"] == 0.5
+    assert mcn_near_text("cw", rows) == ("cw: MCN misses within 2 frames of a zone boundary: 2 of 3 (67%; 2 of them "
+                                         "name the task across it)")
+    assert mcn_near_text("cw", mcn_by_boundary(boundary_distance(z), z, z, across_boundary(z))) is None  # no misses
 
 
 def test_report_files_closed_loop_and_mlflow(evaluated):

@@ -21,6 +21,8 @@ from hmt_core.train.plots import confusion_matrix
 # frames from the nearest zone boundary: the report's rows are [0, 5), [5, 10), [10, 20) and [20, ...)
 BOUNDARY_BINS = (0, 5, 10, 20)
 NEAR_BOUNDARY = 10  # the summary line's split: within 10 frames of a boundary (2/3 s at 15 fps) or not
+MCN_BOUNDARY_BINS = (0, 1, 2, 5, 10)  # the MCN's misses by distance to a boundary: most are within a frame or two
+MCN_NEAR = 2  # the summary line's split for the MCN: its misses within 2 frames of a boundary
 
 
 @dataclass
@@ -119,6 +121,7 @@ class DirectionScore:
     hierarchical_mse: float
     zone_routed_mse: float
     by_boundary: list[dict]
+    mcn_by_boundary: list[dict]
     per_lap: list[dict]
     pilotnet_mse: float | None = None  # the PilotNet figures: None without a baseline
     pilotnet_zone_mse: dict[str, float] | None = None
@@ -133,7 +136,7 @@ class DirectionScore:
         out.update(hierarchical_mse=self.hierarchical_mse, zone_routed_mse=self.zone_routed_mse)
         if self.pilotnet_mse is not None:
             out.update(pilotnet_mse=self.pilotnet_mse, lap_difference=self.lap_difference)
-        out.update(frames=self.frames, by_boundary=self.by_boundary)
+        out.update(frames=self.frames, by_boundary=self.by_boundary, mcn_by_boundary=self.mcn_by_boundary)
         if self.vs_expert is not None:
             out["vs_expert"] = self.vs_expert
         return out
@@ -185,12 +188,16 @@ def aggregate(laps: list[LapScore], tasks: TaskRegistry) -> DirectionScore:
     series["zone_routed"] = np.concatenate([s.zone_routed for s in laps])
     per_lap = [s.row(tasks) for s in laps]
     has_pn = "pilotnet" in series
+    known = [tasks.labels(s.zones) >= 0 for s in laps]
+    mcn_bands = mcn_by_boundary(np.concatenate([boundary_distance(s.zones)[k] for s, k in zip(laps, known)]),
+                                np.concatenate([s.labels for s in laps]), np.concatenate([s.predicted for s in laps]),
+                                np.concatenate([tasks.labels(across_boundary(s.zones))[k] for s, k in zip(laps, known)]))
     return DirectionScore(
         laps=[s.lap for s in laps], frames=len(gt), confusion=cm, mcn_accuracy=float(np.trace(cm) / max(1, cm.sum())),
         srn_mse=srn_mse, srn_frames=srn_frames, hierarchical_mse=_mse(series["hierarchical"], gt),
         zone_routed_mse=_mse(series["zone_routed"], gt),
         by_boundary=mse_by_boundary(np.concatenate([boundary_distance(s.zones) for s in laps]), gt, series),
-        per_lap=per_lap, pilotnet_mse=_mse(series["pilotnet"], gt) if has_pn else None,
+        mcn_by_boundary=mcn_bands, per_lap=per_lap, pilotnet_mse=_mse(series["pilotnet"], gt) if has_pn else None,
         pilotnet_zone_mse=pn_zone if has_pn else None, lap_difference=lap_difference(per_lap) if has_pn else None,
         vs_expert=against_expert(laps, tasks))
 
@@ -214,6 +221,35 @@ def boundary_distance(zones: np.ndarray) -> np.ndarray:
         return np.full(n, n, dtype=np.int64)
     i = np.arange(n)[:, None]
     return np.min(np.where(i >= first[None], i - first[None], first[None] - 1 - i), axis=1).astype(np.int64)
+
+
+def across_boundary(zones: np.ndarray) -> np.ndarray:
+    """For each frame of a lap, the zone on the other side of its nearest zone change (the frame's own zone
+    for a lap of one zone); ties, as in `boundary_distance`, go to the earlier change."""
+    z = np.asarray(zones)
+    first = np.flatnonzero(np.diff(z) != 0) + 1
+    if not len(first):
+        return z.copy()
+    i = np.arange(len(z))[:, None]
+    nearest = first[np.argmin(np.where(i >= first[None], i - first[None], first[None] - 1 - i), axis=1)]
+    return np.where(np.arange(len(z)) >= nearest, z[nearest - 1], z[nearest])
+
+
+def mcn_by_boundary(dist: np.ndarray, labels: np.ndarray, predicted: np.ndarray, across: np.ndarray) -> list[dict]:
+    """The MCN's decisions by distance to the nearest zone boundary, over the frames with a task's zone: each
+    `MCN_BOUNDARY_BINS` band's frames, misses and accuracy, its share of all the misses, and how many of its
+    misses name the task across that boundary (`across`: its class at each frame; a miss there is the
+    decision a frame or two early or late, not a task mistaken for another)."""
+    wrong = predicted != labels
+    edges = [*MCN_BOUNDARY_BINS, None]
+    rows = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        sel = (dist >= lo) & (dist < hi) if hi is not None else dist >= lo
+        n, miss = int(sel.sum()), int(wrong[sel].sum())
+        rows.append({"from": lo, "to": hi, "frames": n, "misses": miss,
+                     "accuracy": 1.0 - miss / n if n else None, "share": miss / max(1, int(wrong.sum())),
+                     "across": int((wrong & sel & (predicted == across)).sum())})
+    return rows
 
 
 def mse_by_boundary(dist: np.ndarray, gt: np.ndarray, series: dict[str, np.ndarray]) -> list[dict]:

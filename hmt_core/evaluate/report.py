@@ -15,7 +15,7 @@ import numpy as np
 from hmt_core.tasks import TaskRegistry
 from hmt_core.train.plots import pyplot, plot_confusion, plot_predictions, save_figure
 
-from .offline import NEAR_BOUNDARY, LapScore, near_boundary
+from .offline import MCN_NEAR, NEAR_BOUNDARY, LapScore, near_boundary
 from .reference import reference_lines, whole_lap_text
 
 # the SRNs that the paper (Table 1) trains on 8 base laps; the quality bar asks the same of them
@@ -127,6 +127,35 @@ def _boundary_table(res: dict) -> list[str]:
                  for k in ("hierarchical", "pilotnet", "zone_routed")]
         lines.append(f"| {d} | {band} | {b['frames']} | " + " | ".join(cells) + " |")
     return lines
+
+
+def _mcn_boundary_table(res: dict) -> list[str]:
+    """The MCN's decisions by distance to the nearest zone boundary (`offline.mcn_by_boundary`)."""
+    rows = [(d, b) for d, dr in res["directions"].items() for b in dr.get("mcn_by_boundary", [])]
+    if not rows:
+        return []
+    lines = ["", "## The MCN by distance to a zone boundary", "",
+             "Frames with a task's zone; a miss \"across\" names the task on the other side of the nearest boundary "
+             "(a decision a frame or two early or late).", "",
+             "| direction | frames from a boundary | frames | misses | accuracy | share of the misses | across |",
+             "|---|---|---:|---:|---:|---:|---:|"]
+    for d, b in rows:
+        band = (str(b["from"]) if b["to"] == b["from"] + 1 else f"{b['from']}-{b['to'] - 1}") if b["to"] is not None \
+            else f"{b['from']}+"
+        acc = "-" if b["accuracy"] is None else f"{100 * b['accuracy']:.2f}%"
+        lines.append(f"| {d} | {band} | {b['frames']} | {b['misses']} | {acc} | {100 * b['share']:.0f}% | {b['across']} |")
+    return lines
+
+
+def mcn_near_text(d: str, bands: list[dict]) -> str | None:
+    """One summary line: how many of a direction's MCN misses lie within `MCN_NEAR` frames of a zone boundary."""
+    total = sum(b["misses"] for b in bands)
+    if not total:
+        return None
+    near = [b for b in bands if b["to"] is not None and b["to"] <= MCN_NEAR]
+    n, across = sum(b["misses"] for b in near), sum(b["across"] for b in near)
+    return (f"{d}: MCN misses within {MCN_NEAR} frames of a zone boundary: {n} of {total} ({100 * n / total:.0f}%; "
+            f"{across} of them name the task across it)")
 
 
 def _zone_table(res: dict, tasks) -> list[str]:
@@ -266,6 +295,7 @@ def write_report(out: Path, res: dict, tasks) -> Path:
     lines += ["", "Quality bar:", ""] + [f"- [{'x' if ok else ' '}] {n}: {f}" for n, ok, f in quality_bar(res)]
     lines += _zone_table(res, tasks)
     lines += _boundary_table(res)
+    lines += _mcn_boundary_table(res)
     lines += _per_lap_table(res, tasks)
     lines += ["", "## MCN confusion matrices", "", "![confusion](confusion_matrix.png)", ""]
     lines += ["## SRN sample predictions", ""]
@@ -389,6 +419,8 @@ def format_summary(res: dict) -> str:
                 f"{k.replace('srn_', '')} {r['srn_mse'][k]:.1f} vs {v:.1f}" for k, v in r["pilotnet_zone_mse"].items()))
         if r.get("vs_expert"):
             rows.append(vs_expert_text(d, r["vs_expert"]))
+        if text := mcn_near_text(d, r.get("mcn_by_boundary") or []):
+            rows.append(text)
         if "pilotnet_mse" in r and r.get("by_boundary"):
             (hn, hf), (pn, pf) = near_boundary(r, "hierarchical"), near_boundary(r, "pilotnet")
             if None not in (hn, hf, pn, pf):
