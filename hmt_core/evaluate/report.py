@@ -107,44 +107,47 @@ def _per_lap_table(res: dict, tasks) -> list[str]:
     return lines
 
 
-def _boundary_table(res: dict) -> list[str]:
-    """The whole-lap MSEs by distance to the nearest zone boundary (`offline.mse_by_boundary`)."""
-    rows = [(d, b) for d, dr in res["directions"].items() for b in dr.get("by_boundary", [])]
+def _band_label(b: dict) -> str:
+    """A distance band's label: ``0``, ``5-9``, ``20+``."""
+    if b["to"] is None:
+        return f"{b['from']}+"
+    return str(b["from"]) if b["to"] == b["from"] + 1 else f"{b['from']}-{b['to'] - 1}"
+
+
+def _band_table(res: dict, key: str, title: str, note: str, columns: list[str], cells) -> list[str]:
+    """A table of each direction's figures by distance to the nearest zone boundary (``res['directions'][d][key]``,
+    one row per band; `cells`: a band's cells under `columns`)."""
+    rows = [(d, b) for d, dr in res["directions"].items() for b in dr.get(key, [])]
     if not rows:
         return []
+    return ["", f"## {title}", "", note, "", "| direction | frames from a boundary | frames | " + " | ".join(columns) + " |",
+            "|---|---|---:|" + "---:|" * len(columns)] + [
+        f"| {d} | {_band_label(b)} | {b['frames']} | " + " | ".join(cells(b)) + " |" for d, b in rows]
 
+
+def _boundary_table(res: dict) -> list[str]:
+    """The whole-lap MSEs by distance to the nearest zone boundary (`offline.mse_by_boundary`)."""
     def f(v):
         return "-" if v is None else f"{v:.2f}"
 
-    lines = ["", "## Whole lap by distance to a zone boundary", "",
-             "Each band's MSE over its own frames, and in brackets its share of the whole-lap MSE (its squared "
-             "errors over all of the direction's frames; a column's shares add up to its whole-lap MSE).", "",
-             "| direction | frames from a boundary | frames | hierarchical | PilotNet | ground-truth routing |",
-             "|---|---|---:|---:|---:|---:|"]
-    for d, b in rows:
-        band = f"{b['from']}-{b['to'] - 1}" if b["to"] is not None else f"{b['from']}+"
-        cells = [f"{f(b.get(k + '_mse'))} ({f(b.get(k + '_share'))})" if k + "_mse" in b else "-"
-                 for k in ("hierarchical", "pilotnet", "zone_routed")]
-        lines.append(f"| {d} | {band} | {b['frames']} | " + " | ".join(cells) + " |")
-    return lines
+    return _band_table(
+        res, "by_boundary", "Whole lap by distance to a zone boundary",
+        "Each band's MSE over its own frames, and in brackets its share of the whole-lap MSE (its squared "
+        "errors over all of the direction's frames; a column's shares add up to its whole-lap MSE).",
+        ["hierarchical", "PilotNet", "ground-truth routing"],
+        lambda b: [f"{f(b.get(k + '_mse'))} ({f(b.get(k + '_share'))})" if k + "_mse" in b else "-"
+                   for k in ("hierarchical", "pilotnet", "zone_routed")])
 
 
 def _mcn_boundary_table(res: dict) -> list[str]:
     """The MCN's decisions by distance to the nearest zone boundary (`offline.mcn_by_boundary`)."""
-    rows = [(d, b) for d, dr in res["directions"].items() for b in dr.get("mcn_by_boundary", [])]
-    if not rows:
-        return []
-    lines = ["", "## The MCN by distance to a zone boundary", "",
-             "Frames with a task's zone; a miss \"across\" names the task on the other side of the nearest boundary "
-             "(a decision a frame or two early or late).", "",
-             "| direction | frames from a boundary | frames | misses | accuracy | share of the misses | across |",
-             "|---|---|---:|---:|---:|---:|---:|"]
-    for d, b in rows:
-        band = (str(b["from"]) if b["to"] == b["from"] + 1 else f"{b['from']}-{b['to'] - 1}") if b["to"] is not None \
-            else f"{b['from']}+"
-        acc = "-" if b["accuracy"] is None else f"{100 * b['accuracy']:.2f}%"
-        lines.append(f"| {d} | {band} | {b['frames']} | {b['misses']} | {acc} | {100 * b['share']:.0f}% | {b['across']} |")
-    return lines
+    return _band_table(
+        res, "mcn_by_boundary", "The MCN by distance to a zone boundary",
+        "Frames with a task's zone; a miss \"across\" names the task on the other side of the nearest boundary "
+        "(a decision a frame or two early or late).",
+        ["misses", "accuracy", "share of the misses", "across"],
+        lambda b: [str(b["misses"]), "-" if b["accuracy"] is None else f"{100 * b['accuracy']:.2f}%",
+                   f"{100 * b['share']:.0f}%", str(b["across"])])
 
 
 def mcn_near_text(d: str, bands: list[dict]) -> str | None:
