@@ -8,6 +8,8 @@ around the two steps serializes parallel jobs of a multirun, so they never recor
 ``data.seed`` may also be a list of seeds (`sim_seeds`): each seed is its own dataset, recorded with
 the config's lap counts and split on its own, and each split is the union of the seeds' (a test set
 of several seeds no training saw: ``data.seed=[1,2,3]`` with 0 training and validation laps).
+``data.val_seeds`` adds validation laps recorded at other seeds on every training track (role `VAL_SEED`,
+``val_seed_laps_per_direction`` each way), all validation laps beside each dataset's own, moving no other lap.
 
 ``data.source=frames`` uses a folder of hmt-frames files instead (for example the car's edited logs).
 
