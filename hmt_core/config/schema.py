@@ -561,13 +561,17 @@ def handover_value(value, allow_auto: bool = False) -> int | str:
     return w
 
 
-def sim_seeds(dcfg) -> list[int]:
-    """The recording seeds of a sim data config: ``data.seed`` is one integer or a list of distinct ones."""
-    value = dcfg.seed
+def _seed_list(value, key: str, what: str = "") -> list[int]:
+    """One integer or a list of distinct ones, as a list; anything else is one line naming `key`."""
     seeds = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
     if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
-        raise ConfigError(f"data.seed: must be an integer or a list of distinct integers, got {value!r}")
+        raise ConfigError(f"{key}: must be an integer or a list of distinct integers{what}, got {value!r}")
     return [int(s) for s in seeds]
+
+
+def sim_seeds(dcfg) -> list[int]:
+    """The recording seeds of a sim data config: ``data.seed`` is one integer or a list of distinct ones."""
+    return _seed_list(dcfg.seed, "data.seed")
 
 
 def val_seed_list(dcfg) -> list[int]:
@@ -576,14 +580,12 @@ def val_seed_list(dcfg) -> list[int]:
     value = dcfg.get("val_seeds")
     if value is None:
         return []
-    seeds = list(value) if isinstance(value, (list, tuple, ListConfig)) else [value]
-    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) for s in seeds) or len(set(seeds)) < len(seeds):
-        raise ConfigError(f"data.val_seeds: must be an integer or a list of distinct integers (or null), got {value!r}")
+    seeds = _seed_list(value, "data.val_seeds", " (or null)")
     both = sorted(set(seeds) & set(sim_seeds(dcfg)))
     if both:
         raise ConfigError(f"data.val_seeds: seed {both[0]} is a training seed too (data.seed): its laps would be "
                           "trained on and validated on")
-    return [int(s) for s in seeds]
+    return seeds
 
 
 def val_seed_laps(dcfg) -> int:

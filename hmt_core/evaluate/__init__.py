@@ -18,8 +18,8 @@ lap, and the per-lap differences give the whole-lap difference to PilotNet a sta
 of laps won (``lap_difference``); and the whole-lap MSEs by each frame's distance to the nearest zone boundary
 (``by_boundary``): where a servant hands over to the next is where a hierarchy of zone specialists is
 weakest, and this table says how much of the gap to PilotNet lies there; and the MCN's misses by the same
-distance (``mcn_by_boundary``), with how many name the task across the boundary: a decision a frame or two
-early or late, where the camera already sees the next zone. The whole-lap figures are
+distance (``mcn_by_boundary``), with how many name the task across the boundary: near it, a switch made
+early or late; further in, one zone taken for another. The whole-lap figures are
 also pooled over both directions (``both_directions``, `pooled_mse`). ``handover=auto`` fits the
 dispatcher's handover on the validation laps first (`set_handover`), ``task_filter=auto`` its filter of
 the MCN's probabilities over time (`set_task_filter`). Everything lands in a report

@@ -21,7 +21,7 @@ from hmt_core.train.plots import confusion_matrix
 # frames from the nearest zone boundary: the report's rows are [0, 5), [5, 10), [10, 20) and [20, ...)
 BOUNDARY_BINS = (0, 5, 10, 20)
 NEAR_BOUNDARY = 10  # the summary line's split: within 10 frames of a boundary (2/3 s at 15 fps) or not
-MCN_BOUNDARY_BINS = (0, 1, 2, 5, 10)  # the MCN's misses by distance to a boundary: most are within a frame or two
+MCN_BOUNDARY_BINS = (0, 1, 2, 5, 10)  # the MCN's misses by distance to a boundary, finer where a switch is timed
 MCN_NEAR = 2  # the summary line's split for the MCN: its misses within 2 frames of a boundary
 
 
@@ -211,35 +211,42 @@ def offline_metrics(scores: Mapping[str, list[LapScore]], tasks: TaskRegistry) -
     return res
 
 
+def _nearest_change(zones: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(the first frame of the run after the nearest zone change, the frames to that change) for each frame of
+    a lap: the two frames either side of a change are at 0, ties go to the earlier change; None for one zone."""
+    z = np.asarray(zones)
+    first = np.flatnonzero(np.diff(z) != 0) + 1  # the first frame of each new run
+    if not len(first):
+        return None
+    i = np.arange(len(z))[:, None]
+    dist = np.where(i >= first[None], i - first[None], first[None] - 1 - i)
+    k = np.argmin(dist, axis=1)
+    return first[k], dist[np.arange(len(z)), k].astype(np.int64)
+
+
 def boundary_distance(zones: np.ndarray) -> np.ndarray:
     """Frames from each frame of a lap to the nearest zone change: the two frames either side of a
     change are at 0, the next ones out at 1; a lap of one zone is ``len(zones)`` frames from any."""
-    z = np.asarray(zones)
-    n = len(z)
-    first = np.flatnonzero(np.diff(z) != 0) + 1  # the first frame of each new run
-    if not len(first):
-        return np.full(n, n, dtype=np.int64)
-    i = np.arange(n)[:, None]
-    return np.min(np.where(i >= first[None], i - first[None], first[None] - 1 - i), axis=1).astype(np.int64)
+    near = _nearest_change(zones)
+    return np.full(len(zones), len(zones), dtype=np.int64) if near is None else near[1]
 
 
 def across_boundary(zones: np.ndarray) -> np.ndarray:
     """For each frame of a lap, the zone on the other side of its nearest zone change (the frame's own zone
     for a lap of one zone); ties, as in `boundary_distance`, go to the earlier change."""
     z = np.asarray(zones)
-    first = np.flatnonzero(np.diff(z) != 0) + 1
-    if not len(first):
+    near = _nearest_change(z)
+    if near is None:
         return z.copy()
-    i = np.arange(len(z))[:, None]
-    nearest = first[np.argmin(np.where(i >= first[None], i - first[None], first[None] - 1 - i), axis=1)]
-    return np.where(np.arange(len(z)) >= nearest, z[nearest - 1], z[nearest])
+    nxt = near[0]
+    return np.where(np.arange(len(z)) >= nxt, z[nxt - 1], z[nxt])
 
 
 def mcn_by_boundary(dist: np.ndarray, labels: np.ndarray, predicted: np.ndarray, across: np.ndarray) -> list[dict]:
     """The MCN's decisions by distance to the nearest zone boundary, over the frames with a task's zone: each
     `MCN_BOUNDARY_BINS` band's frames, misses and accuracy, its share of all the misses, and how many of its
-    misses name the task across that boundary (`across`: its class at each frame; a miss there is the
-    decision a frame or two early or late, not a task mistaken for another)."""
+    misses name the task across that boundary (`across`: its class at each frame; near the boundary such a miss
+    is a switch made early or late)."""
     wrong = predicted != labels
     edges = [*MCN_BOUNDARY_BINS, None]
     rows = []

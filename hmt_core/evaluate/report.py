@@ -144,7 +144,7 @@ def _mcn_boundary_table(res: dict) -> list[str]:
     return _band_table(
         res, "mcn_by_boundary", "The MCN by distance to a zone boundary",
         "Frames with a task's zone; a miss \"across\" names the task on the other side of the nearest boundary "
-        "(a decision a frame or two early or late).",
+        "(near it, a switch made early or late).",
         ["misses", "accuracy", "share of the misses", "across"],
         lambda b: [str(b["misses"]), "-" if b["accuracy"] is None else f"{100 * b['accuracy']:.2f}%",
                    f"{100 * b['share']:.0f}%", str(b["across"])])
