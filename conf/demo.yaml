@@ -26,6 +26,8 @@ data:                      # simulated laps, recorded once into paths.data_dir a
   source: sim
   track: five_zone
   seed: 0
+  val_seeds: null          # more validation / training laps at other simulator seeds (conf/data/sim.yaml)
+  train_seeds: null
 trainer:
   progress: true
 closed_loop:

@@ -128,6 +128,47 @@ def test_bad_validation_seeds_are_one_line(tmp_path, extra, message):
     assert not (tmp_path / "sim").exists()  # nothing recorded
 
 
+def test_training_seeds_add_training_laps_after_the_datasets_own_and_move_no_other_lap(tmp_path):
+    # data.train_seeds: a training track's laps at another recording seed, all training laps, after the track's
+    # own; a model with at most the own laps as base laps reads what it read without them, more reach into them
+    data = tmp_path / "data"
+    base = ["data.track=[{generated: 1, seed: 3, tasks: " + FIVE + SMALL + "]", "data.val_laps_per_direction=1",
+            "data.randomize=false"]
+    plain = _cfg(data, *base)
+    more = _cfg(data, *base, "data.train_seeds=[7,8]", "data.train_seed_laps_per_direction=2")
+    assert train_data.role_laps(more.data, train_data.TRAIN_SEED) == (2, 0, 0)
+    before = train_data.data_splits(plain, progress=False)
+    after = train_data.data_splits(more, progress=False)
+    assert after.val == before.val and after.test == before.test
+    assert after.train[:len(before.train)] == before.train and len(before.train) == 2
+    extra = after.train[len(before.train):]
+    assert len(extra) == 8 and {p.parent.parent.name.split("-")[1] for p in extra} == {"seed7", "seed8"}
+    assert {p.parent for p in extra} == train_data.role_dirs(more.data, data, train_data.TRAIN_SEED)
+    assert train_data.role_dirs(plain.data, data, train_data.TRAIN_SEED) == set()
+    assert base_laps(after.train, 2) == base_laps(before.train, 2)
+    # the first extra laps alternate between the seeds, so that 4 more base laps span both
+    assert {p.parent.parent.name.split("-")[1] for p in base_laps(after.train, 6)[2:]} == {"seed7", "seed8"}
+    # without their own count, each seed records data.train_laps_per_direction laps
+    assert train_data.role_laps(_cfg(data, *base, "data.train_seeds=7").data, train_data.TRAIN_SEED) == (1, 0, 0)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["data.seed=[0,7]", "data.train_seeds=[7]"], r"data.train_seeds: seed 7 is a seed of data.seed too"),
+    (["data.val_seeds=[7]", "data.val_laps_per_direction=1", "data.train_seeds=[7]"],
+     r"data.train_seeds: seed 7 is a seed of data.val_seeds too: its laps would be trained on and validated on"),
+    (["data.train_seeds=[7]", "data.train_seed_laps_per_direction=0"],
+     r"data.train_seeds: needs data.train_seed_laps_per_direction \(or data.train_laps_per_direction\) >= 1"),
+    (["data.train_seeds=[7,7]"], r"data.train_seeds: must be an integer or a list of distinct"),
+    (["data.source=frames", "data.frames_dir=x", "data.train_seeds=[7]"],
+     r"data.train_seeds: simulated laps only \(data.source=sim\)"),
+])
+def test_bad_training_seeds_are_one_line(tmp_path, extra, message):
+    with pytest.raises(ConfigError, match=message) as e:
+        _cfg(tmp_path, *extra)
+    assert "\n" not in str(e.value)
+    assert not (tmp_path / "sim").exists()  # nothing recorded
+
+
 def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):
     cfg = _cfg(tmp_path)
     root = train_data.sim_dataset_dir(cfg.data, tmp_path)

@@ -17,6 +17,10 @@ seed: 0                       # or a list, [1, 2, 3]: one dataset per seed, each
 val_seeds: null               # more validation laps without moving the split: each of these seeds (e.g. [11]) records
 val_seed_laps_per_direction: null   # this many laps each way (null: val_laps_per_direction) on every training
                               # track, all validation laps beside the training datasets' own
+train_seeds: null             # more training laps without moving the split: each of these seeds (e.g. [21, 22])
+train_seed_laps_per_direction: null # records this many laps each way (null: train_laps_per_direction) on every
+                              # training track, all training laps after the training datasets' own: only a model
+                              # with more base laps than those reads them
 sim: {}                       # extra keyword arguments of hmt_core.drive.record_laps
 frames_dir: null
 train_laps_per_direction: 4

@@ -31,7 +31,7 @@ from hmt_core.errors import ConfigError
 from hmt_core.tasks import get_tasks
 from hmt_core.train import headline_metric, train
 from hmt_core.train.compose import compose_with, study_paths, train_config
-from hmt_core.train.laps import VAL_SEED, frames_files, role_laps, schedule_entry
+from hmt_core.train.laps import TRAIN_SEED, VAL_SEED, frames_files, role_laps, schedule_entry
 from hmt_core.train.tracking import Tracker
 
 from ._common import say
@@ -172,9 +172,10 @@ def run_demo(cfg: DictConfig) -> dict:
     for key, role, what in (("val_tracks", "val", "validation"), ("test_tracks", "test", "test")):
         if cfg.data.get(key):
             _say(f"    and {sum(role_laps(cfg.data, role))} {what} laps per direction on each of data.{key} {cfg.data[key]}")
-    if cfg.data.get("val_seeds") is not None:
-        _say(f"    and {sum(role_laps(cfg.data, VAL_SEED))} validation laps per direction on each training track at "
-             f"each of data.val_seeds {cfg.data.val_seeds}")
+    for key, role, what in (("val_seeds", VAL_SEED, "validation"), ("train_seeds", TRAIN_SEED, "training")):
+        if cfg.data.get(key) is not None:
+            _say(f"    and {sum(role_laps(cfg.data, role))} {what} laps per direction on each training track at "
+                 f"each of data.{key} {cfg.data[key]}")
     tcfg = train_config(cfg, cfg.classifier)
     files = frames_files(tcfg.data, tcfg.paths.data_dir, progress=bool(tcfg.trainer.progress))
     _say(f"    {len(files)} laps ready ({time.time() - t0:.0f} s)")

@@ -158,6 +158,11 @@ class DataConf:
     # val_seed_laps_per_direction laps each way on every training track, all validation laps, joining the training
     # datasets' own (which, and so the training and test laps, do not move); a seed of data.seed is refused
     val_seed_laps_per_direction: int | None = None  # null: val_laps_per_direction
+    train_seeds: Any = None  # sim: more training laps: each of these recording seeds records
+    # train_seed_laps_per_direction laps each way on every training track, all training laps, after the training
+    # datasets' own (a model whose base laps are at most those reads the laps it read without them); no validation
+    # or test lap moves; a seed of data.seed or data.val_seeds is refused
+    train_seed_laps_per_direction: int | None = None  # null: train_laps_per_direction
     sim: dict[str, Any] = field(default_factory=dict)  # sim: extra keyword arguments of record_laps
     frames_dir: str | None = None  # frames: folder of hmt-frames files
     train_laps_per_direction: int = 4
@@ -588,6 +593,27 @@ def val_seed_list(dcfg) -> list[int]:
     return seeds
 
 
+def train_seed_list(dcfg) -> list[int]:
+    """The recording seeds of a sim data config's extra training laps (``data.train_seeds``: null, one integer or
+    a list of distinct ones, none of them a seed of ``data.seed`` or ``data.val_seeds``)."""
+    value = dcfg.get("train_seeds")
+    if value is None:
+        return []
+    seeds = _seed_list(value, "data.train_seeds", " (or null)")
+    for key, other in (("data.seed", sim_seeds(dcfg)), ("data.val_seeds", val_seed_list(dcfg))):
+        both = sorted(set(seeds) & set(other))
+        if both:
+            raise ConfigError(f"data.train_seeds: seed {both[0]} is a seed of {key} too: its laps would be "
+                              f"{'recorded twice' if key == 'data.seed' else 'trained on and validated on'}")
+    return seeds
+
+
+def train_seed_laps(dcfg) -> int:
+    """Laps per direction each seed of ``data.train_seeds`` records on each training track."""
+    own = dcfg.get("train_seed_laps_per_direction")
+    return int(dcfg.train_laps_per_direction) if own is None else int(own)
+
+
 def val_seed_laps(dcfg) -> int:
     """Laps per direction each seed of ``data.val_seeds`` records on each training track."""
     own = dcfg.get("val_seed_laps_per_direction")
@@ -830,6 +856,14 @@ def _check_values(cfg: DictConfig) -> None:
         if val_seed_laps(d) < 1:
             raise ConfigError("data.val_seeds: needs data.val_seed_laps_per_direction (or data.val_laps_per_direction) "
                               f">= 1 (the validation laps each seed records per direction), got {val_seed_laps(d)}")
+    if d.train_seeds is not None:
+        if d.source != "sim":
+            raise ConfigError(f"data.train_seeds: simulated laps only (data.source=sim), got data.source={d.source}")
+        train_seed_list(d)
+        if train_seed_laps(d) < 1:
+            raise ConfigError("data.train_seeds: needs data.train_seed_laps_per_direction (or "
+                              f"data.train_laps_per_direction) >= 1 (the training laps each seed records per direction), "
+                              f"got {train_seed_laps(d)}")
     if d.source == "frames" and not d.frames_dir:
         raise ConfigError("data.frames_dir: data.source=frames needs a folder of hmt-frames files")
     if not str(cfg.tracking.uri).strip():

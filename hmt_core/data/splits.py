@@ -33,13 +33,14 @@ def _round_robin(parts: list[list[Path]]) -> list[Path]:
     return out
 
 
-def split_data(dcfg, files: list[Path], held_out=(), val_only=(), extra_val=()) -> Splits:
+def split_data(dcfg, files: list[Path], held_out=(), val_only=(), extra_val=(), extra_train=()) -> Splits:
     """(training, validation, test) laps of a data config (``cfg.data``); validation laps are empty unless asked for.
     Each folder of `files` (one per simulator track and seed; a frames folder is one) is split on its own
     with the config's lap counts; the laps of a folder in `held_out` (a test-only track's) are all test laps,
     those of one in `val_only` (a validation-only track's) all validation laps, and with `val_only` given the
     other folders give no validation laps; those of one in `extra_val` (a validation seed's, ``data.val_seeds``)
-    are all validation laps too, beside the other folders' own (whose split they do not move).
+    are all validation laps too, beside the other folders' own (whose split they do not move), and those of one
+    in `extra_train` (a training seed's, ``data.train_seeds``) all training laps, after every other folder's.
     The test split is the union in the folders' order (the test laps of ``data.seed=[1,2]`` are those of
     ``data.seed=1`` followed by those of ``data.seed=2``); the training and validation splits take one lap
     from each folder in turn, so that a model's base laps (the first n of them, `base_laps`) span every track."""
@@ -49,14 +50,17 @@ def split_data(dcfg, files: list[Path], held_out=(), val_only=(), extra_val=()) 
     held = {Path(h).resolve() for h in held_out}
     val = {Path(v).resolve() for v in val_only}
     extra = {Path(v).resolve() for v in extra_val}
+    more = {Path(t).resolve() for t in extra_train}
     train_n, val_n, test_n = laps_per_direction(dcfg)
     counts = (train_n, 0 if val else val_n, test_n)
     parts = [([], [], list(g)) if folder.resolve() in held else
              ([], list(g), []) if folder.resolve() in val | extra else
-             split_laps3(g, *counts, seed=int(dcfg.split_seed)) for folder, g in groups.items()]
-    if not parts:
+             split_laps3(g, *counts, seed=int(dcfg.split_seed)) for folder, g in groups.items()
+             if folder.resolve() not in more]
+    added = [list(g) for folder, g in groups.items() if folder.resolve() in more]
+    if not parts and not added:
         return Splits([], [], [])
-    return Splits(_round_robin([p[0] for p in parts]), _round_robin([p[1] for p in parts]),
+    return Splits(_round_robin([p[0] for p in parts]) + _round_robin(added), _round_robin([p[1] for p in parts]),
                   [x for p in parts for x in p[2]])
 
 

@@ -10,6 +10,9 @@ the config's lap counts and split on its own, and each split is the union of the
 of several seeds no training saw: ``data.seed=[1,2,3]`` with 0 training and validation laps).
 ``data.val_seeds`` adds validation laps recorded at other seeds on every training track (role `VAL_SEED`,
 ``val_seed_laps_per_direction`` each way), all validation laps beside each dataset's own, moving no other lap.
+``data.train_seeds`` adds training laps the same way (role `TRAIN_SEED`, ``train_seed_laps_per_direction`` each
+way), after every dataset's own training laps: a model whose base laps are at most those trains on what it did
+without them; more base laps reach into them (the laps per model are the schedule's, as ever).
 
 ``data.source=frames`` uses a folder of hmt-frames files instead (for example the car's edited logs).
 
@@ -35,7 +38,7 @@ from pathlib import Path
 from filelock import FileLock
 from omegaconf import ListConfig
 
-from hmt_core.config.schema import sim_seeds, val_seed_laps, val_seed_list
+from hmt_core.config.schema import sim_seeds, train_seed_laps, train_seed_list, val_seed_laps, val_seed_list
 from hmt_core.data.datasets import base_laps
 from hmt_core.data.splits import Splits, laps_per_direction, split_data
 from hmt_core.data.editor import output_name, process_folder
@@ -66,6 +69,8 @@ def _one_seed(dcfg) -> int:
 
 ROLES = ("train", "val", "test")  # a simulated dataset's part: a training track's, or all validation / all test laps
 VAL_SEED = "val_seed"  # a training track's laps at a seed of data.val_seeds: all validation laps, beside the others
+TRAIN_SEED = "train_seed"  # a training track's laps at a seed of data.train_seeds: all training laps, after the others
+EXTRA_SEEDS = {VAL_SEED: val_seed_list, TRAIN_SEED: train_seed_list}  # each extra role's seeds
 
 
 def sim_tracks(dcfg, data_dir) -> tuple[list[str], list[str], list[str]]:
@@ -125,6 +130,8 @@ def role_laps(dcfg, role: str = "train") -> tuple[int, int, int]:
         return 0, val, 0
     if role == VAL_SEED:
         return 0, val_seed_laps(dcfg), 0
+    if role == TRAIN_SEED:
+        return train_seed_laps(dcfg), 0, 0
     if role == "test":
         own = dcfg.get("test_track_laps_per_direction")
         return 0, 0, test if own is None else int(own)
@@ -268,10 +275,10 @@ def pilot_laps(cfg, model_cfg: dict | None = None, progress: bool = True) -> lis
 def sim_datasets(dcfg, data_dir) -> list[tuple[str, int, str]]:
     """(track, seed, role) of every simulated dataset of a data config: each training track with each seed,
     then each validation-only track, then each test-only track, with each seed, then each training track with
-    each seed of ``data.val_seeds`` (role `VAL_SEED`)."""
+    each seed of ``data.val_seeds`` (role `VAL_SEED`), then of ``data.train_seeds`` (role `TRAIN_SEED`)."""
     seeds, tracks = sim_seeds(dcfg), sim_tracks(dcfg, data_dir)
     return ([(t, s, role) for role, ts in zip(ROLES, tracks) for t in ts for s in seeds]
-            + [(t, s, VAL_SEED) for t in tracks[0] for s in val_seed_list(dcfg)])
+            + [(t, s, role) for role, seeds_of in EXTRA_SEEDS.items() for t in tracks[0] for s in seeds_of(dcfg)])
 
 
 def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path]:
@@ -291,9 +298,10 @@ def frames_files(dcfg, data_dir: str | Path, progress: bool = True) -> list[Path
 
 
 def role_dirs(dcfg, data_dir, role: str) -> set[Path]:
-    """The frames folders of the datasets of one role (`ROLES` or `VAL_SEED`); empty for a frames folder's data."""
+    """The frames folders of the datasets of one role (`ROLES`, `VAL_SEED` or `TRAIN_SEED`); empty for a frames
+    folder's data."""
     if dcfg.source != "sim" or (role in ("val", "test") and not dcfg.get(f"{role}_tracks")) or (
-            role == VAL_SEED and not val_seed_list(dcfg)):
+            role in EXTRA_SEEDS and not EXTRA_SEEDS[role](dcfg)):
         return set()
     return {sim_dataset_dir(dcfg, data_dir, s, t, r) / "frames" for t, s, r in sim_datasets(dcfg, data_dir)
             if r == role}
@@ -311,7 +319,8 @@ def data_splits(cfg, files: list[Path] | None = None, progress: bool = True) -> 
         files = frames_files(cfg.data, cfg.paths.data_dir, progress=progress)
     return split_data(cfg.data, files, held_out=held_out_dirs(cfg.data, cfg.paths.data_dir),
                       val_only=role_dirs(cfg.data, cfg.paths.data_dir, "val"),
-                      extra_val=role_dirs(cfg.data, cfg.paths.data_dir, VAL_SEED))
+                      extra_val=role_dirs(cfg.data, cfg.paths.data_dir, VAL_SEED),
+                      extra_train=role_dirs(cfg.data, cfg.paths.data_dir, TRAIN_SEED))
 
 
 def model_task(model_cfg: dict, role: str, tasks) -> int | None:
