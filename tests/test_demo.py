@@ -306,38 +306,29 @@ def test_quality_trains_the_lean_zoo_as_its_record_did_and_the_paper_zoo_as_befo
     assert [choose_base_laps(train_config(bundle, f"srn_zone{k}"), {"name": f"srn_zone{k}"}) for k in ran] == [8, 20, 20, 8, 8]
 
 
-def test_quality_laps_is_quality_with_the_lean_servants_on_every_training_lap_and_the_mcn_on_more_as_their_runs_were():
-    # docs/results.md (lean-laps-2026-12-25) trained lean SRNs 1, 4 and 5 with experiment=quality and
-    # schedule.models.lean_srn_zoneK.base_laps=20 schedule.models.lean_srn_zoneK.epochs=N on the command line;
-    # the bundle gives them that config, and every other model the config of experiment=quality
-    bundle, quality = compose("demo", ["experiment=quality_laps", "zoo=lean"]), compose("demo", ["experiment=quality", "zoo=lean"])
+def test_quality_laps_is_quality_on_three_times_the_laps_as_its_runs_were():
+    # docs/results.md (lean-more-laps-2026-12-25) trained each model with experiment=quality
+    # data.train_seeds=[21,22,23] schedule.models.<model>.base_laps=60 schedule.models.<model>.epochs=N on the command
+    # line (SRN 3 without the last two); the bundle gives every model that config, trainer keys included
+    bundle = compose("demo", ["experiment=quality_laps", "zoo=lean"])
+    quality = compose("demo", ["experiment=quality", "zoo=lean"])
     assert bundle.schedule.name == "quality-laps"
-    ran = {1: 48, 4: 36, 5: 48}
-    for k in range(1, 6):
-        lean = {"name": f"lean_srn_zone{k}", "schedule_as": f"srn_zone{k}"}
-        cli = compose("demo", ["experiment=quality", "zoo=lean"] + ([
-            f"schedule.models.lean_srn_zone{k}.base_laps=20", f"schedule.models.lean_srn_zone{k}.epochs={ran[k]}"]
-            if k in ran else []))
-        a, b = train_config(bundle, lean["name"]), train_config(cli, lean["name"])
-        assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer), k
-        got = (choose_base_laps(a, lean), choose_epochs(a, lean))
-        assert got == (choose_base_laps(b, lean), choose_epochs(b, lean)), k
-        q = train_config(quality, lean["name"])
-        assert (got == (20, ran[k])) if k in ran else (got == (choose_base_laps(q, lean), choose_epochs(q, lean))), k
-    # the MCN: data.train_seeds=[21,22,23] schedule.models.lean_mcn.base_laps=60 schedule.models.lean_mcn.epochs=7
-    # (lean-mcn-laps-2026-12-25), its random erasing kept; the extra laps are every model's data, after the own
-    spec = {"name": "lean_mcn", "schedule_as": "mcn"}
-    mcn = compose("demo", ["experiment=quality", "zoo=lean", "data.train_seeds=[21,22,23]",
-                           "schedule.models.lean_mcn.base_laps=60", "schedule.models.lean_mcn.epochs=7"])
-    a, b = train_config(bundle, "lean_mcn"), train_config(mcn, "lean_mcn")
-    assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer)
-    assert a.trainer.augment.erase == train_config(quality, "lean_mcn").trainer.augment.erase == 0.35
-    assert (choose_base_laps(a, spec), choose_epochs(a, spec)) == (choose_base_laps(b, spec), choose_epochs(b, spec)) == (60, 7)
     assert list(bundle.data.train_seeds) == [21, 22, 23] and quality.data.get("train_seeds") is None
-    a, q = train_config(bundle, "pilotnet"), train_config(quality, "pilotnet")
-    assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(q.trainer)
-    spec = {"name": "pilotnet"}
-    assert (choose_base_laps(a, spec), choose_epochs(a, spec)) == (choose_base_laps(q, spec), choose_epochs(q, spec))
+    ran = {"lean_mcn": 7, "lean_srn_zone1": 16, "lean_srn_zone2": 20, "lean_srn_zone4": 12, "lean_srn_zone5": 16,
+           "pilotnet": 15}
+    specs = {"lean_mcn": {"name": "lean_mcn", "schedule_as": "mcn"}, "pilotnet": {"name": "pilotnet"},
+             **{f"lean_srn_zone{k}": {"name": f"lean_srn_zone{k}", "schedule_as": f"srn_zone{k}"} for k in range(1, 6)}}
+    for model, spec in specs.items():
+        cli = compose("demo", ["experiment=quality", "zoo=lean", "data.train_seeds=[21,22,23]"] + ([
+            f"schedule.models.{model}.base_laps=60", f"schedule.models.{model}.epochs={ran[model]}"]
+            if model in ran else []))
+        a, b, q = train_config(bundle, model), train_config(cli, model), train_config(quality, model)
+        assert OmegaConf.to_container(a.trainer) == OmegaConf.to_container(b.trainer) == OmegaConf.to_container(q.trainer), model
+        assert OmegaConf.to_container(a.data) == OmegaConf.to_container(b.data), model
+        got = (choose_base_laps(a, spec), choose_epochs(a, spec))
+        assert got == (choose_base_laps(b, spec), choose_epochs(b, spec)), model
+        assert got == ((60, ran[model]) if model in ran else (choose_base_laps(q, spec), choose_epochs(q, spec))), model
+    assert train_config(bundle, "lean_mcn").trainer.augment.erase == 0.35  # the MCN's random erasing stays
 
 
 def test_quality_expert_is_quality_lead_trained_and_validated_on_the_expert_without_a_lead():

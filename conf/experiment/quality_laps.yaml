@@ -1,14 +1,14 @@
 # @package _global_
-# experiment=quality with lean SRNs 1, 4 and 5 on every training lap (20 base laps) instead of Table 1's 8, at
-# about the same number of steps (epochs x 8/20; SRN 4 at 36, under the training-time bound), and the lean MCN
-# on 60 base laps (its 20 and 40 more recorded at simulator seeds 21-23, data.train_seeds) at 7 epochs, about
-# the steps of 20 laps at 20, for zoo=lean. The paper cut a servant's base laps "in cases where robust network
-# performance was readily evident"; on 16 fresh laps (simulator seed 11) these three were not robust on 8, and
-# the MCN named more of those laps' frames right with more laps than with more epochs: all chosen there and on
-# the validation laps, never on test laps (docs/results.md, lean-laps-2026-12-25 and lean-mcn-laps-2026-12-25).
-# Every other model reads the laps it reads in experiment=quality (the extra laps come after them). It leaves
-# the quality bar's own rule (SRNs 1, 4 and 5 on at most 8 base laps, the paper's data-efficiency claim), which
-# evaluate's check then marks unmet.
+# experiment=quality on three times the laps, for zoo=lean: the 20 training laps of experiment=quality and 40
+# more at simulator seeds 21, 22 and 23 (data.train_seeds: after the dataset's own, moving no validation or test
+# lap), 60 base laps for the MCN, lean SRNs 1, 2, 4 and 5 and PilotNet, each at about the optimizer steps of its
+# 20-lap run (epochs x 20/60). Our laps are an eighth of the paper's length, so Table 1's lap counts give every
+# network an eighth of the paper's frames; on 16 fresh laps (simulator seed 11) the MCN and these four servants
+# did better on more laps, and so did PilotNet, which trains on the same laps so that the comparison stays fair.
+# SRN 3 did better on experiment=quality's 20 and stays there. All chosen on the seed-11 and validation laps, never
+# on test laps (docs/results.md, lean-laps-2026-12-25 and lean-more-laps-2026-12-25). It leaves the quality bar's
+# own rule (SRNs 1, 4 and 5 on at most 8 base laps, the paper's data-efficiency claim), which evaluate's check then
+# marks unmet.
 #   hmt demo experiment=quality_laps zoo=lean       # writes runs/quality-laps-lean
 defaults:
   - quality
@@ -19,6 +19,8 @@ schedule:
   name: quality-laps
   models:
     lean_mcn: {base_laps: 60, epochs: 7}          # quality: 20 laps, 20 epochs (its random erasing stays)
-    lean_srn_zone1: {base_laps: 20, epochs: 48}   # quality: 8 laps, 120 epochs
-    lean_srn_zone4: {base_laps: 20, epochs: 36}   # quality: 8 laps, 120 epochs
-    lean_srn_zone5: {base_laps: 20, epochs: 48}   # quality: 8 laps, 80 epochs
+    lean_srn_zone1: {base_laps: 60, epochs: 16}   # quality: 8 laps, 120 epochs
+    lean_srn_zone2: {base_laps: 60, epochs: 20}   # quality: 20 laps, 60 epochs
+    lean_srn_zone4: {base_laps: 60, epochs: 12}   # quality: 8 laps, 120 epochs
+    lean_srn_zone5: {base_laps: 60, epochs: 16}   # quality: 8 laps, 80 epochs
+    pilotnet: {base_laps: 60, epochs: 15}         # quality: 20 laps, 20 epochs (45 in the records); its warm-up stays
