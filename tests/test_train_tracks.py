@@ -120,8 +120,16 @@ def test_validation_seeds_add_validation_laps_and_move_no_other_lap(tmp_path):
     (["data.val_seeds=[seven]", "data.val_laps_per_direction=1"], r"data.val_seeds: must be an integer or a list of distinct"),
     (["data.source=frames", "data.frames_dir=x", "data.val_seeds=[7]", "data.val_laps_per_direction=1"],
      r"data.val_seeds: simulated laps only \(data.source=sim\)"),
+    (["data.seed=[0,7]", "data.train_seeds=[7]"], r"data.train_seeds: seed 7 is a seed of data.seed too"),
+    (["data.val_seeds=[7]", "data.val_laps_per_direction=1", "data.train_seeds=[7]"],
+     r"data.train_seeds: seed 7 is a seed of data.val_seeds too: its laps would be trained on and validated on"),
+    (["data.train_seeds=[7]", "data.train_seed_laps_per_direction=0"],
+     r"data.train_seeds: needs data.train_seed_laps_per_direction \(or data.train_laps_per_direction\) >= 1"),
+    (["data.train_seeds=[7,7]"], r"data.train_seeds: must be an integer or a list of distinct"),
+    (["data.source=frames", "data.frames_dir=x", "data.train_seeds=[7]"],
+     r"data.train_seeds: simulated laps only \(data.source=sim\)"),
 ])
-def test_bad_validation_seeds_are_one_line(tmp_path, extra, message):
+def test_bad_extra_seeds_are_one_line(tmp_path, extra, message):
     with pytest.raises(ConfigError, match=message) as e:
         _cfg(tmp_path, *extra)
     assert "\n" not in str(e.value)
@@ -150,23 +158,6 @@ def test_training_seeds_add_training_laps_after_the_datasets_own_and_move_no_oth
     assert {p.parent.parent.name.split("-")[1] for p in base_laps(after.train, 6)[2:]} == {"seed7", "seed8"}
     # without their own count, each seed records data.train_laps_per_direction laps
     assert train_data.role_laps(_cfg(data, *base, "data.train_seeds=7").data, train_data.TRAIN_SEED) == (1, 0, 0)
-
-
-@pytest.mark.parametrize("extra, message", [
-    (["data.seed=[0,7]", "data.train_seeds=[7]"], r"data.train_seeds: seed 7 is a seed of data.seed too"),
-    (["data.val_seeds=[7]", "data.val_laps_per_direction=1", "data.train_seeds=[7]"],
-     r"data.train_seeds: seed 7 is a seed of data.val_seeds too: its laps would be trained on and validated on"),
-    (["data.train_seeds=[7]", "data.train_seed_laps_per_direction=0"],
-     r"data.train_seeds: needs data.train_seed_laps_per_direction \(or data.train_laps_per_direction\) >= 1"),
-    (["data.train_seeds=[7,7]"], r"data.train_seeds: must be an integer or a list of distinct"),
-    (["data.source=frames", "data.frames_dir=x", "data.train_seeds=[7]"],
-     r"data.train_seeds: simulated laps only \(data.source=sim\)"),
-])
-def test_bad_training_seeds_are_one_line(tmp_path, extra, message):
-    with pytest.raises(ConfigError, match=message) as e:
-        _cfg(tmp_path, *extra)
-    assert "\n" not in str(e.value)
-    assert not (tmp_path / "sim").exists()  # nothing recorded
 
 
 def test_one_track_keeps_its_dataset_and_no_randomization(tmp_path):

@@ -849,21 +849,17 @@ def _check_values(cfg: DictConfig) -> None:
         raise ConfigError(f"data.base_laps: must be an even number >= 2 (half cw, half ccw), got {d.base_laps}")
     if d.source == "sim":
         sim_seeds(d)
-    if d.val_seeds is not None:
+    for key, seeds_of, laps_of, role in (("val_seeds", val_seed_list, val_seed_laps, "validation"),
+                                         ("train_seeds", train_seed_list, train_seed_laps, "training")):
+        if d.get(key) is None:
+            continue
         if d.source != "sim":
-            raise ConfigError(f"data.val_seeds: simulated laps only (data.source=sim), got data.source={d.source}")
-        val_seed_list(d)
-        if val_seed_laps(d) < 1:
-            raise ConfigError("data.val_seeds: needs data.val_seed_laps_per_direction (or data.val_laps_per_direction) "
-                              f">= 1 (the validation laps each seed records per direction), got {val_seed_laps(d)}")
-    if d.train_seeds is not None:
-        if d.source != "sim":
-            raise ConfigError(f"data.train_seeds: simulated laps only (data.source=sim), got data.source={d.source}")
-        train_seed_list(d)
-        if train_seed_laps(d) < 1:
-            raise ConfigError("data.train_seeds: needs data.train_seed_laps_per_direction (or "
-                              f"data.train_laps_per_direction) >= 1 (the training laps each seed records per direction), "
-                              f"got {train_seed_laps(d)}")
+            raise ConfigError(f"data.{key}: simulated laps only (data.source=sim), got data.source={d.source}")
+        seeds_of(d)
+        if laps_of(d) < 1:
+            counts = key.replace("seeds", "laps_per_direction")
+            raise ConfigError(f"data.{key}: needs data.{key[:-1]}_laps_per_direction (or data.{counts}) >= 1 (the "
+                              f"{role} laps each seed records per direction), got {laps_of(d)}")
     if d.source == "frames" and not d.frames_dir:
         raise ConfigError("data.frames_dir: data.source=frames needs a folder of hmt-frames files")
     if not str(cfg.tracking.uri).strip():
