@@ -579,33 +579,33 @@ def sim_seeds(dcfg) -> list[int]:
     return _seed_list(dcfg.seed, "data.seed")
 
 
+def _extra_seeds(dcfg, key: str, clashes) -> list[int]:
+    """The seeds of ``data.<key>`` (null, one integer or a list of distinct ones) as a list; a seed found in
+    one of `clashes` ((what it is there, those seeds, what would become of its laps)) is one line."""
+    value = dcfg.get(key)
+    if value is None:
+        return []
+    seeds = _seed_list(value, f"data.{key}", " (or null)")
+    for what, other, consequence in clashes:
+        both = sorted(set(seeds) & set(other))
+        if both:
+            raise ConfigError(f"data.{key}: seed {both[0]} is {what}: its laps would be {consequence}")
+    return seeds
+
+
 def val_seed_list(dcfg) -> list[int]:
     """The recording seeds of a sim data config's extra validation laps (``data.val_seeds``: null, one integer or
     a list of distinct ones, none of them a training seed of ``data.seed``)."""
-    value = dcfg.get("val_seeds")
-    if value is None:
-        return []
-    seeds = _seed_list(value, "data.val_seeds", " (or null)")
-    both = sorted(set(seeds) & set(sim_seeds(dcfg)))
-    if both:
-        raise ConfigError(f"data.val_seeds: seed {both[0]} is a training seed too (data.seed): its laps would be "
-                          "trained on and validated on")
-    return seeds
+    return _extra_seeds(dcfg, "val_seeds", [("a training seed too (data.seed)", sim_seeds(dcfg),
+                                              "trained on and validated on")])
 
 
 def train_seed_list(dcfg) -> list[int]:
     """The recording seeds of a sim data config's extra training laps (``data.train_seeds``: null, one integer or
     a list of distinct ones, none of them a seed of ``data.seed`` or ``data.val_seeds``)."""
-    value = dcfg.get("train_seeds")
-    if value is None:
-        return []
-    seeds = _seed_list(value, "data.train_seeds", " (or null)")
-    for key, other in (("data.seed", sim_seeds(dcfg)), ("data.val_seeds", val_seed_list(dcfg))):
-        both = sorted(set(seeds) & set(other))
-        if both:
-            raise ConfigError(f"data.train_seeds: seed {both[0]} is a seed of {key} too: its laps would be "
-                              f"{'recorded twice' if key == 'data.seed' else 'trained on and validated on'}")
-    return seeds
+    return _extra_seeds(dcfg, "train_seeds", [("a seed of data.seed too", sim_seeds(dcfg), "recorded twice"),
+                                              ("a seed of data.val_seeds too", val_seed_list(dcfg),
+                                               "trained on and validated on")])
 
 
 def train_seed_laps(dcfg) -> int:
