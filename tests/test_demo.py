@@ -307,9 +307,9 @@ def test_quality_trains_the_lean_zoo_as_its_record_did_and_the_paper_zoo_as_befo
 
 
 def test_quality_laps_is_quality_on_three_times_the_laps_as_its_runs_were():
-    # docs/results.md (lean-more-laps-2026-12-25, lean-epochs-ema-2026-12-25) trained each model with
-    # experiment=quality data.train_seeds=[21,22,23] schedule.models.<model>.base_laps=60
-    # schedule.models.<model>.epochs=N on the command line (SRN 3 without the last two, SRN 5 with
+    # docs/results.md (lean-more-laps-2026-12-25, lean-epochs-ema-2026-12-25, lean-srn2-seeds-2026-12-25)
+    # trained each model with experiment=quality data.train_seeds=[21,22,23] schedule.models.<model>.base_laps=60
+    # schedule.models.<model>.epochs=N on the command line (SRN 3 without the last two, SRNs 2 and 5 with
     # trainer.ema_epochs=2); the bundle gives every model that config, trainer keys included
     bundle = compose("demo", ["experiment=quality_laps", "zoo=lean"])
     quality = compose("demo", ["experiment=quality", "zoo=lean"])
@@ -317,7 +317,8 @@ def test_quality_laps_is_quality_on_three_times_the_laps_as_its_runs_were():
     assert list(bundle.data.train_seeds) == [21, 22, 23] and quality.data.get("train_seeds") is None
     ran = {"lean_mcn": 7, "lean_srn_zone1": 24, "lean_srn_zone2": 20, "lean_srn_zone4": 12, "lean_srn_zone5": 16,
            "pilotnet": 15}
-    extra = {"lean_srn_zone5": ["++trainer.ema_epochs=2"]}  # the demo config holds only its own trainer keys
+    extra = {m: ["++trainer.ema_epochs=2"] for m in ("lean_srn_zone2", "lean_srn_zone5")}  # the demo config holds
+    # only its own trainer keys
     specs = {"lean_mcn": {"name": "lean_mcn", "schedule_as": "mcn"}, "pilotnet": {"name": "pilotnet"},
              **{f"lean_srn_zone{k}": {"name": f"lean_srn_zone{k}", "schedule_as": f"srn_zone{k}"} for k in range(1, 6)}}
     for model, spec in specs.items():
@@ -333,6 +334,7 @@ def test_quality_laps_is_quality_on_three_times_the_laps_as_its_runs_were():
         # quality's trainer but for the command line's own keys
         assert (OmegaConf.to_container(a.trainer) == OmegaConf.to_container(q.trainer)) == (model not in extra), model
     assert train_config(bundle, "lean_srn_zone5").trainer.ema_epochs == 2
+    assert train_config(bundle, "lean_srn_zone2").trainer.ema_epochs == 2
     assert train_config(bundle, "lean_srn_zone4").trainer.ema_epochs == 0
     assert train_config(bundle, "lean_mcn").trainer.augment.erase == 0.35  # the MCN's random erasing stays
 
