@@ -317,8 +317,8 @@ def test_quality_laps_is_quality_on_three_times_the_laps_as_its_runs_were():
     assert list(bundle.data.train_seeds) == [21, 22, 23] and quality.data.get("train_seeds") is None
     ran = {"lean_mcn": 7, "lean_srn_zone1": 24, "lean_srn_zone2": 20, "lean_srn_zone4": 12, "lean_srn_zone5": 16,
            "pilotnet": 15}
-    extra = {m: ["++trainer.ema_epochs=2"] for m in ("lean_srn_zone2", "lean_srn_zone5")}  # the demo config holds
-    # only its own trainer keys
+    # the weights averaged on the command line (the demo config holds only its own trainer keys)
+    extra = {m: ["++trainer.ema_epochs=2"] for m in ("lean_srn_zone2", "lean_srn_zone5")}
     specs = {"lean_mcn": {"name": "lean_mcn", "schedule_as": "mcn"}, "pilotnet": {"name": "pilotnet"},
              **{f"lean_srn_zone{k}": {"name": f"lean_srn_zone{k}", "schedule_as": f"srn_zone{k}"} for k in range(1, 6)}}
     for model, spec in specs.items():
@@ -333,9 +333,7 @@ def test_quality_laps_is_quality_on_three_times_the_laps_as_its_runs_were():
         assert got == ((60, ran[model]) if model in ran else (choose_base_laps(q, spec), choose_epochs(q, spec))), model
         # quality's trainer but for the command line's own keys
         assert (OmegaConf.to_container(a.trainer) == OmegaConf.to_container(q.trainer)) == (model not in extra), model
-    assert train_config(bundle, "lean_srn_zone5").trainer.ema_epochs == 2
-    assert train_config(bundle, "lean_srn_zone2").trainer.ema_epochs == 2
-    assert train_config(bundle, "lean_srn_zone4").trainer.ema_epochs == 0
+    assert [train_config(bundle, m).trainer.ema_epochs for m in specs] == [2 if m in extra else 0 for m in specs]
     assert train_config(bundle, "lean_mcn").trainer.augment.erase == 0.35  # the MCN's random erasing stays
 
 
