@@ -23,6 +23,8 @@ pieces: [7, 11]           # pieces (one driving task each) per track [low, high]
 cone_spacing: 0.7         # m between cones along each row
 cone_radius: 0.06         # m
 max_tries: 400            # draws per track before giving up (one line naming what failed)
+ranges: null              # a task's own draws narrowed, {task: {key: [low, high]}}, e.g.
+                          # '{tight_turn: {radius: [1.25, 1.5]}}' (the keys each task's generator reads: docs/tracks.md)
 progress: true
 plugins: null
 hydra:

@@ -73,7 +73,10 @@ def hmt_segment_generators():
       - ``min_radius``, ``max_radius`` (m): the arc radii it may use (``min_radius`` is at least what
         the vehicle can turn, with margin, and leaves the inner cone row room);
       - ``straight`` (m): ``(shortest, longest)`` straight;
-      - ``min_turn_radius`` (m): the vehicle's own minimum turning radius.
+      - ``min_turn_radius`` (m): the vehicle's own minimum turning radius;
+      - ``ranges``: the generated set's ``ranges`` for this task, ``{key: (low, high)}`` (often empty):
+        read them as ``limits["ranges"].get("radius", (1.5, 2.0))`` so that a set can move the task's draws;
+        a key a set gives and the generator never reads is an error naming the keys it does read.
     It returns the piece: a list of segments in the track schema without ``zone`` (the generator adds
     it), ``{"straight": length}`` or ``{"arc": {"radius": r, "angle_deg": a}}``. Tracks are composed as
     counter-clockwise loops: a positive angle turns with the loop (left), a negative one against it.

@@ -15,6 +15,7 @@ import types
 from pathlib import Path
 
 import pytest
+import yaml
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 
@@ -22,7 +23,7 @@ from hmt_core import hookimpl
 from hmt_core.apps import sim as sim_app
 from hmt_core.errors import ConfigError
 from hmt_core.plugins import HmtPluginManager
-from hmt_core.sim.generate import GenParams, generate_tracks, segment_generators
+from hmt_core.sim.generate import GenParams, generate_tracks, generated_set, segment_generators
 from hmt_core.sim.setup import SimSetup
 from hmt_core.sim.track import Track
 from hmt_core.sim.vehicle import VehicleModel
@@ -140,7 +141,12 @@ def test_generator_conflicts_and_unknown_tasks_name_the_plugin():
 def test_the_example_plugins_hairpin_generates(tmp_path):
     """With the example plugin's entry point on the path, `hmt sim generate` puts hairpins on the tracks
     (its generator, its zone name); without the plugin such a track names an unknown zone."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "plugins" / "hmt_example_hairpin")}
+    # installed as a third party's plugin is (pip, entry points) into a private folder: not the source folder,
+    # whose entry-point metadata exists only where another test's build left it
+    site = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", "--no-build-isolation",
+                    "--target", str(site), str(ROOT / "plugins" / "hmt_example_hairpin")], check=True, capture_output=True)
+    env = {**os.environ, "PYTHONPATH": str(site)}
     env.pop("HMT_PLUGINS", None)
     r = subprocess.run([HMT, "sim", "generate", "n=2", "seed=4", f"out={tmp_path / 'hp'}"], capture_output=True,
                        text=True, env=env, cwd=tmp_path)
@@ -196,6 +202,11 @@ def run_app(args: list[str], cwd: Path) -> tuple[int, str, str]:
     (["prefix='a b'"], "error: prefix: must be letters, digits"),
     (["n=abc"], "error: n: Value 'abc' of type 'str' could not be converted to int"),
     (["nn=2"], "error: nn: unknown key (did you mean 'n'?"),
+    (["ranges={tight_turn: {radiuss: [1.3, 1.5]}}"],
+     "error: ranges.tight_turn: the generator of plugin 'zoo' reads no radiuss (it reads: angle_deg, radius)"),
+    (["ranges={hairpin: {radius: [1.3, 1.5]}}"], "error: ranges: 'hairpin' is no driving task generated here"),
+    (["ranges={swerve: {radius: [2.0, 1.5]}}"], "error: ranges.swerve.radius: must be [low, high] numbers with low <= high"),
+    (["ranges={swerve: 2}"], "error: ranges.swerve: must map keys to [low, high], got 2"),
 ])
 def test_bad_parameters_are_one_line_and_exit_2(tmp_path, args, says):
     code, out, err = run_app(["generate", f"out={tmp_path / 'out'}", *args], tmp_path)
@@ -215,3 +226,44 @@ def test_the_cli_refuses_a_non_empty_folder_unless_overwrite(tmp_path):
     assert code == 0, err
     assert sorted(p.name for p in out.iterdir()) == ["gen_s2_000.yaml", "mine.yaml"]
     assert (out / "mine.yaml").read_text() == "name: mine\n" and "1 tracks in" in stdout
+
+
+def _arcs(folder: Path, zone: str) -> list[tuple[float, float]]:
+    """(radius, lane width) of every arc of one zone on the tracks of a folder."""
+    out = []
+    for f in sorted(folder.glob("*.yaml")):
+        data = yaml.safe_load(f.read_text())
+        out += [(s["arc"]["radius"], data["lane_width"]) for s in data["segments"] if s["zone"] == zone and "arc" in s]
+    return out
+
+
+def test_a_sets_ranges_move_one_tasks_draws_and_leave_the_rest_as_they_were(tmp_path):
+    """`ranges` narrows a task's own draws: tight turns within [1.25, 1.55] m (never closer than the lanes
+    either side allow) where they were 1.4-1.9, every track still valid and drivable; the other tasks keep
+    their ranges; `ranges: {}` is the default, byte for byte."""
+    five = ["straightaway", "swerve", "tight_turn", "gradual_turn", "chicane"]
+    generate_tracks(4, 5, tmp_path / "plain", tasks=five)
+    generate_tracks(4, 5, tmp_path / "same", GenParams(ranges={}), tasks=five)
+    assert _files(tmp_path / "plain") == _files(tmp_path / "same") and len(_files(tmp_path / "same")) == 4
+    generate_tracks(4, 5, tmp_path / "tight", GenParams(min_radius=1.2, ranges={"tight_turn": {"radius": [1.25, 1.55]}}),
+                    tasks=five)
+    before, after = _arcs(tmp_path / "plain", "tight_turn"), _arcs(tmp_path / "tight", "tight_turn")
+    assert len(before) >= 4 and len(after) >= 4
+    assert all(1.4 - 1e-3 <= r <= 1.9 * 1.25 for r, _ in before) and max(r for r, _ in before) > 1.55
+    assert all(max(1.25, 0.6 * lane + 0.06 + 0.4) - 1e-3 <= r <= 1.55 + 1e-3 for r, lane in after)
+    assert min(r for r, _ in after) < 1.4
+    for zone, lo, hi in (("swerve", 1.5, 2.6), ("chicane", 1.5, 2.0)):  # arcs under 60 deg: never resized
+        assert all(lo - 1e-3 <= r <= hi + 1e-3 for r, _ in _arcs(tmp_path / "tight", zone))
+    v = VehicleModel.load("xmaxx")
+    for f in sorted((tmp_path / "tight").glob("*.yaml")):
+        check_drivable(Track.load(str(f)), v)  # raises if the car cannot drive it
+
+
+def test_a_generated_set_in_a_data_config_takes_ranges(tmp_path):
+    from_set = generated_set({"generated": 2, "seed": 5, "min_radius": 1.2,
+                              "ranges": {"tight_turn": {"radius": [1.25, 1.3]}}}, tmp_path)
+    assert len(from_set) == 2 and from_set[0].parent.name.startswith("gen_s5_n2-")
+    radii = _arcs(from_set[0].parent, "tight_turn")
+    assert radii and all(r <= 1.3 * 1.25 + 1e-3 for r, _ in radii)
+    with pytest.raises(ConfigError, match=r"^data.track: ranges.tight_turn.radius: must be \[low, high\]"):
+        generated_set({"generated": 1, "seed": 9, "ranges": {"tight_turn": {"radius": [1.3]}}}, tmp_path, "data.track")

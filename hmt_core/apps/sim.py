@@ -35,7 +35,7 @@ def generate(cfg: DictConfig) -> None:
     params = GenParams(lane_width=_plain(cfg.lane_width), min_radius=float(cfg.min_radius),
                        max_radius=float(cfg.max_radius), straight=_plain(cfg.straight), pieces=_plain(cfg.pieces),
                        cone_spacing=float(cfg.cone_spacing), cone_radius=float(cfg.cone_radius),
-                       max_tries=int(cfg.max_tries))
+                       max_tries=int(cfg.max_tries), ranges=_plain(cfg.ranges) or {})
     rep: list = []
     paths = generate_tracks(int(cfg.n), int(cfg.seed), str(cfg.out), params, vehicle=str(cfg.vehicle),
                             prefix=str(cfg.prefix), overwrite=bool(cfg.overwrite), tasks=_plain(cfg.tasks),

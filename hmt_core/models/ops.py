@@ -279,6 +279,80 @@ class Flatten(Op):
         return nn.Flatten(1)
 
 
+class FloorView(nn.Module):
+    """Samples each eye's image at the floor points of a fixed grid (`grid`: (eyes, H, W, 2), grid_sample's
+    -1..1 coordinates); points outside an eye's image read 0."""
+
+    def __init__(self, grid: torch.Tensor):
+        super().__init__()
+        self.register_buffer("grid", grid, persistent=False)  # from the layer's keys: never in a checkpoint
+        self.eyes = int(grid.shape[0])
+
+    def forward(self, x):
+        n = x.shape[0]
+        parts = x.chunk(self.eyes, dim=1)
+        return torch.cat([nn.functional.grid_sample(p, self.grid[k:k + 1].expand(n, -1, -1, -1), mode="bilinear",
+                                                    padding_mode="zeros", align_corners=False)
+                          for k, p in enumerate(parts)], dim=1)
+
+
+class FloorViewOp(Op):
+    """The floor seen from above (inverse perspective mapping): each eye's image resampled onto a grid of
+    floor points ``ahead`` m (near, far) in front of the camera and ``side`` m either side, ``out`` [rows,
+    columns], far rows first, left columns first. The camera's geometry is the layer's (default: the ZED of
+    conf/sim/camera/zed.yaml): ``height`` m above the floor, pitched down ``pitch_deg``, ``hfov_deg`` across,
+    its eyes ``baseline`` m apart (channels: the eyes' in order, left first, as the frame). A road's shape then
+    looks the same wherever it lies ahead; in the camera's view the same arc shrinks with distance. Fixed:
+    no weights; what it needs is recomputed from the keys."""
+
+    keys = {"out": (list, [48, 64]), "ahead": (list, [0.4, 6.4]), "side": (float, 2.4), "height": (float, 0.30),
+            "pitch_deg": (float, 12.0), "hfov_deg": (float, 90.0), "baseline": (float, 0.12), "eyes": (int, 2)}
+
+    def validate(self):
+        if len(self.out) != 2 or not all(isinstance(v, int) and v >= 1 for v in self.out):
+            raise OpError(f"key 'out' must be [rows, columns] >= 1, got {self.out}")
+        if len(self.ahead) != 2 or not all(isinstance(v, (int, float)) for v in self.ahead) or \
+                not 0 < self.ahead[0] < self.ahead[1]:
+            raise OpError(f"key 'ahead' must be [near, far] metres with 0 < near < far, got {self.ahead}")
+        if self.side <= 0 or self.height <= 0 or not 0 < self.hfov_deg < 180 or self.baseline < 0:
+            raise OpError("keys 'side', 'height' must be > 0, 'hfov_deg' in (0, 180), 'baseline' >= 0")
+        if self.eyes < 1 or math.tan(math.radians(self.pitch_deg)) * self.ahead[0] >= self.height:
+            raise OpError(f"the nearest floor row ({self.ahead[0]} m) lies above the camera's optical axis: "
+                          "raise 'ahead' or the pitch")
+
+    def infer(self, inputs):
+        x = inputs[0]
+        _need_image(x, "floor_view")
+        c, h, w = x.shape
+        if c % self.eyes:
+            raise OpError(f"{c} channels do not split into {self.eyes} eyes")
+        self.in_hw = (h, w)
+        return TensorInfo((c, *self.out), x.seq)
+
+    def grid(self) -> torch.Tensor:
+        """(eyes, rows, columns, 2): where each floor point falls in each eye's image, -1..1 (the camera
+        model of hmt_core.sim.camera: a pinhole, focal length from the horizontal field of view, square pixels)."""
+        rows, cols = self.out
+        h, w = self.in_hw
+        f = (w / 2) / math.tan(math.radians(self.hfov_deg) / 2)
+        fwd = torch.linspace(self.ahead[1], self.ahead[0], rows, dtype=torch.float64)[:, None]  # far rows first
+        left = torch.linspace(self.side, -self.side, cols, dtype=torch.float64)[None, :]
+        cp, sp = math.cos(math.radians(self.pitch_deg)), math.sin(math.radians(self.pitch_deg))
+        out = []
+        for k in range(self.eyes):  # eye k sits baseline/2 left (k = 0 of 2) or right of the centre
+            lat = 0.0 if self.eyes == 1 else self.baseline * (0.5 - k / (self.eyes - 1))
+            right, down, depth = -(left - lat), cp * self.height - sp * fwd, cp * fwd + sp * self.height
+            u, v = w / 2 + f * right / depth, h / 2 + f * down / depth
+            out.append(torch.stack([(2 * u / w - 1).expand(rows, cols), (2 * v / h - 1).expand(rows, cols)], -1))
+        return torch.stack(out).float()
+
+    def module(self):
+        return FloorView(self.grid())
+
+    def macs(self, inputs, out):
+        return 4 * math.prod(out.shape)  # bilinear: 4 taps per output value
+
+
 class Dropout(Op):
     keys = {"p": (float, 0.5)}
 
@@ -400,6 +474,6 @@ def hmt_layer_ops():
     return {
         "conv2d": Conv2d, "linear": Linear, "rnn": Rnn, "flatten": Flatten, "dropout": Dropout,
         "maxpool": MaxPool, "avgpool": AvgPool, "batchnorm": BatchNorm, "relu": Relu,
-        "concat": ConcatOp, "normalize": NormalizeOp,
+        "concat": ConcatOp, "normalize": NormalizeOp, "floor_view": FloorViewOp,
     }
 

@@ -27,7 +27,7 @@ import math
 import os
 import re
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -61,6 +61,28 @@ class GenParams:
     cone_spacing: float = 0.7
     cone_radius: float = 0.06
     max_tries: int = 400
+    ranges: dict = field(default_factory=dict)  # {task name: {key: [low, high]}}: a task's own draws narrowed
+
+
+class _Ranges(dict):
+    """One task's `ranges` as its generator sees them (``limits["ranges"]``): remembers the keys it reads,
+    so that a key no generator reads (a typo) is one line instead of silently the default."""
+
+    def __init__(self, items):
+        super().__init__(items)
+        self.read: set[str] = set()
+
+    def get(self, key, default=None):
+        self.read.add(key)
+        return super().get(key, default)
+
+    def __getitem__(self, key):
+        self.read.add(key)
+        return super().__getitem__(key)
+
+    def __contains__(self, key):
+        self.read.add(key)
+        return super().__contains__(key)
 
 
 def segment_generators(select=None, tasks=None) -> dict[int, tuple[str, object]]:
@@ -145,7 +167,34 @@ def check_params(p: GenParams, vehicle: VehicleModel) -> GenParams:
                           f"{CONE_SPACING_RANGE[1]:g} m, got {spacing:g}")
     if int(p.max_tries) < 1:
         raise ConfigError(f"max_tries: must be >= 1, got {p.max_tries}")
-    return GenParams(lane, rmin, rmax, straight, pieces, spacing, cone_r, int(p.max_tries))
+    return GenParams(lane, rmin, rmax, straight, pieces, spacing, cone_r, int(p.max_tries), _check_ranges(p.ranges))
+
+
+def _check_ranges(ranges) -> dict:
+    """``ranges`` as {task name: {key: (low, high)}} of finite numbers, low <= high, or one ConfigError line."""
+    if ranges is None:
+        return {}
+    if not isinstance(ranges, dict):
+        raise ConfigError(f"ranges: must map a driving task's name to its keys' [low, high], got {ranges!r}")
+    out = {}
+    for task, keys in ranges.items():
+        if not isinstance(keys, dict) or not keys:
+            raise ConfigError(f"ranges.{task}: must map keys to [low, high], got {keys!r}")
+        out[str(task)] = {}
+        for k, v in keys.items():
+            ok = isinstance(v, (list, tuple)) and len(v) == 2 and all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+            if not ok or v[0] > v[1]:
+                raise ConfigError(f"ranges.{task}.{k}: must be [low, high] numbers with low <= high, got {v!r}")
+            out[str(task)][str(k)] = (float(v[0]), float(v[1]))
+    return out
+
+
+def _limits(p: GenParams, lane: float, vehicle: VehicleModel, task: str | None = None) -> dict:
+    """What a segment generator may draw within (its second argument); ``ranges``: the task's own."""
+    return {"lane_width": lane, "cone_radius": p.cone_radius, "min_radius": p.min_radius,
+            "max_radius": p.max_radius, "straight": tuple(p.straight), "min_turn_radius": vehicle.min_turn_radius,
+            "ranges": _Ranges(p.ranges.get(task, {}))}
 
 
 # --- one track -----------------------------------------------------------------------------------
@@ -176,11 +225,11 @@ def _net_turn(segs) -> float:
 def _draw_pieces(rng, gens, names, limits, count) -> list[tuple[int, list[dict]]] | None:
     """One piece per generating task, then random ones until there are `count` and their net turn is
     within reach of +360 deg (a piece that would turn further away from it is drawn again); None when
-    that does not happen in a bounded number of draws."""
+    that does not happen in a bounded number of draws. `limits`: {task id: its generator's limits}."""
     ids = list(gens)
 
     def draw(i):
-        return i, _segments(gens[i][1](rng, limits), gens[i][0], names[i])
+        return i, _segments(gens[i][1](rng, limits[i]), gens[i][0], names[i])
 
     pieces = [draw(i) for i in ids]
     lo, hi = 360.0 / TURN_SCALE[1], 360.0 / TURN_SCALE[0]
@@ -303,9 +352,7 @@ def generate_track(rng, name: str, p: GenParams, vehicle: VehicleModel, gens, ta
     why: dict[str, int] = {}
     for attempt in range(1, p.max_tries + 1):
         lane = round(float(rng.uniform(*p.lane_width)), 2)
-        limits = {"lane_width": lane, "cone_radius": p.cone_radius, "min_radius": p.min_radius,
-                  "max_radius": p.max_radius, "straight": tuple(p.straight),
-                  "min_turn_radius": vehicle.min_turn_radius}
+        limits = {i: _limits(p, lane, vehicle, names[i]) for i in gens}
         count = int(rng.integers(p.pieces[0], p.pieces[1] + 1))
         pieces = _draw_pieces(rng, gens, names, limits, max(count, len(gens)))
         if pieces is None:
@@ -402,6 +449,18 @@ def generate_tracks(n: int, seed: int, out, params: GenParams | None = None, veh
         raise ConfigError(f"no plugin generates any driving task's segments (hook {HOOK})")
     if not any(_straight_only(pl, g, p, v, registry.by_id(i).name) for i, (pl, g) in gens.items()):
         raise ConfigError("tasks: a generated track needs a task whose pieces are straight (to close the loop)")
+    generated = {registry.by_id(i).name: g for i, g in gens.items()}
+    for task, keys in p.ranges.items():
+        if task not in generated:
+            raise ConfigError(f"ranges: {task!r} is no driving task generated here (generated: "
+                              f"{', '.join(generated)})")
+        plugin, gen = generated[task]
+        limits = _limits(p, p.lane_width[0], v, task)
+        gen(np.random.default_rng(0), limits)  # a probe: which keys the generator reads
+        unread = sorted(set(keys) - limits["ranges"].read)
+        if unread:
+            raise ConfigError(f"ranges.{task}: the generator of plugin {plugin!r} reads no {', '.join(unread)} "
+                              f"(it reads: {', '.join(sorted(limits['ranges'].read)) or 'none'})")
     out = Path(str(out))
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise ConfigError("the output folder is not empty (overwrite=true writes over the tracks in it)", path=out)
@@ -428,15 +487,14 @@ def generate_tracks(n: int, seed: int, out, params: GenParams | None = None, veh
 def _straight_only(plugin: str, gen, p: GenParams, v: VehicleModel, name: str) -> bool:
     """Whether a generator's pieces are straight (probed once with a fixed seed: the loop's closure
     inserts such straights)."""
-    limits = {"lane_width": p.lane_width[0], "cone_radius": p.cone_radius, "min_radius": p.min_radius,
-              "max_radius": p.max_radius, "straight": tuple(p.straight), "min_turn_radius": v.min_turn_radius}
+    limits = _limits(p, p.lane_width[0], v, name)
     return all("straight" in s for s in _segments(gen(np.random.default_rng(0), limits), plugin, name))
 
 
 # --- track lists in configs: names, files and generated sets -------------------------------------------
 
 GENERATED_KEYS = ("generated", "seed", "prefix", "tasks", "vehicle", "lane_width", "min_radius", "max_radius",
-                  "straight", "pieces", "cone_spacing", "cone_radius", "max_tries")
+                  "straight", "pieces", "cone_spacing", "cone_radius", "max_tries", "ranges")
 
 
 def _plain(value):
@@ -471,7 +529,7 @@ def generated_set(spec: dict, data_dir, key: str = "track") -> list[Path]:
             max_radius=float(spec.get("max_radius", defaults.max_radius)), straight=spec.get("straight", defaults.straight),
             pieces=spec.get("pieces", defaults.pieces), cone_spacing=float(spec.get("cone_spacing", defaults.cone_spacing)),
             cone_radius=float(spec.get("cone_radius", defaults.cone_radius)),
-            max_tries=int(spec.get("max_tries", defaults.max_tries)))
+            max_tries=int(spec.get("max_tries", defaults.max_tries)), ranges=spec.get("ranges") or {})
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{key}: a generated set's parameters: {e}") from None
     tag = hashlib.sha256(json.dumps(spec, sort_keys=True, default=str).encode()).hexdigest()[:8]

@@ -26,46 +26,56 @@ def hmt_config_dirs():
 
 # --- how `hmt sim generate` draws each zone (hook hmt_segment_generators; docs/tracks.md) ----------------
 # Every generator draws from the seeded `rng` only and keeps within `limits` (the lane, the radii the car
-# can turn). Ranges are those of the bundled five-zone track, widened.
+# can turn). Ranges are those of the bundled five-zone track, widened; a generated set's `ranges` narrows or
+# moves them per task (`limits["ranges"]`: {key: (low, high)}, the keys read below).
+
+
+def _span(limits, key, lo, hi):
+    """The task's [low, high] for `key`: the set's `ranges` where it gives one, else (lo, hi)."""
+    return tuple(limits["ranges"].get(key, (lo, hi)))
 
 
 def _radius(rng, limits, lo, hi):
-    """A radius in [lo, hi] clipped to what the track allows."""
+    """A radius in [lo, hi] (or the set's `ranges` radius) clipped to what the track allows."""
+    lo, hi = _span(limits, "radius", lo, hi)
     lo = min(max(lo, limits["min_radius"]), limits["max_radius"])
     hi = min(max(hi, lo), limits["max_radius"])
     return float(rng.uniform(lo, hi))
 
 
 def _straightaway(rng, limits):
-    lo, hi = limits["straight"]
+    lo, hi = _span(limits, "length", *limits["straight"])
     return [{"straight": float(rng.uniform(lo, hi))}]
 
 
 def _swerve(rng, limits):
     # an S: out to one side and back onto the original heading, offset sideways by 2 r (1 - cos a)
     r = _radius(rng, limits, 1.5, 2.6)
-    a = float(rng.uniform(25.0, 45.0)) * (1 if rng.random() < 0.5 else -1)
+    a = float(rng.uniform(*_span(limits, "angle_deg", 25.0, 45.0))) * (1 if rng.random() < 0.5 else -1)
     return [{"arc": {"radius": r, "angle_deg": -a}}, {"arc": {"radius": r, "angle_deg": a}}]
 
 
 def _tight_turn(rng, limits):
-    # a U-turn; the radius leaves the lanes before and after it apart
-    r = _radius(rng, limits, max(1.4, 0.6 * limits["lane_width"] + limits["cone_radius"] + 0.4), 1.9)
-    return [{"arc": {"radius": r, "angle_deg": float(rng.uniform(150.0, 190.0))}}]
+    # a U-turn; the radius leaves the lanes before and after it apart (whatever the set's ranges ask)
+    apart = 0.6 * limits["lane_width"] + limits["cone_radius"] + 0.4
+    lo, hi = _span(limits, "radius", max(1.4, apart), 1.9)
+    lo = min(max(lo, apart, limits["min_radius"]), limits["max_radius"])
+    r = float(rng.uniform(lo, min(max(hi, lo), limits["max_radius"])))
+    return [{"arc": {"radius": r, "angle_deg": float(rng.uniform(*_span(limits, "angle_deg", 150.0, 190.0)))}}]
 
 
 def _gradual_turn(rng, limits):
     # a long, wide arc; as on the five-zone track it may turn against the loop
     r = _radius(rng, limits, 6.0, 11.0)
     sign = -1 if rng.random() < 0.5 else 1
-    return [{"arc": {"radius": r, "angle_deg": sign * float(rng.uniform(50.0, 95.0))}}]
+    return [{"arc": {"radius": r, "angle_deg": sign * float(rng.uniform(*_span(limits, "angle_deg", 50.0, 95.0)))}}]
 
 
 def _chicane(rng, limits):
     # an odd number (3, 5 or 7) of alternating tight arcs, turning 30-100 deg in all
     n = int(rng.choice([3, 5, 7]))
     r = _radius(rng, limits, 1.5, 2.0)
-    inner = [float(rng.uniform(35.0, 55.0)) * (-1) ** k for k in range(1, n - 1)]
+    inner = [float(rng.uniform(*_span(limits, "angle_deg", 35.0, 55.0))) * (-1) ** k for k in range(1, n - 1)]
     end = (float(rng.uniform(30.0, 100.0)) - sum(inner)) / 2
     return [{"arc": {"radius": r, "angle_deg": a}} for a in [end, *inner, end]]
 
