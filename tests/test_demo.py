@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 from omegaconf import DictConfig, OmegaConf
 
 from hmt_core.apps import demo as demo_app
@@ -391,24 +392,29 @@ def test_quality_dagger_is_quality_expert_then_a_dagger_round_for_srns_2_and_5(t
 def test_generalize_trains_the_mcn_on_every_training_track_and_validates_on_unseen_tracks(tmp_path):
     cfg = validate(compose("train", ["experiment=generalize", "model=mcn", f"paths.data_dir={tmp_path}"]))
     train, val, test = laps_tracks(cfg.data, tmp_path)
-    assert (len(train), len(val), len(test)) == (48, 3, 10)
+    assert (len(train), len(val), len(test)) == (60, 3, 10)
     assert not {str(t) for t in train} & {str(t) for t in val + test}  # three disjoint sets of roads
     assert role_laps(cfg.data, "train") == (1, 0, 0)  # validation and test on tracks no model trained on
     assert role_laps(cfg.data, "val") == (0, 1, 0) and role_laps(cfg.data, "test") == (0, 0, 1)
     assert schedule_entry(cfg, "mcn")[0] == 2 * len(train)  # the MCN on every training lap
     for name in cfg.schedule.models:
-        if name != "mcn":  # the servants and PilotNet on the 24 laps of the first 12 tracks (seed 1000)
+        if name not in ("mcn", "srn_zone3"):  # the servants and PilotNet on the 24 laps of the first 12 tracks
             assert schedule_entry(cfg, name)[0] == 24, name
+    # the tight-turn servant also on the next 12 tracks (seed 1200), whose U-turns are drawn near the car's limit
+    assert schedule_entry(cfg, "srn_zone3")[0] == 48 and "_s1200_" in Path(train[12]).name
+    radii = lambda ts: [s["arc"]["radius"] for t in ts for s in yaml.safe_load(Path(t).read_text())["segments"]
+                        if s["zone"] == "tight_turn"]
+    assert min(radii(train[12:24])) < 1.4 - 1e-3 <= min(radii(train[:12])) and max(radii(train[12:24])) <= 1.55 + 1e-3
     alone = compose("train", ["experiment=generalize", f"paths.data_dir={tmp_path / 'alone'}", "data.track=[{generated: 12, "
                               "seed: 1000, tasks: [straightaway, swerve, tight_turn, gradual_turn, chicane]}]"])
     assert [Path(t).read_bytes() for t in train[:12]] == [Path(t).read_bytes() for t in laps_tracks(
         alone.data, tmp_path / "alone")[0]]  # the first 12: the same roads as a run on those 12 alone
     assert cfg.classifier == "lean_mcn" and cfg.task_filter == "auto"
     assert cfg.trainer.target == "expert" and cfg.data.randomize == "auto"
-    # the demo's DAgger round: the tight-turn servant again, with the laps the hierarchy drives on those 12 tracks
+    # the demo's DAgger round: the tight-turn servant again, with the laps the hierarchy drives on its 24 tracks
     demo = compose("demo", ["experiment=generalize"])
     assert demo.dagger == 1 and list(demo.data.pilot_laps.models) == ["srn_zone3"] and demo.dagger_trainer.ema_epochs == 2
-    assert demo.data.pilot_laps.tracks == 12 and demo.data.pilot_laps.get("checkpoints") is None  # the demo: round 0
+    assert demo.data.pilot_laps.tracks == 24 and demo.data.pilot_laps.get("checkpoints") is None  # the demo: round 0
     assert compose("demo", []).dagger == 0
 
 
