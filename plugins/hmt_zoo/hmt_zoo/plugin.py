@@ -35,10 +35,10 @@ def _span(limits, key, lo, hi):
     return tuple(limits["ranges"].get(key, (lo, hi)))
 
 
-def _radius(rng, limits, lo, hi):
-    """A radius in [lo, hi] (or the set's `ranges` radius) clipped to what the track allows."""
+def _radius(rng, limits, lo, hi, floor=0.0):
+    """A radius in [lo, hi] (or the set's `ranges` radius), at least `floor`, clipped to what the track allows."""
     lo, hi = _span(limits, "radius", lo, hi)
-    lo = min(max(lo, limits["min_radius"]), limits["max_radius"])
+    lo = min(max(lo, floor, limits["min_radius"]), limits["max_radius"])
     hi = min(max(hi, lo), limits["max_radius"])
     return float(rng.uniform(lo, hi))
 
@@ -58,9 +58,7 @@ def _swerve(rng, limits):
 def _tight_turn(rng, limits):
     # a U-turn; the radius leaves the lanes before and after it apart (whatever the set's ranges ask)
     apart = 0.6 * limits["lane_width"] + limits["cone_radius"] + 0.4
-    lo, hi = _span(limits, "radius", max(1.4, apart), 1.9)
-    lo = min(max(lo, apart, limits["min_radius"]), limits["max_radius"])
-    r = float(rng.uniform(lo, min(max(hi, lo), limits["max_radius"])))
+    r = _radius(rng, limits, max(1.4, apart), 1.9, floor=apart)
     return [{"arc": {"radius": r, "angle_deg": float(rng.uniform(*_span(limits, "angle_deg", 150.0, 190.0)))}}]
 
 
